@@ -1,0 +1,4 @@
+//! egossl: self-supervised visual pretraining on egocentric video (DINO,
+//! MAE, R3M) and its evaluation on FrankaKitchen under visual shift.
+pub mod config;
+pub mod data;

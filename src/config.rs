@@ -1,0 +1,449 @@
+//! Recipes: typed TOML run descriptions, their validation and overrides.
+//!
+//! A recipe is read in two passes. The file text is deserialised first so
+//! that syntax errors, unknown keys and wrong types are reported with the
+//! file, line and key; then `--set section.key=value` overrides are applied
+//! to the parsed table and the result is deserialised again and validated.
+//! Range checks name the field and the line it was set on.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// A recipe problem: which file, where, which field, and what is allowed.
+#[derive(Debug, thiserror::Error)]
+pub struct RecipeError {
+    pub file: PathBuf,
+    pub line: Option<usize>,
+    pub field: Option<String>,
+    pub message: String,
+}
+
+impl fmt::Display for RecipeError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some(line) = self.line {
+            write!(f, ":{line}")?;
+        }
+        if let Some(field) = &self.field {
+            write!(f, ": field `{field}`")?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Recipe {
+    pub run: RunConfig,
+    pub data: DataConfig,
+    #[serde(default)]
+    pub model: ModelConfig,
+    pub objective: ObjectiveConfig,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dino: Option<DinoConfig>,
+    #[serde(default)]
+    pub optim: OptimConfig,
+    #[serde(default)]
+    pub checkpoint: CheckpointConfig,
+    #[serde(default)]
+    pub log: LogConfig,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub name: String,
+    #[serde(default)]
+    pub seed: u64,
+    /// `cpu`, `cuda`, `cuda:N` or `auto` (CUDA when libtorch sees a GPU).
+    #[serde(default = "defaults::device")]
+    pub device: String,
+    /// `fp32`, `bf16` or `fp16` (autocast; only takes effect on CUDA).
+    #[serde(default = "defaults::precision")]
+    pub precision: String,
+    #[serde(default = "defaults::output_dir")]
+    pub output_dir: PathBuf,
+    pub epochs: u32,
+    /// Stop after this many optimiser steps (0: run all epochs).
+    #[serde(default)]
+    pub max_steps: u64,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// `clips` (a `prepare` manifest.jsonl) or `r3m_frames` (manifest.csv + JPEG folders).
+    #[serde(default = "defaults::data_format")]
+    pub format: String,
+    /// The manifest file.
+    pub manifest: PathBuf,
+    /// Items per optimiser step per process.
+    pub batch_size: usize,
+    #[serde(default = "defaults::workers")]
+    pub workers: usize,
+    /// Batches decoded ahead of the trainer (bounds memory).
+    #[serde(default = "defaults::prefetch")]
+    pub prefetch: usize,
+    /// FFmpeg codec threads per decoded clip.
+    #[serde(default = "defaults::one")]
+    pub decode_threads: usize,
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// vit_tiny | vit_small | vit_base | resnet18 | resnet34 | resnet50
+    #[serde(default = "defaults::arch")]
+    pub arch: String,
+    #[serde(default = "defaults::patch_size")]
+    pub patch_size: i64,
+    /// Input size the position embeddings are trained at.
+    #[serde(default = "defaults::img_size")]
+    pub img_size: i64,
+    #[serde(default = "defaults::drop_path")]
+    pub drop_path: f64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            arch: defaults::arch(),
+            patch_size: defaults::patch_size(),
+            img_size: defaults::img_size(),
+            drop_path: defaults::drop_path(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectiveConfig {
+    /// `dino` (MAE and R3M follow).
+    pub kind: String,
+}
+
+/// DINO hyperparameters; defaults are the paper's (REFERENCE.md).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DinoConfig {
+    pub out_dim: i64,
+    pub hidden_dim: i64,
+    pub bottleneck_dim: i64,
+    pub norm_last_layer: bool,
+    pub teacher_temp: f64,
+    pub warmup_teacher_temp: f64,
+    pub warmup_teacher_temp_epochs: u32,
+    pub student_temp: f64,
+    pub center_momentum: f64,
+    pub momentum_teacher: f64,
+    pub freeze_last_layer_epochs: u32,
+    pub global_crops: usize,
+    pub local_crops: usize,
+    pub global_size: u32,
+    pub local_size: u32,
+    pub global_scale: [f32; 2],
+    pub local_scale: [f32; 2],
+}
+
+impl Default for DinoConfig {
+    fn default() -> Self {
+        Self {
+            out_dim: 65536,
+            hidden_dim: 2048,
+            bottleneck_dim: 256,
+            norm_last_layer: true,
+            teacher_temp: 0.04,
+            warmup_teacher_temp: 0.04,
+            warmup_teacher_temp_epochs: 0,
+            student_temp: 0.1,
+            center_momentum: 0.9,
+            momentum_teacher: 0.996,
+            freeze_last_layer_epochs: 1,
+            global_crops: 2,
+            local_crops: 8,
+            global_size: 224,
+            local_size: 96,
+            global_scale: [0.4, 1.0],
+            local_scale: [0.05, 0.4],
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Learning rate for a total batch of 256 (scaled linearly).
+    pub base_lr: f64,
+    pub min_lr: f64,
+    pub warmup_epochs: f64,
+    pub weight_decay: f64,
+    pub weight_decay_end: f64,
+    pub betas: [f64; 2],
+    /// Per-tensor gradient norm clip (DINO); 0 disables.
+    pub clip_grad: f64,
+    /// Global gradient norm clip; 0 disables.
+    pub clip_grad_global: f64,
+    /// Micro-batches per optimiser step.
+    pub accum_steps: usize,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            base_lr: 5e-4,
+            min_lr: 1e-6,
+            warmup_epochs: 10.0,
+            weight_decay: 0.04,
+            weight_decay_end: 0.4,
+            betas: [0.9, 0.999],
+            clip_grad: 3.0,
+            clip_grad_global: 0.0,
+            accum_steps: 1,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CheckpointConfig {
+    pub every_steps: u64,
+    pub keep_last: usize,
+}
+
+impl Default for CheckpointConfig {
+    fn default() -> Self {
+        Self { every_steps: 500, keep_last: 3 }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    pub every_steps: u64,
+    /// Write a few augmented input crops to TensorBoard this often (0: never).
+    pub images_every_steps: u64,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self { every_steps: 10, images_every_steps: 500 }
+    }
+}
+
+mod defaults {
+    use std::path::PathBuf;
+    pub fn device() -> String { "auto".into() }
+    pub fn precision() -> String { "fp32".into() }
+    pub fn output_dir() -> PathBuf { "checkpoints".into() }
+    pub fn data_format() -> String { "clips".into() }
+    pub fn workers() -> usize { 2 }
+    pub fn prefetch() -> usize { 4 }
+    pub fn one() -> usize { 1 }
+    pub fn arch() -> String { "vit_small".into() }
+    pub fn patch_size() -> i64 { 16 }
+    pub fn img_size() -> i64 { 224 }
+    pub fn drop_path() -> f64 { 0.1 }
+}
+
+/// Where a recipe came from, kept for error messages.
+struct Source<'a> {
+    file: &'a Path,
+    text: &'a str,
+}
+
+impl Source<'_> {
+    fn error(&self, field: &str, message: impl Into<String>) -> RecipeError {
+        RecipeError {
+            file: self.file.to_owned(),
+            line: find_key_line(self.text, field),
+            field: Some(field.to_owned()),
+            message: message.into(),
+        }
+    }
+}
+
+impl Recipe {
+    /// Reads, overrides (`section.key=value`), validates. Relative data paths
+    /// are resolved against the current directory, as a user typed them.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, RecipeError> {
+        let text = std::fs::read_to_string(path).map_err(|e| RecipeError {
+            file: path.to_owned(),
+            line: None,
+            field: None,
+            message: format!("cannot read recipe: {e}"),
+        })?;
+        Self::parse(path, &text, overrides)
+    }
+
+    pub fn parse(file: &Path, text: &str, overrides: &[String]) -> Result<Self, RecipeError> {
+        let src = Source { file, text };
+        let toml_error = |e: toml::de::Error| RecipeError {
+            file: file.to_owned(),
+            line: e.span().map(|s| line_of_offset(text, s.start)),
+            field: None,
+            message: e.message().to_owned(),
+        };
+        // First pass: line-accurate errors for what the file itself says.
+        let _: Recipe = toml::from_str(text).map_err(toml_error)?;
+        let mut table: toml::Table = toml::from_str(text).map_err(toml_error)?;
+        for assignment in overrides {
+            apply_override(&mut table, assignment).map_err(|message| RecipeError {
+                file: file.to_owned(),
+                line: None,
+                field: Some(assignment.split('=').next().unwrap_or("").to_owned()),
+                message,
+            })?;
+        }
+        let recipe: Recipe = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| {
+            RecipeError { file: file.to_owned(), line: None, field: None, message: format!("after --set: {}", e.message()) }
+        })?;
+        recipe.validate(&src)?;
+        Ok(recipe)
+    }
+
+    /// The recipe as TOML with every default written out.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("recipes serialise")
+    }
+
+    /// The DINO section (defaults when the file has none).
+    pub fn dino(&self) -> DinoConfig {
+        self.dino.clone().unwrap_or_default()
+    }
+
+    fn validate(&self, src: &Source) -> Result<(), RecipeError> {
+        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
+        check(!self.run.name.trim().is_empty(), "run.name", "must not be empty")?;
+        check(
+            !self.run.name.contains(['/', '\\']),
+            "run.name",
+            "must be a plain folder name (no slashes)",
+        )?;
+        check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
+        check(
+            ["fp32", "bf16", "fp16"].contains(&self.run.precision.as_str()),
+            "run.precision",
+            "allowed: fp32, bf16, fp16",
+        )?;
+        check(self.run.epochs >= 1, "run.epochs", "must be at least 1")?;
+        check(
+            ["clips", "r3m_frames"].contains(&self.data.format.as_str()),
+            "data.format",
+            "allowed: clips, r3m_frames",
+        )?;
+        check(
+            self.data.manifest.is_file(),
+            "data.manifest",
+            &format!("no such file: {} (run `egossl prepare` first)", self.data.manifest.display()),
+        )?;
+        check(self.data.batch_size >= 1, "data.batch_size", "must be at least 1")?;
+        check(self.data.workers >= 1, "data.workers", "must be at least 1")?;
+        check(self.data.prefetch >= 1, "data.prefetch", "must be at least 1")?;
+        const ARCHS: [&str; 6] = ["vit_tiny", "vit_small", "vit_base", "resnet18", "resnet34", "resnet50"];
+        check(ARCHS.contains(&self.model.arch.as_str()), "model.arch", &format!("allowed: {}", ARCHS.join(", ")))?;
+        check([8, 16].contains(&self.model.patch_size), "model.patch_size", "allowed: 8, 16")?;
+        check(
+            self.model.img_size > 0 && self.model.img_size % self.model.patch_size == 0,
+            "model.img_size",
+            "must be a positive multiple of model.patch_size",
+        )?;
+        check((0.0..1.0).contains(&self.model.drop_path), "model.drop_path", "must be in [0, 1)")?;
+        check(self.objective.kind == "dino", "objective.kind", "allowed: dino")?;
+        self.validate_optim(src)?;
+        if self.objective.kind == "dino" {
+            self.validate_dino(src)?;
+        }
+        check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
+        check(self.log.every_steps >= 1, "log.every_steps", "must be at least 1")?;
+        Ok(())
+    }
+
+    fn validate_optim(&self, src: &Source) -> Result<(), RecipeError> {
+        let o = &self.optim;
+        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
+        check(o.base_lr > 0.0, "optim.base_lr", "must be > 0")?;
+        check(o.min_lr >= 0.0 && o.min_lr <= o.base_lr, "optim.min_lr", "must be in [0, base_lr]")?;
+        check(o.warmup_epochs >= 0.0, "optim.warmup_epochs", "must be >= 0")?;
+        check(o.weight_decay >= 0.0 && o.weight_decay_end >= 0.0, "optim.weight_decay", "must be >= 0")?;
+        check(o.betas.iter().all(|b| (0.0..1.0).contains(b)), "optim.betas", "each must be in [0, 1)")?;
+        check(o.clip_grad >= 0.0, "optim.clip_grad", "must be >= 0 (0 disables)")?;
+        check(o.clip_grad_global >= 0.0, "optim.clip_grad_global", "must be >= 0 (0 disables)")?;
+        check(o.accum_steps >= 1, "optim.accum_steps", "must be at least 1")
+    }
+
+    fn validate_dino(&self, src: &Source) -> Result<(), RecipeError> {
+        let d = self.dino();
+        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
+        let unit_range = |r: [f32; 2]| 0.0 < r[0] && r[0] <= r[1] && r[1] <= 1.0;
+        check(d.out_dim >= 2, "dino.out_dim", "must be at least 2")?;
+        check(d.teacher_temp > 0.0 && d.teacher_temp <= 0.07 + 1e-12, "dino.teacher_temp", "must be in (0, 0.07]; above 0.07 DINO is unstable")?;
+        check(d.warmup_teacher_temp > 0.0, "dino.warmup_teacher_temp", "must be > 0")?;
+        check(d.student_temp > 0.0, "dino.student_temp", "must be > 0")?;
+        check((0.0..1.0).contains(&d.center_momentum), "dino.center_momentum", "must be in [0, 1)")?;
+        check((0.0..=1.0).contains(&d.momentum_teacher), "dino.momentum_teacher", "must be in [0, 1]")?;
+        check(d.global_crops == 2, "dino.global_crops", "must be 2 (the teacher sees two global views)")?;
+        check(unit_range(d.global_scale), "dino.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
+        check(unit_range(d.local_scale), "dino.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
+        check(d.global_size > 0 && d.local_size > 0, "dino.global_size", "crop sizes must be > 0")
+    }
+}
+
+/// `cpu` | `cuda` | `cuda:N` | `auto` -> a tch device (None if malformed).
+pub fn parse_device(spec: &str) -> Option<tch::Device> {
+    match spec {
+        "cpu" => Some(tch::Device::Cpu),
+        "cuda" => Some(tch::Device::Cuda(0)),
+        "auto" => Some(tch::Device::cuda_if_available()),
+        s => s.strip_prefix("cuda:")?.parse().ok().map(tch::Device::Cuda),
+    }
+}
+
+/// Applies `section.key=value`; the value is TOML (`0.5`, `true`, `[1, 2]`)
+/// or, failing that, a bare string.
+fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), String> {
+    let (path, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| format!("--set needs section.key=value, got `{assignment}`"))?;
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+    let mut keys: Vec<&str> = path.trim().split('.').collect();
+    let last = keys.pop().filter(|k| !k.is_empty()).ok_or_else(|| format!("empty key in `{assignment}`"))?;
+    let mut node = table;
+    for key in keys {
+        node = node
+            .entry(key)
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .ok_or_else(|| format!("`{key}` is not a section"))?;
+    }
+    node.insert(last.to_owned(), value);
+    Ok(())
+}
+
+fn line_of_offset(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].matches('\n').count() + 1
+}
+
+/// The 1-based line on which `section.key` is assigned, by scanning table
+/// headers and `key =` lines (recipes are flat two-level TOML).
+pub fn find_key_line(text: &str, field: &str) -> Option<usize> {
+    let (section, key) = field.rsplit_once('.').unwrap_or(("", field));
+    let mut current = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if let Some(header) = line.strip_prefix('[').and_then(|l| l.split(']').next()) {
+            current = header.trim().to_owned();
+        } else if current == section {
+            if let Some((k, _)) = line.split_once('=') {
+                if k.trim().trim_matches('"') == key {
+                    return Some(i + 1);
+                }
+            }
+        }
+    }
+    None
+}

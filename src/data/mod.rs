@@ -1,0 +1,5 @@
+//! Data: Ego4D annotations, video I/O, the synthetic dataset, `prepare`,
+//! R3M frame folders, augmentations and the parallel loader.
+pub mod ego4d;
+pub mod synth;
+pub mod video;

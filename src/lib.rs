@@ -2,3 +2,4 @@
 //! MAE, R3M) and its evaluation on FrankaKitchen under visual shift.
 pub mod config;
 pub mod data;
+pub mod util;

@@ -1,0 +1,239 @@
+//! `prepare`: raw Ego4D layout -> one short MP4 clip per kept narration,
+//! plus `manifest.jsonl` (one `ClipRecord` per line) and `prepare.json`
+//! (the options used and what was skipped, and why).
+//!
+//! Clips are decoded with FFmpeg, resized to a short side, resampled to a
+//! fixed frame rate and re-encoded with a short keyframe interval so the
+//! loader can seek cheaply. Work is parallel over videos (rayon, one codec
+//! thread each). A clip is written to a temporary name and renamed when
+//! complete, and the manifest is written last (atomically), so a killed run
+//! never references a half-written clip; a rerun reuses finished clips.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::ego4d::{clip_windows, load_annotations, Ego4dVideo, Narration, NarrationRules, SkipReport};
+use super::video::{FrameSize, VideoReader, VideoWriter};
+use crate::util::write_atomic;
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PrepareOptions {
+    /// Folder holding ego4d.json, narration.json and the videos.
+    pub raw_root: PathBuf,
+    pub out_dir: PathBuf,
+    /// Where the videos are, relative to raw_root (`v2/full_scale`, `v2/video_540ss`).
+    pub video_subdir: PathBuf,
+    pub short_side: u32,
+    pub fps: u32,
+    pub min_clip_sec: f64,
+    pub max_clip_sec: f64,
+    /// Keyframe interval of the written clips, in frames.
+    pub keyframe_interval: u32,
+    pub rules: NarrationRules,
+}
+
+impl PrepareOptions {
+    pub fn new(raw_root: &Path, out_dir: &Path) -> Self {
+        Self {
+            raw_root: raw_root.to_owned(),
+            out_dir: out_dir.to_owned(),
+            video_subdir: PathBuf::from("v2/full_scale"),
+            short_side: 256,
+            fps: 10,
+            min_clip_sec: 1.0,
+            max_clip_sec: 4.0,
+            keyframe_interval: 5,
+            rules: NarrationRules::default(),
+        }
+    }
+}
+
+/// One prepared clip: a manifest line.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ClipRecord {
+    /// Path relative to the manifest's folder.
+    pub clip: String,
+    pub video_uid: String,
+    pub annotation_uid: String,
+    pub start_sec: f64,
+    pub end_sec: f64,
+    pub narration_sec: f64,
+    pub fps: f64,
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub caption: String,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+pub struct PrepareSummary {
+    pub clips: usize,
+    pub written: usize,
+    pub reused: usize,
+    /// Narrations that had no usable video (missing, unreadable, too short).
+    pub skipped: SkipReport,
+    /// Narrations the caption rules dropped (#unsure, empty, duplicate).
+    pub dropped: SkipReport,
+}
+
+pub const MANIFEST: &str = "manifest.jsonl";
+
+pub fn read_manifest(path: &Path) -> Result<Vec<ClipRecord>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read manifest {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: malformed clip record", path.display(), i + 1)))
+        .collect()
+}
+
+pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
+    if opts.fps == 0 || opts.short_side < 16 || opts.min_clip_sec <= 0.0 || opts.max_clip_sec < opts.min_clip_sec {
+        bail!("prepare: need fps > 0, short_side >= 16 and 0 < min_clip_sec <= max_clip_sec");
+    }
+    let ann = load_annotations(&opts.raw_root, &opts.rules)?;
+    std::fs::create_dir_all(opts.out_dir.join("clips"))?;
+
+    let mut by_video: Vec<(String, Vec<Narration>)> = Vec::new();
+    for n in ann.narrations {
+        match by_video.last_mut() {
+            Some((uid, list)) if *uid == n.video_uid => list.push(n),
+            _ => by_video.push((n.video_uid.clone(), vec![n])),
+        }
+    }
+    let total: usize = by_video.iter().map(|(_, l)| l.len()).sum();
+    let bar = ProgressBar::new(total as u64).with_style(
+        ProgressStyle::with_template("prepare {bar:30} {pos}/{len} clips  {per_sec}  ETA {eta}  {msg}")
+            .expect("valid template"),
+    );
+    let reused = AtomicUsize::new(0);
+    let per_video: Vec<(Vec<ClipRecord>, SkipReport)> = by_video
+        .par_iter()
+        .map(|(uid, narrations)| prepare_video(opts, ann.videos.get(uid), uid, narrations, &bar, &reused))
+        .collect();
+    bar.finish_and_clear();
+
+    let mut records = Vec::new();
+    let mut skipped = SkipReport::default();
+    for (clips, skips) in per_video {
+        records.extend(clips);
+        skipped.merge(skips);
+    }
+    let mut manifest = String::new();
+    for r in &records {
+        manifest.push_str(&serde_json::to_string(r)?);
+        manifest.push('\n');
+    }
+    write_atomic(&opts.out_dir.join(MANIFEST), manifest.as_bytes())?;
+    let reused = reused.into_inner();
+    let summary = PrepareSummary { clips: records.len(), written: records.len() - reused, reused, skipped, dropped: ann.dropped };
+    let record = serde_json::json!({ "options": opts, "summary": &summary });
+    write_atomic(&opts.out_dir.join("prepare.json"), serde_json::to_string_pretty(&record)?.as_bytes())?;
+    Ok(summary)
+}
+
+fn prepare_video(
+    opts: &PrepareOptions,
+    meta: Option<&Ego4dVideo>,
+    uid: &str,
+    narrations: &[Narration],
+    bar: &ProgressBar,
+    reused: &AtomicUsize,
+) -> (Vec<ClipRecord>, SkipReport) {
+    let mut skips = SkipReport::default();
+    let skip_all = |skips: &mut SkipReport, reason: &str| {
+        for n in narrations {
+            skips.add(reason, format!("{uid}@{:.2}s", n.time_sec));
+        }
+        bar.inc(narrations.len() as u64);
+        (Vec::new(), std::mem::take(skips))
+    };
+    let Some(meta) = meta else { return skip_all(&mut skips, "video not in ego4d.json") };
+    let path = opts.raw_root.join(&opts.video_subdir).join(format!("{uid}.mp4"));
+    if !path.is_file() {
+        return skip_all(&mut skips, "video file missing");
+    }
+    let mut reader = match VideoReader::open(&path, 1) {
+        Ok(r) => r,
+        Err(_) => return skip_all(&mut skips, "video unreadable"),
+    };
+    // The file is the truth when it disagrees with ego4d.json.
+    let duration = match (reader.info().duration_sec, meta.duration_sec) {
+        (file, listed) if file > 0.0 && listed > 0.0 => file.min(listed),
+        (file, _) if file > 0.0 => file,
+        (_, listed) => listed,
+    };
+    let (kept, too_late): (Vec<&Narration>, Vec<&Narration>) = narrations.iter().partition(|n| n.time_sec < duration);
+    for n in &too_late {
+        skips.add("narration past end of video", format!("{uid}@{:.2}s", n.time_sec));
+    }
+    bar.inc(too_late.len() as u64);
+    let times: Vec<f64> = kept.iter().map(|n| n.time_sec).collect();
+    let windows = clip_windows(&times, duration, opts.min_clip_sec, opts.max_clip_sec);
+    let mut records = Vec::new();
+    for (n, (start, end)) in kept.into_iter().zip(windows) {
+        match prepare_clip(opts, &mut reader, n, start, end) {
+            Ok((record, was_reused)) => {
+                if was_reused {
+                    reused.fetch_add(1, Ordering::Relaxed);
+                }
+                records.push(record);
+            }
+            Err(e) => skips.add("clip decode failed", format!("{uid}@{:.2}s: {e:#}", n.time_sec)),
+        }
+        bar.inc(1);
+    }
+    (records, skips)
+}
+
+fn prepare_clip(
+    opts: &PrepareOptions,
+    reader: &mut VideoReader,
+    n: &Narration,
+    start: f64,
+    end: f64,
+) -> Result<(ClipRecord, bool)> {
+    let rel = format!("clips/{}/{}.mp4", n.video_uid, n.annotation_uid);
+    let path = opts.out_dir.join(&rel);
+    let frames = (((end - start) * opts.fps as f64).floor() as usize).max(1);
+    let (width, height) = FrameSize::ShortSide(opts.short_side).resolve(reader.info().width, reader.info().height);
+    let record = ClipRecord {
+        clip: rel,
+        video_uid: n.video_uid.clone(),
+        annotation_uid: n.annotation_uid.clone(),
+        start_sec: start,
+        end_sec: end,
+        narration_sec: n.time_sec,
+        fps: opts.fps as f64,
+        frames,
+        width,
+        height,
+        caption: n.caption.clone(),
+    };
+    if is_complete_clip(&path, frames) {
+        return Ok((record, true));
+    }
+    let times: Vec<f64> = (0..frames).map(|k| start + k as f64 / opts.fps as f64).collect();
+    let images = reader.frames_at(&times, FrameSize::Exact(width, height))?;
+    std::fs::create_dir_all(path.parent().expect("clip has a parent"))?;
+    let tmp = path.with_extension("partial.mp4");
+    let mut writer = VideoWriter::create(&tmp, width, height, opts.fps, opts.keyframe_interval)?;
+    for image in &images {
+        writer.push(image)?;
+    }
+    writer.finish()?;
+    crate::util::fsync_file(&tmp)?;
+    std::fs::rename(&tmp, &path)?;
+    Ok((record, false))
+}
+
+/// A clip from an earlier run counts as done when it opens and holds the
+/// expected number of frames.
+fn is_complete_clip(path: &Path, frames: usize) -> bool {
+    path.is_file() && VideoReader::open(path, 1).map(|r| r.info().frames as usize == frames).unwrap_or(false)
+}

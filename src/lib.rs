@@ -1,5 +1,8 @@
 //! egossl: self-supervised visual pretraining on egocentric video (DINO,
 //! MAE, R3M) and its evaluation on FrankaKitchen under visual shift.
+pub mod bench;
 pub mod config;
 pub mod data;
+pub mod inspect;
+pub mod objectives;
 pub mod util;

@@ -1,12 +1,17 @@
 //! The `egossl` command line: one subcommand per verb, each a thin call
 //! into the library.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+use egossl::config::Recipe;
 use egossl::data::ego4d::NarrationRules;
+use egossl::data::loader::{open_source, ClipSource};
+use egossl::inspect::{contact_sheet, dataset_stats};
+use egossl::objectives::sample_spec;
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
 use egossl::data::synth::{synthesize, SynthConfig};
 
@@ -70,6 +75,76 @@ enum Command {
         #[arg(long)]
         workers: Option<usize>,
     },
+    /// Look at data: counts, caption statistics, augmented crops.
+    Data {
+        #[command(subcommand)]
+        command: DataCommand,
+    },
+    /// Recipes: validate and print resolved.
+    Recipe {
+        #[command(subcommand)]
+        command: RecipeCommand,
+    },
+    /// Benchmarks (numbers for docs/PERFORMANCE.md).
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+    /// The main job: synthesise a small Ego4D-layout dataset, prepare it, inspect it.
+    Demo {
+        /// Work folder for the demo's data.
+        #[arg(long, default_value = "datasets/demo")]
+        dir: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum DataCommand {
+    /// Counts, caption stats and a contact sheet PNG of augmented crops.
+    Inspect {
+        /// manifest.jsonl (prepared clips) or manifest.csv (R3M frame folders).
+        manifest: PathBuf,
+        /// Whose augmentations the contact sheet shows: dino, mae or r3m.
+        #[arg(long, default_value = "dino")]
+        objective: String,
+        /// Contact sheet PNG to write.
+        #[arg(long)]
+        sheet: Option<PathBuf>,
+        #[arg(long, default_value_t = 6)]
+        items: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum RecipeCommand {
+    /// Validate a recipe (with overrides) and print it with every default.
+    Check {
+        recipe: PathBuf,
+        /// Override a field: section.key=value (repeatable).
+        #[arg(long = "set")]
+        set: Vec<String>,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Loader throughput: augmented items/s for an objective's sample spec.
+    Loader {
+        manifest: PathBuf,
+        #[arg(long, default_value = "dino")]
+        objective: String,
+        #[arg(long, default_value_t = 16)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        #[arg(long, default_value_t = 10)]
+        batches: usize,
+        /// Crop size of global (DINO) or single (MAE/R3M) crops.
+        #[arg(long, default_value_t = 224)]
+        size: u32,
+    },
 }
 
 fn main() -> Result<()> {
@@ -112,7 +187,56 @@ fn main() -> Result<()> {
             println!("dropped by caption rules ({}):\n{}", summary.dropped.total(), indent(&summary.dropped.summary()));
             println!("skipped for their video ({}):\n{}", summary.skipped.total(), indent(&summary.skipped.summary()));
         }
+        Command::Data { command: DataCommand::Inspect { manifest, objective, sheet, items, seed } } => {
+            inspect(&manifest, &objective, sheet.as_deref(), items, seed)?;
+        }
+        Command::Recipe { command: RecipeCommand::Check { recipe, set } } => {
+            let r = Recipe::load(&recipe, &set)?;
+            print!("{}", r.to_toml());
+            eprintln!("{}: ok", recipe.display());
+        }
+        Command::Bench { command: BenchCommand::Loader { manifest, objective, batch_size, workers, batches, size } } => {
+            egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
+        }
+        Command::Demo { dir } => demo(&dir)?,
     }
+    Ok(())
+}
+
+fn open_manifest(manifest: &Path) -> Result<Arc<dyn ClipSource>> {
+    let format = if manifest.extension().is_some_and(|e| e == "csv") { "r3m_frames" } else { "clips" };
+    open_source(format, manifest, 1)
+}
+
+fn inspect(manifest: &Path, objective: &str, sheet: Option<&Path>, items: usize, seed: u64) -> Result<()> {
+    let source = open_manifest(manifest)?;
+    let stats = dataset_stats(&*source);
+    println!("{}", serde_json::to_string_pretty(&stats)?);
+    if let Some(sheet) = sheet {
+        let spec = sample_spec(objective, None)?;
+        contact_sheet(source, &spec, items, seed, 96, sheet)?;
+        println!("contact sheet: {}", sheet.display());
+    }
+    Ok(())
+}
+
+fn demo(dir: &Path) -> Result<()> {
+    let raw = dir.join("raw");
+    if raw.join("narration.json").is_file() {
+        println!("[demo] synthetic raw dataset present: {}", raw.display());
+    } else {
+        println!("[demo] synthesising a raw Ego4D-layout dataset in {}", raw.display());
+        let out = synthesize(&raw, &SynthConfig::default())?;
+        println!("[demo] {} videos, {} narrations to keep", out.video_uids.len(), out.clean_narrations);
+    }
+    let clips = dir.join("clips");
+    let mut opts = PrepareOptions::new(&raw, &clips);
+    opts.short_side = 128;
+    let summary = prepare(&opts)?;
+    println!("[demo] prepared {} clips ({} reused) -> {}", summary.clips, summary.reused, clips.join(MANIFEST).display());
+    println!("[demo] caption rules dropped {}, video problems skipped {}", summary.dropped.total(), summary.skipped.total());
+    let sheet = dir.join("contact_sheet_dino.png");
+    inspect(&clips.join(MANIFEST), "dino", Some(&sheet), 6, 0)?;
     Ok(())
 }
 

@@ -270,6 +270,8 @@ impl VideoWriter {
         let encoder = enc.open_with(options)?;
         stream.set_parameters(&encoder);
         stream.set_time_base(encoder_time_base);
+        stream.set_avg_frame_rate(ffmpeg::Rational::new(fps as i32, 1));
+        stream.set_rate(ffmpeg::Rational::new(fps as i32, 1));
         output.write_header()?;
         let stream_time_base = output.stream(0).expect("stream added").time_base();
         let scaler = scaling::Context::get(
@@ -313,6 +315,7 @@ impl VideoWriter {
         let mut packet = ffmpeg::Packet::empty();
         while self.encoder.receive_packet(&mut packet).is_ok() {
             packet.set_stream(0);
+            packet.set_duration(1); // one frame, so the container's duration counts the last frame
             packet.rescale_ts(self.encoder_time_base, self.stream_time_base);
             packet.write_interleaved(&mut self.output)?;
         }

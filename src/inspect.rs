@@ -1,0 +1,98 @@
+//! `data inspect`: what a prepared dataset holds (clips, videos, frames,
+//! caption statistics) and a contact sheet PNG of augmented crops exactly
+//! as the loader makes them for an objective.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use anyhow::Result;
+use image::{imageops, Rgb, RgbImage};
+
+use crate::data::augment::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::data::loader::{ClipSource, Loader, LoaderConfig, SampleSpec};
+
+#[derive(Debug, serde::Serialize)]
+pub struct DatasetStats {
+    pub clips: usize,
+    pub total_frames: usize,
+    pub unique_captions: usize,
+    pub empty_captions: usize,
+    pub mean_caption_words: f64,
+    pub top_captions: Vec<(String, usize)>,
+    pub top_verbs: Vec<(String, usize)>,
+    pub frames_min: usize,
+    pub frames_max: usize,
+}
+
+pub fn dataset_stats(source: &dyn ClipSource) -> DatasetStats {
+    let mut captions: BTreeMap<String, usize> = BTreeMap::new();
+    let mut verbs: BTreeMap<String, usize> = BTreeMap::new();
+    let (mut words, mut frames, mut empty) = (0usize, Vec::new(), 0usize);
+    for i in 0..source.len() {
+        let c = source.caption(i);
+        if c.is_empty() {
+            empty += 1;
+        }
+        *captions.entry(c.to_owned()).or_default() += 1;
+        let w: Vec<&str> = c.split_whitespace().collect();
+        words += w.len();
+        if let Some(v) = w.first() {
+            *verbs.entry(v.to_string()).or_default() += 1;
+        }
+        frames.push(source.frames(i));
+    }
+    let top = |m: &BTreeMap<String, usize>| {
+        let mut v: Vec<(String, usize)> = m.iter().map(|(k, n)| (k.clone(), *n)).collect();
+        v.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+        v.truncate(10);
+        v
+    };
+    DatasetStats {
+        clips: source.len(),
+        total_frames: frames.iter().sum(),
+        unique_captions: captions.keys().collect::<BTreeSet<_>>().len(),
+        empty_captions: empty,
+        mean_caption_words: words as f64 / source.len().max(1) as f64,
+        top_captions: top(&captions),
+        top_verbs: top(&verbs),
+        frames_min: frames.iter().copied().min().unwrap_or(0),
+        frames_max: frames.iter().copied().max().unwrap_or(0),
+    }
+}
+
+/// Undo the ImageNet normalisation of one CHW crop into an RGB image.
+pub fn denormalise(chw: &[f32], size: u32) -> RgbImage {
+    let plane = (size * size) as usize;
+    RgbImage::from_fn(size, size, |x, y| {
+        let i = (y * size + x) as usize;
+        Rgb(std::array::from_fn(|c| ((chw[c * plane + i] * IMAGENET_STD[c] + IMAGENET_MEAN[c]).clamp(0.0, 1.0) * 255.0) as u8))
+    })
+}
+
+/// A grid: one row per item, one cell per (view, frame), cells `cell` px.
+pub fn contact_sheet(source: std::sync::Arc<dyn ClipSource>, spec: &SampleSpec, items: usize, seed: u64, cell: u32, out: &Path) -> Result<()> {
+    let loader = Loader::new(
+        source.clone(),
+        spec.clone(),
+        LoaderConfig { batch_size: 1, workers: 1, prefetch: 1, seed, rank: 0, world_size: 1, drop_last: false },
+    )?;
+    let order = loader.epoch_order(0);
+    let cols: usize = spec.crops.len() * spec.frames.count();
+    let rows = items.min(order.len());
+    let pad = 2;
+    let mut sheet = RgbImage::from_pixel((cols as u32) * (cell + pad), rows as u32 * (cell + pad), Rgb([255, 255, 255]));
+    for (row, &clip) in order.iter().take(rows).enumerate() {
+        let (_, views) = loader.item_views(0, clip)?;
+        let mut col = 0;
+        for (crop, data) in spec.crops.iter().zip(&views) {
+            let per_frame = (3 * crop.size * crop.size) as usize;
+            for frame in data.chunks_exact(per_frame) {
+                let img = imageops::resize(&denormalise(frame, crop.size), cell, cell, imageops::FilterType::Triangle);
+                imageops::replace(&mut sheet, &img, (col * (cell + pad)) as i64, (row as u32 * (cell + pad)) as i64);
+                col += 1;
+            }
+        }
+    }
+    sheet.save(out)?;
+    Ok(())
+}

@@ -1,0 +1,563 @@
+//! The data pipeline on real inputs: FFmpeg-encoded videos, synthetic
+//! Ego4D layouts, JPEG frame folders.
+
+mod common;
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::Arc;
+
+use egossl::data::augment::{
+    gaussian_blur, hsv_to_rgb, normalise_into, rgb_to_hsv, sample_crop, CropSpec, IMAGENET_MEAN, IMAGENET_STD,
+};
+use egossl::data::ego4d::{clip_windows, load_annotations, split_actor, Actor, NarrationRules};
+use egossl::data::frames::read_frame_manifest;
+use egossl::data::loader::{
+    r3m_indices, ClipSource, FrameDraw, FrameFolders, Loader, LoaderConfig, PreparedClips, SampleSpec,
+};
+use egossl::data::prepare::{prepare, read_manifest, MANIFEST};
+use egossl::data::video::{FrameSize, VideoReader, VideoWriter};
+use image::{Rgb, RgbImage};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+// ---------------------------------------------------------------- video
+
+/// A frame whose index is written as 8 binary blocks (white = 1), each
+/// 16x16 pixels, so it survives lossy compression.
+fn coded_frame(index: u32) -> RgbImage {
+    RgbImage::from_fn(128, 32, |x, y| {
+        let bit = (x / 16) as u32;
+        let on = y < 16 && (index >> bit) & 1 == 1;
+        let v = if on { 250 } else { 5 };
+        Rgb([v, v, v])
+    })
+}
+
+fn read_code(img: &RgbImage) -> u32 {
+    (0..8).map(|bit| if img.get_pixel(bit * 16 + 8, 8)[0] > 128 { 1 << bit } else { 0 }).sum()
+}
+
+fn coded_video(path: &Path, frames: u32, fps: u32, gop: u32) {
+    let mut w = VideoWriter::create(path, 128, 32, fps, gop).unwrap();
+    for i in 0..frames {
+        w.push(&coded_frame(i)).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn decodes_exact_frames_at_timestamps_after_seeking() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("coded.mp4");
+    coded_video(&path, 120, 10, 30);
+    let mut r = VideoReader::open(&path, 1).unwrap();
+    assert_eq!(r.info().frames, 120);
+    assert!((r.info().fps - 10.0).abs() < 1e-6);
+    assert!((r.info().duration_sec - 12.0).abs() < 0.11, "{:?}", r.info());
+    // Forward, backward and mid-GOP seeks; times between frames give the earlier frame.
+    for (times, want) in [
+        (vec![0.0, 0.1, 0.2], vec![0, 1, 2]),
+        (vec![9.05, 9.5, 11.9], vec![90, 95, 119]),
+        (vec![3.3, 3.35, 4.0], vec![33, 33, 40]),
+        (vec![0.55], vec![5]),
+        (vec![5.95, 7.01], vec![59, 70]),
+        // Within a quarter frame of the next frame counts as that frame (timestamp rounding).
+        (vec![5.99], vec![60]),
+    ] {
+        let frames = r.frames_at(&times, FrameSize::Native).unwrap();
+        let got: Vec<u32> = frames.iter().map(read_code).collect();
+        assert_eq!(got, want, "times {times:?}");
+    }
+    // Past the end: the last frame.
+    let last = r.frames_at(&[30.0], FrameSize::Native).unwrap();
+    assert_eq!(read_code(&last[0]), 119);
+}
+
+#[test]
+fn short_side_resize_keeps_aspect_and_even_sizes() {
+    assert_eq!(FrameSize::ShortSide(64).resolve(384, 288), (86, 64));
+    assert_eq!(FrameSize::ShortSide(256).resolve(1920, 1080), (456, 256));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("coded.mp4");
+    coded_video(&path, 5, 10, 5);
+    let mut r = VideoReader::open(&path, 1).unwrap();
+    let f = r.frames_at(&[0.0], FrameSize::ShortSide(16)).unwrap();
+    assert_eq!(f[0].dimensions(), (64, 16));
+}
+
+#[test]
+fn truncated_and_garbage_videos_are_errors_not_crashes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("coded.mp4");
+    coded_video(&path, 60, 10, 10);
+    let bytes = std::fs::read(&path).unwrap();
+    let truncated = dir.path().join("truncated.mp4");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
+    let garbage = dir.path().join("garbage.mp4");
+    std::fs::write(&garbage, (0..50_000u32).map(|i| (i * 7919 % 251) as u8).collect::<Vec<_>>()).unwrap();
+    let empty = dir.path().join("empty.mp4");
+    std::fs::write(&empty, b"").unwrap();
+    for p in [&truncated, &garbage, &empty] {
+        let result = VideoReader::open(p, 1).and_then(|mut r| r.frames_at(&[0.0, 5.5], FrameSize::Native));
+        assert!(result.is_err(), "{} should fail", p.display());
+    }
+    assert!(VideoReader::open(&dir.path().join("missing.mp4"), 1).is_err());
+}
+
+// ---------------------------------------------------------- annotations
+
+#[test]
+fn narration_prefixes_are_split() {
+    assert_eq!(split_actor("#C C picks up the red cube"), (Actor::CameraWearer, "picks up the red cube".into()));
+    assert_eq!(split_actor("#O man X opens the door."), (Actor::Other, "man X opens the door".into()));
+    assert_eq!(split_actor("C cuts the onion"), (Actor::CameraWearer, "cuts the onion".into()));
+    assert_eq!(split_actor("#C C looks #unsure"), (Actor::CameraWearer, "looks".into()));
+    assert_eq!(split_actor("#C C "), (Actor::CameraWearer, "".into()));
+    assert_eq!(split_actor("stirs the pot"), (Actor::Unspecified, "stirs the pot".into()));
+}
+
+fn write_annotations(dir: &Path, ego4d: &str, narration: &str) {
+    std::fs::write(dir.join("ego4d.json"), ego4d).unwrap();
+    std::fs::write(dir.join("narration.json"), narration).unwrap();
+}
+
+const EGO4D: &str = r#"{"videos": [{"video_uid": "v1", "duration_sec": 30.0, "video_metadata": {"fps": 30.0}, "extra": 1}]}"#;
+
+#[test]
+fn narrations_are_cleaned_as_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = |t: f64, text: &str, uid: &str| format!(r#"{{"timestamp_sec": {t}, "timestamp_frame": {}, "narration_text": "{text}", "annotation_uid": "{uid}"}}"#, (t * 30.0) as i64);
+    let narration = format!(
+        r#"{{"v1": {{"status": "complete",
+            "narration_pass_1": {{"narrations": [{}, {}, {}, {}], "summaries": [{{"summary_text": "x"}}]}},
+            "narration_pass_2": {{"narrations": [{}, {}, {}]}} }}}}"#,
+        n(1.0, "#C C picks up a cup", "a"),
+        n(5.0, "#C C looks around #unsure", "b"),
+        n(9.0, "#O man Y waves", "c"),
+        n(12.0, "", "d"),
+        n(1.4, "#C C picks up a cup", "e"),  // duplicate of a (0.4 s later)
+        n(3.0, "#C C picks up a cup", "f"),  // same text, 2 s later: kept
+        n(20.0, "#C C puts the cup down", "g"),
+    );
+    write_annotations(dir.path(), EGO4D, &narration);
+    let ann = load_annotations(dir.path(), &NarrationRules::default()).unwrap();
+    let kept: Vec<(&str, f64)> = ann.narrations.iter().map(|n| (n.annotation_uid.as_str(), n.time_sec)).collect();
+    assert_eq!(kept, vec![("a", 1.0), ("f", 3.0), ("c", 9.0), ("g", 20.0)]);
+    assert_eq!(ann.narrations[2].actor, Actor::Other);
+    assert_eq!(ann.narrations[2].caption, "man Y waves");
+    assert_eq!(ann.dropped.counts["unsure"], 1);
+    assert_eq!(ann.dropped.counts["empty"], 1);
+    assert_eq!(ann.dropped.counts["duplicate"], 1);
+    assert_eq!(ann.videos["v1"].video_metadata.as_ref().unwrap().fps, Some(30.0));
+
+    let rules = NarrationRules { keep_unsure: true, keep_other: false, dedup_window_sec: 0.0 };
+    let ann = load_annotations(dir.path(), &rules).unwrap();
+    let kept: Vec<&str> = ann.narrations.iter().map(|n| n.annotation_uid.as_str()).collect();
+    assert_eq!(kept, vec!["a", "e", "f", "b", "g"]);
+    assert_eq!(ann.narrations[3].caption, "looks around");
+}
+
+#[test]
+fn malformed_annotation_files_are_errors_not_panics() {
+    let narr_ok = r#"{"v1": {"narration_pass_1": {"narrations": []}}}"#;
+    let cases = [
+        ("{", narr_ok, "ego4d.json"),
+        (r#"{"videos": [{"video_uid": "v1"}]}"#, narr_ok, "ego4d.json"),
+        (r#"{"clips": []}"#, narr_ok, "ego4d.json"),
+        (EGO4D, "[1, 2]", "narration.json"),
+        (EGO4D, r#"{"v1": {"narration_pass_1": {"narrations": [{"timestamp_sec": "soon", "annotation_uid": "x"}]}}}"#, "narration.json"),
+        (EGO4D, r##"{"v1": {"narration_pass_1": {"narrations": [{"narration_text": "#C C x"}]}}}"##, "narration.json"),
+    ];
+    for (ego, narr, file) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        write_annotations(dir.path(), ego, narr);
+        let e = load_annotations(dir.path(), &NarrationRules::default()).err().expect("must fail");
+        assert!(format!("{e:#}").contains(file), "{e:#}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    assert!(load_annotations(dir.path(), &NarrationRules::default()).is_err());
+}
+
+#[test]
+fn clip_windows_follow_the_documented_rule() {
+    // Narrations at 2, 3, 10 s in a 11 s video, min 1 s, max 4 s.
+    let w = clip_windows(&[2.0, 3.0, 10.0], 11.0, 1.0, 4.0);
+    // 2 s: back max/2 = 2 -> 0; forward half way to 3 -> 2.5; length 2.5.
+    assert_eq!(w[0], (0.0, 2.5));
+    // 3 s: back 0.5 -> 2.5, forward min(3.5, 2) -> 5.0.
+    assert_eq!(w[1], (2.5, 5.0));
+    // 10 s: back min(3.5, 2) -> 8; forward 2 -> clamped to the video end 11.
+    assert_eq!(w[2], (8.0, 11.0));
+    // Two narrations 0.4 s apart: each window grows to min_len around its narration.
+    let w = clip_windows(&[5.0, 5.4], 20.0, 1.0, 4.0);
+    assert!((w[0].0 - 3.0).abs() < 1e-9 && (w[0].1 - 5.2).abs() < 1e-9, "{w:?}");
+    assert!((w[1].0 - 5.2).abs() < 1e-9 && (w[1].1 - 7.4).abs() < 1e-9, "{w:?}");
+    let w = clip_windows(&[5.0, 5.2, 5.4], 20.0, 1.0, 4.0);
+    assert!(((w[1].1 - w[1].0) - 1.0).abs() < 1e-9, "{w:?}");
+}
+
+#[test]
+fn r3m_frame_manifests_parse_and_reject_bad_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("manifest.csv");
+    std::fs::write(&m, "path,len,txt\nclips/a,10,#C C opens the drawer\nclips/b,5,C picks a cup\nclips/c,3,\n").unwrap();
+    let clips = read_frame_manifest(&m).unwrap();
+    assert_eq!(clips.len(), 3);
+    assert_eq!(clips[0].caption, "opens the drawer");
+    assert_eq!(clips[1].caption, "picks a cup");
+    assert_eq!(clips[2].caption, "");
+    assert_eq!(clips[0].dir, dir.path().join("clips/a"));
+    for (text, needle) in [
+        ("path,txt\na,x\n", "missing column `len`"),
+        ("path,len,txt\na,ten,x\n", "line 2"),
+        ("path,len,txt\na,0,x\n", "at least 1"),
+    ] {
+        std::fs::write(&m, text).unwrap();
+        let e = format!("{:#}", read_frame_manifest(&m).unwrap_err());
+        assert!(e.contains(needle), "{e}");
+    }
+}
+
+// -------------------------------------------------------------- prepare
+
+#[test]
+fn prepare_makes_one_clip_per_kept_narration() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, synth, summary) = common::prepared(dir.path());
+    let records = read_manifest(&manifest).unwrap();
+    assert_eq!(records.len(), synth.clean_narrations);
+    assert_eq!(summary.skipped.total(), 0);
+    // Captions and times match the narration file after cleaning.
+    let ann = load_annotations(&dir.path().join("raw"), &NarrationRules::default()).unwrap();
+    assert_eq!(ann.narrations.len(), records.len());
+    for (n, r) in ann.narrations.iter().zip(&records) {
+        assert_eq!((&n.caption, &n.annotation_uid, n.time_sec), (&r.caption, &r.annotation_uid, r.narration_sec));
+        assert!(r.start_sec <= r.narration_sec && r.narration_sec <= r.end_sec, "{r:?}");
+        assert!(r.end_sec - r.start_sec <= 4.0 + 1e-9, "{r:?}");
+        assert_eq!(r.frames, ((r.end_sec - r.start_sec) * 10.0).floor() as usize);
+        assert_eq!((r.width, r.height), (86, 64));
+        let reader = VideoReader::open(&manifest.parent().unwrap().join(&r.clip), 1).unwrap();
+        assert_eq!(reader.info().frames as usize, r.frames);
+    }
+    assert!(records.iter().any(|r| r.caption.starts_with("a man walks")), "#O narrations are kept");
+}
+
+#[test]
+fn prepare_skips_missing_corrupt_and_short_videos_and_reports_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = common::synth_raw(dir.path());
+    let videos = dir.path().join("raw/v2/full_scale");
+    let [a, b] = [&synth.video_uids[0], &synth.video_uids[1]];
+    std::fs::write(videos.join(format!("{a}.mp4")), b"not a video at all").unwrap();
+    std::fs::remove_file(videos.join(format!("{b}.mp4"))).unwrap();
+    // A narration of a video that is not in ego4d.json, and one past a video's end.
+    let narr_path = dir.path().join("raw/narration.json");
+    let mut narr: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&narr_path).unwrap()).unwrap();
+    narr["ghost"] = serde_json::json!({"narration_pass_1": {"narrations": [
+        {"timestamp_sec": 1.0, "narration_text": "#C C waves", "annotation_uid": "g1"}]}});
+    std::fs::write(&narr_path, narr.to_string()).unwrap();
+    let summary = prepare(&common::prepare_opts(dir.path())).unwrap();
+    assert_eq!(summary.clips, 0);
+    let per_video = synth.clean_narrations / 2;
+    assert!(summary.skipped.counts["video unreadable"] >= 1);
+    assert!(summary.skipped.counts["video file missing"] >= 1);
+    assert_eq!(summary.skipped.counts["video unreadable"] + summary.skipped.counts["video file missing"], synth.clean_narrations, "{per_video}");
+    assert_eq!(summary.skipped.counts["video not in ego4d.json"], 1);
+    assert!(summary.skipped.summary().contains("ghost@1.00s"));
+
+    // Past the end: ego4d.json says 9 s but a narration sits at 50 s.
+    let dir = tempfile::tempdir().unwrap();
+    let synth = common::synth_raw(dir.path());
+    let mut narr: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&narr_path_in(dir.path())).unwrap()).unwrap();
+    narr[&synth.video_uids[0]]["narration_pass_1"]["narrations"].as_array_mut().unwrap().push(
+        serde_json::json!({"timestamp_sec": 50.0, "narration_text": "#C C leaves", "annotation_uid": "late"}));
+    std::fs::write(narr_path_in(dir.path()), narr.to_string()).unwrap();
+    let summary = prepare(&common::prepare_opts(dir.path())).unwrap();
+    assert_eq!(summary.skipped.counts["narration past end of video"], 1);
+    assert_eq!(summary.clips, synth.clean_narrations);
+}
+
+fn narr_path_in(dir: &Path) -> std::path::PathBuf {
+    dir.join("raw/narration.json")
+}
+
+#[test]
+fn killed_prepare_resumes_to_the_same_manifest() {
+    let clean = tempfile::tempdir().unwrap();
+    let (clean_manifest, _, _) = common::prepared(clean.path());
+    let clean_text = std::fs::read_to_string(&clean_manifest).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    common::synth_raw(dir.path());
+    let opts = common::prepare_opts(dir.path());
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_egossl"))
+        .args(["prepare", "--short-side", "64", "--workers", "1", "--raw"])
+        .arg(&opts.raw_root)
+        .arg("--out")
+        .arg(&opts.out_dir)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once the first clip is done, mid-run.
+    let start = std::time::Instant::now();
+    loop {
+        let done = walk(&opts.out_dir.join("clips")).iter().filter(|p| !p.to_string_lossy().contains("partial")).count();
+        if done >= 1 || start.elapsed().as_secs() > 60 {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let killed_early = !opts.out_dir.join(MANIFEST).exists();
+    // Also leave a half-written clip where a later clip would go.
+    let any_clip = walk(&opts.out_dir.join("clips")).into_iter().next().unwrap();
+    std::fs::write(any_clip.with_file_name("zzzz.partial.mp4"), b"half").unwrap();
+
+    let summary = prepare(&opts).unwrap();
+    let text = std::fs::read_to_string(opts.out_dir.join(MANIFEST)).unwrap();
+    assert_eq!(text, clean_text);
+    if killed_early {
+        assert!(summary.reused >= 1 && summary.written >= 1, "{summary:?}");
+    }
+    // A second rerun reuses everything.
+    let again = prepare(&opts).unwrap();
+    assert_eq!((again.written, again.reused), (0, again.clips));
+}
+
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = entry.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+// -------------------------------------------------------- augmentations
+
+#[test]
+fn crop_scales_and_ratios_stay_in_range() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for (spec, (w, h)) in [
+        (CropSpec::dino_global1(224, [0.4, 1.0]), (456u32, 256u32)),
+        (CropSpec::dino_local(96, [0.05, 0.4]), (456, 256)),
+        (CropSpec::mae(224), (256, 256)),
+    ] {
+        let mut flips = 0;
+        for _ in 0..2000 {
+            let b = sample_crop(&mut rng, w, h, &spec);
+            assert!(b.x + b.w <= w && b.y + b.h <= h);
+            let area = b.area_fraction(w, h);
+            let ratio = b.w as f32 / b.h as f32;
+            // Rounding to whole pixels moves the area by at most a pixel row/column.
+            let slack = (b.w + b.h + 1) as f32 / (w * h) as f32;
+            let fallback = b.w == w.min((h as f32 * 4.0 / 3.0) as u32);
+            assert!(
+                fallback || (area >= spec.scale[0] - slack && area <= spec.scale[1] + slack),
+                "area {area} outside {:?}",
+                spec.scale
+            );
+            assert!(fallback || (ratio > 0.74 && ratio < 1.35), "ratio {ratio}");
+            flips += b.flip as u32;
+        }
+        let expected = 2000.0 * spec.flip_p;
+        assert!((flips as f32 - expected).abs() < 120.0, "flips {flips} vs {expected}");
+    }
+}
+
+#[test]
+fn normalisation_is_imagenet_mean_std() {
+    let pixels: Vec<f32> = (0..4 * 4).flat_map(|_| [0.2f32, 0.5, 0.9]).collect();
+    let mut out = Vec::new();
+    normalise_into(&pixels, &mut out);
+    assert_eq!(out.len(), 48);
+    for c in 0..3 {
+        let want = ([0.2, 0.5, 0.9][c] - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        assert!(out[c * 16..(c + 1) * 16].iter().all(|v| (v - want).abs() < 1e-6));
+    }
+    // CHW order: channel planes, not interleaved.
+    assert!((out[0] - (0.2 - 0.485) / 0.229).abs() < 1e-6);
+    assert!((out[16] - (0.5 - 0.456) / 0.224).abs() < 1e-6);
+}
+
+#[test]
+fn hsv_conversion_and_blur_match_hand_values() {
+    assert_eq!(rgb_to_hsv(1.0, 0.0, 0.0), (0.0, 1.0, 1.0));
+    let (h, s, v) = rgb_to_hsv(0.0, 0.5, 0.0);
+    assert!((h - 1.0 / 3.0).abs() < 1e-6 && s == 1.0 && v == 0.5);
+    let (h, _, _) = rgb_to_hsv(0.0, 0.0, 1.0);
+    assert!((h - 2.0 / 3.0).abs() < 1e-6);
+    let (r, g, b) = hsv_to_rgb(0.5, 1.0, 1.0); // cyan
+    assert!((r, g, b) == (0.0, 1.0, 1.0));
+    // Blur keeps a constant image constant and spreads a single bright pixel
+    // with Gaussian weights: the centre keeps (w0 / sum w)^2.
+    let mut constant = vec![0.3f32; 9 * 9 * 3];
+    gaussian_blur(&mut constant, 9, 9, 1.0);
+    assert!(constant.iter().all(|v| (v - 0.3).abs() < 1e-6));
+    let mut spot = vec![0.0f32; 15 * 15 * 3];
+    spot[(7 * 15 + 7) * 3] = 1.0;
+    gaussian_blur(&mut spot, 15, 15, 1.0);
+    let norm: f32 = (-3..=3).map(|i: i32| (-(i * i) as f32 / 2.0).exp()).sum();
+    assert!((spot[(7 * 15 + 7) * 3] - (1.0 / norm).powi(2)).abs() < 1e-6);
+    assert!((spot.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+}
+
+/// A frame-folder dataset of `clips` clips x `frames` JPEGs, each clip one
+/// flat colour (so shared crops give identical frames) plus a gradient.
+fn frame_folders(dir: &Path, clips: usize, frames: usize, moving: bool) -> std::path::PathBuf {
+    let mut csv = String::from("path,len,txt\n");
+    for c in 0..clips {
+        let clip_dir = dir.join(format!("c{c}"));
+        std::fs::create_dir_all(&clip_dir).unwrap();
+        for f in 0..frames {
+            let shift = if moving { f as u32 * 7 } else { 0 };
+            let img = RgbImage::from_fn(96, 64, |x, y| Rgb([((x + shift) * 2) as u8, (y * 3) as u8, (c * 40) as u8]));
+            img.save(clip_dir.join(format!("{:06}.jpg", f + 1))).unwrap();
+        }
+        csv.push_str(&format!("c{c},{frames},#C C does thing {c}\n"));
+    }
+    let m = dir.join("manifest.csv");
+    std::fs::write(&m, csv).unwrap();
+    m
+}
+
+fn loader(source: Arc<dyn ClipSource>, spec: SampleSpec, batch: usize, workers: usize, rank: usize, world: usize) -> Loader {
+    let cfg = LoaderConfig { batch_size: batch, workers, prefetch: 2, seed: 11, rank, world_size: world, drop_last: false };
+    Loader::new(source, spec, cfg).unwrap()
+}
+
+#[test]
+fn rctraj_applies_one_crop_to_all_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = frame_folders(dir.path(), 4, 12, false);
+    let source: Arc<dyn ClipSource> = Arc::new(FrameFolders::open(&m).unwrap());
+    let crop = CropSpec::r3m(32);
+    let shared = SampleSpec { frames: FrameDraw::R3m { alpha: 0.2 }, crops: vec![crop.clone()], shared_crop: true, caption: true };
+    let batch = loader(source.clone(), shared.clone(), 4, 2, 0, 1).epoch(0, 0).next().unwrap().unwrap();
+    let v = &batch.views[0];
+    assert_eq!(v.size(), vec![4, 5, 3, 32, 32]);
+    for f in 1..5 {
+        let diff = (v.narrow(1, f, 1) - v.narrow(1, 0, 1)).abs().max().double_value(&[]);
+        assert!(diff < 1e-6, "frame {f} cropped differently ({diff})");
+    }
+    assert_eq!(batch.captions.len(), 4);
+    assert!(batch.captions.iter().all(|c| c.starts_with("does thing")));
+    // Without sharing, the frames of an item are cropped independently.
+    let independent = SampleSpec { shared_crop: false, ..shared };
+    let batch = loader(source, independent, 4, 2, 0, 1).epoch(0, 0).next().unwrap().unwrap();
+    let v = &batch.views[0];
+    let diff = (v.narrow(1, 1, 1) - v.narrow(1, 0, 1)).abs().max().double_value(&[]);
+    assert!(diff > 0.05);
+}
+
+#[test]
+fn r3m_frame_indices_obey_their_inequalities() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for len in [3usize, 4, 10, 50, 200] {
+        for _ in 0..2000 {
+            let i = r3m_indices(&mut rng, len, 0.2).unwrap();
+            let (e0, eg, s0, s1, s2) = (i[0] + 1, i[1] + 1, i[2] + 1, i[3] + 1, i[4] + 1); // 1-based as in R3M
+            let t = len as f32;
+            assert!(e0 >= 1 && (e0 as f32) < (1.0 + 0.2 * t).max(2.0), "e0 {e0} len {len}");
+            assert!(eg < len && (eg as f32) >= ((0.8 * t).floor() - 1.0).max(1.0).min(t - 1.0), "eg {eg} len {len}");
+            assert!(s0 >= 1 && s0 < s1 && s1 <= s2 && s2 <= len, "{s0} {s1} {s2} len {len}");
+            assert!(s1 >= 2);
+        }
+    }
+    assert!(r3m_indices(&mut rng, 2, 0.2).is_err());
+}
+
+// --------------------------------------------------------------- loader
+
+#[test]
+fn every_clip_is_visited_once_per_epoch_across_ranks() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = frame_folders(dir.path(), 11, 3, true);
+    let source: Arc<dyn ClipSource> = Arc::new(FrameFolders::open(&m).unwrap());
+    let spec = SampleSpec { frames: FrameDraw::Single, crops: vec![CropSpec::plain(16, [0.5, 1.0])], shared_crop: false, caption: false };
+    for epoch in 0..2u64 {
+        let mut seen = Vec::new();
+        for rank in 0..3 {
+            let l = loader(source.clone(), spec.clone(), 2, 1, rank, 3);
+            for batch in l.epoch(epoch, 0) {
+                seen.extend(batch.unwrap().clip_index);
+            }
+        }
+        let unique: BTreeSet<usize> = seen.iter().copied().collect();
+        assert_eq!(seen.len(), 11, "epoch {epoch}: {seen:?}");
+        assert_eq!(unique.len(), 11);
+    }
+    let l = loader(source, spec, 2, 1, 0, 1);
+    assert_ne!(l.epoch_order(0), l.epoch_order(1), "epochs are reshuffled");
+}
+
+#[test]
+fn batches_are_identical_across_worker_counts_and_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let source: Arc<dyn ClipSource> = Arc::new(PreparedClips::open(&manifest, 1).unwrap());
+    let spec = egossl::objectives::dino::sample_spec(&egossl::config::DinoConfig {
+        global_size: 32, local_size: 16, local_crops: 2, ..Default::default()
+    });
+    let collect = |workers: usize| {
+        loader(source.clone(), spec.clone(), 3, workers, 0, 1).epoch(1, 0).take(2).map(|b| b.unwrap()).collect::<Vec<_>>()
+    };
+    let (a, b, c) = (collect(1), collect(2), collect(2));
+    for ((x, y), z) in a.iter().zip(&b).zip(&c) {
+        assert_eq!(x.clip_index, y.clip_index);
+        assert_eq!(x.frame_index, y.frame_index);
+        assert_eq!(x.views.len(), 4);
+        for ((vx, vy), vz) in x.views.iter().zip(&y.views).zip(&z.views) {
+            assert_eq!(vx.size()[0], 3);
+            assert!(vx.equal(vy) && vy.equal(vz));
+        }
+    }
+    // A different seed gives different crops.
+    let cfg = LoaderConfig { batch_size: 3, workers: 1, prefetch: 1, seed: 12, rank: 0, world_size: 1, drop_last: false };
+    let other = Loader::new(source, spec, cfg).unwrap().epoch(1, 0).next().unwrap().unwrap();
+    assert!(!other.views[0].equal(&a[0].views[0]));
+}
+
+#[test]
+fn a_corrupt_clip_is_skipped_and_counted_not_fatal() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let records = read_manifest(&manifest).unwrap();
+    std::fs::write(manifest.parent().unwrap().join(&records[0].clip), b"corrupt").unwrap();
+    let source: Arc<dyn ClipSource> = Arc::new(PreparedClips::open(&manifest, 1).unwrap());
+    let spec = SampleSpec { frames: FrameDraw::Single, crops: vec![CropSpec::plain(16, [0.5, 1.0])], shared_crop: false, caption: false };
+    let l = loader(source, spec, 4, 2, 0, 1);
+    let items: usize = l.epoch(0, 0).map(|b| b.unwrap().clip_index.len()).sum();
+    assert_eq!(items, records.len(), "the bad clip is replaced, batch sizes kept");
+    assert_eq!(l.stats.skipped.load(std::sync::atomic::Ordering::Relaxed), 1);
+    assert!(l.stats.skipped_names.lock().unwrap()[0].contains(&records[0].clip));
+}
+
+#[test]
+fn loader_output_matches_normalisation_statistics() {
+    // Flat grey frames: every output value is (g - mean) / std exactly.
+    let dir = tempfile::tempdir().unwrap();
+    let clip = dir.path().join("g");
+    std::fs::create_dir_all(&clip).unwrap();
+    for f in 0..3 {
+        RgbImage::from_pixel(40, 30, Rgb([128, 128, 128])).save(clip.join(format!("{:06}.jpg", f + 1))).unwrap();
+    }
+    std::fs::write(dir.path().join("manifest.csv"), "path,len,txt\ng,3,x\n").unwrap();
+    let source: Arc<dyn ClipSource> = Arc::new(FrameFolders::open(&dir.path().join("manifest.csv")).unwrap());
+    let spec = SampleSpec { frames: FrameDraw::Single, crops: vec![CropSpec::mae(24)], shared_crop: false, caption: false };
+    let b = loader(source, spec, 1, 1, 0, 1).epoch(0, 0).next().unwrap().unwrap();
+    let v = b.views[0].view([3, 24 * 24]);
+    for c in 0..3 {
+        let want = (128.0 / 255.0 - IMAGENET_MEAN[c] as f64) / IMAGENET_STD[c] as f64;
+        let got = v.get(c as i64);
+        assert!((got.mean(tch::Kind::Float).double_value(&[]) - want).abs() < 0.02, "channel {c}");
+        assert!(got.std(false).double_value(&[]) < 0.02);
+    }
+}

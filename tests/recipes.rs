@@ -1,0 +1,159 @@
+//! Recipe parsing: valid files resolve with defaults; every malformed case
+//! names file, line and field.
+
+use std::path::{Path, PathBuf};
+
+use egossl::config::{find_key_line, Recipe};
+
+fn write_manifest(dir: &Path) -> PathBuf {
+    let m = dir.join("manifest.jsonl");
+    std::fs::write(&m, "").unwrap();
+    m
+}
+
+fn recipe_text(manifest: &Path, extra_dino: &str) -> String {
+    format!(
+        r#"[run]
+name = "t"
+epochs = 2
+
+[data]
+manifest = "{}"
+batch_size = 4
+
+[model]
+arch = "vit_tiny"
+img_size = 64
+
+[objective]
+kind = "dino"
+
+[dino]
+out_dim = 128
+{extra_dino}
+"#,
+        manifest.display()
+    )
+}
+
+fn parse(text: &str, overrides: &[&str]) -> Result<Recipe, egossl::config::RecipeError> {
+    let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+    Recipe::parse(Path::new("r.toml"), text, &overrides)
+}
+
+#[test]
+fn valid_recipe_gets_documented_defaults() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = parse(&recipe_text(&write_manifest(dir.path()), ""), &[]).unwrap();
+    assert_eq!(r.run.device, "auto");
+    assert_eq!(r.data.workers, 2);
+    let d = r.dino();
+    assert_eq!(d.out_dim, 128);
+    assert_eq!(d.student_temp, 0.1);
+    assert_eq!(d.local_crops, 8);
+    assert_eq!(r.optim.clip_grad, 3.0);
+    // The resolved recipe round-trips through its own TOML.
+    let again = parse(&r.to_toml(), &[]).unwrap();
+    assert_eq!(again, r);
+}
+
+#[test]
+fn unknown_key_names_line_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "teacher_tmp = 0.04");
+    let e = parse(&text, &[]).unwrap_err();
+    assert_eq!(e.line, Some(18), "{e}");
+    let msg = e.to_string();
+    assert!(msg.contains("r.toml:18") && msg.contains("teacher_tmp"), "{msg}");
+    assert!(msg.contains("teacher_temp"), "should list what is allowed: {msg}");
+}
+
+#[test]
+fn wrong_type_names_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "").replace("batch_size = 4", "batch_size = \"four\"");
+    let e = parse(&text, &[]).unwrap_err();
+    assert_eq!(e.line, Some(7), "{e}");
+}
+
+#[test]
+fn out_of_range_value_names_field_line_and_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "teacher_temp = 0.1");
+    let e = parse(&text, &[]).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("dino.teacher_temp"));
+    assert_eq!(e.line, Some(18));
+    assert!(e.to_string().contains("0.07"), "{e}");
+}
+
+#[test]
+fn missing_data_path_is_reported_before_any_work() {
+    let text = recipe_text(Path::new("/nonexistent/manifest.jsonl"), "");
+    let e = parse(&text, &[]).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("data.manifest"));
+    assert_eq!(e.line, Some(6));
+}
+
+#[test]
+fn bad_device_and_arch_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "");
+    let e = parse(&text, &["run.device=gpu0"]).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("run.device"));
+    assert!(e.to_string().contains("cuda:N"));
+    let e = parse(&text, &["model.arch=vit_huge"]).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("model.arch"));
+}
+
+#[test]
+fn overrides_change_fields_and_are_validated() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "");
+    let r = parse(&text, &["dino.local_crops=2", "run.name=other", "optim.betas=[0.9, 0.95]", "run.device=cuda:1"]).unwrap();
+    assert_eq!(r.dino().local_crops, 2);
+    assert_eq!(r.run.name, "other");
+    assert_eq!(r.optim.betas, [0.9, 0.95]);
+    assert_eq!(r.run.device, "cuda:1");
+    assert!(parse(&text, &["dino.local_crops=-1"]).is_err());
+    assert!(parse(&text, &["dino.nonsense=1"]).is_err());
+    let e = parse(&text, &["no_equals_sign"]).unwrap_err();
+    assert!(e.to_string().contains("section.key=value"), "{e}");
+}
+
+#[test]
+fn syntax_error_names_line() {
+    let e = parse("[run]\nname = \"x\"\nepochs = = 3\n", &[]).unwrap_err();
+    assert_eq!(e.line, Some(3), "{e}");
+}
+
+#[test]
+fn missing_required_field_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "").replace("epochs = 2\n", "");
+    let e = parse(&text, &[]).unwrap_err();
+    assert!(e.to_string().contains("epochs"), "{e}");
+}
+
+#[test]
+fn key_lines_are_found_per_section() {
+    let text = "[a]\nx = 1\n[b]\nx = 2\n  y=3\n";
+    assert_eq!(find_key_line(text, "a.x"), Some(2));
+    assert_eq!(find_key_line(text, "b.x"), Some(4));
+    assert_eq!(find_key_line(text, "b.y"), Some(5));
+    assert_eq!(find_key_line(text, "b.z"), None);
+}
+
+#[test]
+fn shipped_recipes_parse_apart_from_their_data() {
+    for entry in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/recipes")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "toml") || path.file_name().unwrap().to_string_lossy().starts_with("study") {
+            continue;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let m = write_manifest(dir.path());
+        let set = format!("data.manifest={}", m.display());
+        let text = std::fs::read_to_string(&path).unwrap();
+        Recipe::parse(&path, &text, &[set]).unwrap_or_else(|e| panic!("{e}"));
+    }
+}

@@ -4,5 +4,6 @@ pub mod bench;
 pub mod config;
 pub mod data;
 pub mod inspect;
+pub mod models;
 pub mod objectives;
 pub mod util;

@@ -1,8 +1,26 @@
 //! DINO: self-distillation with no labels (Caron et al. 2021).
+//!
+//! Student and teacher share the architecture (backbone + DINO head). The
+//! teacher sees the two global crops; its outputs are centred and
+//! sharpened: q = softmax((t - c) / tau_t), with no gradient. The student
+//! sees every crop: log p = log_softmax(s / tau_s). The loss is
+//! sum(-q log p) averaged over all (teacher crop, student crop) pairs that
+//! are not the same view. After each step the teacher is an EMA of the
+//! student (momentum m: cosine 0.996 -> 1) and the centre moves towards the
+//! batch mean of teacher outputs (c = 0.9 c + 0.1 mean, mean across ranks).
 
-use crate::config::DinoConfig;
+use std::collections::BTreeMap;
+
+use anyhow::Result;
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use super::{Losses, Objective, Reduce, StepContext};
+use crate::config::{DinoConfig, Recipe};
 use crate::data::augment::CropSpec;
-use crate::data::loader::{FrameDraw, SampleSpec};
+use crate::data::loader::{Batch, FrameDraw, SampleSpec};
+use crate::models::heads::DinoHead;
+use crate::models::Backbone;
 
 /// Multi-crop: 2 global crops (blur p 1.0 / 0.1, solarise p 0 / 0.2) and
 /// `local_crops` local crops (blur p 0.5), one frame per item.
@@ -13,4 +31,201 @@ pub fn sample_spec(cfg: &DinoConfig) -> SampleSpec {
     ];
     crops.extend((0..cfg.local_crops).map(|_| CropSpec::dino_local(cfg.local_size, cfg.local_scale)));
     SampleSpec { frames: FrameDraw::Single, crops, shared_crop: false, caption: false }
+}
+
+/// The DINO loss for student outputs of `n_crops` crops and teacher outputs
+/// of the 2 global crops (rows grouped by crop, `batch` rows each).
+pub fn dino_loss(student: &Tensor, teacher: &Tensor, center: &Tensor, student_temp: f64, teacher_temp: f64, n_crops: i64) -> Tensor {
+    let log_p = (student / student_temp).log_softmax(-1, Kind::Float).chunk(n_crops, 0);
+    let q = ((teacher - center) / teacher_temp).softmax(-1, Kind::Float).detach().chunk(2, 0);
+    let mut total = Tensor::zeros([], (Kind::Float, student.device()));
+    let mut pairs = 0;
+    for (iq, q) in q.iter().enumerate() {
+        for (v, lp) in log_p.iter().enumerate() {
+            if v == iq {
+                continue;
+            }
+            total += (-q * lp).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).mean(Kind::Float);
+            pairs += 1;
+        }
+    }
+    total / pairs as f64
+}
+
+/// Cosine schedule from `start` to `end` over `total` steps, at `step`.
+pub fn cosine(start: f64, end: f64, step: u64, total: u64) -> f64 {
+    if total == 0 {
+        return end;
+    }
+    let t = (step.min(total) as f64) / total as f64;
+    end + (start - end) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+/// Teacher temperature at an epoch: linear warm-up, then constant.
+pub fn teacher_temp(cfg: &DinoConfig, epoch: u64) -> f64 {
+    let warm = cfg.warmup_teacher_temp_epochs as u64;
+    if epoch >= warm || warm == 0 {
+        return cfg.teacher_temp;
+    }
+    cfg.warmup_teacher_temp + (cfg.teacher_temp - cfg.warmup_teacher_temp) * epoch as f64 / warm as f64
+}
+
+struct Network {
+    backbone: Backbone,
+    head: DinoHead,
+}
+
+pub struct Dino {
+    cfg: DinoConfig,
+    student_vs: VarStore,
+    teacher_vs: VarStore,
+    student: Network,
+    teacher: Network,
+    pub center: Tensor,
+    /// Teacher outputs of the last batch, for the centre update after the step.
+    pending_teacher_out: Option<Tensor>,
+}
+
+impl Dino {
+    pub fn new(recipe: &Recipe, device: Device) -> Result<Self> {
+        let cfg = recipe.dino();
+        let build = |vs: &VarStore, drop_path: f64| -> Result<Network> {
+            let root = vs.root();
+            let mut model = recipe.model.clone();
+            model.drop_path = drop_path;
+            let backbone = Backbone::new(&(&root / "backbone"), &model)?;
+            let head = DinoHead::new(&(&root / "head"), backbone.embed_dim(), cfg.hidden_dim, cfg.bottleneck_dim, cfg.out_dim, cfg.norm_last_layer);
+            Ok(Network { backbone, head })
+        };
+        let student_vs = VarStore::new(device);
+        let student = build(&student_vs, recipe.model.drop_path)?;
+        let mut teacher_vs = VarStore::new(device);
+        let teacher = build(&teacher_vs, 0.0)?;
+        teacher_vs.copy(&student_vs)?;
+        teacher_vs.freeze();
+        let center = Tensor::zeros([1, cfg.out_dim], (Kind::Float, device));
+        Ok(Self { cfg, student_vs, teacher_vs, student, teacher, center, pending_teacher_out: None })
+    }
+
+    fn momentum(&self, ctx: &StepContext) -> f64 {
+        cosine(self.cfg.momentum_teacher, 1.0, ctx.step, ctx.total_steps)
+    }
+
+    /// Backbone over crops grouped by resolution (one pass per crop size), then the head on all.
+    fn forward(net: &Network, crops: &[Tensor], train: bool) -> Tensor {
+        let mut outputs = Vec::new();
+        let mut start = 0;
+        while start < crops.len() {
+            let size = crops[start].size()[2];
+            let end = (start..crops.len()).find(|&i| crops[i].size()[2] != size).unwrap_or(crops.len());
+            outputs.push(net.backbone.forward(&Tensor::cat(&crops[start..end], 0), train));
+            start = end;
+        }
+        net.head.forward(&Tensor::cat(&outputs, 0))
+    }
+
+    /// EMA update of every teacher variable (BatchNorm statistics included)
+    /// from the student's of the same name: t <- m t + (1 - m) s.
+    pub fn ema_update(&mut self, momentum: f64) {
+        let student = self.student_vs.variables();
+        tch::no_grad(|| {
+            for (name, mut t) in self.teacher_vs.variables() {
+                if let Some(s) = student.get(&name) {
+                    t.copy_(&(&t * momentum + s * (1.0 - momentum)));
+                }
+            }
+        });
+    }
+
+    pub fn student_head(&self) -> &DinoHead {
+        &self.student.head
+    }
+
+    /// c <- m c + (1 - m) * mean over the batch (and ranks) of teacher outputs.
+    pub fn update_center(&mut self, teacher_out: &Tensor, reduce: &dyn Reduce) -> Result<()> {
+        let mut sum = teacher_out.sum_dim_intlist([0i64].as_slice(), true, Kind::Float);
+        reduce.all_reduce_sum(&mut sum)?;
+        let mean = sum / (teacher_out.size()[0] as f64 * reduce.world_size() as f64);
+        let m = self.cfg.center_momentum;
+        self.center = (&self.center * m + mean * (1.0 - m)).detach();
+        Ok(())
+    }
+}
+
+impl Objective for Dino {
+    fn name(&self) -> &'static str {
+        "dino"
+    }
+
+    fn sample_spec(&self) -> SampleSpec {
+        sample_spec(&self.cfg)
+    }
+
+    fn trainable(&self) -> &VarStore {
+        &self.student_vs
+    }
+
+    fn stores(&self) -> Vec<(&'static str, &VarStore)> {
+        vec![("student", &self.student_vs), ("teacher", &self.teacher_vs)]
+    }
+
+    fn loss(&mut self, batch: &Batch, ctx: &StepContext) -> Result<Losses> {
+        let device = self.student_vs.device();
+        let crops: Vec<Tensor> = batch.views.iter().map(|v| v.select(1, 0).to_device(device)).collect();
+        let student_out = Self::forward(&self.student, &crops, true);
+        let teacher_out = tch::no_grad(|| Self::forward(&self.teacher, &crops[..2], false));
+        let tau_t = teacher_temp(&self.cfg, ctx.epoch());
+        let loss = dino_loss(&student_out, &teacher_out, &self.center, self.cfg.student_temp, tau_t, crops.len() as i64);
+        self.pending_teacher_out = Some(teacher_out);
+        let mut terms = BTreeMap::new();
+        terms.insert("dino".to_owned(), loss.double_value(&[]));
+        Ok(Losses { total: loss, terms })
+    }
+
+    fn before_step(&mut self, ctx: &StepContext) {
+        if ctx.epoch() < self.cfg.freeze_last_layer_epochs as u64 {
+            for (name, t) in self.student_vs.variables() {
+                if name.starts_with("head.last_layer") {
+                    let mut g = t.grad();
+                    if g.defined() {
+                        let _ = g.zero_();
+                    }
+                }
+            }
+        }
+    }
+
+    fn after_step(&mut self, ctx: &StepContext, reduce: &dyn Reduce) -> Result<()> {
+        let m = self.momentum(ctx);
+        self.ema_update(m);
+        if let Some(t) = self.pending_teacher_out.take() {
+            self.update_center(&t, reduce)?;
+        }
+        Ok(())
+    }
+
+    fn scalars(&self, ctx: &StepContext) -> BTreeMap<String, f64> {
+        BTreeMap::from([
+            ("momentum".to_owned(), self.momentum(ctx)),
+            ("teacher_temp".to_owned(), teacher_temp(&self.cfg, ctx.epoch())),
+        ])
+    }
+
+    fn state(&self) -> Vec<(String, Tensor)> {
+        vec![("dino.center".to_owned(), self.center.shallow_clone())]
+    }
+
+    fn load_state(&mut self, state: &BTreeMap<String, Tensor>) -> Result<()> {
+        let c = state.get("dino.center").ok_or_else(|| anyhow::anyhow!("checkpoint has no dino.center"))?;
+        self.center = c.to_device(self.student_vs.device());
+        Ok(())
+    }
+
+    fn encoder(&self) -> &Backbone {
+        &self.teacher.backbone
+    }
+
+    fn encoder_prefix(&self) -> &'static str {
+        "teacher.backbone."
+    }
 }

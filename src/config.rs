@@ -60,7 +60,7 @@ pub struct RunConfig {
     /// `cpu`, `cuda`, `cuda:N` or `auto` (CUDA when libtorch sees a GPU).
     #[serde(default = "defaults::device")]
     pub device: String,
-    /// `fp32`, `bf16` or `fp16` (autocast; only takes effect on CUDA).
+    /// `fp32` or `fp16` (autocast; only takes effect on CUDA).
     #[serde(default = "defaults::precision")]
     pub precision: String,
     #[serde(default = "defaults::output_dir")]
@@ -323,10 +323,11 @@ impl Recipe {
         )?;
         check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
         check(
-            ["fp32", "bf16", "fp16"].contains(&self.run.precision.as_str()),
+            self.run.precision != "bf16",
             "run.precision",
-            "allowed: fp32, bf16, fp16",
+            "bf16 needs libtorch's autocast dtype setter, which tch 0.26 does not expose; use fp16 or fp32",
         )?;
+        check(["fp32", "fp16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16")?;
         check(self.run.epochs >= 1, "run.epochs", "must be at least 1")?;
         check(
             ["clips", "r3m_frames"].contains(&self.data.format.as_str()),

@@ -6,4 +6,5 @@ pub mod data;
 pub mod inspect;
 pub mod models;
 pub mod objectives;
+pub mod train;
 pub mod util;

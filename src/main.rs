@@ -12,6 +12,7 @@ use egossl::data::ego4d::NarrationRules;
 use egossl::data::loader::{open_source, ClipSource};
 use egossl::inspect::{contact_sheet, dataset_stats};
 use egossl::objectives::sample_spec;
+use egossl::train::{train, TrainOptions};
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
 use egossl::data::synth::{synthesize, SynthConfig};
 
@@ -74,6 +75,16 @@ enum Command {
         /// Worker threads (default: all cores).
         #[arg(long)]
         workers: Option<usize>,
+    },
+    /// Pretrain an encoder as a recipe says; writes checkpoints/<run.name>/.
+    Train {
+        recipe: PathBuf,
+        /// Override a field: section.key=value (repeatable).
+        #[arg(long = "set")]
+        set: Vec<String>,
+        /// Continue from a checkpoint folder or a run folder (its latest checkpoint).
+        #[arg(long)]
+        resume: Option<PathBuf>,
     },
     /// Look at data: counts, caption statistics, augmented crops.
     Data {
@@ -199,6 +210,10 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
+        Command::Train { recipe, set, resume } => {
+            let r = Recipe::load(&recipe, &set)?;
+            run_training(&r, resume)?;
+        }
     }
     Ok(())
 }
@@ -237,7 +252,30 @@ fn demo(dir: &Path) -> Result<()> {
     println!("[demo] caption rules dropped {}, video problems skipped {}", summary.dropped.total(), summary.skipped.total());
     let sheet = dir.join("contact_sheet_dino.png");
     inspect(&clips.join(MANIFEST), "dino", Some(&sheet), 6, 0)?;
+    let recipe = Recipe::load(Path::new("recipes/demo_dino.toml"), &[format!("data.manifest={}", clips.join(MANIFEST).display())])?;
+    println!("[demo] DINO pretraining: recipes/demo_dino.toml -> {}", egossl::train::run_dir(&recipe).display());
+    let done = egossl::train::run_dir(&recipe).join("ckpt").join("final.json").is_file();
+    if done {
+        println!("[demo] final checkpoint present, skipping training (delete the run folder to retrain)");
+    } else {
+        run_training(&recipe, None)?;
+    }
     Ok(())
+}
+
+fn run_training(recipe: &Recipe, resume: Option<PathBuf>) -> Result<egossl::train::TrainSummary> {
+    let opts = TrainOptions { resume, progress: true, stop_after: None };
+    let s = train(recipe, &opts)?;
+    let state = if s.interrupted { "interrupted" } else { "finished" };
+    println!("training {state} at step {} ({:.1} samples/s, loader wait {:.0}% of wall time)", s.steps, s.samples_per_sec, 100.0 * s.loader_wait_fraction);
+    if s.skipped_clips > 0 {
+        println!("skipped {} clips that failed to decode, e.g.:\n{}", s.skipped_clips, indent(&s.skipped_examples.join("\n")));
+    }
+    if let Some(c) = &s.final_checkpoint {
+        println!("checkpoint: {}", c.display());
+    }
+    println!("logs: {}/log.jsonl; TensorBoard: tensorboard --logdir {}", s.run_dir.display(), s.run_dir.join("tb").display());
+    Ok(s)
 }
 
 fn indent(text: &str) -> String {

@@ -127,10 +127,19 @@ impl VideoReader {
         if times.windows(2).any(|w| w[1] < w[0]) {
             bail!("frames_at needs ascending timestamps");
         }
+        // Some files (no packet durations, odd edit lists) seek past their
+        // last keyframe near the end; decoding from the start then still works.
+        match self.decode_from(times[0], times, size) {
+            Err(_) if times[0] > 0.0 => self.decode_from(0.0, times, size),
+            result => result,
+        }
+    }
+
+    fn decode_from(&mut self, seek_to: f64, times: &[f64], size: FrameSize) -> Result<Vec<RgbImage>> {
         let (out_w, out_h) = size.resolve(self.info.width, self.info.height);
         // A frame counts as "at" t when its pts is within a quarter frame of t.
         let slack = if self.info.fps > 0.0 { 0.25 / self.info.fps } else { 1e-3 };
-        self.seek(times[0])?;
+        self.seek(seek_to)?;
 
         let mut scaler: Option<scaling::Context> = None;
         let mut to_rgb = |frame: &ffmpeg::frame::Video| -> Result<RgbImage> {

@@ -1,0 +1,49 @@
+//! Training logs: TensorBoard event files (tboard), a JSONL file with one
+//! record per logged step for scripts, and PNG-encoded input crops.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{anyhow, Result};
+use serde::Serialize;
+
+pub struct RunLog {
+    tb: tboard::EventWriter<std::fs::File>,
+    jsonl: std::fs::File,
+}
+
+#[derive(Serialize)]
+struct Record<'a> {
+    step: u64,
+    #[serde(flatten)]
+    values: &'a BTreeMap<String, f64>,
+}
+
+impl RunLog {
+    /// Opens `run_dir/tb/` (a new event file) and appends to `run_dir/log.jsonl`.
+    pub fn open(run_dir: &Path) -> Result<Self> {
+        let tb = tboard::EventWriter::create(run_dir.join("tb")).map_err(|e| anyhow!("cannot create TensorBoard log: {e}"))?;
+        let jsonl = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("log.jsonl"))?;
+        Ok(Self { tb, jsonl })
+    }
+
+    /// Every value as a TensorBoard scalar (`tag` = key) and one JSONL line.
+    pub fn scalars(&mut self, step: u64, values: &BTreeMap<String, f64>) -> Result<()> {
+        for (tag, v) in values {
+            self.tb.write_scalar(step as i64, tag, *v as f32).map_err(|e| anyhow!("TensorBoard write: {e}"))?;
+        }
+        self.tb.flush().map_err(|e| anyhow!("TensorBoard flush: {e}"))?;
+        writeln!(self.jsonl, "{}", serde_json::to_string(&Record { step, values })?)?;
+        Ok(())
+    }
+
+    pub fn image(&mut self, step: u64, tag: &str, image: &image::RgbImage) -> Result<()> {
+        let mut png = Vec::new();
+        image.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+        self.tb
+            .write_image(step as i64, tag, image.width() as i32, image.height() as i32, 3, png)
+            .map_err(|e| anyhow!("TensorBoard image: {e}"))?;
+        Ok(())
+    }
+}

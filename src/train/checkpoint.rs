@@ -110,11 +110,12 @@ pub fn pointed(ckpt_root: &Path, pointer: &str) -> Option<PathBuf> {
 /// and leftover temporary folders.
 pub fn prune(ckpt_root: &Path, keep: usize) -> Result<()> {
     let protected: Vec<PathBuf> = ["latest", "best", "final"].iter().filter_map(|p| pointed(ckpt_root, p)).collect();
-    let mut steps: Vec<PathBuf> = std::fs::read_dir(ckpt_root)?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("step-")))
-        .collect();
+    let entries: Vec<PathBuf> = std::fs::read_dir(ckpt_root)?.flatten().map(|e| e.path()).collect();
+    let named = |p: &PathBuf, f: &dyn Fn(&str) -> bool| p.file_name().is_some_and(|n| f(&n.to_string_lossy()));
+    for tmp in entries.iter().filter(|p| p.is_dir() && named(p, &|n| n.starts_with(".step-") && n.ends_with(".tmp"))) {
+        std::fs::remove_dir_all(tmp)?; // left by a save that was killed
+    }
+    let mut steps: Vec<PathBuf> = entries.into_iter().filter(|p| named(p, &|n| n.starts_with("step-"))).collect();
     steps.sort();
     let excess = steps.len().saturating_sub(keep);
     for dir in steps.into_iter().take(excess) {

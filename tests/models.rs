@@ -1,0 +1,325 @@
+//! Encoders and DINO maths against independently written expectations:
+//! timm / torchvision key lists, attention properties, head masking, the
+//! DINO loss computed by hand, centre and EMA formulas, schedules, AdamW.
+
+use std::path::Path;
+
+use egossl::config::{ModelConfig, Recipe};
+use egossl::models::{Backbone, VisionTransformer, VitConfig};
+use egossl::objectives::dino::{cosine, dino_loss, teacher_temp, Dino};
+use egossl::objectives::{NoReduce, Objective};
+use egossl::train::optim::{decays, AdamW};
+use egossl::train::schedule::Schedules;
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+fn shapes(vs: &VarStore) -> Vec<(String, Vec<i64>)> {
+    let mut v: Vec<(String, Vec<i64>)> = vs.variables().into_iter().map(|(k, t)| (k, t.size())).collect();
+    v.sort();
+    v
+}
+
+/// timm `vit_small_patch16_224(num_classes=0)` state dict, written out by rule.
+fn timm_vit_keys(d: i64, depth: i64, patch: i64, grid: i64) -> Vec<(String, Vec<i64>)> {
+    let mut keys = vec![
+        ("cls_token".to_string(), vec![1, 1, d]),
+        ("pos_embed".to_string(), vec![1, 1 + grid * grid, d]),
+        ("patch_embed.proj.weight".to_string(), vec![d, 3, patch, patch]),
+        ("patch_embed.proj.bias".to_string(), vec![d]),
+        ("norm.weight".to_string(), vec![d]),
+        ("norm.bias".to_string(), vec![d]),
+    ];
+    for i in 0..depth {
+        let b = |s: &str| format!("blocks.{i}.{s}");
+        keys.extend([
+            (b("norm1.weight"), vec![d]),
+            (b("norm1.bias"), vec![d]),
+            (b("attn.qkv.weight"), vec![3 * d, d]),
+            (b("attn.qkv.bias"), vec![3 * d]),
+            (b("attn.proj.weight"), vec![d, d]),
+            (b("attn.proj.bias"), vec![d]),
+            (b("norm2.weight"), vec![d]),
+            (b("norm2.bias"), vec![d]),
+            (b("mlp.fc1.weight"), vec![4 * d, d]),
+            (b("mlp.fc1.bias"), vec![4 * d]),
+            (b("mlp.fc2.weight"), vec![d, 4 * d]),
+            (b("mlp.fc2.bias"), vec![d]),
+        ]);
+    }
+    keys.sort();
+    keys
+}
+
+#[test]
+fn vit_small_has_timm_names_shapes_and_parameter_count() {
+    let vs = VarStore::new(Device::Cpu);
+    let _vit = VisionTransformer::new(&vs.root(), VitConfig::small(16, 224));
+    assert_eq!(shapes(&vs), timm_vit_keys(384, 12, 16, 14));
+    let count: i64 = vs.variables().values().map(|t| t.numel() as i64).sum();
+    assert_eq!(count, 21_665_664, "timm: vit_small_patch16_224 without head");
+    let vs = VarStore::new(Device::Cpu);
+    let _vit = VisionTransformer::new(&vs.root(), VitConfig::base(8, 224));
+    assert_eq!(shapes(&vs), timm_vit_keys(768, 12, 8, 28));
+}
+
+/// torchvision resnet (fc removed) parameter and BN-buffer names, by rule.
+fn torchvision_resnet_keys(blocks: [i64; 4], bottleneck: bool) -> Vec<(String, Vec<i64>)> {
+    let mut keys = Vec::new();
+    let bn = |keys: &mut Vec<(String, Vec<i64>)>, p: String, c: i64| {
+        for s in ["weight", "bias", "running_mean", "running_var"] {
+            keys.push((format!("{p}.{s}"), vec![c]));
+        }
+    };
+    keys.push(("conv1.weight".to_string(), vec![64, 3, 7, 7]));
+    bn(&mut keys, "bn1".into(), 64);
+    let expansion = if bottleneck { 4 } else { 1 };
+    let mut c_in = 64;
+    for (l, &n) in blocks.iter().enumerate() {
+        let width = 64 << l;
+        for j in 0..n {
+            let p = format!("layer{}.{j}", l + 1);
+            if bottleneck {
+                keys.push((format!("{p}.conv1.weight"), vec![width, c_in, 1, 1]));
+                bn(&mut keys, format!("{p}.bn1"), width);
+                keys.push((format!("{p}.conv2.weight"), vec![width, width, 3, 3]));
+                bn(&mut keys, format!("{p}.bn2"), width);
+                keys.push((format!("{p}.conv3.weight"), vec![width * 4, width, 1, 1]));
+                bn(&mut keys, format!("{p}.bn3"), width * 4);
+            } else {
+                keys.push((format!("{p}.conv1.weight"), vec![width, c_in, 3, 3]));
+                bn(&mut keys, format!("{p}.bn1"), width);
+                keys.push((format!("{p}.conv2.weight"), vec![width, width, 3, 3]));
+                bn(&mut keys, format!("{p}.bn2"), width);
+            }
+            if j == 0 && (l > 0 || bottleneck) {
+                keys.push((format!("{p}.downsample.0.weight"), vec![width * expansion, c_in, 1, 1]));
+                bn(&mut keys, format!("{p}.downsample.1"), width * expansion);
+            }
+            c_in = width * expansion;
+        }
+    }
+    keys.sort();
+    keys
+}
+
+fn model(arch: &str) -> ModelConfig {
+    ModelConfig { arch: arch.into(), patch_size: 16, img_size: 224, drop_path: 0.0 }
+}
+
+#[test]
+fn resnets_have_torchvision_names_and_shapes() {
+    for (arch, blocks, bottleneck, dim, params) in [
+        ("resnet18", [2, 2, 2, 2], false, 512, 11_176_512i64),
+        ("resnet50", [3, 4, 6, 3], true, 2048, 23_508_032),
+    ] {
+        let vs = VarStore::new(Device::Cpu);
+        let net = Backbone::new(&vs.root(), &model(arch)).unwrap();
+        assert_eq!(shapes(&vs), torchvision_resnet_keys(blocks, bottleneck), "{arch}");
+        let trainable: i64 = vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
+        assert_eq!(trainable, params, "{arch}: torchvision parameter count without fc");
+        let out = net.forward(&Tensor::randn([2, 3, 64, 64], (Kind::Float, Device::Cpu)), false);
+        assert_eq!(out.size(), vec![2, dim]);
+    }
+}
+
+#[test]
+fn resnet_batchnorm_updates_statistics_only_in_training() {
+    let vs = VarStore::new(Device::Cpu);
+    let net = Backbone::new(&vs.root(), &model("resnet18")).unwrap();
+    let mean = || vs.variables()["bn1.running_mean"].copy();
+    let before = mean();
+    let x = Tensor::randn([2, 3, 32, 32], (Kind::Float, Device::Cpu)) + 3.0;
+    let _ = net.forward(&x, false);
+    assert!(mean().equal(&before), "eval mode must not touch running stats");
+    let _ = net.forward(&x, true);
+    assert!(!mean().equal(&before), "train mode updates running stats");
+}
+
+fn tiny_vit(vs: &VarStore) -> VisionTransformer {
+    VisionTransformer::new(&vs.root(), VitConfig { embed_dim: 48, depth: 2, heads: 3, patch_size: 8, img_size: 32, mlp_ratio: 4, drop_path: 0.0 })
+}
+
+#[test]
+fn vit_accepts_other_input_sizes_and_attention_rows_sum_to_one() {
+    tch::manual_seed(0);
+    let vs = VarStore::new(Device::Cpu);
+    let vit = tiny_vit(&vs);
+    for (h, w) in [(32, 32), (48, 48), (32, 64)] {
+        let out = vit.forward_full(&Tensor::randn([2, 3, h, w], (Kind::Float, Device::Cpu)), false, true);
+        let n = 1 + (h / 8) * (w / 8);
+        assert_eq!(out.cls.size(), vec![2, 48]);
+        assert_eq!(out.patches.size(), vec![2, n - 1, 48]);
+        let attn = out.last_attention.unwrap();
+        assert_eq!(attn.size(), vec![2, 3, n, n]);
+        let row_sums = attn.sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+        assert!((row_sums - 1.0).abs().max().double_value(&[]) < 1e-5);
+    }
+    // At the trained size the position embedding is used as is; at another
+    // size its CLS slot is kept and the grid resized.
+    let pe = vit.position_embedding(6, 6);
+    assert_eq!(pe.size(), vec![1, 37, 48]);
+    let trained = vs.variables()["pos_embed"].copy();
+    assert!(pe.narrow(1, 0, 1).equal(&trained.narrow(1, 0, 1)));
+    assert!(vit.position_embedding(4, 4).equal(&trained));
+}
+
+#[test]
+fn masked_heads_contribute_nothing() {
+    tch::manual_seed(1);
+    let x = Tensor::randn([2, 3, 32, 32], (Kind::Float, Device::Cpu));
+    let masked_vs = VarStore::new(Device::Cpu);
+    let masked = tiny_vit(&masked_vs);
+    let mut reference_vs = VarStore::new(Device::Cpu);
+    let reference = tiny_vit(&reference_vs);
+    reference_vs.copy(&masked_vs).unwrap();
+    masked.mask_heads(1, &[0]);
+    // Reference: the same heads computed but their outputs dropped by zeroing
+    // the projection columns that read heads 1 and 2 (each 16 wide).
+    tch::no_grad(|| {
+        let w = reference_vs.variables()["blocks.1.attn.proj.weight"].shallow_clone();
+        let _ = w.narrow(1, 16, 32).fill_(0.0);
+    });
+    let a = masked.forward_full(&x, false, true);
+    let b = reference.forward_full(&x, false, false);
+    assert!((&a.cls - &b.cls).abs().max().double_value(&[]) < 1e-5);
+    // q = k = 0 for a masked head: its attention is uniform.
+    let attn = a.last_attention.unwrap();
+    let n = attn.size()[3];
+    let head2 = attn.narrow(1, 2, 1);
+    assert!((head2 - 1.0 / n as f64).abs().max().double_value(&[]) < 1e-6);
+    let w = masked_vs.variables()["blocks.1.attn.qkv.weight"].shallow_clone();
+    for part in 0..3 {
+        assert_eq!(w.narrow(0, part * 48 + 16, 32).abs().sum(Kind::Float).double_value(&[]), 0.0);
+        assert!(w.narrow(0, part * 48, 16).abs().sum(Kind::Float).double_value(&[]) > 0.0);
+    }
+}
+
+fn softmax(x: &[f64]) -> Vec<f64> {
+    let m = x.iter().cloned().fold(f64::MIN, f64::max);
+    let e: Vec<f64> = x.iter().map(|v| (v - m).exp()).collect();
+    let s: f64 = e.iter().sum();
+    e.iter().map(|v| v / s).collect()
+}
+
+#[test]
+fn dino_loss_equals_the_formula_by_hand() {
+    // Batch 1, K = 3, crops: 2 global + 1 local.
+    let s = [[1.0, 0.0, -1.0], [0.5, 0.2, 0.1], [-0.3, 0.9, 0.0]];
+    let t = [[2.0, 1.0, 0.0], [0.0, 0.5, 1.5]];
+    let c = [0.1, -0.2, 0.3];
+    let (tau_s, tau_t) = (0.1, 0.04);
+    let q: Vec<Vec<f64>> = t.iter().map(|r| softmax(&[(r[0] - c[0]) / tau_t, (r[1] - c[1]) / tau_t, (r[2] - c[2]) / tau_t])).collect();
+    let logp: Vec<Vec<f64>> = s.iter().map(|r| softmax(&r.map(|v| v / tau_s)).iter().map(|p| p.ln()).collect()).collect();
+    let mut total = 0.0;
+    let mut pairs = 0;
+    for (iq, qv) in q.iter().enumerate() {
+        for (v, lp) in logp.iter().enumerate() {
+            if v != iq {
+                total += -(0..3).map(|k| qv[k] * lp[k]).sum::<f64>();
+                pairs += 1;
+            }
+        }
+    }
+    assert_eq!(pairs, 4);
+    let want = total / pairs as f64;
+    let flat = |rows: &[[f64; 3]]| Tensor::from_slice(&rows.concat()).view([rows.len() as i64, 3]).to_kind(Kind::Float);
+    let got = dino_loss(&flat(&s), &flat(&t), &Tensor::from_slice(&c).view([1, 3]).to_kind(Kind::Float), tau_s, tau_t, 3);
+    assert!((got.double_value(&[]) - want).abs() < 1e-4, "{} vs {want}", got.double_value(&[]));
+}
+
+#[test]
+fn schedules_hit_their_endpoints() {
+    let s = Schedules { lr: 1e-3, min_lr: 1e-6, warmup_steps: 10, total_steps: 100, weight_decay: 0.04, weight_decay_end: 0.4 };
+    assert_eq!(s.lr_at(0), 0.0);
+    assert!((s.lr_at(5) - 5e-4).abs() < 1e-12);
+    assert_eq!(s.lr_at(10), 1e-3);
+    assert!((s.lr_at(99) - 1e-6).abs() < 1e-15);
+    assert!((s.lr_at(55) - (1e-6 + (1e-3 - 1e-6) * 0.5 * (1.0 + (std::f64::consts::PI * 45.0 / 89.0).cos()))).abs() < 1e-15);
+    assert!((s.weight_decay_at(0) - 0.04).abs() < 1e-15);
+    assert!((s.weight_decay_at(99) - 0.4).abs() < 1e-15);
+    assert!((cosine(0.996, 1.0, 0, 1000) - 0.996).abs() < 1e-15);
+    assert_eq!(cosine(0.996, 1.0, 1000, 1000), 1.0);
+    assert!((cosine(0.996, 1.0, 500, 1000) - 0.998).abs() < 1e-12);
+    let cfg = egossl::config::DinoConfig { warmup_teacher_temp: 0.04, teacher_temp: 0.07, warmup_teacher_temp_epochs: 30, ..Default::default() };
+    assert_eq!(teacher_temp(&cfg, 0), 0.04);
+    assert!((teacher_temp(&cfg, 15) - 0.055).abs() < 1e-12);
+    assert_eq!(teacher_temp(&cfg, 30), 0.07);
+    assert_eq!(teacher_temp(&cfg, 100), 0.07);
+}
+
+#[test]
+fn adamw_first_step_and_groups_match_the_formula() {
+    let vs = VarStore::new(Device::Cpu);
+    let root = vs.root();
+    let w = (&root / "layer").var("weight", &[2, 2], tch::nn::Init::Const(1.0));
+    let b = (&root / "layer").var("bias", &[2], tch::nn::Init::Const(1.0));
+    let mut opt = AdamW::new(&vs, [0.9, 0.999]);
+    let loss = (&w * Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]).view([2, 2])).sum(Kind::Float) + (&b * 2.0).sum(Kind::Float);
+    loss.backward();
+    opt.step(0.1, 0.5);
+    // Step 1: m_hat = g, v_hat = g^2, so the Adam update is sign(g) * |g| / (|g| + eps) ~ 1.
+    // Decay applies to the matrix (p <- p (1 - lr wd)) and not to the bias.
+    let wv: Vec<f32> = Vec::try_from(w.flatten(0, -1)).unwrap();
+    for v in wv {
+        assert!((v as f64 - (1.0 * (1.0 - 0.05) - 0.1)).abs() < 1e-6, "{v}");
+    }
+    let bv: Vec<f32> = Vec::try_from(&b).unwrap();
+    assert!(bv.iter().all(|v| (*v as f64 - 0.9).abs() < 1e-6));
+    assert!(decays("blocks.0.attn.qkv.weight", &Tensor::zeros([3, 3], (Kind::Float, Device::Cpu))));
+    assert!(!decays("blocks.0.norm1.weight", &Tensor::zeros([3], (Kind::Float, Device::Cpu))));
+    assert!(!decays("head.mlp.0.bias", &Tensor::zeros([3], (Kind::Float, Device::Cpu))));
+}
+
+#[test]
+fn per_tensor_clipping_clips_each_tensor_on_its_own() {
+    let vs = VarStore::new(Device::Cpu);
+    let a = vs.root().var("a", &[2], tch::nn::Init::Const(0.0));
+    let b = vs.root().var("b", &[2], tch::nn::Init::Const(0.0));
+    ((&a * Tensor::from_slice(&[6.0f32, 8.0])).sum(Kind::Float) + (&b * Tensor::from_slice(&[0.6f32, 0.8])).sum(Kind::Float)).backward();
+    let opt = AdamW::new(&vs, [0.9, 0.999]);
+    assert!((opt.grad_norm() - (100.0f64 + 1.0).sqrt()).abs() < 1e-5);
+    opt.clip_per_tensor(3.0);
+    assert!((a.grad().norm().double_value(&[]) - 3.0).abs() < 1e-4);
+    assert!((b.grad().norm().double_value(&[]) - 1.0).abs() < 1e-6, "a small gradient is left alone");
+}
+
+fn tiny_dino_recipe(dir: &Path) -> Recipe {
+    let m = dir.join("manifest.jsonl");
+    std::fs::write(&m, "").unwrap();
+    let text = format!(
+        "[run]\nname='t'\nepochs=1\n[data]\nmanifest='{}'\nbatch_size=2\n[model]\narch='vit_tiny'\nimg_size=32\n[objective]\nkind='dino'\n[dino]\nout_dim=16\nhidden_dim=32\nbottleneck_dim=8\nglobal_size=32\nlocal_size=16\nlocal_crops=2\n",
+        m.display()
+    );
+    Recipe::parse(Path::new("t.toml"), &text, &[]).unwrap()
+}
+
+#[test]
+fn centre_and_ema_follow_their_formulas() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut dino = Dino::new(&tiny_dino_recipe(dir.path()), Device::Cpu).unwrap();
+    // Teacher starts as a copy of the student.
+    let s = dino.stores();
+    let (sv, tv) = (s[0].1.variables(), s[1].1.variables());
+    assert!(sv["backbone.cls_token"].equal(&tv["backbone.cls_token"]));
+    // Centre: c = 0.9 c + 0.1 mean(teacher outputs).
+    let out = Tensor::from_slice(&(0..32).map(|i| i as f32).collect::<Vec<_>>()).view([2, 16]);
+    dino.update_center(&out, &NoReduce).unwrap();
+    let c0: Vec<f32> = Vec::try_from(dino.center.flatten(0, -1)).unwrap();
+    for (k, v) in c0.iter().enumerate() {
+        assert!((*v as f64 - 0.1 * (k as f64 + (k + 16) as f64) / 2.0).abs() < 1e-5);
+    }
+    dino.update_center(&out, &NoReduce).unwrap();
+    let c1: Vec<f32> = Vec::try_from(dino.center.flatten(0, -1)).unwrap();
+    assert!((c1[3] as f64 - (0.9 * c0[3] as f64 + 0.1 * 11.0)).abs() < 1e-5);
+    // EMA: t = m t + (1 - m) s.
+    tch::no_grad(|| {
+        let _ = sv["backbone.cls_token"].shallow_clone().fill_(2.0);
+        let _ = tv["backbone.cls_token"].shallow_clone().fill_(1.0);
+    });
+    dino.ema_update(0.75);
+    let t: Vec<f32> = Vec::try_from(tv["backbone.cls_token"].flatten(0, -1)).unwrap();
+    assert!(t.iter().all(|v| (*v - 1.25).abs() < 1e-6));
+    // The student's frozen weight-norm gain is not trainable; the teacher has nothing trainable.
+    assert!(!sv["head.last_layer.weight_g"].requires_grad());
+    assert!(tv.values().all(|t| !t.requires_grad()));
+}

@@ -1,0 +1,202 @@
+//! The trainer on tiny real runs: exact resume, NaN stop, crash-safe
+//! checkpoints, ResNet + DINO, TensorBoard files read back by Python's
+//! tensorboard package.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use egossl::config::Recipe;
+use egossl::train::{checkpoint, read_log, train, TrainOptions};
+
+/// A DINO recipe small enough for CI: ViT-Tiny at 32 px, 2 local crops.
+fn recipe(manifest: &Path, out: &Path, name: &str, extra: &[&str]) -> Recipe {
+    let text = format!(
+        r#"[run]
+name = "{name}"
+seed = 3
+device = "cpu"
+output_dir = "{}"
+epochs = 4
+
+[data]
+manifest = "{}"
+batch_size = 2
+workers = 2
+
+[model]
+arch = "vit_tiny"
+img_size = 32
+patch_size = 16
+
+[objective]
+kind = "dino"
+
+[dino]
+out_dim = 64
+hidden_dim = 64
+bottleneck_dim = 32
+global_size = 32
+local_size = 16
+local_crops = 2
+freeze_last_layer_epochs = 1
+
+[optim]
+warmup_epochs = 0.5
+
+[checkpoint]
+every_steps = 3
+keep_last = 2
+
+[log]
+every_steps = 1
+images_every_steps = 4
+"#,
+        out.display(),
+        manifest.display()
+    );
+    let overrides: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+    Recipe::parse(Path::new("test.toml"), &text, &overrides).unwrap()
+}
+
+/// torch's RNG is process-global (the trainer reseeds it every step), so
+/// runs in one test process must not interleave.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn quiet() -> TrainOptions {
+    TrainOptions { resume: None, progress: false, stop_after: None }
+}
+
+fn losses(run: &Path) -> Vec<(u64, f64)> {
+    read_log(run).unwrap().into_iter().map(|(s, v)| (s, v["loss"])).collect()
+}
+
+#[test]
+fn resume_continues_exactly_like_an_uninterrupted_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let out = dir.path().join("runs");
+    let straight = train(&recipe(&manifest, &out, "straight", &[]), &quiet()).unwrap();
+    assert!(straight.steps >= 6, "need several steps per run, got {}", straight.steps);
+
+    let r = recipe(&manifest, &out, "resumed", &[]);
+    let first = train(&r, &TrainOptions { stop_after: Some(straight.steps / 2 + 1), ..quiet() }).unwrap();
+    assert!(first.interrupted);
+    let second = train(&r, &TrainOptions { resume: Some(first.run_dir.clone()), ..quiet() }).unwrap();
+    assert_eq!(second.steps, straight.steps);
+    let a = losses(&straight.run_dir);
+    let b = losses(&second.run_dir);
+    assert_eq!(a.len(), b.len(), "one log line per step across both processes");
+    for ((sa, la), (sb, lb)) in a.iter().zip(&b) {
+        assert_eq!(sa, sb);
+        assert!((la - lb).abs() <= 1e-6 * la.abs().max(1.0), "step {sa}: {la} vs {lb}");
+    }
+    // The final weights agree too.
+    let wa = checkpoint::load(&straight.final_checkpoint.unwrap()).unwrap().weights;
+    let wb = checkpoint::load(&second.final_checkpoint.unwrap()).unwrap().weights;
+    for (k, t) in &wa {
+        let diff = (t - &wb[k]).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "{k}: {diff}");
+    }
+    // keep_last = 2 plus the pointed-at final.
+    let ckpts: Vec<PathBuf> = std::fs::read_dir(second.run_dir.join("ckpt")).unwrap().flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
+    assert!(ckpts.len() <= 3, "{ckpts:?}");
+    assert!(second.run_dir.join("recipe.toml").is_file());
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_run_naming_step_terms_and_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "nan", &["optim.base_lr=1e36", "optim.warmup_epochs=0", "optim.clip_grad=0", "checkpoint.every_steps=1"]);
+    let err = train(&r, &quiet()).unwrap_err().to_string();
+    assert!(err.contains("non-finite loss at step"), "{err}");
+    assert!(err.contains("dino"), "names the loss terms: {err}");
+    assert!(err.contains("last good checkpoint"), "{err}");
+}
+
+#[test]
+fn checkpoints_survive_a_kill_during_save_and_failed_saves() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "crash", &["run.max_steps=3"]);
+    let s = train(&r, &quiet()).unwrap();
+    let ckpt_root = s.run_dir.join("ckpt");
+    let good = checkpoint::resolve(&s.run_dir).unwrap();
+    // A save killed half way leaves a temporary folder with a partial file.
+    let partial = ckpt_root.join(".step-00000009.tmp");
+    std::fs::create_dir_all(&partial).unwrap();
+    std::fs::write(partial.join("weights.safetensors"), b"half a tensor").unwrap();
+    assert_eq!(checkpoint::resolve(&s.run_dir).unwrap(), good, "latest still names the complete checkpoint");
+    let loaded = checkpoint::load(&good).unwrap();
+    assert_eq!(loaded.meta.step, 3);
+    // A save that fails (here: its temporary path is blocked by a file) is an error and keeps the rest.
+    std::fs::write(ckpt_root.join(".step-00000004.tmp"), b"blocker").unwrap();
+    let meta = checkpoint::CheckpointMeta { step: 4, loss: 1.0, samples_seen: 0, objective: "dino".into(), run_name: "crash".into() };
+    let err = checkpoint::save(&ckpt_root, &meta, loaded.weights.iter().map(|(k, t)| (k.clone(), t.shallow_clone())).collect(), Vec::new()).unwrap_err();
+    assert!(format!("{err:#}").contains("earlier checkpoints are intact"), "{err:#}");
+    assert_eq!(checkpoint::resolve(&s.run_dir).unwrap(), good);
+    assert_eq!(checkpoint::load(&good).unwrap().weights.len(), loaded.weights.len());
+    // Resuming works from it, and pruning clears the killed save's leftovers.
+    std::fs::remove_file(ckpt_root.join(".step-00000004.tmp")).unwrap();
+    let r = recipe(&manifest, &dir.path().join("runs"), "crash", &["run.max_steps=4"]);
+    let s = train(&r, &TrainOptions { resume: Some(good), ..quiet() }).unwrap();
+    assert_eq!(s.steps, 4);
+    assert!(!partial.exists());
+}
+
+#[test]
+fn resnet_backbone_trains_with_dino() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "resnet", &["model.arch=resnet18", "run.max_steps=2"]);
+    let s = train(&r, &quiet()).unwrap();
+    assert_eq!(s.steps, 2);
+    assert!(s.losses.iter().all(|(_, l)| l.is_finite()));
+    let w = checkpoint::load(&s.final_checkpoint.unwrap()).unwrap().weights;
+    assert!(w.contains_key("teacher.backbone.layer4.1.bn2.running_var"));
+}
+
+#[test]
+fn tensorboard_files_read_back_with_python_tensorboard() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "tb", &["run.max_steps=4"]);
+    let s = train(&r, &quiet()).unwrap();
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".deps/venv/bin/python");
+    let script = r#"
+import json, sys
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+ea = EventAccumulator(sys.argv[1], size_guidance={"images": 0, "scalars": 0})
+ea.Reload()
+tags = ea.Tags()
+out = {t: [[e.step, e.value] for e in ea.Scalars(t)] for t in tags["scalars"]}
+out["__images__"] = {t: [[e.step, e.width, e.height] for e in ea.Images(t)] for t in tags["images"]}
+print(json.dumps(out))
+"#;
+    let output = std::process::Command::new(&python).arg("-c").arg(script).arg(s.run_dir.join("tb")).output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let tb: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let log = read_log(&s.run_dir).unwrap();
+    for tag in ["loss", "dino", "lr", "weight_decay", "momentum", "teacher_temp", "grad_norm", "samples_per_sec", "loader_wait_fraction"] {
+        let series = tb[tag].as_array().unwrap_or_else(|| panic!("no scalar `{tag}` in {tb}"));
+        assert_eq!(series.len(), 4, "{tag}");
+        for ((step, values), point) in log.iter().zip(series) {
+            assert_eq!(point[0].as_u64().unwrap(), *step);
+            let v = point[1].as_f64().unwrap();
+            assert!((v - values[tag]).abs() <= 1e-6 * values[tag].abs().max(1e-3), "{tag} at {step}: {v} vs {}", values[tag]);
+        }
+    }
+    // The crops image: 2 global 32 px + 2 local 16 px side by side.
+    let images = tb["__images__"]["input/crops"].as_array().unwrap();
+    assert_eq!(images[0], serde_json::json!([1, 96, 32]));
+}

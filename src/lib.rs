@@ -6,5 +6,6 @@ pub mod data;
 pub mod inspect;
 pub mod models;
 pub mod objectives;
+pub mod probe;
 pub mod train;
 pub mod util;

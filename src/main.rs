@@ -86,6 +86,14 @@ enum Command {
         #[arg(long)]
         resume: Option<PathBuf>,
     },
+    /// Learning check: k-NN probe (object shape) of a run's encoder vs the same architecture at random init.
+    Probe {
+        /// A run folder or checkpoint folder.
+        run: PathBuf,
+        /// Prepared synthetic clips (default: the run recipe's data.manifest).
+        #[arg(long)]
+        manifest: Option<PathBuf>,
+    },
     /// Look at data: counts, caption statistics, augmented crops.
     Data {
         #[command(subcommand)]
@@ -210,6 +218,7 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
+        Command::Probe { run, manifest } => probe(&run, manifest.as_deref())?,
         Command::Train { recipe, set, resume } => {
             let r = Recipe::load(&recipe, &set)?;
             run_training(&r, resume)?;
@@ -241,7 +250,7 @@ fn demo(dir: &Path) -> Result<()> {
         println!("[demo] synthetic raw dataset present: {}", raw.display());
     } else {
         println!("[demo] synthesising a raw Ego4D-layout dataset in {}", raw.display());
-        let out = synthesize(&raw, &SynthConfig::default())?;
+        let out = synthesize(&raw, &SynthConfig { videos: 15, seconds: 30.0, ..SynthConfig::default() })?;
         println!("[demo] {} videos, {} narrations to keep", out.video_uids.len(), out.clean_narrations);
     }
     let clips = dir.join("clips");
@@ -260,6 +269,27 @@ fn demo(dir: &Path) -> Result<()> {
     } else {
         run_training(&recipe, None)?;
     }
+    probe(&egossl::train::run_dir(&recipe), None)?;
+    Ok(())
+}
+
+fn probe(run: &Path, manifest: Option<&Path>) -> Result<()> {
+    let ckpt = egossl::train::checkpoint::resolve(run)?;
+    let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(run);
+    let mut set = Vec::new();
+    if let Some(m) = manifest {
+        set.push(format!("data.manifest={}", m.display()));
+    }
+    let recipe = Recipe::load(&run_dir.join("recipe.toml"), &set)?;
+    let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
+    let size = recipe.model.img_size as u32;
+    let trained = egossl::probe::load_objective(&recipe, Some(&ckpt), device)?;
+    let t = egossl::probe::knn_probe(trained.encoder(), &recipe.data.manifest, size, device)?;
+    let random = egossl::probe::load_objective(&recipe, None, device)?;
+    let r = egossl::probe::knn_probe(random.encoder(), &recipe.data.manifest, size, device)?;
+    println!("k-NN probe (object shape, {} train / {} test clips, chance {:.1}%):", t.train_items, t.test_items, 100.0 * t.chance);
+    println!("  trained {}: {:.1}%", ckpt.display(), 100.0 * t.accuracy);
+    println!("  random init:   {:.1}%", 100.0 * r.accuracy);
     Ok(())
 }
 

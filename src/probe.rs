@@ -1,0 +1,113 @@
+//! The learning check: a k-NN probe of frozen embeddings on a property the
+//! synthetic data controls — the shape of the object each narration names
+//! ("picks up the red *cube*"). One frame per clip (the narrated moment),
+//! resized and centre-cropped as eval does; train on two thirds of the
+//! videos, test on the rest (so no near-duplicate frames cross the split);
+//! cosine k-NN with k = 5, majority vote. A trained encoder should beat the
+//! same architecture at random initialisation.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, Result};
+use image::imageops::{self, FilterType};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::Recipe;
+use crate::data::augment::normalise_into;
+use crate::data::prepare::{read_manifest, ClipRecord};
+use crate::data::synth::caption_object;
+use crate::data::video::{FrameSize, VideoReader};
+use crate::models::Backbone;
+use crate::objectives::{self, Objective};
+use crate::train::checkpoint;
+
+#[derive(Debug, serde::Serialize)]
+pub struct ProbeResult {
+    pub accuracy: f64,
+    pub chance: f64,
+    pub train_items: usize,
+    pub test_items: usize,
+}
+
+/// Resize so the short side is size * 256 / 224, centre-crop size (the R3M
+/// eval protocol at any size), normalise: [3, size, size] floats.
+pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
+    let short = (size as f32 * 256.0 / 224.0).round() as u32;
+    let (w, h) = img.dimensions();
+    let scale = short as f32 / w.min(h) as f32;
+    let (rw, rh) = (((w as f32 * scale).round() as u32).max(size), ((h as f32 * scale).round() as u32).max(size));
+    let resized = imageops::resize(img, rw, rh, FilterType::CatmullRom);
+    let crop = imageops::crop_imm(&resized, (rw - size) / 2, (rh - size) / 2, size, size).to_image();
+    let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
+    let mut out = Vec::with_capacity(pixels.len());
+    normalise_into(&pixels, &mut out);
+    out
+}
+
+fn shape_label(r: &ClipRecord) -> Option<String> {
+    caption_object(&r.caption).and_then(|o| o.split_whitespace().nth(1).map(str::to_owned))
+}
+
+/// Builds the run's objective and loads a checkpoint into it (None: random init).
+pub fn load_objective(recipe: &Recipe, ckpt: Option<&Path>, device: Device) -> Result<Box<dyn Objective>> {
+    tch::manual_seed(recipe.run.seed as i64);
+    let objective = objectives::build(recipe, device)?;
+    if let Some(ckpt) = ckpt {
+        let loaded = checkpoint::load(&checkpoint::resolve(ckpt)?)?;
+        checkpoint::restore_stores(&objective.stores(), &loaded.weights)?;
+    }
+    Ok(objective)
+}
+
+pub fn knn_probe(encoder: &Backbone, manifest: &Path, size: u32, device: Device) -> Result<ProbeResult> {
+    let records = read_manifest(manifest)?;
+    let root = manifest.parent().unwrap_or(Path::new("."));
+    let labelled: Vec<(&ClipRecord, String)> = records.iter().filter_map(|r| shape_label(r).map(|l| (r, l))).collect();
+    if labelled.len() < 10 {
+        bail!("only {} clips carry an object label; the probe needs synthetic data", labelled.len());
+    }
+    let mut inputs = Vec::new();
+    for (r, _) in &labelled {
+        let mut reader = VideoReader::open(&root.join(&r.clip), 1)?;
+        let t = (r.narration_sec - r.start_sec).clamp(0.0, (r.frames.max(1) - 1) as f64 / r.fps);
+        let frame = reader.frames_at(&[t], FrameSize::Native)?.remove(0);
+        inputs.extend(eval_preprocess(&frame, size));
+    }
+    let n = labelled.len() as i64;
+    let images = Tensor::from_slice(&inputs).view([n, 3, size as i64, size as i64]);
+    let emb = tch::no_grad(|| {
+        let chunks: Vec<Tensor> = images.split(64, 0).iter().map(|b| encoder.forward(&b.to_device(device), false).to(Device::Cpu)).collect();
+        Tensor::cat(&chunks, 0)
+    });
+    let emb = &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12);
+    let mut videos: Vec<&str> = labelled.iter().map(|(r, _)| r.video_uid.as_str()).collect();
+    videos.sort();
+    videos.dedup();
+    let is_test = |uid: &str| videos.iter().position(|v| *v == uid).is_some_and(|i| i % 3 == 2);
+    let (test, train): (Vec<usize>, Vec<usize>) = (0..labelled.len()).partition(|&i| is_test(&labelled[i].0.video_uid));
+    if test.is_empty() || train.is_empty() {
+        bail!("the probe needs at least 3 videos");
+    }
+    let idx = |v: &[usize]| Tensor::from_slice(&v.iter().map(|&i| i as i64).collect::<Vec<_>>());
+    let sims = emb.index_select(0, &idx(&test)).matmul(&emb.index_select(0, &idx(&train)).tr());
+    let k = 5.min(train.len() as i64);
+    let (_, nearest) = sims.topk(k, 1, true, true);
+    let mut correct = 0;
+    for (row, &ti) in test.iter().enumerate() {
+        let mut votes: BTreeMap<&str, usize> = BTreeMap::new();
+        for j in 0..k {
+            let tr = train[nearest.int64_value(&[row as i64, j]) as usize];
+            *votes.entry(labelled[tr].1.as_str()).or_default() += 1;
+        }
+        let best = votes.iter().max_by_key(|(_, c)| **c).map(|(l, _)| *l).unwrap_or("");
+        correct += (best == labelled[ti].1) as usize;
+    }
+    let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+    for &i in &test {
+        *counts.entry(labelled[i].1.as_str()).or_default() += 1;
+    }
+    let chance = *counts.values().max().unwrap_or(&0) as f64 / test.len() as f64;
+    let _ = Kind::Float;
+    Ok(ProbeResult { accuracy: correct as f64 / test.len() as f64, chance, train_items: train.len(), test_items: test.len() })
+}

@@ -200,3 +200,34 @@ print(json.dumps(out))
     let images = tb["__images__"]["input/crops"].as_array().unwrap();
     assert_eq!(images[0], serde_json::json!([1, 96, 32]));
 }
+
+#[test]
+fn sigterm_writes_a_checkpoint_and_exits_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let r = recipe(&manifest, &dir.path().join("runs"), "term", &["run.epochs=200", "checkpoint.every_steps=100000"]);
+    let recipe_path = dir.path().join("term.toml");
+    std::fs::write(&recipe_path, r.to_toml()).unwrap();
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_egossl"))
+        .arg("train")
+        .arg(&recipe_path)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let run_dir = dir.path().join("runs/term");
+    let start = std::time::Instant::now();
+    while read_log(&run_dir).map(|l| l.len()).unwrap_or(0) < 2 && start.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let status = std::process::Command::new("kill").arg("-TERM").arg(child.id().to_string()).status().unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "exit status {:?}", out.status);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("training interrupted at step"), "{stdout}");
+    let ckpt = checkpoint::resolve(&run_dir).unwrap();
+    let meta = checkpoint::load(&ckpt).unwrap().meta;
+    assert!(meta.step >= 2 && meta.step < 200 * 3, "{meta:?}");
+    assert!(!run_dir.join("ckpt/final.json").exists(), "an interrupted run is not final");
+}

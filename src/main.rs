@@ -93,6 +93,9 @@ enum Command {
         /// Prepared synthetic clips (default: the run recipe's data.manifest).
         #[arg(long)]
         manifest: Option<PathBuf>,
+        /// What to predict: shape, colour (of the narrated object) or verb.
+        #[arg(long, default_value = "shape")]
+        label: String,
     },
     /// Look at data: counts, caption statistics, augmented crops.
     Data {
@@ -218,7 +221,7 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
-        Command::Probe { run, manifest } => probe(&run, manifest.as_deref())?,
+        Command::Probe { run, manifest, label } => probe(&run, manifest.as_deref(), &label)?,
         Command::Train { recipe, set, resume } => {
             let r = Recipe::load(&recipe, &set)?;
             run_training(&r, resume)?;
@@ -269,11 +272,13 @@ fn demo(dir: &Path) -> Result<()> {
     } else {
         run_training(&recipe, None)?;
     }
-    probe(&egossl::train::run_dir(&recipe), None)?;
+    for label in ["shape", "colour", "verb"] {
+        probe(&egossl::train::run_dir(&recipe), None, label)?;
+    }
     Ok(())
 }
 
-fn probe(run: &Path, manifest: Option<&Path>) -> Result<()> {
+fn probe(run: &Path, manifest: Option<&Path>, label: &str) -> Result<()> {
     let ckpt = egossl::train::checkpoint::resolve(run)?;
     let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(run);
     let mut set = Vec::new();
@@ -284,10 +289,10 @@ fn probe(run: &Path, manifest: Option<&Path>) -> Result<()> {
     let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
     let size = recipe.model.img_size as u32;
     let trained = egossl::probe::load_objective(&recipe, Some(&ckpt), device)?;
-    let t = egossl::probe::knn_probe(trained.encoder(), &recipe.data.manifest, size, device)?;
+    let t = egossl::probe::knn_probe(trained.encoder(), &recipe.data.manifest, size, label, device)?;
     let random = egossl::probe::load_objective(&recipe, None, device)?;
-    let r = egossl::probe::knn_probe(random.encoder(), &recipe.data.manifest, size, device)?;
-    println!("k-NN probe (object shape, {} train / {} test clips, chance {:.1}%):", t.train_items, t.test_items, 100.0 * t.chance);
+    let r = egossl::probe::knn_probe(random.encoder(), &recipe.data.manifest, size, label, device)?;
+    println!("k-NN probe (object {label}, {} train / {} test clips, chance {:.1}%):", t.train_items, t.test_items, 100.0 * t.chance);
     println!("  trained {}: {:.1}%", ckpt.display(), 100.0 * t.accuracy);
     println!("  random init:   {:.1}%", 100.0 * r.accuracy);
     Ok(())

@@ -45,8 +45,16 @@ pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
     out
 }
 
-fn shape_label(r: &ClipRecord) -> Option<String> {
-    caption_object(&r.caption).and_then(|o| o.split_whitespace().nth(1).map(str::to_owned))
+/// The label a clip's caption gives: `shape` / `colour` of the narrated
+/// object, or the action `verb` (first word).
+pub fn label(r: &ClipRecord, property: &str) -> Option<String> {
+    let object = caption_object(&r.caption)?;
+    let mut words = object.split_whitespace();
+    match property {
+        "colour" => words.next().map(str::to_owned),
+        "verb" => r.caption.split_whitespace().next().map(str::to_owned),
+        _ => words.nth(1).map(str::to_owned),
+    }
 }
 
 /// Builds the run's objective and loads a checkpoint into it (None: random init).
@@ -60,10 +68,10 @@ pub fn load_objective(recipe: &Recipe, ckpt: Option<&Path>, device: Device) -> R
     Ok(objective)
 }
 
-pub fn knn_probe(encoder: &Backbone, manifest: &Path, size: u32, device: Device) -> Result<ProbeResult> {
+pub fn knn_probe(encoder: &Backbone, manifest: &Path, size: u32, property: &str, device: Device) -> Result<ProbeResult> {
     let records = read_manifest(manifest)?;
     let root = manifest.parent().unwrap_or(Path::new("."));
-    let labelled: Vec<(&ClipRecord, String)> = records.iter().filter_map(|r| shape_label(r).map(|l| (r, l))).collect();
+    let labelled: Vec<(&ClipRecord, String)> = records.iter().filter_map(|r| label(r, property).map(|l| (r, l))).collect();
     if labelled.len() < 10 {
         bail!("only {} clips carry an object label; the probe needs synthetic data", labelled.len());
     }

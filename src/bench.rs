@@ -6,13 +6,12 @@ use std::time::Instant;
 use anyhow::Result;
 
 use crate::config::DinoConfig;
-use crate::data::loader::{open_source, Loader, LoaderConfig};
+use crate::data::loader::{format_of_manifest, open_source, Loader, LoaderConfig};
 use crate::objectives::{dino, sample_spec};
 
 /// Augmented items/s of the loader for one objective's sample spec.
 pub fn loader(manifest: &Path, objective: &str, batch_size: usize, workers: usize, batches: usize, size: u32) -> Result<()> {
-    let format = if manifest.extension().is_some_and(|e| e == "csv") { "r3m_frames" } else { "clips" };
-    let source = open_source(format, manifest, 1)?;
+    let source = open_source(format_of_manifest(manifest), manifest, 1)?;
     let spec = if objective == "dino" {
         dino::sample_spec(&DinoConfig { global_size: size, local_size: size * 96 / 224, ..DinoConfig::default() })
     } else {

@@ -2,7 +2,7 @@
 //! caption statistics) and a contact sheet PNG of augmented crops exactly
 //! as the loader makes them for an objective.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Result;
@@ -50,7 +50,7 @@ pub fn dataset_stats(source: &dyn ClipSource) -> DatasetStats {
     DatasetStats {
         clips: source.len(),
         total_frames: frames.iter().sum(),
-        unique_captions: captions.keys().collect::<BTreeSet<_>>().len(),
+        unique_captions: captions.len(),
         empty_captions: empty,
         mean_caption_words: words as f64 / source.len().max(1) as f64,
         top_captions: top(&captions),

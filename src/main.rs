@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 
 use egossl::config::Recipe;
 use egossl::data::ego4d::NarrationRules;
-use egossl::data::loader::{open_source, ClipSource};
+use egossl::data::loader::{format_of_manifest, open_source, ClipSource};
 use egossl::inspect::{contact_sheet, dataset_stats};
 use egossl::objectives::sample_spec;
 use egossl::train::{train, TrainOptions};
@@ -231,8 +231,7 @@ fn main() -> Result<()> {
 }
 
 fn open_manifest(manifest: &Path) -> Result<Arc<dyn ClipSource>> {
-    let format = if manifest.extension().is_some_and(|e| e == "csv") { "r3m_frames" } else { "clips" };
-    open_source(format, manifest, 1)
+    open_source(format_of_manifest(manifest), manifest, 1)
 }
 
 fn inspect(manifest: &Path, objective: &str, sheet: Option<&Path>, items: usize, seed: u64) -> Result<()> {

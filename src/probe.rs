@@ -11,7 +11,7 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 use image::imageops::{self, FilterType};
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 use crate::config::Recipe;
 use crate::data::augment::normalise_into;
@@ -116,6 +116,5 @@ pub fn knn_probe(encoder: &Backbone, manifest: &Path, size: u32, property: &str,
         *counts.entry(labelled[i].1.as_str()).or_default() += 1;
     }
     let chance = *counts.values().max().unwrap_or(&0) as f64 / test.len() as f64;
-    let _ = Kind::Float;
     Ok(ProbeResult { accuracy: correct as f64 / test.len() as f64, chance, train_items: train.len(), test_items: test.len() })
 }

@@ -181,6 +181,12 @@ impl ClipSource for FrameFolders {
     }
 }
 
+/// The data format a manifest's extension implies: `.csv` is an R3M
+/// frame-folder manifest, anything else a `prepare` manifest.jsonl.
+pub fn format_of_manifest(manifest: &Path) -> &'static str {
+    if manifest.extension().is_some_and(|e| e == "csv") { "r3m_frames" } else { "clips" }
+}
+
 /// Opens a data source by recipe format name.
 pub fn open_source(format: &str, manifest: &Path, decode_threads: usize) -> Result<Arc<dyn ClipSource>> {
     Ok(match format {

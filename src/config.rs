@@ -43,6 +43,10 @@ pub struct Recipe {
     pub objective: ObjectiveConfig,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dino: Option<DinoConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mae: Option<MaeConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub r3m: Option<R3mConfig>,
     #[serde(default)]
     pub optim: OptimConfig,
     #[serde(default)]
@@ -171,6 +175,61 @@ impl Default for DinoConfig {
     }
 }
 
+/// MAE hyperparameters; defaults are the paper's (REFERENCE.md).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MaeConfig {
+    pub mask_ratio: f64,
+    pub decoder_dim: i64,
+    pub decoder_depth: i64,
+    pub decoder_heads: i64,
+    pub norm_pix_loss: bool,
+}
+
+impl Default for MaeConfig {
+    fn default() -> Self {
+        Self { mask_ratio: 0.75, decoder_dim: 512, decoder_depth: 8, decoder_heads: 16, norm_pix_loss: true }
+    }
+}
+
+/// R3M hyperparameters; defaults are the paper's (REFERENCE.md).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct R3mConfig {
+    /// Weights of the four terms; 0 switches a term off (R3M's ablations).
+    pub tcn_weight: f64,
+    pub lang_weight: f64,
+    pub l1_weight: f64,
+    pub l2_weight: f64,
+    /// Negatives drawn from other clips of the batch, per term.
+    pub negatives: usize,
+    /// Frame-sampling window (R3M's alpha).
+    pub alpha: f32,
+    /// Hidden width of the language reward MLP.
+    pub lang_hidden: i64,
+    /// Folder with the sentence encoder's model.safetensors, tokenizer.json
+    /// and config.json (default: all-MiniLM-L6-v2 from the bootstrap's venv).
+    pub sentence_encoder: Option<PathBuf>,
+    /// Longest tokenised caption (sentence-transformers' max_seq_length).
+    pub max_tokens: usize,
+}
+
+impl Default for R3mConfig {
+    fn default() -> Self {
+        Self {
+            tcn_weight: 1.0,
+            lang_weight: 1.0,
+            l1_weight: 1e-5,
+            l2_weight: 1e-5,
+            negatives: 3,
+            alpha: 0.2,
+            lang_hidden: 1024,
+            sentence_encoder: None,
+            max_tokens: 256,
+        }
+    }
+}
+
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct OptimConfig {
@@ -187,6 +246,10 @@ pub struct OptimConfig {
     pub clip_grad_global: f64,
     /// Micro-batches per optimiser step.
     pub accum_steps: usize,
+    /// Multiply base_lr by total batch / 256 (DINO, MAE); R3M uses its lr as is.
+    pub scale_lr_with_batch: bool,
+    /// `cosine` (after warm-up, to min_lr) or `constant` (R3M).
+    pub schedule: String,
 }
 
 impl Default for OptimConfig {
@@ -201,6 +264,8 @@ impl Default for OptimConfig {
             clip_grad: 3.0,
             clip_grad_global: 0.0,
             accum_steps: 1,
+            scale_lr_with_batch: true,
+            schedule: "cosine".into(),
         }
     }
 }
@@ -313,6 +378,16 @@ impl Recipe {
         self.dino.clone().unwrap_or_default()
     }
 
+    /// The MAE section (defaults when the file has none).
+    pub fn mae(&self) -> MaeConfig {
+        self.mae.clone().unwrap_or_default()
+    }
+
+    /// The R3M section (defaults when the file has none).
+    pub fn r3m(&self) -> R3mConfig {
+        self.r3m.clone().unwrap_or_default()
+    }
+
     fn validate(&self, src: &Source) -> Result<(), RecipeError> {
         let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
         check(!self.run.name.trim().is_empty(), "run.name", "must not be empty")?;
@@ -351,10 +426,12 @@ impl Recipe {
             "must be a positive multiple of model.patch_size",
         )?;
         check((0.0..1.0).contains(&self.model.drop_path), "model.drop_path", "must be in [0, 1)")?;
-        check(self.objective.kind == "dino", "objective.kind", "allowed: dino")?;
+        check(["dino", "mae", "r3m"].contains(&self.objective.kind.as_str()), "objective.kind", "allowed: dino, mae, r3m")?;
         self.validate_optim(src)?;
-        if self.objective.kind == "dino" {
-            self.validate_dino(src)?;
+        match self.objective.kind.as_str() {
+            "dino" => self.validate_dino(src)?,
+            "mae" => self.validate_mae(src)?,
+            _ => self.validate_r3m(src)?,
         }
         check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
         check(self.log.every_steps >= 1, "log.every_steps", "must be at least 1")?;
@@ -371,7 +448,33 @@ impl Recipe {
         check(o.betas.iter().all(|b| (0.0..1.0).contains(b)), "optim.betas", "each must be in [0, 1)")?;
         check(o.clip_grad >= 0.0, "optim.clip_grad", "must be >= 0 (0 disables)")?;
         check(o.clip_grad_global >= 0.0, "optim.clip_grad_global", "must be >= 0 (0 disables)")?;
-        check(o.accum_steps >= 1, "optim.accum_steps", "must be at least 1")
+        check(o.accum_steps >= 1, "optim.accum_steps", "must be at least 1")?;
+        check(["cosine", "constant"].contains(&o.schedule.as_str()), "optim.schedule", "allowed: cosine, constant")
+    }
+
+    fn validate_mae(&self, src: &Source) -> Result<(), RecipeError> {
+        let m = self.mae();
+        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
+        check(self.model.arch.starts_with("vit"), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
+        let patches = (self.model.img_size / self.model.patch_size).pow(2);
+        let keep = (patches as f64 * (1.0 - m.mask_ratio)) as i64;
+        check(m.mask_ratio > 0.0 && m.mask_ratio < 1.0 && keep >= 1, "mae.mask_ratio", "must be in (0, 1) and keep at least one patch")?;
+        check(m.decoder_dim >= 4 && m.decoder_dim % 4 == 0, "mae.decoder_dim", "must be a positive multiple of 4")?;
+        check(m.decoder_heads >= 1 && m.decoder_dim % m.decoder_heads == 0, "mae.decoder_heads", "must divide mae.decoder_dim")?;
+        check(m.decoder_depth >= 1, "mae.decoder_depth", "must be at least 1")
+    }
+
+    fn validate_r3m(&self, src: &Source) -> Result<(), RecipeError> {
+        let r = self.r3m();
+        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
+        for (w, field) in [(r.tcn_weight, "r3m.tcn_weight"), (r.lang_weight, "r3m.lang_weight"), (r.l1_weight, "r3m.l1_weight"), (r.l2_weight, "r3m.l2_weight")] {
+            check(w >= 0.0 && w.is_finite(), field, "must be >= 0 (0 switches the term off)")?;
+        }
+        check(r.negatives >= 1, "r3m.negatives", "must be at least 1")?;
+        check(self.data.batch_size > r.negatives, "data.batch_size", "must exceed r3m.negatives (negatives come from other clips of the batch)")?;
+        check(r.alpha > 0.0 && r.alpha < 0.5, "r3m.alpha", "must be in (0, 0.5)")?;
+        check(r.lang_hidden >= 1, "r3m.lang_hidden", "must be at least 1")?;
+        check(r.max_tokens >= 3, "r3m.max_tokens", "must be at least 3 ([CLS] text [SEP])")
     }
 
     fn validate_dino(&self, src: &Source) -> Result<(), RecipeError> {

@@ -14,7 +14,8 @@ use egossl::inspect::{contact_sheet, dataset_stats};
 use egossl::objectives::sample_spec;
 use egossl::train::{train, TrainOptions};
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
-use egossl::data::synth::{synthesize, SynthConfig};
+use egossl::data::synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS};
+use egossl::probe::{knn_probe, ProbeSet};
 
 #[derive(Parser)]
 #[command(name = "egossl", version, about = "Self-supervised pretraining on egocentric video, evaluated on FrankaKitchen")]
@@ -86,14 +87,17 @@ enum Command {
         #[arg(long)]
         resume: Option<PathBuf>,
     },
-    /// Learning check: k-NN probe (object shape) of a run's encoder vs the same architecture at random init.
+    /// Learning check: k-NN probe of a run's encoder vs the same architecture at random init.
     Probe {
         /// A run folder or checkpoint folder.
         run: PathBuf,
-        /// Prepared synthetic clips (default: the run recipe's data.manifest).
+        /// Probe on the single-object renders in DIR (synth's probe_objects/), labelled by shape.
+        #[arg(long, conflicts_with_all = ["manifest", "label"])]
+        objects: Option<PathBuf>,
+        /// Probe on one frame per clip of these prepared synthetic clips (default: the run recipe's data.manifest).
         #[arg(long)]
         manifest: Option<PathBuf>,
-        /// What to predict: shape, colour (of the narrated object) or verb.
+        /// What to predict on clips: shape, colour (of the narrated object) or verb.
         #[arg(long, default_value = "shape")]
         label: String,
     },
@@ -176,6 +180,7 @@ fn main() -> Result<()> {
             let cfg = SynthConfig { videos, seconds, fps, width, height, seed };
             let t = std::time::Instant::now();
             let written = synthesize(&out, &cfg)?;
+            write_object_probe(&out.join(PROBE_OBJECTS), 60, 128, seed)?;
             println!(
                 "wrote {} videos ({} clean narrations) to {} in {:.1}s",
                 written.video_uids.len(),
@@ -221,7 +226,13 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
-        Command::Probe { run, manifest, label } => probe(&run, manifest.as_deref(), &label)?,
+        Command::Probe { run, manifest, label, objects } => {
+            let source = match objects {
+                Some(dir) => ProbeSource::Objects(dir),
+                None => ProbeSource::Clips { manifest, label },
+            };
+            probe(&run, &source)?
+        }
         Command::Train { recipe, set, resume } => {
             let r = Recipe::load(&recipe, &set)?;
             run_training(&r, resume)?;
@@ -255,6 +266,11 @@ fn demo(dir: &Path) -> Result<()> {
         let out = synthesize(&raw, &SynthConfig { videos: 15, seconds: 30.0, ..SynthConfig::default() })?;
         println!("[demo] {} videos, {} narrations to keep", out.video_uids.len(), out.clean_narrations);
     }
+    let objects = raw.join(PROBE_OBJECTS);
+    if !objects.join("labels.csv").is_file() {
+        let n = write_object_probe(&objects, 60, 128, 7)?;
+        println!("[demo] wrote {n} single-object probe renders to {}", objects.display());
+    }
     let clips = dir.join("clips");
     let mut opts = PrepareOptions::new(&raw, &clips);
     opts.short_side = 128;
@@ -271,27 +287,38 @@ fn demo(dir: &Path) -> Result<()> {
     } else {
         run_training(&recipe, None)?;
     }
+    let run = egossl::train::run_dir(&recipe);
+    probe(&run, &ProbeSource::Objects(objects))?;
     for label in ["shape", "colour", "verb"] {
-        probe(&egossl::train::run_dir(&recipe), None, label)?;
+        probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() })?;
     }
     Ok(())
 }
 
-fn probe(run: &Path, manifest: Option<&Path>, label: &str) -> Result<()> {
+enum ProbeSource {
+    Objects(PathBuf),
+    Clips { manifest: Option<PathBuf>, label: String },
+}
+
+fn probe(run: &Path, source: &ProbeSource) -> Result<()> {
     let ckpt = egossl::train::checkpoint::resolve(run)?;
     let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(run);
     let mut set = Vec::new();
-    if let Some(m) = manifest {
+    if let ProbeSource::Clips { manifest: Some(m), .. } = source {
         set.push(format!("data.manifest={}", m.display()));
     }
     let recipe = Recipe::load(&run_dir.join("recipe.toml"), &set)?;
+    let probe_set = match source {
+        ProbeSource::Objects(dir) => ProbeSet::from_object_renders(dir)?,
+        ProbeSource::Clips { label, .. } => ProbeSet::from_clips(&recipe.data.manifest, label)?,
+    };
     let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
     let size = recipe.model.img_size as u32;
     let trained = egossl::probe::load_objective(&recipe, Some(&ckpt), device)?;
-    let t = egossl::probe::knn_probe(trained.encoder(), &recipe.data.manifest, size, label, device)?;
+    let t = knn_probe(trained.encoder(), &probe_set, size, device)?;
     let random = egossl::probe::load_objective(&recipe, None, device)?;
-    let r = egossl::probe::knn_probe(random.encoder(), &recipe.data.manifest, size, label, device)?;
-    println!("k-NN probe (object {label}, {} train / {} test clips, chance {:.1}%):", t.train_items, t.test_items, 100.0 * t.chance);
+    let r = knn_probe(random.encoder(), &probe_set, size, device)?;
+    println!("k-NN probe ({}, {} train / {} test, chance {:.1}%):", probe_set.description, t.train_items, t.test_items, 100.0 * t.chance);
     println!("  trained {}: {:.1}%", ckpt.display(), 100.0 * t.accuracy);
     println!("  random init:   {:.1}%", 100.0 * r.accuracy);
     Ok(())

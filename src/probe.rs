@@ -1,15 +1,19 @@
 //! The learning check: a k-NN probe of frozen embeddings on a property the
-//! synthetic data controls — the shape of the object each narration names
-//! ("picks up the red *cube*"). One frame per clip (the narrated moment),
-//! resized and centre-cropped as eval does; train on two thirds of the
-//! videos, test on the rest (so no near-duplicate frames cross the split);
-//! cosine k-NN with k = 5, majority vote. A trained encoder should beat the
-//! same architecture at random initialisation.
+//! synthetic data controls. Two probe sets:
+//! - single-object renders from `synth` (`probe_objects/`), labelled by
+//!   shape, with colour, pattern, table and lighting drawn independently so
+//!   that only shape information helps (every third image held out);
+//! - one frame per prepared clip (the narrated moment), labelled by the
+//!   narrated object's shape or colour or the verb; every third video held
+//!   out so no near-duplicate frames cross the split.
+//! Images are resized and centre-cropped as eval does; cosine k-NN with
+//! k = 5, majority vote. A trained encoder should beat the same
+//! architecture at random initialisation.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use image::imageops::{self, FilterType};
 use tch::{Device, Tensor};
 
@@ -68,34 +72,73 @@ pub fn load_objective(recipe: &Recipe, ckpt: Option<&Path>, device: Device) -> R
     Ok(objective)
 }
 
-pub fn knn_probe(encoder: &Backbone, manifest: &Path, size: u32, property: &str, device: Device) -> Result<ProbeResult> {
-    let records = read_manifest(manifest)?;
-    let root = manifest.parent().unwrap_or(Path::new("."));
-    let labelled: Vec<(&ClipRecord, String)> = records.iter().filter_map(|r| label(r, property).map(|l| (r, l))).collect();
-    if labelled.len() < 10 {
-        bail!("only {} clips carry an object label; the probe needs synthetic data", labelled.len());
+/// Labelled images for a k-NN probe, with a fixed train/test split.
+pub struct ProbeSet {
+    pub images: Vec<image::RgbImage>,
+    pub labels: Vec<String>,
+    pub is_test: Vec<bool>,
+    /// What the labels are, for reports.
+    pub description: String,
+}
+
+impl ProbeSet {
+    /// One frame per clip (the narrated moment), labelled by `property` of
+    /// the narration; every third video is held out.
+    pub fn from_clips(manifest: &Path, property: &str) -> Result<Self> {
+        let records = read_manifest(manifest)?;
+        let root = manifest.parent().unwrap_or(Path::new("."));
+        let labelled: Vec<(&ClipRecord, String)> = records.iter().filter_map(|r| label(r, property).map(|l| (r, l))).collect();
+        if labelled.len() < 10 {
+            bail!("only {} clips carry an object label; the probe needs synthetic data", labelled.len());
+        }
+        let mut videos: Vec<&str> = labelled.iter().map(|(r, _)| r.video_uid.as_str()).collect();
+        videos.sort();
+        videos.dedup();
+        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: format!("narrated object {property}, clips") };
+        for (r, l) in labelled {
+            let mut reader = VideoReader::open(&root.join(&r.clip), 1)?;
+            let t = (r.narration_sec - r.start_sec).clamp(0.0, (r.frames.max(1) - 1) as f64 / r.fps);
+            set.images.push(reader.frames_at(&[t], FrameSize::Native)?.remove(0));
+            set.labels.push(l);
+            set.is_test.push(videos.iter().position(|v| *v == r.video_uid).is_some_and(|i| i % 3 == 2));
+        }
+        Ok(set)
     }
-    let mut inputs = Vec::new();
-    for (r, _) in &labelled {
-        let mut reader = VideoReader::open(&root.join(&r.clip), 1)?;
-        let t = (r.narration_sec - r.start_sec).clamp(0.0, (r.frames.max(1) - 1) as f64 / r.fps);
-        let frame = reader.frames_at(&[t], FrameSize::Native)?.remove(0);
-        inputs.extend(eval_preprocess(&frame, size));
+
+    /// The object renders `synth` writes (`labels.csv`: file, shape, colour),
+    /// labelled by shape; every third image is held out.
+    pub fn from_object_renders(dir: &Path) -> Result<Self> {
+        let mut reader = csv::Reader::from_path(dir.join("labels.csv")).with_context(|| format!("no probe labels in {}", dir.display()))?;
+        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: "object shape, single-object renders".into() };
+        for (i, row) in reader.records().enumerate() {
+            let row = row?;
+            let file = dir.join(&row[0]);
+            set.images.push(image::open(&file).with_context(|| format!("cannot read {}", file.display()))?.to_rgb8());
+            set.labels.push(row[1].to_owned());
+            set.is_test.push(i % 3 == 2);
+        }
+        Ok(set)
     }
-    let n = labelled.len() as i64;
-    let images = Tensor::from_slice(&inputs).view([n, 3, size as i64, size as i64]);
+}
+
+/// Frozen embeddings (eval preprocessing at `size`), L2-normalised: [N, D].
+pub fn embed_images(encoder: &Backbone, images: &[image::RgbImage], size: u32, device: Device) -> Tensor {
+    let inputs: Vec<f32> = images.iter().flat_map(|img| eval_preprocess(img, size)).collect();
+    let batch = Tensor::from_slice(&inputs).view([images.len() as i64, 3, size as i64, size as i64]);
     let emb = tch::no_grad(|| {
-        let chunks: Vec<Tensor> = images.split(64, 0).iter().map(|b| encoder.forward(&b.to_device(device), false).to(Device::Cpu)).collect();
+        let chunks: Vec<Tensor> = batch.split(64, 0).iter().map(|b| encoder.forward(&b.to_device(device), false).to(Device::Cpu)).collect();
         Tensor::cat(&chunks, 0)
     });
-    let emb = &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12);
-    let mut videos: Vec<&str> = labelled.iter().map(|(r, _)| r.video_uid.as_str()).collect();
-    videos.sort();
-    videos.dedup();
-    let is_test = |uid: &str| videos.iter().position(|v| *v == uid).is_some_and(|i| i % 3 == 2);
-    let (test, train): (Vec<usize>, Vec<usize>) = (0..labelled.len()).partition(|&i| is_test(&labelled[i].0.video_uid));
+    &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12)
+}
+
+/// Cosine k-NN (k = 5, majority vote, ties to the first label in sort order)
+/// from the train split to the test split.
+pub fn knn_probe(encoder: &Backbone, set: &ProbeSet, size: u32, device: Device) -> Result<ProbeResult> {
+    let emb = embed_images(encoder, &set.images, size, device);
+    let (test, train): (Vec<usize>, Vec<usize>) = (0..set.labels.len()).partition(|&i| set.is_test[i]);
     if test.is_empty() || train.is_empty() {
-        bail!("the probe needs at least 3 videos");
+        bail!("the probe needs both train and test items");
     }
     let idx = |v: &[usize]| Tensor::from_slice(&v.iter().map(|&i| i as i64).collect::<Vec<_>>());
     let sims = emb.index_select(0, &idx(&test)).matmul(&emb.index_select(0, &idx(&train)).tr());
@@ -106,14 +149,14 @@ pub fn knn_probe(encoder: &Backbone, manifest: &Path, size: u32, property: &str,
         let mut votes: BTreeMap<&str, usize> = BTreeMap::new();
         for j in 0..k {
             let tr = train[nearest.int64_value(&[row as i64, j]) as usize];
-            *votes.entry(labelled[tr].1.as_str()).or_default() += 1;
+            *votes.entry(set.labels[tr].as_str()).or_default() += 1;
         }
-        let best = votes.iter().max_by_key(|(_, c)| **c).map(|(l, _)| *l).unwrap_or("");
-        correct += (best == labelled[ti].1) as usize;
+        let best = votes.iter().rev().max_by_key(|(_, c)| **c).map(|(l, _)| *l).unwrap_or("");
+        correct += (best == set.labels[ti]) as usize;
     }
     let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
     for &i in &test {
-        *counts.entry(labelled[i].1.as_str()).or_default() += 1;
+        *counts.entry(set.labels[i].as_str()).or_default() += 1;
     }
     let chance = *counts.values().max().unwrap_or(&0) as f64 / test.len() as f64;
     Ok(ProbeResult { accuracy: correct as f64 / test.len() as f64, chance, train_items: train.len(), test_items: test.len() })

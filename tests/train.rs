@@ -75,16 +75,17 @@ fn losses(run: &Path) -> Vec<(u64, f64)> {
     read_log(run).unwrap().into_iter().map(|(s, v)| (s, v["loss"])).collect()
 }
 
-#[test]
-fn resume_continues_exactly_like_an_uninterrupted_run() {
+/// Trains straight, then again stopped half way and resumed in a new
+/// `train` call: every logged loss and the final weights must agree.
+fn assert_resume_is_exact(extra: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let (manifest, _, _) = common::prepared(dir.path());
     let _serial = serial();
     let out = dir.path().join("runs");
-    let straight = train(&recipe(&manifest, &out, "straight", &[]), &quiet()).unwrap();
+    let straight = train(&recipe(&manifest, &out, "straight", extra), &quiet()).unwrap();
     assert!(straight.steps >= 6, "need several steps per run, got {}", straight.steps);
 
-    let r = recipe(&manifest, &out, "resumed", &[]);
+    let r = recipe(&manifest, &out, "resumed", extra);
     let first = train(&r, &TrainOptions { stop_after: Some(straight.steps / 2 + 1), ..quiet() }).unwrap();
     assert!(first.interrupted);
     let second = train(&r, &TrainOptions { resume: Some(first.run_dir.clone()), ..quiet() }).unwrap();
@@ -107,6 +108,35 @@ fn resume_continues_exactly_like_an_uninterrupted_run() {
     let ckpts: Vec<PathBuf> = std::fs::read_dir(second.run_dir.join("ckpt")).unwrap().flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
     assert!(ckpts.len() <= 3, "{ckpts:?}");
     assert!(second.run_dir.join("recipe.toml").is_file());
+}
+
+#[test]
+fn resume_continues_exactly_like_an_uninterrupted_run() {
+    assert_resume_is_exact(&[]);
+}
+
+const MAE: &[&str] = &["objective.kind=mae", "mae.decoder_dim=32", "mae.decoder_depth=1", "mae.decoder_heads=2", "optim.betas=[0.9, 0.95]"];
+const R3M: &[&str] = &[
+    "objective.kind=r3m",
+    "model.arch=resnet18",
+    "data.batch_size=3",
+    "r3m.negatives=2",
+    "r3m.lang_hidden=16",
+    "optim.base_lr=1e-4",
+    "optim.scale_lr_with_batch=false",
+    "optim.schedule=constant",
+    "optim.weight_decay=0.0",
+    "optim.weight_decay_end=0.0",
+];
+
+#[test]
+fn mae_resumes_exactly() {
+    assert_resume_is_exact(MAE);
+}
+
+#[test]
+fn r3m_with_the_real_sentence_encoder_resumes_exactly() {
+    assert_resume_is_exact(R3M);
 }
 
 #[test]

@@ -114,7 +114,8 @@ struct Scene {
 /// What is where at one instant.
 struct Pose {
     objects: Vec<(usize, [f32; 2], f32, f32)>, // (object, pos, lift, lid opening 0..1)
-    hand: [f32; 2],
+    /// None: no hand or arm in view.
+    hand: Option<[f32; 2]>,
     camera: [f32; 2],
     cam_angle: f32,
 }
@@ -215,11 +216,14 @@ impl Scene {
             focus[1] + 0.2 * (0.17 * t + ph[2]).sin() + 0.05 * (1.1 * t + ph[3]).sin(),
         ];
         let cam_angle = 0.35 * (0.13 * t + ph[1]).sin() + 0.05 * (0.7 * t + ph[2]).sin();
-        Pose { objects, hand, camera, cam_angle }
+        Pose { objects, hand: Some(hand), camera, cam_angle }
     }
 
     fn render(&self, t: f32, width: u32, height: u32) -> RgbImage {
-        let pose = self.pose(t);
+        self.render_pose(&self.pose(t), width, height)
+    }
+
+    fn render_pose(&self, pose: &Pose, width: u32, height: u32) -> RgbImage {
         let scale = self.zoom * height as f32 / 1.6; // pixels per world unit
         let (sin, cos) = pose.cam_angle.sin_cos();
         let (cx, cy) = (width as f32 / 2.0, height as f32 / 2.0);
@@ -239,7 +243,7 @@ impl Scene {
                     c = oc;
                 }
             }
-            if let Some(hc) = hand_colour(pose.hand, shoulder, w) {
+            if let Some(hc) = pose.hand.and_then(|hand| hand_colour(hand, shoulder, w)) {
                 c = hc;
             }
             let shade = self.light_gain * (1.0 + 0.25 * (self.light_dir[0] * u + self.light_dir[1] * v));
@@ -307,6 +311,54 @@ impl Scene {
         };
         Some(COLOURS[o.colour].1.map(|k| k * shade * pattern))
     }
+}
+
+/// One object alone on the table, near the centre of a zoomed-in view:
+/// random shape, colour, pattern, pose, size, table and lighting.
+fn object_scene(rng: &mut ChaCha8Rng, shape: usize) -> (Scene, Pose) {
+    let mut scene = Scene::random(rng, 0.0);
+    scene.objects.truncate(1);
+    let object = &mut scene.objects[0];
+    object.shape = shape;
+    object.colour = rng.gen_range(0..COLOURS.len());
+    object.pos = [0.0, 0.0];
+    scene.zoom = rng.gen_range(1.8..2.6);
+    let pose = Pose {
+        objects: vec![(0, [0.0, 0.0], 0.0, 0.0)],
+        hand: None,
+        camera: [rng.gen_range(-0.06..0.06), rng.gen_range(-0.06..0.06)],
+        cam_angle: rng.gen_range(-PI..PI),
+    };
+    (scene, pose)
+}
+
+/// Where `synth` and the demo put the object probe set, under the raw root.
+pub const PROBE_OBJECTS: &str = "probe_objects";
+
+/// Writes the object-recognition probe set: `per_shape` PNGs of each shape
+/// (`{dir}/{shape}_{i}.png`, `size` pixels square) and `labels.csv`
+/// (file, shape, colour). Colour, pattern, table and lighting are drawn
+/// independently of the shape, so only shape information predicts the label.
+pub fn write_object_probe(dir: &Path, per_shape: usize, size: u32, seed: u64) -> Result<usize> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let items: Vec<(usize, usize)> = (0..SHAPES.len()).flat_map(|s| (0..per_shape).map(move |i| (s, i))).collect();
+    let rows: Vec<Result<String>> = items
+        .par_iter()
+        .map(|&(shape, i)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ ((shape as u64) << 32 | i as u64));
+            let (scene, pose) = object_scene(&mut rng, shape);
+            let file = format!("{}_{i:04}.png", SHAPES[shape]);
+            scene.render_pose(&pose, size, size).save(dir.join(&file)).with_context(|| format!("cannot write {file}"))?;
+            Ok(format!("{file},{},{}", SHAPES[shape], COLOURS[scene.objects[0].colour].0))
+        })
+        .collect();
+    let mut csv = String::from("file,shape,colour\n");
+    for row in rows {
+        csv.push_str(&row?);
+        csv.push('\n');
+    }
+    crate::util::write_atomic(&dir.join("labels.csv"), csv.as_bytes())?;
+    Ok(items.len())
 }
 
 fn hand_colour(hand: [f32; 2], shoulder: [f32; 2], w: [f32; 2]) -> Option<[f32; 3]> {

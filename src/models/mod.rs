@@ -9,6 +9,7 @@ use tch::Tensor;
 use crate::config::ModelConfig;
 
 pub mod heads;
+pub mod text;
 pub mod vit;
 
 pub use vit::{VisionTransformer, VitConfig, VitOutput};

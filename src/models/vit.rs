@@ -80,8 +80,9 @@ impl Attention {
     }
 }
 
+/// A pre-norm transformer block (also MAE's decoder block).
 #[derive(Debug)]
-struct Block {
+pub struct Block {
     norm1: nn::LayerNorm,
     attn: Attention,
     norm2: nn::LayerNorm,
@@ -90,7 +91,7 @@ struct Block {
     drop_path: f64,
 }
 
-fn layer_norm(p: nn::Path, dim: i64) -> nn::LayerNorm {
+pub fn layer_norm(p: nn::Path, dim: i64) -> nn::LayerNorm {
     nn::layer_norm(p, vec![dim], nn::LayerNormConfig { eps: 1e-6, ..Default::default() })
 }
 
@@ -116,25 +117,48 @@ pub fn drop_path(x: &Tensor, p: f64, train: bool) -> Tensor {
 }
 
 impl Block {
-    fn new(p: nn::Path, cfg: &VitConfig, drop_path: f64) -> Self {
-        let d = cfg.embed_dim;
-        let attn = Attention { qkv: linear(&p / "attn" / "qkv", d, 3 * d), proj: linear(&p / "attn" / "proj", d, d), heads: cfg.heads };
+    pub fn new(p: nn::Path, d: i64, heads: i64, mlp_ratio: i64, drop_path: f64) -> Self {
+        let attn = Attention { qkv: linear(&p / "attn" / "qkv", d, 3 * d), proj: linear(&p / "attn" / "proj", d, d), heads };
         Self {
             norm1: layer_norm(&p / "norm1", d),
             attn,
             norm2: layer_norm(&p / "norm2", d),
-            fc1: linear(&p / "mlp" / "fc1", d, cfg.mlp_ratio * d),
-            fc2: linear(&p / "mlp" / "fc2", cfg.mlp_ratio * d, d),
+            fc1: linear(&p / "mlp" / "fc1", d, mlp_ratio * d),
+            fc2: linear(&p / "mlp" / "fc2", mlp_ratio * d, d),
             drop_path,
         }
     }
 
-    fn forward(&self, x: &Tensor, train: bool, keep_attention: bool) -> (Tensor, Option<Tensor>) {
+    pub fn forward(&self, x: &Tensor, train: bool, keep_attention: bool) -> (Tensor, Option<Tensor>) {
         let (a, attn) = self.attn.forward(&self.norm1.forward(x), keep_attention);
         let x = x + drop_path(&a, self.drop_path, train);
         let m = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)).gelu("none"));
         (&x + drop_path(&m, self.drop_path, train), attn)
     }
+}
+
+/// MAE's fixed 2-D sin-cos position embedding, [1, (cls) + grid^2, dim]:
+/// the first dim/2 channels encode the patch column, the rest its row, each
+/// as [sin(pos * w_k), cos(pos * w_k)] with w_k = 10000^(-k / (dim/4));
+/// the CLS slot is zero.
+pub fn sincos_2d(dim: i64, grid: i64, cls: bool) -> Tensor {
+    assert!(dim % 4 == 0, "sin-cos position embedding needs dim divisible by 4");
+    let quarter = dim / 4;
+    let omega: Vec<f64> = (0..quarter).map(|k| 1.0 / 10000f64.powf(k as f64 / quarter as f64)).collect();
+    let mut rows = Vec::with_capacity(((grid * grid + 1) * dim) as usize);
+    if cls {
+        rows.extend(std::iter::repeat_n(0f32, dim as usize));
+    }
+    for r in 0..grid {
+        for c in 0..grid {
+            for pos in [c, r] {
+                rows.extend(omega.iter().map(|w| (pos as f64 * w).sin() as f32));
+                rows.extend(omega.iter().map(|w| (pos as f64 * w).cos() as f32));
+            }
+        }
+    }
+    let n = grid * grid + cls as i64;
+    Tensor::from_slice(&rows).view([1, n, dim])
 }
 
 #[derive(Debug)]
@@ -159,7 +183,7 @@ impl VisionTransformer {
             .map(|i| {
                 // Drop-path rate grows linearly with depth, as in timm and DINO.
                 let rate = if cfg.depth > 1 { cfg.drop_path * i as f64 / (cfg.depth - 1) as f64 } else { cfg.drop_path };
-                Block::new(p / "blocks" / i, &cfg, rate)
+                Block::new(p / "blocks" / i, cfg.embed_dim, cfg.heads, cfg.mlp_ratio, rate)
             })
             .collect();
         let norm = layer_norm(p / "norm", d);
@@ -168,11 +192,28 @@ impl VisionTransformer {
 
     /// Patch embedding + CLS + position embedding (resized for the input grid).
     pub fn embed(&self, images: &Tensor) -> Tensor {
+        let (cls, patches) = self.embed_parts(images);
+        Tensor::cat(&[cls, patches], 1)
+    }
+
+    /// The CLS token [B, 1, D] and the patch tokens [B, hw, D] (row-major
+    /// over the patch grid), each with its position embedding added; MAE
+    /// masks the patch tokens before joining them.
+    pub fn embed_parts(&self, images: &Tensor) -> (Tensor, Tensor) {
         let x = self.patch_embed.forward(images); // [B, D, h, w]
         let (b, d, h, w) = x.size4().expect("NCHW");
         let x = x.flatten(2, 3).transpose(1, 2); // [B, hw, D]
-        let cls = self.cls_token.expand([b, 1, d], true);
-        Tensor::cat(&[cls, x], 1) + self.position_embedding(h, w)
+        let pos = self.position_embedding(h, w);
+        let cls = (&self.cls_token + pos.narrow(1, 0, 1)).expand([b, 1, d], true);
+        (cls, x + pos.narrow(1, 1, h * w))
+    }
+
+    /// Replaces the learned position embedding by MAE's fixed 2-D sin-cos
+    /// table (not trained; still saved under `pos_embed`).
+    pub fn use_fixed_sincos_position_embedding(&mut self) {
+        let table = sincos_2d(self.cfg.embed_dim, self.cfg.grid(), true).to_device(self.pos_embed.device());
+        tch::no_grad(|| self.pos_embed.copy_(&table));
+        let _ = self.pos_embed.set_requires_grad(false);
     }
 
     /// The position embedding for an h x w patch grid: bicubic resize of the

@@ -52,6 +52,18 @@ pub fn dino_loss(student: &Tensor, teacher: &Tensor, center: &Tensor, student_te
     total / pairs as f64
 }
 
+/// Collapse monitors (DINO paper, Sec. 5.3): the mean entropy of the
+/// teacher's sharpened distributions, and the entropy of their batch mean.
+/// Uniform collapse: both near ln K. One-dimension collapse: both near 0.
+/// Healthy: the first well below the second.
+pub fn teacher_entropies(teacher: &Tensor, center: &Tensor, teacher_temp: f64) -> (f64, f64) {
+    let q = ((teacher - center) / teacher_temp).softmax(-1, Kind::Float);
+    let entropy = |p: &Tensor| -(p * p.clamp_min(1e-12).log()).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+    let per_sample = entropy(&q).mean(Kind::Float).double_value(&[]);
+    let of_mean = entropy(&q.mean_dim([0i64].as_slice(), false, Kind::Float)).double_value(&[]);
+    (per_sample, of_mean)
+}
+
 /// Cosine schedule from `start` to `end` over `total` steps, at `step`.
 pub fn cosine(start: f64, end: f64, step: u64, total: u64) -> f64 {
     if total == 0 {
@@ -82,8 +94,8 @@ pub struct Dino {
     student: Network,
     teacher: Network,
     pub center: Tensor,
-    /// Teacher outputs of the last batch, for the centre update after the step.
-    pending_teacher_out: Option<Tensor>,
+    /// Teacher outputs of this step's micro-batches, for the centre update after the step.
+    pending_teacher_out: Vec<Tensor>,
 }
 
 impl Dino {
@@ -104,7 +116,7 @@ impl Dino {
         teacher_vs.copy(&student_vs)?;
         teacher_vs.freeze();
         let center = Tensor::zeros([1, cfg.out_dim], (Kind::Float, device));
-        Ok(Self { cfg, student_vs, teacher_vs, student, teacher, center, pending_teacher_out: None })
+        Ok(Self { cfg, student_vs, teacher_vs, student, teacher, center, pending_teacher_out: Vec::new() })
     }
 
     fn momentum(&self, ctx: &StepContext) -> f64 {
@@ -173,12 +185,16 @@ impl Objective for Dino {
         let device = self.student_vs.device();
         let crops: Vec<Tensor> = batch.views.iter().map(|v| v.select(1, 0).to_device(device)).collect();
         let student_out = Self::forward(&self.student, &crops, true);
-        let teacher_out = tch::no_grad(|| Self::forward(&self.teacher, &crops[..2], false));
+        // Train mode as in DINO: BatchNorm (ResNet) uses batch statistics; the teacher has no drop-path.
+        let teacher_out = tch::no_grad(|| Self::forward(&self.teacher, &crops[..2], true));
         let tau_t = teacher_temp(&self.cfg, ctx.epoch());
         let loss = dino_loss(&student_out, &teacher_out, &self.center, self.cfg.student_temp, tau_t, crops.len() as i64);
-        self.pending_teacher_out = Some(teacher_out);
+        let (entropy, mean_entropy) = teacher_entropies(&teacher_out, &self.center, tau_t);
+        self.pending_teacher_out.push(teacher_out);
         let mut terms = BTreeMap::new();
         terms.insert("dino".to_owned(), loss.double_value(&[]));
+        terms.insert("teacher_entropy".to_owned(), entropy);
+        terms.insert("teacher_mean_entropy".to_owned(), mean_entropy);
         Ok(Losses { total: loss, terms })
     }
 
@@ -198,8 +214,9 @@ impl Objective for Dino {
     fn after_step(&mut self, ctx: &StepContext, reduce: &dyn Reduce) -> Result<()> {
         let m = self.momentum(ctx);
         self.ema_update(m);
-        if let Some(t) = self.pending_teacher_out.take() {
-            self.update_center(&t, reduce)?;
+        if !self.pending_teacher_out.is_empty() {
+            let outputs = Tensor::cat(&std::mem::take(&mut self.pending_teacher_out), 0);
+            self.update_center(&outputs, reduce)?;
         }
         Ok(())
     }

@@ -15,11 +15,12 @@ use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
 use crate::config::Recipe;
-use crate::data::augment::CropSpec;
-use crate::data::loader::{Batch, FrameDraw, SampleSpec};
+use crate::data::loader::{Batch, SampleSpec};
 use crate::models::Backbone;
 
 pub mod dino;
+pub mod mae;
+pub mod r3m;
 
 /// Where training is, for schedules inside an objective.
 #[derive(Clone, Copy, Debug)]
@@ -36,7 +37,8 @@ impl StepContext {
     }
 }
 
-/// A batch's losses: the scalar to minimise and every term by name.
+/// A batch's losses: the scalar to minimise, and every term by name
+/// (unweighted loss terms and monitors such as entropies; logged, not summed).
 pub struct Losses {
     pub total: Tensor,
     pub terms: BTreeMap<String, f64>,
@@ -100,7 +102,9 @@ pub trait Objective {
 pub fn build(recipe: &Recipe, device: Device) -> Result<Box<dyn Objective>> {
     match recipe.objective.kind.as_str() {
         "dino" => Ok(Box::new(dino::Dino::new(recipe, device)?)),
-        other => anyhow::bail!("objective `{other}` is not implemented (allowed: dino)"),
+        "mae" => Ok(Box::new(mae::Mae::new(recipe, device)?)),
+        "r3m" => Ok(Box::new(r3m::R3m::new(recipe, device)?)),
+        other => anyhow::bail!("unknown objective `{other}` (allowed: dino, mae, r3m)"),
     }
 }
 
@@ -110,13 +114,8 @@ pub fn sample_spec(kind: &str, recipe: Option<&Recipe>) -> Result<SampleSpec> {
     let size = recipe.map(|r| r.model.img_size as u32).unwrap_or(224);
     Ok(match kind {
         "dino" => dino::sample_spec(&recipe.map(|r| r.dino()).unwrap_or_default()),
-        "mae" => SampleSpec { frames: FrameDraw::Single, crops: vec![CropSpec::mae(size)], shared_crop: false, caption: false },
-        "r3m" => SampleSpec {
-            frames: FrameDraw::R3m { alpha: 0.2 },
-            crops: vec![CropSpec::r3m(size)],
-            shared_crop: true,
-            caption: true,
-        },
+        "mae" => mae::sample_spec(size),
+        "r3m" => r3m::sample_spec(&recipe.map(|r| r.r3m()).unwrap_or_default(), size),
         other => anyhow::bail!("unknown objective `{other}` (allowed: dino, mae, r3m)"),
     })
 }

@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::Tensor;
@@ -154,14 +154,25 @@ pub fn load(dir: &Path) -> Result<Loaded> {
 /// Copies checkpoint weights into the stores; every variable must be
 /// present with the same shape.
 pub fn restore_stores(stores: &[(&str, &VarStore)], weights: &BTreeMap<String, Tensor>) -> Result<()> {
+    copy_named(store_tensors(stores), weights).context("checkpoint does not fit the model")
+}
+
+/// Copies `weights[name]` into each target variable (converting the dtype),
+/// failing with every missing key and shape mismatch by name. Keys of
+/// `weights` that no target asks for are ignored.
+pub fn copy_named(targets: impl IntoIterator<Item = (String, Tensor)>, weights: &BTreeMap<String, Tensor>) -> Result<()> {
+    let mut problems = Vec::new();
     tch::no_grad(|| {
-        for (name, mut t) in store_tensors(stores) {
-            let src = weights.get(&name).ok_or_else(|| anyhow!("checkpoint lacks `{name}`"))?;
-            if src.size() != t.size() {
-                bail!("`{name}`: checkpoint shape {:?}, model shape {:?}", src.size(), t.size());
+        for (name, mut t) in targets {
+            match weights.get(&name) {
+                None => problems.push(format!("missing `{name}`")),
+                Some(src) if src.size() != t.size() => problems.push(format!("`{name}`: source shape {:?}, model shape {:?}", src.size(), t.size())),
+                Some(src) => t.copy_(&src.to_kind(t.kind())),
             }
-            t.copy_(src);
         }
-        Ok(())
-    })
+    });
+    if !problems.is_empty() {
+        bail!("{}", problems.join("; "));
+    }
+    Ok(())
 }

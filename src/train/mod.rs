@@ -112,12 +112,13 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     }
     let total_batch = recipe.data.batch_size * accum;
     let schedules = Schedules {
-        lr: recipe.optim.base_lr * total_batch as f64 / 256.0,
+        lr: if recipe.optim.scale_lr_with_batch { recipe.optim.base_lr * total_batch as f64 / 256.0 } else { recipe.optim.base_lr },
         min_lr: recipe.optim.min_lr,
         warmup_steps: (recipe.optim.warmup_epochs * steps_per_epoch as f64).round() as u64,
         total_steps,
         weight_decay: recipe.optim.weight_decay,
         weight_decay_end: recipe.optim.weight_decay_end,
+        constant: recipe.optim.schedule == "constant",
     };
     let mut optimizer = AdamW::new(objective.trainable(), recipe.optim.betas);
 
@@ -175,12 +176,14 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
             let step_start = Instant::now();
             optimizer.zero_grad();
             let mut terms: BTreeMap<String, f64> = BTreeMap::new();
+            let mut loss = 0.0;
             let mut first_batch = None;
             for _ in 0..accum {
                 let batch = batches.next().context("loader ended early")??;
                 samples_seen += batch.clip_index.len() as u64;
                 let l = tch::autocast(recipe.run.precision != "fp32", || objective.loss(&batch, &ctx))?;
-                if !l.terms.values().all(|v| v.is_finite()) || !l.total.double_value(&[]).is_finite() {
+                let total = l.total.double_value(&[]);
+                if !l.terms.values().all(|v| v.is_finite()) || !total.is_finite() {
                     bail!(
                         "non-finite loss at step {step}: {:?}; last good checkpoint: {}",
                         l.terms,
@@ -188,6 +191,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
                     );
                 }
                 (l.total / accum as f64).backward();
+                loss += total / accum as f64;
                 for (k, v) in l.terms {
                     *terms.entry(k).or_default() += v / accum as f64;
                 }
@@ -204,7 +208,6 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
             optimizer.step(lr, wd);
             objective.after_step(&ctx, &NoReduce)?;
             step += 1;
-            let loss: f64 = terms.values().sum();
             last_loss = loss;
             losses.push((step, loss));
             bar.set_position(step);

@@ -12,6 +12,9 @@ pub struct Schedules {
     pub total_steps: u64,
     pub weight_decay: f64,
     pub weight_decay_end: f64,
+    /// Hold lr (and weight decay) after the warm-up instead of the cosine.
+    #[serde(default)]
+    pub constant: bool,
 }
 
 /// Cosine from `start` (t = 0) to `end` (t = len - 1).
@@ -30,10 +33,16 @@ impl Schedules {
         if step < self.warmup_steps {
             return self.lr * step as f64 / self.warmup_steps as f64;
         }
+        if self.constant {
+            return self.lr;
+        }
         cosine_at(self.lr, self.min_lr, step - self.warmup_steps, self.total_steps.saturating_sub(self.warmup_steps))
     }
 
     pub fn weight_decay_at(&self, step: u64) -> f64 {
+        if self.constant {
+            return self.weight_decay;
+        }
         cosine_at(self.weight_decay, self.weight_decay_end, step, self.total_steps)
     }
 }

@@ -96,3 +96,29 @@ pub fn contact_sheet(source: std::sync::Arc<dyn ClipSource>, spec: &SampleSpec, 
     sheet.save(out)?;
     Ok(())
 }
+
+/// `mae-visualize`: a PNG grid, one row per item (the narrated frame of the
+/// first `items` clips, eval preprocessing at the model's size): original,
+/// masked, reconstruction, reconstruction + visible patches.
+pub fn mae_grid(mae: &crate::objectives::mae::Mae, source: &dyn ClipSource, items: usize, size: u32, cell: u32, seed: i64, out: &Path) -> Result<()> {
+    let n = items.min(source.len());
+    let mut inputs = Vec::new();
+    for clip in 0..n {
+        let frame = source.frames(clip) / 2;
+        let img = source.read(clip, &[frame])?.remove(0);
+        inputs.extend(crate::probe::eval_preprocess(&img, size));
+    }
+    let device = mae.trainable_device();
+    let images = tch::Tensor::from_slice(&inputs).view([n as i64, 3, size as i64, size as i64]).to_device(device);
+    let panels = crate::objectives::mae::reconstruction_panels(mae, &images, seed);
+    let mut sheet = RgbImage::from_pixel(4 * cell + 5 * 2, n as u32 * (cell + 2) + 2, Rgb([255, 255, 255]));
+    for (row, panel) in panels.iter().enumerate() {
+        for (col, t) in panel.iter().enumerate() {
+            let chw: Vec<f32> = Vec::try_from(t.to(tch::Device::Cpu).to_kind(tch::Kind::Float).flatten(0, -1))?;
+            let tile = imageops::resize(&denormalise(&chw, size), cell, cell, imageops::FilterType::Nearest);
+            imageops::overlay(&mut sheet, &tile, (2 + col as u32 * (cell + 2)) as i64, (2 + row as u32 * (cell + 2)) as i64);
+        }
+    }
+    sheet.save(out)?;
+    Ok(())
+}

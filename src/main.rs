@@ -87,6 +87,19 @@ enum Command {
         #[arg(long)]
         resume: Option<PathBuf>,
     },
+    /// MAE: a PNG grid of original / masked / reconstruction / reconstruction + visible for a few clips.
+    MaeVisualize {
+        /// An MAE run folder or checkpoint folder.
+        run: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Clips (rows) to show.
+        #[arg(long, default_value_t = 6)]
+        items: usize,
+        /// Masking seed.
+        #[arg(long, default_value_t = 0)]
+        seed: i64,
+    },
     /// Learning check: k-NN probe of a run's encoder vs the same architecture at random init.
     Probe {
         /// A run folder or checkpoint folder.
@@ -226,6 +239,7 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
+        Command::MaeVisualize { run, out, items, seed } => mae_visualize(&run, &out, items, seed)?,
         Command::Probe { run, manifest, label, objects } => {
             let source = match objects {
                 Some(dir) => ProbeSource::Objects(dir),
@@ -292,6 +306,21 @@ fn demo(dir: &Path) -> Result<()> {
     for label in ["shape", "colour", "verb"] {
         probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() })?;
     }
+    Ok(())
+}
+
+fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> {
+    let ckpt = egossl::train::checkpoint::resolve(run)?;
+    let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(run);
+    let recipe = Recipe::load(&run_dir.join("recipe.toml"), &[])?;
+    anyhow::ensure!(recipe.objective.kind == "mae", "{} is a `{}` run; mae-visualize needs an MAE run", run_dir.display(), recipe.objective.kind);
+    let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
+    let mae = egossl::objectives::mae::Mae::new(&recipe, device)?;
+    let loaded = egossl::train::checkpoint::load(&ckpt)?;
+    egossl::train::checkpoint::restore_stores(&egossl::objectives::Objective::stores(&mae), &loaded.weights)?;
+    let source = egossl::data::loader::open_source(&recipe.data.format, &recipe.data.manifest, 1)?;
+    egossl::inspect::mae_grid(&mae, &*source, items, recipe.model.img_size as u32, 128, seed, out)?;
+    println!("wrote {} ({} rows: original | masked | reconstruction | reconstruction + visible)", out.display(), items.min(source.len()));
     Ok(())
 }
 

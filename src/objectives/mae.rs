@@ -164,8 +164,11 @@ impl Mae {
     /// embedding (as a linear over its flattened kernel), zero biases,
     /// LayerNorm (1, 0), CLS and mask tokens normal(0, 0.02).
     fn init_weights(&self) {
+        // Sorted: the store is a hash map, and the draws must come in a fixed order.
+        let mut variables: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        variables.sort_by(|a, b| a.0.cmp(&b.0));
         tch::no_grad(|| {
-            for (name, mut t) in self.vs.variables() {
+            for (name, mut t) in variables {
                 let leaf = name.rsplit('.').next().unwrap_or("");
                 if name.ends_with("cls_token") || name.ends_with("mask_token") {
                     let _ = t.normal_(0.0, 0.02);
@@ -204,6 +207,10 @@ impl Mae {
     pub fn config(&self) -> &MaeConfig {
         &self.cfg
     }
+
+    pub fn trainable_device(&self) -> Device {
+        self.vs.device()
+    }
 }
 
 impl Objective for Mae {
@@ -241,4 +248,34 @@ impl Objective for Mae {
     fn encoder_prefix(&self) -> &'static str {
         "mae.encoder."
     }
+}
+
+/// Reconstructions for pictures: per item [original, masked (removed
+/// patches grey), reconstruction, reconstruction with the visible patches
+/// pasted back], each [3, S, S] in normalised-image space. With
+/// `norm_pix_loss` the predicted patches are mapped back to pixels with
+/// the original patch's own mean and variance (the model never sees them;
+/// this is for display only).
+pub fn reconstruction_panels(mae: &Mae, images: &Tensor, seed: i64) -> Vec<[Tensor; 4]> {
+    let vit = mae.vit();
+    let p = vit.cfg.patch_size;
+    let (b, s) = (images.size()[0], images.size()[2]);
+    let g = s / p;
+    tch::manual_seed(seed);
+    let noise = Tensor::rand([b, g * g], (Kind::Float, images.device()));
+    let out = tch::no_grad(|| mae.forward(images, &noise, false));
+    let original = patchify(images, p);
+    let pred = if mae.cfg.norm_pix_loss {
+        let mean = original.mean_dim([-1i64].as_slice(), true, Kind::Float);
+        let var = original.var_dim([-1i64].as_slice(), true, true);
+        &out.pred * (var + 1e-6).sqrt() + mean
+    } else {
+        out.pred.shallow_clone()
+    };
+    let mask = out.mask.unsqueeze(-1);
+    let masked = &original * (1.0 - &mask);
+    let pasted = &original * (1.0 - &mask) + &pred * &mask;
+    let image = |t: &Tensor| unpatchify(t, p, g, g);
+    let (masked, pred, pasted) = (image(&masked), image(&pred), image(&pasted));
+    (0..b).map(|i| [images.get(i), masked.get(i), pred.get(i), pasted.get(i)]).collect()
 }

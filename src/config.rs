@@ -124,7 +124,7 @@ impl Default for ModelConfig {
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ObjectiveConfig {
-    /// `dino` (MAE and R3M follow).
+    /// `dino`, `mae` or `r3m`.
     pub kind: String,
 }
 

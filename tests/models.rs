@@ -229,7 +229,12 @@ fn dino_loss_equals_the_formula_by_hand() {
 
 #[test]
 fn schedules_hit_their_endpoints() {
-    let s = Schedules { lr: 1e-3, min_lr: 1e-6, warmup_steps: 10, total_steps: 100, weight_decay: 0.04, weight_decay_end: 0.4 };
+    let s = Schedules { lr: 1e-3, min_lr: 1e-6, warmup_steps: 10, total_steps: 100, weight_decay: 0.04, weight_decay_end: 0.4, constant: false };
+    // R3M's constant schedule: warm-up, then lr and weight decay held.
+    let flat = Schedules { constant: true, ..s.clone() };
+    assert!((flat.lr_at(5) - 5e-4).abs() < 1e-12);
+    assert_eq!((flat.lr_at(10), flat.lr_at(99)), (1e-3, 1e-3));
+    assert_eq!((flat.weight_decay_at(0), flat.weight_decay_at(99)), (0.04, 0.04));
     assert_eq!(s.lr_at(0), 0.0);
     assert!((s.lr_at(5) - 5e-4).abs() < 1e-12);
     assert_eq!(s.lr_at(10), 1e-3);

@@ -327,6 +327,15 @@ impl Source<'_> {
             message: message.into(),
         }
     }
+
+    /// Ok when `ok`, else the error for `field` with `message`.
+    fn check(&self, ok: bool, field: &str, message: &str) -> Result<(), RecipeError> {
+        if ok {
+            Ok(())
+        } else {
+            Err(self.error(field, message))
+        }
+    }
 }
 
 impl Recipe {
@@ -389,108 +398,103 @@ impl Recipe {
     }
 
     fn validate(&self, src: &Source) -> Result<(), RecipeError> {
-        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
-        check(!self.run.name.trim().is_empty(), "run.name", "must not be empty")?;
-        check(
+        src.check(!self.run.name.trim().is_empty(), "run.name", "must not be empty")?;
+        src.check(
             !self.run.name.contains(['/', '\\']),
             "run.name",
             "must be a plain folder name (no slashes)",
         )?;
-        check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
-        check(
+        src.check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
+        src.check(
             self.run.precision != "bf16",
             "run.precision",
             "bf16 needs libtorch's autocast dtype setter, which tch 0.26 does not expose; use fp16 or fp32",
         )?;
-        check(["fp32", "fp16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16")?;
-        check(self.run.epochs >= 1, "run.epochs", "must be at least 1")?;
-        check(
+        src.check(["fp32", "fp16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16")?;
+        src.check(self.run.epochs >= 1, "run.epochs", "must be at least 1")?;
+        src.check(
             ["clips", "r3m_frames"].contains(&self.data.format.as_str()),
             "data.format",
             "allowed: clips, r3m_frames",
         )?;
-        check(
+        src.check(
             self.data.manifest.is_file(),
             "data.manifest",
             &format!("no such file: {} (run `egossl prepare` first)", self.data.manifest.display()),
         )?;
-        check(self.data.batch_size >= 1, "data.batch_size", "must be at least 1")?;
-        check(self.data.workers >= 1, "data.workers", "must be at least 1")?;
-        check(self.data.prefetch >= 1, "data.prefetch", "must be at least 1")?;
+        src.check(self.data.batch_size >= 1, "data.batch_size", "must be at least 1")?;
+        src.check(self.data.workers >= 1, "data.workers", "must be at least 1")?;
+        src.check(self.data.prefetch >= 1, "data.prefetch", "must be at least 1")?;
         const ARCHS: [&str; 6] = ["vit_tiny", "vit_small", "vit_base", "resnet18", "resnet34", "resnet50"];
-        check(ARCHS.contains(&self.model.arch.as_str()), "model.arch", &format!("allowed: {}", ARCHS.join(", ")))?;
-        check([8, 16].contains(&self.model.patch_size), "model.patch_size", "allowed: 8, 16")?;
-        check(
+        src.check(ARCHS.contains(&self.model.arch.as_str()), "model.arch", &format!("allowed: {}", ARCHS.join(", ")))?;
+        src.check([8, 16].contains(&self.model.patch_size), "model.patch_size", "allowed: 8, 16")?;
+        src.check(
             self.model.img_size > 0 && self.model.img_size % self.model.patch_size == 0,
             "model.img_size",
             "must be a positive multiple of model.patch_size",
         )?;
-        check((0.0..1.0).contains(&self.model.drop_path), "model.drop_path", "must be in [0, 1)")?;
-        check(["dino", "mae", "r3m"].contains(&self.objective.kind.as_str()), "objective.kind", "allowed: dino, mae, r3m")?;
+        src.check((0.0..1.0).contains(&self.model.drop_path), "model.drop_path", "must be in [0, 1)")?;
+        src.check(["dino", "mae", "r3m"].contains(&self.objective.kind.as_str()), "objective.kind", "allowed: dino, mae, r3m")?;
         self.validate_optim(src)?;
         match self.objective.kind.as_str() {
             "dino" => self.validate_dino(src)?,
             "mae" => self.validate_mae(src)?,
             _ => self.validate_r3m(src)?,
         }
-        check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
-        check(self.log.every_steps >= 1, "log.every_steps", "must be at least 1")?;
+        src.check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
+        src.check(self.log.every_steps >= 1, "log.every_steps", "must be at least 1")?;
         Ok(())
     }
 
     fn validate_optim(&self, src: &Source) -> Result<(), RecipeError> {
         let o = &self.optim;
-        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
-        check(o.base_lr > 0.0, "optim.base_lr", "must be > 0")?;
-        check(o.min_lr >= 0.0 && o.min_lr <= o.base_lr, "optim.min_lr", "must be in [0, base_lr]")?;
-        check(o.warmup_epochs >= 0.0, "optim.warmup_epochs", "must be >= 0")?;
-        check(o.weight_decay >= 0.0 && o.weight_decay_end >= 0.0, "optim.weight_decay", "must be >= 0")?;
-        check(o.betas.iter().all(|b| (0.0..1.0).contains(b)), "optim.betas", "each must be in [0, 1)")?;
-        check(o.clip_grad >= 0.0, "optim.clip_grad", "must be >= 0 (0 disables)")?;
-        check(o.clip_grad_global >= 0.0, "optim.clip_grad_global", "must be >= 0 (0 disables)")?;
-        check(o.accum_steps >= 1, "optim.accum_steps", "must be at least 1")?;
-        check(["cosine", "constant"].contains(&o.schedule.as_str()), "optim.schedule", "allowed: cosine, constant")
+        src.check(o.base_lr > 0.0, "optim.base_lr", "must be > 0")?;
+        src.check(o.min_lr >= 0.0 && o.min_lr <= o.base_lr, "optim.min_lr", "must be in [0, base_lr]")?;
+        src.check(o.warmup_epochs >= 0.0, "optim.warmup_epochs", "must be >= 0")?;
+        src.check(o.weight_decay >= 0.0 && o.weight_decay_end >= 0.0, "optim.weight_decay", "must be >= 0")?;
+        src.check(o.betas.iter().all(|b| (0.0..1.0).contains(b)), "optim.betas", "each must be in [0, 1)")?;
+        src.check(o.clip_grad >= 0.0, "optim.clip_grad", "must be >= 0 (0 disables)")?;
+        src.check(o.clip_grad_global >= 0.0, "optim.clip_grad_global", "must be >= 0 (0 disables)")?;
+        src.check(o.accum_steps >= 1, "optim.accum_steps", "must be at least 1")?;
+        src.check(["cosine", "constant"].contains(&o.schedule.as_str()), "optim.schedule", "allowed: cosine, constant")
     }
 
     fn validate_mae(&self, src: &Source) -> Result<(), RecipeError> {
         let m = self.mae();
-        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
-        check(self.model.arch.starts_with("vit"), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
+        src.check(self.model.arch.starts_with("vit"), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
         let patches = (self.model.img_size / self.model.patch_size).pow(2);
         let keep = (patches as f64 * (1.0 - m.mask_ratio)) as i64;
-        check(m.mask_ratio > 0.0 && m.mask_ratio < 1.0 && keep >= 1, "mae.mask_ratio", "must be in (0, 1) and keep at least one patch")?;
-        check(m.decoder_dim >= 4 && m.decoder_dim % 4 == 0, "mae.decoder_dim", "must be a positive multiple of 4")?;
-        check(m.decoder_heads >= 1 && m.decoder_dim % m.decoder_heads == 0, "mae.decoder_heads", "must divide mae.decoder_dim")?;
-        check(m.decoder_depth >= 1, "mae.decoder_depth", "must be at least 1")
+        src.check(m.mask_ratio > 0.0 && m.mask_ratio < 1.0 && keep >= 1, "mae.mask_ratio", "must be in (0, 1) and keep at least one patch")?;
+        src.check(m.decoder_dim >= 4 && m.decoder_dim % 4 == 0, "mae.decoder_dim", "must be a positive multiple of 4")?;
+        src.check(m.decoder_heads >= 1 && m.decoder_dim % m.decoder_heads == 0, "mae.decoder_heads", "must divide mae.decoder_dim")?;
+        src.check(m.decoder_depth >= 1, "mae.decoder_depth", "must be at least 1")
     }
 
     fn validate_r3m(&self, src: &Source) -> Result<(), RecipeError> {
         let r = self.r3m();
-        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
         for (w, field) in [(r.tcn_weight, "r3m.tcn_weight"), (r.lang_weight, "r3m.lang_weight"), (r.l1_weight, "r3m.l1_weight"), (r.l2_weight, "r3m.l2_weight")] {
-            check(w >= 0.0 && w.is_finite(), field, "must be >= 0 (0 switches the term off)")?;
+            src.check(w >= 0.0 && w.is_finite(), field, "must be >= 0 (0 switches the term off)")?;
         }
-        check(r.negatives >= 1, "r3m.negatives", "must be at least 1")?;
-        check(self.data.batch_size > r.negatives, "data.batch_size", "must exceed r3m.negatives (negatives come from other clips of the batch)")?;
-        check(r.alpha > 0.0 && r.alpha < 0.5, "r3m.alpha", "must be in (0, 0.5)")?;
-        check(r.lang_hidden >= 1, "r3m.lang_hidden", "must be at least 1")?;
-        check(r.max_tokens >= 3, "r3m.max_tokens", "must be at least 3 ([CLS] text [SEP])")
+        src.check(r.negatives >= 1, "r3m.negatives", "must be at least 1")?;
+        src.check(self.data.batch_size > r.negatives, "data.batch_size", "must exceed r3m.negatives (negatives come from other clips of the batch)")?;
+        src.check(r.alpha > 0.0 && r.alpha < 0.5, "r3m.alpha", "must be in (0, 0.5)")?;
+        src.check(r.lang_hidden >= 1, "r3m.lang_hidden", "must be at least 1")?;
+        src.check(r.max_tokens >= 3, "r3m.max_tokens", "must be at least 3 ([CLS] text [SEP])")
     }
 
     fn validate_dino(&self, src: &Source) -> Result<(), RecipeError> {
         let d = self.dino();
-        let check = |ok: bool, field: &str, message: &str| if ok { Ok(()) } else { Err(src.error(field, message)) };
         let unit_range = |r: [f32; 2]| 0.0 < r[0] && r[0] <= r[1] && r[1] <= 1.0;
-        check(d.out_dim >= 2, "dino.out_dim", "must be at least 2")?;
-        check(d.teacher_temp > 0.0 && d.teacher_temp <= 0.07 + 1e-12, "dino.teacher_temp", "must be in (0, 0.07]; above 0.07 DINO is unstable")?;
-        check(d.warmup_teacher_temp > 0.0, "dino.warmup_teacher_temp", "must be > 0")?;
-        check(d.student_temp > 0.0, "dino.student_temp", "must be > 0")?;
-        check((0.0..1.0).contains(&d.center_momentum), "dino.center_momentum", "must be in [0, 1)")?;
-        check((0.0..=1.0).contains(&d.momentum_teacher), "dino.momentum_teacher", "must be in [0, 1]")?;
-        check(d.global_crops == 2, "dino.global_crops", "must be 2 (the teacher sees two global views)")?;
-        check(unit_range(d.global_scale), "dino.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
-        check(unit_range(d.local_scale), "dino.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
-        check(d.global_size > 0 && d.local_size > 0, "dino.global_size", "crop sizes must be > 0")
+        src.check(d.out_dim >= 2, "dino.out_dim", "must be at least 2")?;
+        src.check(d.teacher_temp > 0.0 && d.teacher_temp <= 0.07 + 1e-12, "dino.teacher_temp", "must be in (0, 0.07]; above 0.07 DINO is unstable")?;
+        src.check(d.warmup_teacher_temp > 0.0, "dino.warmup_teacher_temp", "must be > 0")?;
+        src.check(d.student_temp > 0.0, "dino.student_temp", "must be > 0")?;
+        src.check((0.0..1.0).contains(&d.center_momentum), "dino.center_momentum", "must be in [0, 1)")?;
+        src.check((0.0..=1.0).contains(&d.momentum_teacher), "dino.momentum_teacher", "must be in [0, 1]")?;
+        src.check(d.global_crops == 2, "dino.global_crops", "must be 2 (the teacher sees two global views)")?;
+        src.check(unit_range(d.global_scale), "dino.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
+        src.check(unit_range(d.local_scale), "dino.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
+        src.check(d.global_size > 0 && d.local_size > 0, "dino.global_size", "crop sizes must be > 0")
     }
 }
 

@@ -309,12 +309,19 @@ fn demo(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> {
+/// A run or checkpoint folder -> (the checkpoint, the run's recipe with
+/// `overrides`, the device it names).
+fn load_run(run: &Path, overrides: &[String]) -> Result<(PathBuf, Recipe, tch::Device)> {
     let ckpt = egossl::train::checkpoint::resolve(run)?;
     let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(run);
-    let recipe = Recipe::load(&run_dir.join("recipe.toml"), &[])?;
-    anyhow::ensure!(recipe.objective.kind == "mae", "{} is a `{}` run; mae-visualize needs an MAE run", run_dir.display(), recipe.objective.kind);
+    let recipe = Recipe::load(&run_dir.join("recipe.toml"), overrides)?;
     let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
+    Ok((ckpt, recipe, device))
+}
+
+fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> {
+    let (ckpt, recipe, device) = load_run(run, &[])?;
+    anyhow::ensure!(recipe.objective.kind == "mae", "{} is a `{}` run; mae-visualize needs an MAE run", run.display(), recipe.objective.kind);
     let mae = egossl::objectives::mae::Mae::new(&recipe, device)?;
     let loaded = egossl::train::checkpoint::load(&ckpt)?;
     egossl::train::checkpoint::restore_stores(&egossl::objectives::Objective::stores(&mae), &loaded.weights)?;
@@ -330,18 +337,15 @@ enum ProbeSource {
 }
 
 fn probe(run: &Path, source: &ProbeSource) -> Result<()> {
-    let ckpt = egossl::train::checkpoint::resolve(run)?;
-    let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(run);
     let mut set = Vec::new();
     if let ProbeSource::Clips { manifest: Some(m), .. } = source {
         set.push(format!("data.manifest={}", m.display()));
     }
-    let recipe = Recipe::load(&run_dir.join("recipe.toml"), &set)?;
+    let (ckpt, recipe, device) = load_run(run, &set)?;
     let probe_set = match source {
         ProbeSource::Objects(dir) => ProbeSet::from_object_renders(dir)?,
         ProbeSource::Clips { label, .. } => ProbeSet::from_clips(&recipe.data.manifest, label)?,
     };
-    let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
     let size = recipe.model.img_size as u32;
     let trained = egossl::probe::load_objective(&recipe, Some(&ckpt), device)?;
     let t = knn_probe(trained.encoder(), &probe_set, size, device)?;

@@ -70,11 +70,17 @@ pub fn gather_tokens(x: &Tensor, ids: &Tensor) -> Tensor {
     x.gather(1, &index, false)
 }
 
-/// Each patch normalised by its own mean and (unbiased) variance, eps 1e-6.
-pub fn norm_pix_targets(patches: &Tensor) -> Tensor {
+/// Each patch's mean and sqrt(unbiased variance + 1e-6), [B, L, 1] each.
+fn patch_stats(patches: &Tensor) -> (Tensor, Tensor) {
     let mean = patches.mean_dim([-1i64].as_slice(), true, Kind::Float);
     let var = patches.var_dim([-1i64].as_slice(), true, true);
-    (patches - mean) / (var + 1e-6).sqrt()
+    (mean, (var + 1e-6).sqrt())
+}
+
+/// Each patch normalised by its own mean and (unbiased) variance, eps 1e-6.
+pub fn norm_pix_targets(patches: &Tensor) -> Tensor {
+    let (mean, std) = patch_stats(patches);
+    (patches - mean) / std
 }
 
 /// Mean over masked patches (mask 1) of the per-patch mean squared error.
@@ -266,9 +272,8 @@ pub fn reconstruction_panels(mae: &Mae, images: &Tensor, seed: i64) -> Vec<[Tens
     let out = tch::no_grad(|| mae.forward(images, &noise, false));
     let original = patchify(images, p);
     let pred = if mae.cfg.norm_pix_loss {
-        let mean = original.mean_dim([-1i64].as_slice(), true, Kind::Float);
-        let var = original.var_dim([-1i64].as_slice(), true, true);
-        &out.pred * (var + 1e-6).sqrt() + mean
+        let (mean, std) = patch_stats(&original);
+        &out.pred * std + mean
     } else {
         out.pred.shallow_clone()
     };

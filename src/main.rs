@@ -4,10 +4,11 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use egossl::config::Recipe;
+use egossl::export::{Network, Pooling, PublicLayout};
 use egossl::data::ego4d::NarrationRules;
 use egossl::data::loader::{format_of_manifest, open_source, ClipSource};
 use egossl::inspect::{contact_sheet, dataset_stats};
@@ -113,6 +114,59 @@ enum Command {
         /// What to predict on clips: shape, colour (of the narrated object) or verb.
         #[arg(long, default_value = "shape")]
         label: String,
+    },
+    /// Write a run's encoder for PyTorch: model.safetensors (timm / torchvision names) + config.json.
+    Export {
+        /// A run folder or checkpoint folder.
+        run: PathBuf,
+        /// Encoder folder to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Only `timm` (ViT: timm's VisionTransformer; ResNet: torchvision).
+        #[arg(long, default_value = "timm")]
+        format: String,
+        /// DINO: which network (the DINO authors release the teacher).
+        #[arg(long, value_enum, default_value_t = Network::Teacher)]
+        network: Network,
+        /// ViT embedding: CLS after the final norm, or the mean of the normed patch tokens.
+        #[arg(long, value_enum, default_value_t = Pooling::Cls)]
+        pooling: Pooling,
+    },
+    /// Convert a public checkpoint (converted to safetensors, see docs/EXPORT.md) into an encoder folder.
+    Import {
+        /// Key layout: dino, mae (MAE / MVP) or r3m.
+        #[arg(value_enum)]
+        layout: PublicLayout,
+        /// The checkpoint as safetensors.
+        file: PathBuf,
+        /// Encoder folder to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Embeddings of images or video frames from a run, checkpoint or encoder folder.
+    Embed {
+        /// A run folder, checkpoint folder or encoder folder (export / import).
+        source: PathBuf,
+        /// Every .png / .jpg in this folder, by name.
+        #[arg(long, conflicts_with = "video", required_unless_present = "video")]
+        images: Option<PathBuf>,
+        /// Frames of this video, sampled at --fps.
+        #[arg(long)]
+        video: Option<PathBuf>,
+        #[arg(long, default_value_t = 1.0)]
+        fps: f64,
+        /// Output .safetensors (embeddings [N, D], metadata names).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum)]
+        pooling: Option<Pooling>,
+        #[arg(long, value_enum, default_value_t = Network::Teacher)]
+        network: Network,
+        #[arg(long, default_value_t = 64)]
+        batch_size: usize,
+        /// cpu, cuda, cuda:N or auto.
+        #[arg(long, default_value = "auto")]
+        device: String,
     },
     /// Look at data: counts, caption statistics, augmented crops.
     Data {
@@ -239,6 +293,27 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
+        Command::Export { run, out, format, network, pooling } => {
+            anyhow::ensure!(format == "timm", "--format `{format}`: only `timm` (safetensors + config.json) is supported");
+            let cfg = egossl::export::export(&run, &out, network, pooling)?;
+            println!("wrote {} ({} `{}`, {:?} embedding of {} dims); load it in PyTorch with:", out.display(), cfg.library, cfg.model_name, cfg.pooling, cfg.embed_dim);
+            cfg.load_in_pytorch.iter().for_each(|l| println!("    {l}"));
+        }
+        Command::Import { layout, file, out } => {
+            let cfg = egossl::export::import(layout, &file, &out)?;
+            println!("wrote {} ({}, {} dims) from {}", out.display(), cfg.model.arch, cfg.embed_dim, file.display());
+        }
+        Command::Embed { source, images, video, fps, out, pooling, network, batch_size, device } => {
+            let device = egossl::config::parse_device(&device).with_context(|| format!("--device `{device}`"))?;
+            let encoder = egossl::export::Encoder::load(&source, device, network, pooling)?;
+            let input = match (images, video) {
+                (Some(dir), _) => egossl::export::EmbedInput::Images(dir),
+                (None, Some(file)) => egossl::export::EmbedInput::Video { file, fps },
+                (None, None) => anyhow::bail!("give --images DIR or --video FILE"),
+            };
+            let n = egossl::export::embed(&encoder, &input, &out, batch_size, true)?;
+            println!("wrote {n} embeddings of {} dims to {}", encoder.config.embed_dim, out.display());
+        }
         Command::MaeVisualize { run, out, items, seed } => mae_visualize(&run, &out, items, seed)?,
         Command::Probe { run, manifest, label, objects } => {
             let source = match objects {
@@ -312,9 +387,7 @@ fn demo(dir: &Path) -> Result<()> {
 /// A run or checkpoint folder -> (the checkpoint, the run's recipe with
 /// `overrides`, the device it names).
 fn load_run(run: &Path, overrides: &[String]) -> Result<(PathBuf, Recipe, tch::Device)> {
-    let ckpt = egossl::train::checkpoint::resolve(run)?;
-    let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(run);
-    let recipe = Recipe::load(&run_dir.join("recipe.toml"), overrides)?;
+    let (ckpt, recipe) = egossl::train::checkpoint::run_of(run, overrides)?;
     let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
     Ok((ckpt, recipe, device))
 }

@@ -138,3 +138,174 @@ fn dino_step_matches_pytorch() {
         assert!((&before[name] - student).abs().max().double_value(&[]) > 0.5 * lr, "{name} did not move");
     }
 }
+
+// ------------------------------------------------ export / import
+
+use egossl::export::{self, Encoder, Network, Pooling, PublicLayout};
+use egossl::train::checkpoint::{self, CheckpointMeta};
+
+fn images(size: i64) -> Tensor {
+    tch::manual_seed(21);
+    Tensor::randn([3, 3, size, size], (Kind::Float, tch::Device::Cpu))
+}
+
+/// A run folder with one checkpoint of `recipe`'s objective at random init,
+/// every variable perturbed (so student and teacher differ and BatchNorm
+/// statistics are not the identity).
+fn fake_run(dir: &Path, objective_section: &str, model: &str) -> std::path::PathBuf {
+    let manifest = dir.join("manifest.jsonl");
+    std::fs::write(&manifest, "").unwrap();
+    let text = format!(
+        "[run]\nname = \"run\"\nepochs = 1\ndevice = \"cpu\"\noutput_dir = \"{}\"\n[data]\nmanifest = \"{}\"\nbatch_size = 2\n[model]\n{model}\n{objective_section}",
+        dir.display(),
+        manifest.display()
+    );
+    let recipe = Recipe::parse(Path::new("run.toml"), &text, &[]).unwrap();
+    tch::manual_seed(4);
+    let objective = egossl::objectives::build(&recipe, tch::Device::Cpu).unwrap();
+    tch::no_grad(|| {
+        for (_, vs) in objective.stores() {
+            for (name, mut t) in vs.variables() {
+                let noise = t.randn_like() * 0.05;
+                if name.ends_with("running_var") {
+                    let _ = t.copy_(&(t.rand_like() + 0.5));
+                } else {
+                    let _ = t.g_add_(&noise);
+                }
+            }
+        }
+    });
+    let run = dir.join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(run.join("recipe.toml"), recipe.to_toml()).unwrap();
+    let meta = CheckpointMeta { step: 1, loss: 0.0, samples_seen: 0, objective: recipe.objective.kind.clone(), run_name: "run".into() };
+    checkpoint::save(&run.join("ckpt"), &meta, checkpoint::store_tensors(&objective.stores()), objective.state()).unwrap();
+    run
+}
+
+/// Embeddings of `images` from an encoder folder, computed by PyTorch with the folder's own load lines.
+fn pytorch_embeddings(folder: &Path, images: &Tensor) -> Tensor {
+    let dir = tempfile::tempdir().unwrap();
+    let (input, output) = (dir.path().join("images.safetensors"), dir.path().join("emb.safetensors"));
+    Tensor::write_safetensors(&[("images", images)], &input).unwrap();
+    let status = std::process::Command::new(".deps/venv/bin/python")
+        .args(["tests/python/encoder_embed.py", folder.to_str().unwrap(), input.to_str().unwrap(), output.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "encoder_embed.py: {}", String::from_utf8_lossy(&status.stderr));
+    Tensor::read_safetensors(&output).unwrap().remove(0).1
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    assert_eq!(a.size(), b.size());
+    (a - b).abs().max().double_value(&[])
+}
+
+#[test]
+fn exported_vit_gives_the_same_embeddings_in_timm() {
+    let _guard = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let dino = "[objective]\nkind = \"dino\"\n[dino]\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 48\nlocal_size = 16\nlocal_crops = 0";
+    let run = fake_run(dir.path(), dino, "arch = \"vit_tiny\"\nimg_size = 48\npatch_size = 16");
+    let x = images(48);
+    let mut ours = BTreeMap::new();
+    for (network, pooling, name) in [(Network::Teacher, Pooling::Cls, "teacher"), (Network::Student, Pooling::Cls, "student"), (Network::Teacher, Pooling::Mean, "mean")] {
+        let folder = dir.path().join(name);
+        let cfg = export::export(&run, &folder, network, pooling).unwrap();
+        assert_eq!((cfg.library.as_str(), cfg.embed_dim), ("timm", 192));
+        let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
+        let from_run = Encoder::load(&run, tch::Device::Cpu, network, Some(pooling)).unwrap().embed(&x);
+        assert!(max_abs_diff(&rust, &from_run) < 1e-6, "{name}: the folder and the run disagree");
+        let torch = pytorch_embeddings(&folder, &x);
+        let d = max_abs_diff(&rust, &torch);
+        assert!(d <= 1e-4, "{name}: max abs diff to timm {d:.2e}");
+        ours.insert(name, rust);
+    }
+    assert!(max_abs_diff(&ours["teacher"], &ours["student"]) > 1e-3, "teacher and student exports are the same network");
+    assert!(max_abs_diff(&ours["teacher"], &ours["mean"]) > 1e-3, "mean pooling gave the CLS embedding");
+}
+
+#[test]
+fn exported_resnet_gives_the_same_embeddings_in_torchvision() {
+    let _guard = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let r3m = "[objective]\nkind = \"r3m\"\n[r3m]\nlang_weight = 0.0\nnegatives = 1";
+    let run = fake_run(dir.path(), r3m, "arch = \"resnet18\"\nimg_size = 64");
+    let folder = dir.path().join("export");
+    let cfg = export::export(&run, &folder, Network::Teacher, Pooling::Cls).unwrap();
+    assert_eq!((cfg.library.as_str(), cfg.model_name.as_str(), cfg.embed_dim), ("torchvision", "resnet18", 512));
+    let x = images(64);
+    let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
+    let d = max_abs_diff(&rust, &pytorch_embeddings(&folder, &x));
+    assert!(d <= 1e-4, "max abs diff to torchvision {d:.2e}");
+}
+
+/// The .pth -> safetensors command of docs/EXPORT.md, run as written there.
+fn convert_pth(pth: &Path, out: &Path) {
+    let doc = std::fs::read_to_string("docs/EXPORT.md").unwrap();
+    let line = doc.lines().find(|l| l.starts_with(".deps/venv/bin/python -c") && l.contains("save_file")).expect("the converter line in docs/EXPORT.md");
+    let command = line.replace("IN.pth", pth.to_str().unwrap()).replace("OUT.safetensors", out.to_str().unwrap());
+    let status = std::process::Command::new("bash").args(["-c", &command]).output().unwrap();
+    assert!(status.status.success(), "converter: {}", String::from_utf8_lossy(&status.stderr));
+}
+
+#[test]
+fn public_checkpoints_import_with_their_pytorch_embeddings() {
+    let _guard = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let x = images(64);
+    let input = dir.path().join("images.safetensors");
+    Tensor::write_safetensors(&[("images", &x)], &input).unwrap();
+    let status = std::process::Command::new(".deps/venv/bin/python")
+        .args(["tests/python/public_checkpoints.py", dir.path().to_str().unwrap(), input.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "public_checkpoints.py: {}", String::from_utf8_lossy(&status.stderr));
+    let reference: BTreeMap<String, Tensor> = Tensor::read_safetensors(dir.path().join("reference.safetensors")).unwrap().into_iter().collect();
+    for (layout, name, arch) in [(PublicLayout::Dino, "dino", "vit_small"), (PublicLayout::Mae, "mae", "vit_small"), (PublicLayout::R3m, "r3m", "resnet50")] {
+        let file = dir.path().join(format!("{name}.safetensors"));
+        convert_pth(&dir.path().join(format!("{name}.pth")), &file);
+        let folder = dir.path().join(format!("{name}_encoder"));
+        let cfg = export::import(layout, &file, &folder).unwrap();
+        assert_eq!((cfg.model.arch.as_str(), cfg.model.img_size), (arch, if arch == "resnet50" { 224 } else { 64 }));
+        let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
+        let d = max_abs_diff(&rust, &reference[name]);
+        assert!(d <= 1e-4, "{name}: max abs diff to PyTorch {d:.2e}");
+    }
+    // The wrong layout names what is missing; a stray key is named as unexpected.
+    let err = format!("{:#}", export::import(PublicLayout::R3m, &dir.path().join("mae.safetensors"), &dir.path().join("x")).unwrap_err());
+    assert!(err.contains("neither a ViT") || err.contains("missing"), "{err}");
+    let mut weights = export::read_weights(&dir.path().join("mae.safetensors")).unwrap();
+    weights.remove("model.blocks.3.mlp.fc2.bias");
+    weights.insert("model.blocks.0.attn.extra".into(), Tensor::zeros([2], (Kind::Float, tch::Device::Cpu)));
+    let broken = dir.path().join("broken.safetensors");
+    Tensor::write_safetensors(&weights.into_iter().collect::<Vec<_>>(), &broken).unwrap();
+    let err = format!("{:#}", export::import(PublicLayout::Mae, &broken, &dir.path().join("y")).unwrap_err());
+    assert!(err.contains("missing `blocks.3.mlp.fc2.bias`") && err.contains("unexpected: `blocks.0.attn.extra`"), "{err}");
+}
+
+#[test]
+fn embed_writes_one_named_row_per_image() {
+    let _guard = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let dino = "[objective]\nkind = \"dino\"\n[dino]\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 32\nlocal_size = 16\nlocal_crops = 0";
+    let run = fake_run(dir.path(), dino, "arch = \"vit_tiny\"\nimg_size = 32\npatch_size = 16");
+    let pics = dir.path().join("pics");
+    std::fs::create_dir_all(&pics).unwrap();
+    for (i, name) in ["b.png", "a.png", "c.jpg"].iter().enumerate() {
+        image::RgbImage::from_fn(40, 36, |x, y| image::Rgb([(x * 6) as u8, (y * 7) as u8, (i * 100) as u8])).save(pics.join(name)).unwrap();
+    }
+    std::fs::write(pics.join("notes.txt"), "not an image").unwrap();
+    let encoder = Encoder::load(&run, tch::Device::Cpu, Network::Teacher, None).unwrap();
+    let out = dir.path().join("emb.safetensors");
+    assert_eq!(export::embed(&encoder, &export::EmbedInput::Images(pics.clone()), &out, 2, false).unwrap(), 3);
+    let emb = Tensor::read_safetensors(&out).unwrap().remove(0).1;
+    assert_eq!(emb.size(), [3, 192]);
+    let names: Vec<String> = serde_json::from_str(&export::read_safetensors_metadata(&out).unwrap()["names"]).unwrap();
+    assert_eq!(names, ["a.png", "b.png", "c.jpg"]);
+    // Row 0 is a.png, embedded alone through eval preprocessing.
+    let a = image::open(pics.join("a.png")).unwrap().to_rgb8();
+    let single = Tensor::from_slice(&egossl::probe::eval_preprocess(&a, 32)).view([1, 3, 32, 32]);
+    assert!(max_abs_diff(&emb.get(0), &encoder.embed(&single).get(0)) < 1e-5);
+    assert!(max_abs_diff(&emb.get(0), &emb.get(1)) > 1e-4, "different images gave the same row");
+}

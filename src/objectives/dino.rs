@@ -243,6 +243,6 @@ impl Objective for Dino {
     }
 
     fn encoder_prefix(&self) -> &'static str {
-        "teacher.backbone."
+        super::encoder_prefix("dino", false).expect("known objective")
     }
 }

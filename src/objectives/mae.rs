@@ -252,7 +252,7 @@ impl Objective for Mae {
     }
 
     fn encoder_prefix(&self) -> &'static str {
-        "mae.encoder."
+        super::encoder_prefix("mae", false).expect("known objective")
     }
 }
 

@@ -98,6 +98,18 @@ pub trait Objective {
     fn encoder_prefix(&self) -> &'static str;
 }
 
+/// Where each objective keeps its encoder in a checkpoint's weights (DINO:
+/// the teacher's backbone unless `student`).
+pub fn encoder_prefix(kind: &str, student: bool) -> Result<&'static str> {
+    Ok(match (kind, student) {
+        ("dino", false) => "teacher.backbone.",
+        ("dino", true) => "student.backbone.",
+        ("mae", _) => "mae.encoder.",
+        ("r3m", _) => "r3m.encoder.",
+        (other, _) => anyhow::bail!("unknown objective `{other}` (allowed: dino, mae, r3m)"),
+    })
+}
+
 /// Builds the objective a recipe names, on `device`.
 pub fn build(recipe: &Recipe, device: Device) -> Result<Box<dyn Objective>> {
     match recipe.objective.kind.as_str() {

@@ -210,6 +210,6 @@ impl Objective for R3m {
     }
 
     fn encoder_prefix(&self) -> &'static str {
-        "r3m.encoder."
+        super::encoder_prefix("r3m", false).expect("known objective")
     }
 }

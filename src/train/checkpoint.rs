@@ -140,6 +140,14 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     bail!("{} is neither a checkpoint folder nor a run folder with ckpt/latest.json", path.display())
 }
 
+/// A run or checkpoint folder -> (the checkpoint, the run's recipe with `overrides`).
+pub fn run_of(path: &Path, overrides: &[String]) -> Result<(PathBuf, crate::config::Recipe)> {
+    let ckpt = resolve(path)?;
+    let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(path);
+    let recipe = crate::config::Recipe::load(&run_dir.join("recipe.toml"), overrides)?;
+    Ok((ckpt, recipe))
+}
+
 pub fn load(dir: &Path) -> Result<Loaded> {
     let meta: CheckpointMeta = serde_json::from_str(
         &std::fs::read_to_string(dir.join("meta.json")).with_context(|| format!("{}: no meta.json", dir.display()))?,

@@ -1,0 +1,434 @@
+//! Encoders in and out of egossl, as one on-disk contract: the *encoder
+//! folder*, `model.safetensors` whose keys and shapes are exactly timm's
+//! `VisionTransformer` (or torchvision's `resnet*` without `fc`) plus
+//! `config.json` naming the constructor and arguments that rebuild it, the
+//! embedding it yields and the preprocessing it expects.
+//!
+//! - `export` writes one from a training run (DINO: teacher or student);
+//! - `import` writes one from a public checkpoint (DINO, MAE/MVP, R3M),
+//!   after validating every key and shape; `.pth` pickles are converted to
+//!   safetensors in Python first (docs/EXPORT.md) and never unpickled here;
+//! - `Encoder::load` reads a run, a checkpoint or an encoder folder, so
+//!   `embed`, `probe` and eval treat imported and self-trained encoders alike.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{ModelConfig, Recipe};
+use crate::data::augment::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::models::Backbone;
+use crate::objectives;
+use crate::train::checkpoint;
+
+pub const WEIGHTS: &str = "model.safetensors";
+pub const CONFIG: &str = "config.json";
+const FORMAT: &str = "egossl-encoder/1";
+
+/// Which vector an image becomes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Pooling {
+    /// The CLS token after the final LayerNorm (timm `global_pool="token"`); ResNet: global average pool.
+    Cls,
+    /// Mean of the patch tokens after the final LayerNorm (timm `global_pool="avg", fc_norm=False`).
+    Mean,
+}
+
+/// `config.json` of an encoder folder.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EncoderConfig {
+    pub format: String,
+    /// `timm` or `torchvision`.
+    pub library: String,
+    pub model_name: String,
+    /// Keyword arguments for `timm.create_model(model_name, pretrained=False, num_classes=0, **model_kwargs)`.
+    pub model_kwargs: serde_json::Map<String, Value>,
+    pub pooling: Pooling,
+    pub embed_dim: i64,
+    /// The egossl architecture (what `model` in a recipe says).
+    pub model: ModelConfig,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub preprocess: String,
+    /// Where the weights came from: run, checkpoint, step, objective, network; or the imported file.
+    pub source: BTreeMap<String, Value>,
+    /// The Python that rebuilds the encoder.
+    pub load_in_pytorch: Vec<String>,
+}
+
+impl EncoderConfig {
+    pub fn new(model: &ModelConfig, embed_dim: i64, pooling: Pooling, source: BTreeMap<String, Value>) -> Result<Self> {
+        let (library, model_name, model_kwargs, load) = if model.arch.starts_with("vit") {
+            let (depth, heads) = (12, embed_dim / 64);
+            let mut kwargs = json!({
+                "img_size": model.img_size, "patch_size": model.patch_size,
+                "embed_dim": embed_dim, "depth": depth, "num_heads": heads,
+            });
+            if pooling == Pooling::Mean {
+                kwargs["global_pool"] = json!("avg");
+                kwargs["fc_norm"] = json!(false);
+            }
+            let size = model.arch.trim_start_matches("vit_");
+            let load = vec![
+                "import json, timm, safetensors.torch".to_owned(),
+                "cfg = json.load(open(\"config.json\"))".to_owned(),
+                "model = timm.create_model(cfg[\"model_name\"], pretrained=False, num_classes=0, **cfg[\"model_kwargs\"])".to_owned(),
+                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
+            ];
+            ("timm", format!("vit_{size}_patch16_224"), kwargs, load)
+        } else {
+            if pooling == Pooling::Mean {
+                bail!("a ResNet has one pooled embedding; --pooling mean is for ViTs");
+            }
+            let load = vec![
+                "import torch, torchvision, safetensors.torch".to_owned(),
+                format!("model = torchvision.models.{}(weights=None); model.fc = torch.nn.Identity()", model.arch),
+                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
+            ];
+            ("torchvision", model.arch.clone(), json!({}), load)
+        };
+        let Value::Object(model_kwargs) = model_kwargs else { unreachable!("built as an object") };
+        Ok(Self {
+            format: FORMAT.into(),
+            library: library.into(),
+            model_name,
+            model_kwargs,
+            pooling,
+            embed_dim,
+            model: ModelConfig { drop_path: 0.0, ..model.clone() },
+            mean: IMAGENET_MEAN,
+            std: IMAGENET_STD,
+            preprocess: format!(
+                "RGB in [0, 1]; resize the short side to {} (bicubic), centre-crop {}; subtract mean, divide by std",
+                (model.img_size as f64 * 256.0 / 224.0).round(),
+                model.img_size
+            ),
+            source,
+            load_in_pytorch: load,
+        })
+    }
+}
+
+/// Which network of a DINO run to take (the DINO authors release the teacher).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Network {
+    Teacher,
+    Student,
+}
+
+/// A frozen encoder with its config, from any of the three sources.
+pub struct Encoder {
+    pub backbone: Backbone,
+    pub config: EncoderConfig,
+    vs: VarStore,
+}
+
+impl Encoder {
+    /// From an encoder folder (has config.json), or a run / checkpoint folder.
+    pub fn load(path: &Path, device: Device, network: Network, pooling: Option<Pooling>) -> Result<Self> {
+        if path.join(CONFIG).is_file() {
+            return Self::from_folder(path, device, pooling);
+        }
+        let (ckpt, recipe) = checkpoint::run_of(path, &[])?;
+        Self::from_checkpoint(&ckpt, &recipe, device, network, pooling.unwrap_or(Pooling::Cls))
+    }
+
+    fn build(model: &ModelConfig, device: Device) -> Result<(VarStore, Backbone)> {
+        let vs = VarStore::new(device);
+        let model = ModelConfig { drop_path: 0.0, ..model.clone() };
+        let backbone = Backbone::new(&vs.root(), &model)?;
+        Ok((vs, backbone))
+    }
+
+    pub fn from_checkpoint(ckpt: &Path, recipe: &Recipe, device: Device, network: Network, pooling: Pooling) -> Result<Self> {
+        let kind = recipe.objective.kind.as_str();
+        let prefix = objectives::encoder_prefix(kind, network == Network::Student)?;
+        let loaded = checkpoint::load(ckpt)?;
+        let weights: BTreeMap<String, Tensor> =
+            loaded.weights.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
+        let (vs, backbone) = Self::build(&recipe.model, device)?;
+        checkpoint::copy_named(vs.variables(), &weights).with_context(|| format!("{}: encoder `{prefix}`", ckpt.display()))?;
+        let source = BTreeMap::from([
+            ("run".to_owned(), json!(recipe.run.name)),
+            ("checkpoint".to_owned(), json!(ckpt.display().to_string())),
+            ("step".to_owned(), json!(loaded.meta.step)),
+            ("objective".to_owned(), json!(kind)),
+            ("network".to_owned(), json!(if kind == "dino" { format!("{network:?}").to_lowercase() } else { "encoder".into() })),
+        ]);
+        let config = EncoderConfig::new(&recipe.model, backbone.embed_dim(), pooling, source)?;
+        Ok(Self { backbone, config, vs })
+    }
+
+    pub fn from_folder(dir: &Path, device: Device, pooling: Option<Pooling>) -> Result<Self> {
+        let text = std::fs::read_to_string(dir.join(CONFIG)).with_context(|| format!("cannot read {}", dir.join(CONFIG).display()))?;
+        let mut config: EncoderConfig = serde_json::from_str(&text).with_context(|| format!("{}: not an egossl encoder config", dir.join(CONFIG).display()))?;
+        if config.format != FORMAT {
+            bail!("{}: format `{}`, expected `{FORMAT}`", dir.display(), config.format);
+        }
+        let weights = read_weights(&dir.join(WEIGHTS))?;
+        let (vs, backbone) = Self::build(&config.model, device)?;
+        checkpoint::copy_named(vs.variables(), &weights).with_context(|| dir.join(WEIGHTS).display().to_string())?;
+        if let Some(p) = pooling.filter(|p| *p != config.pooling) {
+            config = EncoderConfig::new(&config.model, config.embed_dim, p, config.source)?;
+        }
+        Ok(Self { backbone, config, vs })
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// [B, 3, S, S] normalised images -> [B, D] embeddings, in eval mode.
+    pub fn embed(&self, images: &Tensor) -> Tensor {
+        tch::no_grad(|| match (self.config.pooling, self.backbone.vit()) {
+            (Pooling::Mean, Some(vit)) => vit.forward_full(images, false, false).patches.mean_dim([1i64].as_slice(), false, Kind::Float),
+            _ => self.backbone.forward(images, false),
+        })
+    }
+
+    /// The state dict in timm / torchvision names (ResNet BatchNorms get
+    /// torchvision's `num_batches_tracked` buffer).
+    pub fn state_dict(&self) -> Vec<(String, Tensor)> {
+        let mut out: Vec<(String, Tensor)> = self.vs.variables().into_iter().map(|(k, v)| (k, v.detach().to(Device::Cpu))).collect();
+        let tracked: Vec<(String, Tensor)> = out
+            .iter()
+            .filter_map(|(k, _)| k.strip_suffix(".running_mean").map(|b| (format!("{b}.num_batches_tracked"), Tensor::from(0i64))))
+            .collect();
+        out.extend(tracked);
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
+    }
+
+    /// Writes the encoder folder (weights and config, each atomically).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        write_safetensors(&dir.join(WEIGHTS), &self.state_dict(), HashMap::from([("format".to_owned(), "pt".to_owned())]))?;
+        crate::util::write_atomic(&dir.join(CONFIG), serde_json::to_string_pretty(&self.config)?.as_bytes())
+    }
+}
+
+/// Reads a safetensors file into a name -> tensor map.
+pub fn read_weights(path: &Path) -> Result<BTreeMap<String, Tensor>> {
+    Ok(Tensor::read_safetensors(path).with_context(|| format!("cannot read {}", path.display()))?.into_iter().collect())
+}
+
+/// Raw bytes and dtype of one tensor, for the safetensors writer.
+struct Bytes {
+    dtype: safetensors::Dtype,
+    shape: Vec<usize>,
+    data: Vec<u8>,
+}
+
+impl safetensors::View for &Bytes {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        (&self.data[..]).into()
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+fn to_bytes(t: &Tensor) -> Result<Bytes> {
+    let t = t.to(Device::Cpu).contiguous();
+    let shape = t.size().iter().map(|&d| d as usize).collect();
+    let (dtype, data) = match t.kind() {
+        Kind::Int64 => (safetensors::Dtype::I64, Vec::<i64>::try_from(t.flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect()),
+        _ => (safetensors::Dtype::F32, Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect()),
+    };
+    Ok(Bytes { dtype, shape, data })
+}
+
+/// Writes tensors (f32, or i64 for integer buffers) with string metadata, atomically.
+pub fn write_safetensors(path: &Path, tensors: &[(String, Tensor)], metadata: HashMap<String, String>) -> Result<()> {
+    let bytes: Vec<(String, Bytes)> = tensors.iter().map(|(k, t)| Ok((k.clone(), to_bytes(t)?))).collect::<Result<_>>()?;
+    let data = safetensors::serialize(bytes.iter().map(|(k, b)| (k.as_str(), b)), &Some(metadata))?;
+    crate::util::write_atomic(path, &data)
+}
+
+/// Reads the metadata of a safetensors file.
+pub fn read_safetensors_metadata(path: &Path) -> Result<HashMap<String, String>> {
+    let buffer = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&buffer)?;
+    Ok(meta.metadata().clone().unwrap_or_default())
+}
+
+/// `egossl export`: a run's encoder as an encoder folder.
+pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling) -> Result<EncoderConfig> {
+    let encoder = Encoder::load(source, Device::Cpu, network, Some(pooling))?;
+    encoder.save(out)?;
+    Ok(encoder.config)
+}
+
+/// The public checkpoint layouts `import` understands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PublicLayout {
+    /// DINO: a plain backbone state dict, or a training checkpoint's `teacher` (keys `backbone.*`, head dropped).
+    Dino,
+    /// MAE / MVP: `model` holds timm names; decoder and mask token dropped.
+    Mae,
+    /// R3M: `r3m` holds `module.convnet.*` (a torchvision ResNet); language parts dropped.
+    R3m,
+}
+
+/// Selects the encoder's tensors of a flattened public checkpoint and names them as timm / torchvision do.
+pub fn public_encoder_tensors(layout: PublicLayout, all: BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
+    let subtree = |all: BTreeMap<String, Tensor>, root: &str| -> BTreeMap<String, Tensor> {
+        let root = format!("{root}.");
+        if !all.keys().any(|k| k.starts_with(&root)) {
+            return all;
+        }
+        all.into_iter().filter_map(|(k, v)| k.strip_prefix(&root).map(|s| (s.to_owned(), v))).collect()
+    };
+    let strip = |k: &str, prefixes: &[&str]| -> String {
+        let mut k = k;
+        while let Some(rest) = prefixes.iter().find_map(|p| k.strip_prefix(p)) {
+            k = rest;
+        }
+        k.to_owned()
+    };
+    match layout {
+        PublicLayout::Dino => subtree(all, "teacher")
+            .into_iter()
+            .map(|(k, v)| (strip(&k, &["module.", "backbone."]), v))
+            .filter(|(k, _)| !k.starts_with("head."))
+            .collect(),
+        PublicLayout::Mae => subtree(all, "model")
+            .into_iter()
+            .map(|(k, v)| (strip(&k, &["module."]), v))
+            .filter(|(k, _)| !k.starts_with("decoder") && k != "mask_token")
+            .collect(),
+        PublicLayout::R3m => all
+            .into_iter()
+            .filter_map(|(k, v)| k.split_once("convnet.").map(|(_, rest)| (rest.to_owned(), v)))
+            .filter(|(k, _)| !k.starts_with("fc."))
+            .collect(),
+    }
+}
+
+/// The architecture a timm ViT or torchvision ResNet state dict describes.
+pub fn infer_model(weights: &BTreeMap<String, Tensor>) -> Result<ModelConfig> {
+    if let (Some(patch), Some(pos)) = (weights.get("patch_embed.proj.weight"), weights.get("pos_embed")) {
+        let [dim, _, patch_size, _] = patch.size()[..] else { bail!("patch_embed.proj.weight is not 4-D") };
+        let arch = match dim {
+            192 => "vit_tiny",
+            384 => "vit_small",
+            768 => "vit_base",
+            d => bail!("ViT width {d} is none of tiny (192), small (384), base (768)"),
+        };
+        let grid = ((pos.size()[1] - 1) as f64).sqrt().round() as i64;
+        return Ok(ModelConfig { arch: arch.into(), patch_size, img_size: grid * patch_size, drop_path: 0.0 });
+    }
+    if weights.contains_key("conv1.weight") {
+        let blocks = |layer: usize| (0..).take_while(|i| weights.contains_key(&format!("layer{layer}.{i}.conv1.weight"))).count();
+        let bottleneck = weights.contains_key("layer1.0.conv3.weight");
+        let arch = match (blocks(3), bottleneck) {
+            (2, false) => "resnet18",
+            (6, false) => "resnet34",
+            (6, true) => "resnet50",
+            (n, b) => bail!("a ResNet with {n} blocks in layer3 (bottleneck: {b}) is none of 18, 34, 50"),
+        };
+        return Ok(ModelConfig { arch: arch.into(), patch_size: 16, img_size: 224, drop_path: 0.0 });
+    }
+    bail!("neither a ViT (patch_embed.proj.weight, pos_embed) nor a ResNet (conv1.weight) state dict")
+}
+
+/// `egossl import`: a public checkpoint (converted to safetensors) as an encoder folder.
+/// Every key and shape is checked; missing and unexpected keys are named.
+pub fn import(layout: PublicLayout, file: &Path, out: &Path) -> Result<EncoderConfig> {
+    let weights = public_encoder_tensors(layout, read_weights(file)?);
+    let model = infer_model(&weights).with_context(|| format!("{}: cannot tell the architecture", file.display()))?;
+    let (vs, backbone) = Encoder::build(&model, Device::Cpu)?;
+    let expected = vs.variables();
+    let unexpected: Vec<&String> = weights.keys().filter(|k| !expected.contains_key(*k) && !k.ends_with(".num_batches_tracked")).collect();
+    let copied = checkpoint::copy_named(expected, &weights);
+    match (copied, unexpected.is_empty()) {
+        (Ok(()), true) => {}
+        (copied, _) => {
+            let mut problems: Vec<String> = copied.err().map(|e| e.to_string()).into_iter().collect();
+            if !unexpected.is_empty() {
+                problems.push(format!("unexpected: {}", unexpected.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", ")));
+            }
+            bail!("{} as a {layout:?} checkpoint for {}: {}", file.display(), model.arch, problems.join("; "));
+        }
+    }
+    let source = BTreeMap::from([
+        ("imported".to_owned(), json!(file.display().to_string())),
+        ("layout".to_owned(), json!(format!("{layout:?}").to_lowercase())),
+    ]);
+    let config = EncoderConfig::new(&model, backbone.embed_dim(), Pooling::Cls, source)?;
+    let encoder = Encoder { backbone, config, vs };
+    encoder.save(out)?;
+    Ok(encoder.config)
+}
+
+/// What `embed` reads.
+pub enum EmbedInput {
+    /// Every .png / .jpg / .jpeg in a folder, by name.
+    Images(PathBuf),
+    /// Frames of a video sampled at `fps`.
+    Video { file: PathBuf, fps: f64 },
+}
+
+/// `egossl embed`: one row per image or sampled frame into a safetensors
+/// file (`embeddings` [N, D]; video: `timestamps` [N]; metadata `names`
+/// (JSON list), `source`, `pooling`).
+pub fn embed(encoder: &Encoder, input: &EmbedInput, out: &Path, batch_size: usize, progress: bool) -> Result<usize> {
+    let size = encoder.config.model.img_size as u32;
+    let (names, images, timestamps) = match input {
+        EmbedInput::Images(dir) => {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+                .with_context(|| format!("cannot list {}", dir.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_lowercase().as_str())))
+                .collect();
+            files.sort();
+            let images = files.iter().map(|f| Ok(image::open(f).with_context(|| format!("cannot read {}", f.display()))?.to_rgb8())).collect::<Result<Vec<_>>>()?;
+            let names: Vec<String> = files.iter().map(|f| f.file_name().unwrap_or_default().to_string_lossy().into_owned()).collect();
+            (names, images, None)
+        }
+        EmbedInput::Video { file, fps } => {
+            let mut reader = crate::data::video::VideoReader::open(file, 0)?;
+            let duration = reader.info().duration_sec;
+            let times: Vec<f64> = (0..).map(|i| i as f64 / fps).take_while(|t| *t < duration).collect();
+            let images = reader.frames_at(&times, crate::data::video::FrameSize::Native)?;
+            let names = times.iter().map(|t| format!("{}@{t:.3}", file.display())).collect();
+            (names, images, Some(times))
+        }
+    };
+    if images.is_empty() {
+        bail!("nothing to embed");
+    }
+    let bar = if progress { indicatif::ProgressBar::new(images.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("embed {bar:30} {pos}/{len} images  {per_sec}  ETA {eta}").expect("template"));
+    let mut rows = Vec::new();
+    for chunk in images.chunks(batch_size.max(1)) {
+        let inputs: Vec<f32> = chunk.iter().flat_map(|img| crate::probe::eval_preprocess(img, size)).collect();
+        let batch = Tensor::from_slice(&inputs).view([chunk.len() as i64, 3, size as i64, size as i64]).to_device(encoder.device());
+        rows.push(encoder.embed(&batch).to(Device::Cpu));
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
+    let mut tensors = vec![("embeddings".to_owned(), Tensor::cat(&rows, 0))];
+    if let Some(t) = timestamps {
+        tensors.push(("timestamps".to_owned(), Tensor::from_slice(&t).to_kind(Kind::Float)));
+    }
+    let metadata = HashMap::from([
+        ("names".to_owned(), serde_json::to_string(&names)?),
+        ("pooling".to_owned(), format!("{:?}", encoder.config.pooling).to_lowercase()),
+        ("source".to_owned(), serde_json::to_string(&encoder.config.source)?),
+    ]);
+    write_safetensors(out, &tensors, metadata)?;
+    Ok(names.len())
+}

@@ -1,6 +1,8 @@
 //! Embeds run-time search paths so the `egossl` binary (and the test
-//! binaries) find libtorch without LD_LIBRARY_PATH, and keeps libtorch_cuda
-//! linked when the wheel carries it, so one build uses a GPU where there is one.
+//! binaries) find libtorch without LD_LIBRARY_PATH, keeps libtorch_cuda
+//! linked when the wheel carries it, so one build uses a GPU where there is
+//! one, and compiles the c10d shim (csrc/dist_shim.cpp) against libtorch's
+//! headers (gloo's own headers are not in the wheel: csrc/gloo_stub).
 
 use std::path::PathBuf;
 
@@ -15,6 +17,7 @@ fn main() {
         return;
     };
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
+    compile_dist_shim(&lib_dir);
     if lib_dir.join("libtorch_cuda.so").exists() {
         // rustc links with --as-needed, which would drop torch_cuda: nothing
         // references it by symbol, yet it registers the CUDA backend on load.
@@ -22,4 +25,24 @@ fn main() {
         println!("cargo:rustc-link-arg=-ltorch_cuda");
         println!("cargo:rustc-link-arg=-Wl,--as-needed");
     }
+}
+
+fn compile_dist_shim(lib_dir: &std::path::Path) {
+    println!("cargo:rerun-if-changed=csrc");
+    let include = lib_dir.parent().expect("libtorch/lib has a parent").join("include");
+    cc::Build::new()
+        .cpp(true)
+        .file("csrc/dist_shim.cpp")
+        .include("csrc/gloo_stub")
+        .include(&include)
+        .include(include.join("torch/csrc/api/include"))
+        .flag("-std=c++17")
+        .define("_GLIBCXX_USE_CXX11_ABI", "1")
+        .define("USE_C10D_GLOO", None)
+        .define("GLOG_USE_GLOG_EXPORT", None)
+        .flag_if_supported("-Wno-unused-parameter")
+        .flag_if_supported("-Wno-deprecated-declarations")
+        .warnings(false)
+        .pic(true)
+        .compile("egossl_dist_shim");
 }

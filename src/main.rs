@@ -168,6 +168,17 @@ enum Command {
         #[arg(long, default_value = "auto")]
         device: String,
     },
+    /// Run N ranks of an egossl command on this machine (torchrun's variables), e.g. `launch --nproc 2 -- train R.toml`.
+    Launch {
+        #[arg(long, default_value_t = 2)]
+        nproc: usize,
+        /// MASTER_PORT (default: a free port).
+        #[arg(long)]
+        master_port: Option<u16>,
+        /// The egossl command each rank runs.
+        #[arg(last = true, required = true)]
+        args: Vec<String>,
+    },
     /// Look at data: counts, caption statistics, augmented crops.
     Data {
         #[command(subcommand)]
@@ -293,6 +304,9 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
+        Command::Launch { nproc, master_port, args } => {
+            egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
+        }
         Command::Export { run, out, format, network, pooling } => {
             anyhow::ensure!(format == "timm", "--format `{format}`: only `timm` (safetensors + config.json) is supported");
             let cfg = egossl::export::export(&run, &out, network, pooling)?;
@@ -433,6 +447,9 @@ fn probe(run: &Path, source: &ProbeSource) -> Result<()> {
 fn run_training(recipe: &Recipe, resume: Option<PathBuf>) -> Result<egossl::train::TrainSummary> {
     let opts = TrainOptions { resume, progress: true, stop_after: None };
     let s = train(recipe, &opts)?;
+    if s.rank != 0 {
+        return Ok(s);
+    }
     let state = if s.interrupted { "interrupted" } else { "finished" };
     println!("training {state} at step {} ({:.1} samples/s, loader wait {:.0}% of wall time)", s.steps, s.samples_per_sec, 100.0 * s.loader_wait_fraction);
     if s.skipped_clips > 0 {

@@ -10,6 +10,7 @@
 //! the last good checkpoint. SIGINT/SIGTERM save a checkpoint and return.
 
 pub mod checkpoint;
+pub mod dist;
 pub mod log;
 pub mod optim;
 pub mod schedule;
@@ -53,6 +54,8 @@ pub struct TrainOptions {
 #[derive(Debug)]
 pub struct TrainSummary {
     pub run_dir: PathBuf,
+    /// This process's rank (0 when not distributed); only rank 0 writes logs and checkpoints.
+    pub rank: usize,
     pub steps: u64,
     pub final_checkpoint: Option<PathBuf>,
     pub interrupted: bool,
@@ -76,13 +79,35 @@ pub fn run_dir(recipe: &Recipe) -> PathBuf {
     recipe.run.output_dir.join(&recipe.run.name)
 }
 
+/// Collective timeout for multi-process runs (EGOSSL_DIST_TIMEOUT_SEC, default 300 s).
+fn dist_timeout() -> std::time::Duration {
+    let secs = std::env::var("EGOSSL_DIST_TIMEOUT_SEC").ok().and_then(|v| v.parse().ok()).unwrap_or(300);
+    std::time::Duration::from_secs(secs)
+}
+
 pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
-    let device = parse_device(&recipe.run.device).context("run.device")?;
+    let group = match dist::DistEnv::from_env()? {
+        Some(env) => Some(dist::ProcessGroup::init(&env, dist_timeout()).map(|g| (g, env.local_rank))?),
+        None => None,
+    };
+    let (rank, world) = group.as_ref().map(|(g, _)| (g.rank, g.world_size)).unwrap_or((0, 1));
+    let is_main = rank == 0;
+    let mut device = parse_device(&recipe.run.device).context("run.device")?;
+    if let (tch::Device::Cuda(_), Some((_, local_rank))) = (device, &group) {
+        device = tch::Device::Cuda(*local_rank);
+    }
+    let group = group.map(|(g, _)| g);
+    let reduce: &dyn objectives::Reduce = match &group {
+        Some(g) => g,
+        None => &NoReduce,
+    };
     tch::manual_seed(recipe.run.seed as i64);
     let mut objective = objectives::build(recipe, device)?;
     let dir = run_dir(recipe);
-    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    crate::util::write_atomic(&dir.join("recipe.toml"), recipe.to_toml().as_bytes())?;
+    if is_main {
+        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        crate::util::write_atomic(&dir.join("recipe.toml"), recipe.to_toml().as_bytes())?;
+    }
     let ckpt_root = dir.join("ckpt");
 
     let source = open_source(&recipe.data.format, &recipe.data.manifest, recipe.data.decode_threads)?;
@@ -91,8 +116,8 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         workers: recipe.data.workers,
         prefetch: recipe.data.prefetch,
         seed: recipe.run.seed,
-        rank: 0,
-        world_size: 1,
+        rank,
+        world_size: world,
         drop_last: true,
     };
     let loader = Loader::new(source, objective.sample_spec(), loader_cfg)?;
@@ -110,7 +135,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     if recipe.run.max_steps > 0 {
         total_steps = total_steps.min(recipe.run.max_steps);
     }
-    let total_batch = recipe.data.batch_size * accum;
+    let total_batch = recipe.data.batch_size * accum * world;
     let schedules = Schedules {
         lr: if recipe.optim.scale_lr_with_batch { recipe.optim.base_lr * total_batch as f64 / 256.0 } else { recipe.optim.base_lr },
         min_lr: recipe.optim.min_lr,
@@ -135,10 +160,16 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         eprintln!("resumed from {} at step {step}", ckpt.dir.display());
         last_good = Some(ckpt.dir);
     }
+    if let Some(g) = &group {
+        // Every rank starts from rank 0's weights and objective state.
+        let mut shared: Vec<tch::Tensor> = checkpoint::store_tensors(&objective.stores()).into_iter().map(|(_, t)| t).collect();
+        shared.extend(objective.state().into_iter().map(|(_, t)| t));
+        g.broadcast(&shared, 0)?;
+    }
 
     install_interrupt_handler();
-    let mut log = log::RunLog::open(&dir)?;
-    let bar = if opts.progress { ProgressBar::new(total_steps) } else { ProgressBar::hidden() };
+    let mut log = if is_main { Some(log::RunLog::open(&dir)?) } else { None };
+    let bar = if opts.progress && is_main { ProgressBar::new(total_steps) } else { ProgressBar::hidden() };
     bar.set_style(
         ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"),
     );
@@ -180,7 +211,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
             let mut first_batch = None;
             for _ in 0..accum {
                 let batch = batches.next().context("loader ended early")??;
-                samples_seen += batch.clip_index.len() as u64;
+                samples_seen += (batch.clip_index.len() * world) as u64;
                 let l = tch::autocast(recipe.run.precision != "fp32", || objective.loss(&batch, &ctx))?;
                 let total = l.total.double_value(&[]);
                 if !l.terms.values().all(|v| v.is_finite()) || !total.is_finite() {
@@ -197,6 +228,13 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
                 }
                 first_batch.get_or_insert(batch);
             }
+            if let Some(g) = &group {
+                let grads: Vec<tch::Tensor> = optimizer.params.iter().map(|p| p.tensor.grad()).filter(|g| g.defined()).collect();
+                g.average_gradients(&grads, GRADIENT_BUCKET_BYTES)?;
+                let mean_loss = tch::Tensor::from_slice(&[loss as f32]);
+                g.all_reduce_sum(std::slice::from_ref(&mean_loss))?;
+                loss = mean_loss.double_value(&[0]) / world as f64;
+            }
             objective.before_step(&ctx);
             let grad_norm = optimizer.grad_norm();
             if recipe.optim.clip_grad > 0.0 {
@@ -206,14 +244,17 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
                 optimizer.clip_global(recipe.optim.clip_grad_global);
             }
             optimizer.step(lr, wd);
-            objective.after_step(&ctx, &NoReduce)?;
+            objective.after_step(&ctx, reduce)?;
+            if let Some(g) = &group {
+                g.broadcast(&batch_norm_buffers(&*objective), 0)?;
+            }
             step += 1;
             last_loss = loss;
             losses.push((step, loss));
             bar.set_position(step);
             bar.set_message(format!("loss {loss:.4}"));
 
-            if step % recipe.log.every_steps == 0 || step == total_steps {
+            if let (Some(log), true) = (log.as_mut(), step % recipe.log.every_steps == 0 || step == total_steps) {
                 let elapsed = started.elapsed().as_secs_f64().max(1e-9);
                 let mut values = terms.clone();
                 values.insert("loss".into(), loss);
@@ -227,22 +268,25 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
                 log.scalars(step, &values)?;
             }
             if recipe.log.images_every_steps > 0 && (step == 1 || step % recipe.log.images_every_steps == 0) {
-                if let Some(batch) = &first_batch {
-                    log_crops(&mut log, step, batch)?;
+                if let (Some(log), Some(batch)) = (log.as_mut(), &first_batch) {
+                    log_crops(log, step, batch)?;
                 }
             }
-            if step % recipe.checkpoint.every_steps == 0 && step < total_steps {
+            if is_main && step % recipe.checkpoint.every_steps == 0 && step < total_steps {
                 last_good = Some(save(&*objective, &optimizer, step, loss, samples_seen)?);
             }
-            let stop_requested = opts.stop_after.is_some_and(|n| step - steps_at_start >= n);
-            if INTERRUPTED.load(Ordering::SeqCst) || stop_requested {
+            let mut stop = INTERRUPTED.load(Ordering::SeqCst) || opts.stop_after.is_some_and(|n| step - steps_at_start >= n);
+            if let Some(g) = &group {
+                stop = g.any(stop)?;
+            }
+            if stop {
                 interrupted = true;
                 break 'epochs;
             }
         }
     }
     bar.finish_and_clear();
-    let final_checkpoint = if interrupted || step == total_steps {
+    let final_checkpoint = if is_main && (interrupted || step == total_steps) {
         let path = save(&*objective, &optimizer, step, last_loss, samples_seen)?;
         if !interrupted {
             let name = path.file_name().expect("named").to_string_lossy().to_string();
@@ -255,6 +299,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     let elapsed = started.elapsed().as_secs_f64().max(1e-9);
     Ok(TrainSummary {
         run_dir: dir,
+        rank,
         steps: step,
         final_checkpoint,
         interrupted,
@@ -264,6 +309,19 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         skipped_clips: loader.stats.skipped.load(Ordering::Relaxed),
         skipped_examples: loader.stats.skipped_names.lock().map(|n| n.iter().take(5).cloned().collect()).unwrap_or_default(),
     })
+}
+
+/// Gradients are all-reduced in buckets of about this size (as DDP's 25 MB).
+const GRADIENT_BUCKET_BYTES: usize = 25 << 20;
+
+/// BatchNorm running statistics, which ranks would otherwise drift apart in;
+/// rank 0's are broadcast after every step (as DDP broadcasts buffers).
+fn batch_norm_buffers(objective: &dyn Objective) -> Vec<tch::Tensor> {
+    checkpoint::store_tensors(&objective.stores())
+        .into_iter()
+        .filter(|(name, _)| name.ends_with(".running_mean") || name.ends_with(".running_var"))
+        .map(|(_, t)| t)
+        .collect()
 }
 
 /// The first item's crops of a batch, side by side, as one TensorBoard image.

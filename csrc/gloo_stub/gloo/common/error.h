@@ -1,0 +1,2 @@
+// Minimal stand-in for gloo's common/error.h (see ../context.h).
+#pragma once

@@ -1,0 +1,152 @@
+//! Data-parallel training over torch's c10d (Gloo on 127.0.0.1), with real
+//! processes: `egossl launch` and ranks started by hand as torchrun would.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use egossl::train::{checkpoint, read_log};
+use tch::Tensor;
+
+const EGOSSL: &str = env!("CARGO_BIN_EXE_egossl");
+
+/// A DINO recipe whose steps are a pure function of the batch (no
+/// drop-path), so 2 x B and 1 x 2B must agree.
+fn write_recipe(dir: &Path, manifest: &Path) -> PathBuf {
+    let text = format!(
+        r#"[run]
+name = "dist"
+seed = 5
+device = "cpu"
+output_dir = "{}"
+epochs = 3
+[data]
+manifest = "{}"
+batch_size = 2
+workers = 1
+[model]
+arch = "vit_tiny"
+img_size = 32
+patch_size = 16
+drop_path = 0.0
+[objective]
+kind = "dino"
+[dino]
+out_dim = 64
+hidden_dim = 64
+bottleneck_dim = 32
+global_size = 32
+local_size = 16
+local_crops = 2
+[optim]
+warmup_epochs = 0.0
+base_lr = 0.05
+[checkpoint]
+every_steps = 100
+[log]
+every_steps = 1
+images_every_steps = 0
+"#,
+        dir.display(),
+        manifest.display()
+    );
+    let path = dir.join("dist.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn weights(run: &Path) -> BTreeMap<String, Tensor> {
+    checkpoint::load(&checkpoint::resolve(run).unwrap()).unwrap().weights
+}
+
+fn run(args: &[&str], envs: &[(&str, String)]) -> std::process::Output {
+    let mut cmd = Command::new(EGOSSL);
+    cmd.args(args).env("EGOSSL_DIST_TIMEOUT_SEC", "60");
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    cmd.output().unwrap()
+}
+
+#[test]
+fn two_ranks_of_batch_b_equal_one_process_of_batch_2b() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let recipe = write_recipe(dir.path(), &manifest);
+    let recipe = recipe.to_str().unwrap();
+    let steps = "run.max_steps=3";
+    let out = run(&["launch", "--nproc", "2", "--", "train", recipe, "--set", steps, "--set", "run.name=two"], &[]);
+    assert!(out.status.success(), "launch: {}", String::from_utf8_lossy(&out.stderr));
+    let out = run(&["train", recipe, "--set", steps, "--set", "run.name=one", "--set", "data.batch_size=4"], &[]);
+    assert!(out.status.success(), "single: {}", String::from_utf8_lossy(&out.stderr));
+    // Rank 0's data alone (batch 2) is a different run: the comparison below can fail.
+    let out = run(&["train", recipe, "--set", steps, "--set", "run.name=half"], &[]);
+    assert!(out.status.success(), "half: {}", String::from_utf8_lossy(&out.stderr));
+
+    let (two, one, half) = (weights(&dir.path().join("two")), weights(&dir.path().join("one")), weights(&dir.path().join("half")));
+    assert_eq!(two.len(), one.len());
+    // Adam moves every weight by about lr on its first steps whatever the
+    // gradient's size, so entries whose gradient is float noise (a key bias
+    // has zero gradient in exact arithmetic) may differ by ~lr. Compare the
+    // runs as wholes: the squared distance 2 x B -> 1 x 2B must be tiny
+    // next to 1 x B -> 1 x 2B, and nearly every entry must agree closely.
+    let distance = |a: &BTreeMap<String, Tensor>, b: &BTreeMap<String, Tensor>| {
+        a.iter().map(|(k, v)| (v - &b[k]).square().sum(tch::Kind::Double).double_value(&[])).sum::<f64>().sqrt()
+    };
+    let (d_same, d_other) = (distance(&two, &one), distance(&half, &one));
+    assert!(d_other > 1e-3, "batch 2 vs batch 4 should differ (got {d_other:.2e})");
+    assert!(d_same < 1e-2 * d_other, "2 x 2 vs 1 x 4: distance {d_same:.2e}, vs {d_other:.2e} for 1 x 2");
+    let (total, far): (i64, i64) = two.iter().fold((0, 0), |(n, f), (k, v)| {
+        (n + v.numel() as i64, f + (v - &one[k]).abs().gt(1e-6).sum(tch::Kind::Int64).int64_value(&[]))
+    });
+    assert!((far as f64) < 1e-3 * total as f64, "{far} of {total} weights differ by more than 1e-6");
+    // The logged loss (averaged over ranks) is the single process's, step by step.
+    let losses = |name: &str| read_log(&dir.path().join(name)).unwrap().into_iter().map(|(s, v)| (s, v["loss"])).collect::<Vec<_>>();
+    let (l2, l1) = (losses("two"), losses("one"));
+    assert_eq!((l2.len(), l1.len()), (3, 3));
+    for ((s2, a), (s1, b)) in l2.iter().zip(&l1) {
+        assert_eq!(s2, s1);
+        assert!((a - b).abs() < 1e-4 * b.abs(), "step {s2}: loss {a} vs {b}");
+    }
+}
+
+#[test]
+fn a_killed_rank_stops_the_other_with_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let recipe = write_recipe(dir.path(), &manifest);
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let spawn = |rank: usize| {
+        Command::new(EGOSSL)
+            .args(["train", recipe.to_str().unwrap(), "--set", "run.epochs=1000", "--set", "run.name=killed"])
+            .envs([("MASTER_ADDR", "127.0.0.1".to_string()), ("MASTER_PORT", port.to_string()), ("RANK", rank.to_string()), ("WORLD_SIZE", "2".into()), ("EGOSSL_DIST_TIMEOUT_SEC", "60".into())])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (mut rank0, mut rank1) = (spawn(0), spawn(1));
+    let log = dir.path().join("killed/log.jsonl");
+    let start = Instant::now();
+    while std::fs::read_to_string(&log).map(|t| t.lines().count()).unwrap_or(0) < 2 {
+        assert!(start.elapsed() < Duration::from_secs(120), "training never started");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    rank1.kill().unwrap();
+    rank1.wait().unwrap();
+    let killed_at = Instant::now();
+    let status = loop {
+        if let Some(s) = rank0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(killed_at.elapsed() < Duration::from_secs(30), "rank 0 hangs after its peer died");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(rank0.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(!status.success());
+    assert!(stderr.contains("rank 0:") && stderr.contains("peer"), "{stderr}");
+}

@@ -150,3 +150,19 @@ fn a_killed_rank_stops_the_other_with_an_error() {
     assert!(!status.success());
     assert!(stderr.contains("rank 0:") && stderr.contains("peer"), "{stderr}");
 }
+
+#[test]
+fn torchrun_launches_ranks_with_its_agent_store() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let recipe = write_recipe(dir.path(), &manifest);
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
+    let out = Command::new(".deps/venv/bin/torchrun")
+        .args(["--nproc-per-node", "2", "--master-port", &port, "--no-python", EGOSSL, "train", recipe.to_str().unwrap(), "--set", "run.max_steps=2", "--set", "run.name=trun"])
+        .env("EGOSSL_DIST_TIMEOUT_SEC", "60")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "torchrun: {}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(read_log(&dir.path().join("trun")).unwrap().len(), 2);
+    assert!(checkpoint::resolve(&dir.path().join("trun")).unwrap().ends_with("step-00000002"));
+}

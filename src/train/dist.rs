@@ -254,7 +254,8 @@ impl Reduce for ProcessGroup {
 
 /// `egossl launch --nproc N -- ARGS`: runs N copies of this binary on this
 /// machine with torchrun's variables (MASTER_ADDR 127.0.0.1, a free
-/// MASTER_PORT unless given, RANK = LOCAL_RANK, WORLD_SIZE). When one rank
+/// MASTER_PORT unless given, RANK = LOCAL_RANK, WORLD_SIZE, and
+/// OMP_NUM_THREADS = cores / N unless set). When one rank
 /// fails the others are stopped after `grace`; the error names the rank.
 pub fn launch(nproc: usize, args: &[String], port: Option<u16>, grace: std::time::Duration) -> Result<()> {
     if nproc == 0 {
@@ -265,6 +266,9 @@ pub fn launch(nproc: usize, args: &[String], port: Option<u16>, grace: std::time
         None => std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port(),
     };
     let exe = std::env::current_exe().context("cannot find the egossl binary")?;
+    // As torchrun does: split the cores between ranks unless the user chose.
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = std::env::var("OMP_NUM_THREADS").unwrap_or_else(|_| (cores / nproc).max(1).to_string());
     let mut children = Vec::new();
     for rank in 0..nproc {
         let child = std::process::Command::new(&exe)
@@ -275,6 +279,7 @@ pub fn launch(nproc: usize, args: &[String], port: Option<u16>, grace: std::time
             .env("LOCAL_RANK", rank.to_string())
             .env("WORLD_SIZE", nproc.to_string())
             .env("LOCAL_WORLD_SIZE", nproc.to_string())
+            .env("OMP_NUM_THREADS", &threads)
             .spawn()
             .with_context(|| format!("cannot start rank {rank}"))?;
         children.push(Some(child));

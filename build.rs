@@ -8,6 +8,12 @@ use std::path::PathBuf;
 
 fn main() {
     println!("cargo:rerun-if-env-changed=LIBTORCH");
+    // libmujoco (mujoco-rs links it dynamically from MUJOCO_DYNAMIC_LINK_DIR).
+    println!("cargo:rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
+    if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
+        let dir = std::fs::canonicalize(&dir).unwrap_or_else(|_| PathBuf::from(&dir));
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
+    }
     // torch-sys (links = "tch") tells its dependents where libtorch lives.
     let lib_dir = std::env::var("DEP_TCH_LIBTORCH_LIB")
         .map(PathBuf::from)

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod config;
 pub mod data;
+pub mod eval;
 pub mod export;
 pub mod inspect;
 pub mod models;

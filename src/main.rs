@@ -179,6 +179,11 @@ enum Command {
         #[arg(last = true, required = true)]
         args: Vec<String>,
     },
+    /// FrankaKitchen: render views, run the scripted expert (docs/EVAL.md).
+    Kitchen {
+        #[command(subcommand)]
+        command: KitchenCommand,
+    },
     /// Look at data: counts, caption statistics, augmented crops.
     Data {
         #[command(subcommand)]
@@ -199,6 +204,27 @@ enum Command {
         /// Work folder for the demo's data.
         #[arg(long, default_value = "datasets/demo")]
         dir: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum KitchenCommand {
+    /// Render each view of a placement to PNGs (OUT_{view}.png) and time rendering.
+    Render {
+        #[arg(long)]
+        out: PathBuf,
+        /// Placement seed (kitchen offset + arm noise); none: the nominal scene.
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long, default_value_t = 224)]
+        size: usize,
+    },
+    /// The scripted expert's success rate over randomised starts.
+    Expert {
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON)]
+        horizon: usize,
     },
 }
 
@@ -304,6 +330,8 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
+        Command::Kitchen { command: KitchenCommand::Render { out, seed, size } } => kitchen_render(&out, seed, size)?,
+        Command::Kitchen { command: KitchenCommand::Expert { episodes, horizon } } => kitchen_expert(episodes, horizon)?,
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
         }
@@ -460,6 +488,50 @@ fn run_training(recipe: &Recipe, resume: Option<PathBuf>) -> Result<egossl::trai
     }
     println!("logs: {}/log.jsonl; TensorBoard: tensorboard --logdir {}", s.run_dir.display(), s.run_dir.join("tb").display());
     Ok(s)
+}
+
+fn kitchen_render(out: &Path, seed: Option<u64>, size: usize) -> Result<()> {
+    use egossl::eval::kitchen::{Kitchen, Placement, View};
+    let mut env = Kitchen::new(size)?;
+    env.reset(&seed.map(Placement::sample).unwrap_or_else(Placement::nominal));
+    let t = std::time::Instant::now();
+    let mut frames = 0;
+    for view in View::ALL {
+        let img = env.render(view)?;
+        let path = PathBuf::from(format!("{}_{}.png", out.display(), view.name()));
+        img.save(&path)?;
+        println!("wrote {}", path.display());
+    }
+    while t.elapsed().as_secs_f64() < 3.0 {
+        env.render(View::Front)?;
+        frames += 1;
+    }
+    println!("render: {:.1} fps at {size}x{size}", (frames + 3) as f64 / t.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn kitchen_expert(episodes: u64, horizon: usize) -> Result<()> {
+    use egossl::eval::expert::run_expert;
+    use egossl::eval::kitchen::{Kitchen, Placement};
+    let mut env = Kitchen::new(64)?;
+    let bar = indicatif::ProgressBar::new(episodes);
+    let (mut wins, mut steps, mut win_steps) = (0, 0, Vec::new());
+    let t = std::time::Instant::now();
+    let mut failures = Vec::new();
+    for seed in 0..episodes {
+        let ep = run_expert(&mut env, &Placement::sample(seed), horizon, |_, _| Ok(()))?;
+        steps += ep.steps;
+        if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: door {:.3} m", ep.max_opening)) }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    println!("expert: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
+    win_steps.sort();
+    if let (Some(lo), Some(hi)) = (win_steps.first(), win_steps.last()) {
+        println!("steps to success: median {}, range {lo}..{hi} (horizon {horizon})", win_steps[win_steps.len() / 2]);
+    }
+    failures.iter().take(10).for_each(|f| println!("  failed {f}"));
+    Ok(())
 }
 
 fn indent(text: &str) -> String {

@@ -1,0 +1,7 @@
+//! Evaluation on FrankaKitchen: the environment (`kitchen`), the scripted
+//! expert and its cached demonstrations (`expert`), the behaviour-cloning
+//! probe (`bc`) and the visual shifts (`shifts`). docs/EVAL.md has the protocol.
+
+pub mod expert;
+pub mod kitchen;
+pub mod shifts;

@@ -180,6 +180,15 @@ impl Encoder {
         Ok(Self { backbone, config, vs })
     }
 
+    /// The same architecture at random initialisation (seeded): the baseline eval compares against.
+    pub fn random_like(other: &Encoder, seed: i64) -> Result<Self> {
+        tch::manual_seed(seed);
+        let (vs, backbone) = Self::build(&other.config.model, other.device())?;
+        let source = BTreeMap::from([("random_init_seed".to_owned(), json!(seed))]);
+        let config = EncoderConfig::new(&other.config.model, backbone.embed_dim(), other.config.pooling, source)?;
+        Ok(Self { backbone, config, vs })
+    }
+
     pub fn device(&self) -> Device {
         self.vs.device()
     }

@@ -179,6 +179,31 @@ enum Command {
         #[arg(last = true, required = true)]
         args: Vec<String>,
     },
+    /// FrankaKitchen BC probe + shift suite on encoders (runs, checkpoints, encoder folders); docs/EVAL.md.
+    Eval {
+        /// Runs, checkpoints or encoder folders to compare.
+        #[arg(required = true)]
+        sources: Vec<PathBuf>,
+        /// quick (CPU: 1 seed, 5 demos, left view, 1000 BC steps, 5 episodes per shift) or r3m (the full grid).
+        #[arg(long, default_value = "quick")]
+        protocol: String,
+        /// Results folder (results.json, report.md, figure2.png, cells/).
+        #[arg(long, default_value = "eval")]
+        out: PathBuf,
+        /// Cached expert demonstrations.
+        #[arg(long, default_value = "datasets/kitchen_demos")]
+        demos: PathBuf,
+        /// Also evaluate the first encoder's architecture at random init.
+        #[arg(long)]
+        random_baseline: bool,
+        /// Override the protocol's BC steps / episodes (for short checks).
+        #[arg(long)]
+        bc_steps: Option<usize>,
+        #[arg(long)]
+        episodes: Option<usize>,
+        #[arg(long, value_enum, num_args = 1..)]
+        shifts: Option<Vec<egossl::eval::shifts::Shift>>,
+    },
     /// FrankaKitchen: render views, run the scripted expert (docs/EVAL.md).
     Kitchen {
         #[command(subcommand)]
@@ -218,6 +243,9 @@ enum KitchenCommand {
         seed: Option<u64>,
         #[arg(long, default_value_t = 224)]
         size: usize,
+        /// A visual shift to apply first.
+        #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
+        shift: egossl::eval::shifts::Shift,
     },
     /// The scripted expert's success rate over randomised starts.
     Expert {
@@ -330,7 +358,17 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
-        Command::Kitchen { command: KitchenCommand::Render { out, seed, size } } => kitchen_render(&out, seed, size)?,
+        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts } => {
+            let mut p = egossl::eval::protocol::Protocol::by_name(&protocol)?;
+            p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
+            p.eval_every = p.eval_every.min(p.bc_steps);
+            p.episodes = episodes.unwrap_or(p.episodes);
+            if let Some(s) = shifts {
+                p.shifts = s;
+            }
+            eval_command(&sources, &p, &out, &demos, random_baseline)?;
+        }
+        Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => kitchen_render(&out, seed, size, shift)?,
         Command::Kitchen { command: KitchenCommand::Expert { episodes, horizon } } => kitchen_expert(episodes, horizon)?,
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
@@ -490,10 +528,43 @@ fn run_training(recipe: &Recipe, resume: Option<PathBuf>) -> Result<egossl::trai
     Ok(s)
 }
 
-fn kitchen_render(out: &Path, seed: Option<u64>, size: usize) -> Result<()> {
+fn encoder_name(path: &Path) -> String {
+    let name: String = path.components().rev().take(3).map(|c| c.as_os_str().to_string_lossy().into_owned()).filter(|c| c != "ckpt" && !c.starts_with("step-")).take(1).collect();
+    name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool) -> Result<()> {
+    use egossl::eval::protocol;
+    use egossl::export::{Encoder, Network};
+    let device = egossl::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
+    let mut encoders = Vec::new();
+    for s in sources {
+        encoders.push((encoder_name(s), Encoder::load(s, device, Network::Teacher, None)?));
+    }
+    if random_baseline {
+        let random = Encoder::random_like(&encoders[0].1, 0)?;
+        encoders.push((format!("{}_random_init", encoders[0].0), random));
+    }
+    let t = std::time::Instant::now();
+    let results = protocol::run(&encoders, p, &demos.join(format!("size{}", p.image_size)), out, true)?;
+    let table = protocol::figure2(&results, &p.shifts);
+    let md = protocol::markdown_table(&table);
+    std::fs::create_dir_all(out)?;
+    egossl::util::write_atomic(&out.join("results.json"), serde_json::to_string_pretty(&serde_json::json!({"protocol": p, "runs": results}))?.as_bytes())?;
+    let report = format!("# Sliding door, protocol `{}`\n\nMax success (%) over evaluations; mean ± standard error over seeds {:?} after averaging demo counts {:?} and views {:?}; {} episodes per evaluation.\n\n{md}\n![figure 2](figure2.png)\n", p.name, p.seeds, p.demo_counts, p.views, p.episodes);
+    egossl::util::write_atomic(&out.join("report.md"), report.as_bytes())?;
+    protocol::bar_plot(&table, &out.join("figure2.png"))?;
+    println!("{md}");
+    println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());
+    Ok(())
+}
+
+fn kitchen_render(out: &Path, seed: Option<u64>, size: usize, shift: egossl::eval::shifts::Shift) -> Result<()> {
     use egossl::eval::kitchen::{Kitchen, Placement, View};
     let mut env = Kitchen::new(size)?;
     env.reset(&seed.map(Placement::sample).unwrap_or_else(Placement::nominal));
+    let baseline = egossl::eval::shifts::Baseline::of(&env);
+    egossl::eval::shifts::apply(&mut env, &baseline, shift)?;
     let t = std::time::Instant::now();
     let mut frames = 0;
     for view in View::ALL {

@@ -54,11 +54,11 @@ impl View {
 
     /// Free camera: lookat, distance, azimuth, elevation.
     fn camera(self) -> ([f64; 3], f64, f64, f64) {
-        let lookat = [-0.05, 0.55, 2.25];
+        let lookat = [0.1, 0.7, 2.35];
         match self {
-            View::Front => (lookat, 1.9, 90.0, -15.0),
-            View::Left => (lookat, 2.0, 125.0, -20.0),
-            View::Right => (lookat, 2.0, 55.0, -20.0),
+            View::Front => (lookat, 2.2, 90.0, -12.0),
+            View::Left => (lookat, 2.3, 125.0, -18.0),
+            View::Right => (lookat, 2.3, 55.0, -18.0),
         }
     }
 
@@ -129,7 +129,7 @@ impl Kitchen {
     }
 
     pub fn from_xml(xml: &Path, image_size: usize) -> Result<Self> {
-        let mut model = Box::new(MjModel::from_xml(xml).map_err(|e| anyhow!("{}: {e}", xml.display()))?);
+        let mut model = Box::new(load_scene(xml)?);
         Self::make_cheap_to_render(&mut model);
         let desk_body = id(&model, MjtObjBase::mjOBJ_BODY, "desk")?;
         let desk_pos = model.body_pos()[desk_body];
@@ -233,6 +233,24 @@ impl Kitchen {
         let size = self.image_size as u32;
         image::RgbImage::from_raw(size, size, rgb.to_vec()).context("frame size")
     }
+}
+
+/// Compiles the scene with egossl's tile material added (for the `tile` shift).
+fn load_scene(xml: &Path) -> Result<MjModel> {
+    use mujoco_rs::wrappers::mj_editing::MjtBuiltin;
+    use mujoco_rs::wrappers::mj_model::{MjtTexture, MjtTextureRoleBase};
+    let mut spec = MjSpec::from_xml(xml).map_err(|e| anyhow!("{}: {e}", xml.display()))?;
+    spec.add_texture()
+        .with_name(super::shifts::TILE_MATERIAL)
+        .with_type(MjtTexture::mjTEXTURE_CUBE)
+        .with_builtin(MjtBuiltin::mjBUILTIN_CHECKER)
+        .with_rgb1([0.93, 0.92, 0.88])
+        .with_rgb2([0.45, 0.5, 0.55])
+        .with_width(64)
+        .with_height(64);
+    let material = spec.add_material().with_name(super::shifts::TILE_MATERIAL).with_texrepeat([3.0, 3.0]);
+    material.set_texture(MjtTextureRoleBase::mjTEXROLE_RGB, super::shifts::TILE_MATERIAL);
+    spec.compile().map_err(|e| anyhow!("{}: {e}", xml.display()))
 }
 
 /// The success rule: the door at least 75% of the way to 0.44 m.

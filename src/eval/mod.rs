@@ -2,6 +2,8 @@
 //! expert and its cached demonstrations (`expert`), the behaviour-cloning
 //! probe (`bc`) and the visual shifts (`shifts`). docs/EVAL.md has the protocol.
 
+pub mod bc;
 pub mod expert;
 pub mod kitchen;
+pub mod protocol;
 pub mod shifts;

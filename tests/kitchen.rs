@@ -1,0 +1,143 @@
+//! FrankaKitchen on real MuJoCo: the scene, the expert, the success rule,
+//! the shifts' pixels, BC fitting and the Figure-2 aggregation.
+
+use egossl::eval::bc::{rows, Policy};
+use egossl::eval::expert::run_expert;
+use egossl::eval::kitchen::{is_success, Kitchen, Placement, View, HORIZON, SUCCESS_OPENING};
+use egossl::eval::protocol::{figure2, markdown_table, RunResult};
+use egossl::eval::shifts::{self, Baseline, Shift};
+use tch::Tensor;
+
+#[test]
+fn the_expert_opens_the_door_and_its_replay_fails_elsewhere() {
+    let mut env = Kitchen::new(64).unwrap();
+    assert!(env.door_opening().abs() < 1e-6, "door starts closed");
+    let mut actions = Vec::new();
+    let a = Placement { kitchen_xy: [0.05, 0.035], arm_noise: [0.0; 7] };
+    let ep = run_expert(&mut env, &a, HORIZON, |_, act| {
+        actions.push(*act);
+        Ok(())
+    })
+    .unwrap();
+    assert!(ep.success && env.door_opening() >= SUCCESS_OPENING, "expert failed: {ep:?}");
+    for seed in [3, 4] {
+        let ep = run_expert(&mut env, &Placement::sample(seed), HORIZON, |_, _| Ok(())).unwrap();
+        assert!(ep.success, "seed {seed}: {ep:?}");
+    }
+    // The same actions, open loop, with the kitchen elsewhere.
+    env.reset(&Placement { kitchen_xy: [-0.05, -0.035], arm_noise: [0.0; 7] });
+    for act in &actions {
+        env.step(act);
+    }
+    assert!(!env.success(), "replay succeeded at {:.3} m", env.door_opening());
+}
+
+#[test]
+fn success_is_decided_at_75_percent_of_the_goal() {
+    assert!(!is_success(0.329) && is_success(0.331) && (SUCCESS_OPENING - 0.33).abs() < 1e-12);
+    let mut env = Kitchen::new(64).unwrap();
+    for (opening, expected) in [(0.32, false), (0.34, true)] {
+        env.reset(&Placement::nominal());
+        env.data.qpos_mut()[19] = opening;
+        env.data.forward();
+        assert_eq!(env.success(), expected, "door at {opening}");
+    }
+}
+
+fn pixels(img: &image::RgbImage) -> Vec<[f32; 3]> {
+    img.pixels().map(|p| [p[0] as f32, p[1] as f32, p[2] as f32]).collect()
+}
+
+fn changed(a: &image::RgbImage, b: &image::RgbImage) -> Vec<bool> {
+    pixels(a).iter().zip(pixels(b)).map(|(x, y)| (0..3).map(|c| (x[c] - y[c]).abs()).sum::<f32>() > 24.0).collect()
+}
+
+#[test]
+fn shifts_change_the_pixels_they_should() {
+    let mut env = Kitchen::new(96).unwrap();
+    env.reset(&Placement::nominal());
+    let baseline = Baseline::of(&env);
+    let view = View::Left;
+    let plain = env.render(view).unwrap();
+    // The door's pixels, found independently: paint the door geom magenta.
+    let door = env.door_geom;
+    // SAFETY: -1 (no material) is valid for any geom.
+    unsafe { env.model_mut().geom_matid_mut()[door] = -1 };
+    let rgba = env.model().geom_rgba()[door];
+    env.model_mut().geom_rgba_mut()[door] = [1.0, 0.0, 1.0, 1.0];
+    let painted = env.render(view).unwrap();
+    env.model_mut().geom_rgba_mut()[door] = rgba;
+    shifts::apply(&mut env, &baseline, Shift::None).unwrap();
+    let door_mask = changed(&plain, &painted);
+    let n = door_mask.len();
+    let door_pixels = door_mask.iter().filter(|&&m| m).count();
+    assert!(door_pixels > n / 50, "the door covers only {door_pixels} of {n} pixels");
+    let near_door: Vec<bool> = (0..n)
+        .map(|i| {
+            let (x, y) = ((i % 96) as i64, (i / 96) as i64);
+            (-2..=2).any(|dy| (-2..=2).any(|dx| {
+                let (u, v) = (x + dx, y + dy);
+                (0..96).contains(&u) && (0..96).contains(&v) && door_mask[(v * 96 + u) as usize]
+            }))
+        })
+        .collect();
+    for shift in Shift::ALL.into_iter().filter(|s| *s != Shift::None) {
+        shifts::apply(&mut env, &baseline, shift).unwrap();
+        let img = env.render(view).unwrap();
+        shifts::apply(&mut env, &baseline, Shift::None).unwrap();
+        let diff = changed(&plain, &img);
+        let total = diff.iter().filter(|&&d| d).count();
+        if shift.is_texture() {
+            let outside = diff.iter().zip(&near_door).filter(|(d, m)| **d && !**m).count();
+            let inside = diff.iter().zip(&door_mask).filter(|(d, m)| **d && **m).count();
+            assert!(inside > door_pixels / 4, "{shift:?}: only {inside} of {door_pixels} door pixels changed");
+            assert!(outside < n / 200, "{shift:?}: {outside} pixels changed outside the door");
+        } else {
+            assert!(total > n / 5, "{shift:?}: only {total} of {n} pixels changed");
+        }
+    }
+    assert!(env.render(view).unwrap() == plain, "shifts did not restore the scene");
+}
+
+#[test]
+fn bc_overfits_a_handful_of_frames() {
+    tch::manual_seed(0);
+    let x = Tensor::randn([24, 40], (tch::Kind::Float, tch::Device::Cpu));
+    let targets: Vec<[f64; 9]> = (0..24).map(|i| std::array::from_fn(|j| ((i * 9 + j) as f64 * 0.37).sin() * 0.8)).collect();
+    let y = rows(&targets);
+    let policy = Policy::new(40, 0);
+    let mut losses = Vec::new();
+    policy.fit(&x, &y, 1500, 24, 1e-3, 1, |_, loss, _| {
+        losses.push(loss);
+        Ok(())
+    })
+    .unwrap();
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    assert!(first > 0.2, "initial loss {first} (outputs start near zero: ~mean(y^2) = 0.32)");
+    assert!(last < 0.01, "BC did not overfit 24 rows: loss {first} -> {last}");
+}
+
+#[test]
+fn figure2_averages_demos_and_views_then_takes_mean_and_se_over_seeds() {
+    let r = |seed, demos, view, shift, s| RunResult { encoder: "dino".into(), seed, demos, view, shift, curve: vec![(1000, s)], max_success: s };
+    let results = vec![
+        r(0, 5, View::Left, Shift::None, 0.4),
+        r(0, 10, View::Left, Shift::None, 0.8),
+        r(1, 5, View::Left, Shift::None, 0.2),
+        r(1, 10, View::Left, Shift::None, 0.2),
+        r(0, 5, View::Left, Shift::Wood, 0.1),
+        r(0, 10, View::Left, Shift::Wood, 0.3),
+        r(1, 5, View::Left, Shift::Wood, 0.0),
+        r(1, 10, View::Left, Shift::Wood, 0.0),
+    ];
+    let table = figure2(&results, &[Shift::None, Shift::Wood]);
+    let cols = &table[0].1;
+    // none: seed means 0.6 and 0.2 -> mean 0.4, s.e. = sd / sqrt(2) = 0.28284 / 1.41421 = 0.2.
+    assert!((cols[0].1 - 0.4).abs() < 1e-12 && (cols[0].2 - 0.2).abs() < 1e-12, "{cols:?}");
+    // wood: 0.2 and 0.0 -> 0.1 +- 0.1; mean over shifts = wood alone.
+    assert!((cols[1].1 - 0.1).abs() < 1e-12 && (cols[1].2 - 0.1).abs() < 1e-12);
+    assert_eq!(cols[2].0, "mean_shifted");
+    assert!((cols[2].1 - 0.1).abs() < 1e-12);
+    let md = markdown_table(&table);
+    assert!(md.contains("| dino | 40.0 ± 20.0 | 10.0 ± 10.0 | 10.0 ± 10.0 |"), "{md}");
+}

@@ -184,7 +184,7 @@ enum Command {
         /// Runs, checkpoints or encoder folders to compare.
         #[arg(required = true)]
         sources: Vec<PathBuf>,
-        /// quick (CPU: 1 seed, 5 demos, left view, 1000 BC steps, 5 episodes per shift) or r3m (the full grid).
+        /// quick (CPU: 1 seed, 5 demos, left view, 1000 BC steps, 4 episodes per shift) or r3m (the full grid).
         #[arg(long, default_value = "quick")]
         protocol: String,
         /// Results folder (results.json, report.md, figure2.png, cells/).
@@ -461,6 +461,8 @@ fn demo(dir: &Path) -> Result<()> {
     for label in ["shape", "colour", "verb"] {
         probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() })?;
     }
+    println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init");
+    eval_command(&[run], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true)?;
     Ok(())
 }
 
@@ -555,6 +557,10 @@ fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: 
     egossl::util::write_atomic(&out.join("report.md"), report.as_bytes())?;
     protocol::bar_plot(&table, &out.join("figure2.png"))?;
     println!("{md}");
+    let (steps, nanos) = (egossl::eval::bc::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed), egossl::eval::bc::ROLLOUT_NANOS.load(std::sync::atomic::Ordering::Relaxed));
+    if steps > 0 {
+        println!("closed-loop rollouts: {steps} env steps at {:.1} steps/s (render + encoder + policy + physics)", steps as f64 / (nanos as f64 * 1e-9));
+    }
     println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());
     Ok(())
 }

@@ -95,9 +95,14 @@ pub fn rows(v: &[[f64; 9]]) -> Tensor {
     Tensor::from_slice(&flat).view([v.len() as i64, 9])
 }
 
+/// Closed-loop env steps taken and nanoseconds spent in them (render + encoder + policy + physics), process-wide.
+pub static ROLLOUT_STEPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+pub static ROLLOUT_NANOS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
 /// One closed-loop episode of the policy from `placement` (the scene's shift already applied).
 pub fn rollout(env: &mut Kitchen, encoder: &Encoder, policy: &Policy, view: View, placement: &Placement, horizon: usize) -> Result<Episode> {
     env.reset(placement);
+    let started = std::time::Instant::now();
     let mut max_opening = env.door_opening();
     for _ in 0..horizon {
         let frame = env.render(view)?;
@@ -111,5 +116,8 @@ pub fn rollout(env: &mut Kitchen, encoder: &Encoder, policy: &Policy, view: View
             break;
         }
     }
+    use std::sync::atomic::Ordering::Relaxed;
+    ROLLOUT_STEPS.fetch_add(env.steps as u64, Relaxed);
+    ROLLOUT_NANOS.fetch_add(started.elapsed().as_nanos() as u64, Relaxed);
     Ok(Episode { success: env.success(), steps: env.steps, max_opening })
 }

@@ -50,9 +50,9 @@ impl Protocol {
         }
     }
 
-    /// CPU-sized: 1 seed, 5 demos, the left view, 1000 BC steps, one evaluation of 5 episodes per shift.
+    /// CPU-sized: 1 seed, 5 demos, the left view, 1000 BC steps, one evaluation of 4 episodes per shift.
     pub fn quick() -> Self {
-        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![5], views: vec![View::Left], bc_steps: 1000, eval_every: 1000, episodes: 5, image_size: 128, ..Self::r3m() }
+        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![5], views: vec![View::Left], bc_steps: 1000, eval_every: 1000, episodes: 4, image_size: 128, ..Self::r3m() }
     }
 
     pub fn by_name(name: &str) -> Result<Self> {

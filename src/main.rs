@@ -204,6 +204,26 @@ enum Command {
         #[arg(long, value_enum, num_args = 1..)]
         shifts: Option<Vec<egossl::eval::shifts::Shift>>,
     },
+    /// Per-head heat maps of a ViT's last-block CLS attention on a frame (an image, or a kitchen view with a shift).
+    Attention {
+        /// A run, checkpoint or encoder folder with a ViT.
+        source: PathBuf,
+        /// An image file; without it, a FrankaKitchen frame.
+        #[arg(long)]
+        image: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = egossl::eval::kitchen::View::Left)]
+        view: egossl::eval::kitchen::View,
+        #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
+        shift: egossl::eval::shifts::Shift,
+        /// Placement seed of the kitchen frame.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Show only the patches holding this fraction of each head's mass (DINO shows 0.6).
+        #[arg(long)]
+        threshold: Option<f64>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// FrankaKitchen: render views, run the scripted expert (docs/EVAL.md).
     Kitchen {
         #[command(subcommand)]
@@ -368,6 +388,7 @@ fn main() -> Result<()> {
             }
             eval_command(&sources, &p, &out, &demos, random_baseline)?;
         }
+        Command::Attention { source, image, view, shift, seed, threshold, out } => attention(&source, image.as_deref(), view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => kitchen_render(&out, seed, size, shift)?,
         Command::Kitchen { command: KitchenCommand::Expert { episodes, horizon } } => kitchen_expert(episodes, horizon)?,
         Command::Launch { nproc, master_port, args } => {
@@ -562,6 +583,34 @@ fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: 
         println!("closed-loop rollouts: {steps} env steps at {:.1} steps/s (render + encoder + policy + physics)", steps as f64 / (nanos as f64 * 1e-9));
     }
     println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());
+    Ok(())
+}
+
+fn attention(source: &Path, image: Option<&Path>, view: egossl::eval::kitchen::View, shift: egossl::eval::shifts::Shift, seed: u64, threshold: Option<f64>, out: &Path) -> Result<()> {
+    use egossl::eval::{attention as att, kitchen, shifts};
+    let encoder = egossl::export::Encoder::load(source, tch::Device::Cpu, egossl::export::Network::Teacher, None)?;
+    let size = encoder.config.model.img_size as u32;
+    let (frame, door) = match image {
+        Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None),
+        None => {
+            let mut env = kitchen::Kitchen::new(224)?;
+            env.reset(&kitchen::Placement::sample(seed));
+            let baseline = shifts::Baseline::of(&env);
+            shifts::apply(&mut env, &baseline, shift)?;
+            let mask = att::door_mask(&mut env, view)?;
+            (env.render(view)?, Some(att::mask_to_input(&mask, 224, size)))
+        }
+    };
+    let maps = att::cls_attention(&encoder, &frame)?;
+    att::heatmap_grid(&frame, &maps, threshold).save(out)?;
+    println!("wrote {} (frame, then heads 0..{})", out.display(), maps.size()[0] - 1);
+    if let Some(mask) = door {
+        let mut ranked: Vec<(usize, f64)> = att::mass_on(&maps, &mask).into_iter().enumerate().collect();
+        ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let door_share = mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
+        println!("heads by attention mass on the door ({:.1}% of the pixels):", 100.0 * door_share);
+        ranked.iter().for_each(|(h, m)| println!("  head {h}: {:.1}%", 100.0 * m));
+    }
     Ok(())
 }
 

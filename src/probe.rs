@@ -37,16 +37,22 @@ pub struct ProbeResult {
 /// Resize so the short side is size * 256 / 224, centre-crop size (the R3M
 /// eval protocol at any size), normalise: [3, size, size] floats.
 pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
+    let crop = eval_crop(img, size);
+    let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
+    let mut out = Vec::with_capacity(pixels.len());
+    normalise_into(&pixels, &mut out);
+    out
+}
+
+/// The geometric part of eval preprocessing: resize the short side to
+/// size * 256 / 224, centre-crop size x size.
+pub fn eval_crop(img: &image::RgbImage, size: u32) -> image::RgbImage {
     let short = (size as f32 * 256.0 / 224.0).round() as u32;
     let (w, h) = img.dimensions();
     let scale = short as f32 / w.min(h) as f32;
     let (rw, rh) = (((w as f32 * scale).round() as u32).max(size), ((h as f32 * scale).round() as u32).max(size));
     let resized = imageops::resize(img, rw, rh, FilterType::CatmullRom);
-    let crop = imageops::crop_imm(&resized, (rw - size) / 2, (rh - size) / 2, size, size).to_image();
-    let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
-    let mut out = Vec::with_capacity(pixels.len());
-    normalise_into(&pixels, &mut out);
-    out
+    imageops::crop_imm(&resized, (rw - size) / 2, (rh - size) / 2, size, size).to_image()
 }
 
 /// The label a clip's caption gives: `shape` / `colour` of the narrated

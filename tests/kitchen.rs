@@ -59,16 +59,8 @@ fn shifts_change_the_pixels_they_should() {
     let baseline = Baseline::of(&env);
     let view = View::Left;
     let plain = env.render(view).unwrap();
-    // The door's pixels, found independently: paint the door geom magenta.
-    let door = env.door_geom;
-    // SAFETY: -1 (no material) is valid for any geom.
-    unsafe { env.model_mut().geom_matid_mut()[door] = -1 };
-    let rgba = env.model().geom_rgba()[door];
-    env.model_mut().geom_rgba_mut()[door] = [1.0, 0.0, 1.0, 1.0];
-    let painted = env.render(view).unwrap();
-    env.model_mut().geom_rgba_mut()[door] = rgba;
-    shifts::apply(&mut env, &baseline, Shift::None).unwrap();
-    let door_mask = changed(&plain, &painted);
+    // The door's pixels, found independently of the shifts: paint the door geom magenta.
+    let door_mask = egossl::eval::attention::door_mask(&mut env, view).unwrap();
     let n = door_mask.len();
     let door_pixels = door_mask.iter().filter(|&&m| m).count();
     assert!(door_pixels > n / 50, "the door covers only {door_pixels} of {n} pixels");
@@ -140,4 +132,18 @@ fn figure2_averages_demos_and_views_then_takes_mean_and_se_over_seeds() {
     assert!((cols[2].1 - 0.1).abs() < 1e-12);
     let md = markdown_table(&table);
     assert!(md.contains("| dino | 40.0 ± 20.0 | 10.0 ± 10.0 | 10.0 ± 10.0 |"), "{md}");
+}
+
+#[test]
+fn attention_top_mass_and_door_mass_follow_their_definitions() {
+    use egossl::eval::attention::{mass_on, top_mass_mask};
+    // One head over 2 x 2 pixels: 0.5, 0.3, 0.15, 0.05.
+    let maps = Tensor::from_slice(&[0.5f32, 0.3, 0.15, 0.05]).view([1, 2, 2]);
+    // 60% of the mass needs the two largest pixels (0.5 alone is < 0.6).
+    let keep = Vec::<f32>::try_from(top_mass_mask(&maps, 0.6).flatten(0, -1)).unwrap();
+    assert_eq!(keep, [1.0, 1.0, 0.0, 0.0]);
+    let keep = Vec::<f32>::try_from(top_mass_mask(&maps, 0.9).flatten(0, -1)).unwrap();
+    assert_eq!(keep, [1.0, 1.0, 1.0, 0.0]);
+    let on = mass_on(&maps, &[false, true, true, false]);
+    assert!((on[0] - 0.45).abs() < 1e-6, "{on:?}");
 }

@@ -2,6 +2,7 @@
 //! expert and its cached demonstrations (`expert`), the behaviour-cloning
 //! probe (`bc`) and the visual shifts (`shifts`). docs/EVAL.md has the protocol.
 
+pub mod attention;
 pub mod bc;
 pub mod expert;
 pub mod kitchen;

@@ -1,0 +1,93 @@
+//! Attention of a ViT's last block: per-head heat maps of the CLS token's
+//! attention over the patches (bilinear upsampling to the frame, optionally
+//! only the patches holding the top 60% of the mass, as DINO shows them),
+//! and a ranking of heads by how much of their mass falls on the sliding
+//! door, whose pixels are found by painting the door geom in the renderer
+//! (what the seed paper picked by eye).
+
+use anyhow::{bail, Result};
+use tch::{Device, Kind, Tensor};
+
+use super::kitchen::{Kitchen, View};
+use crate::export::Encoder;
+
+/// CLS attention per head over the frame, upsampled: [heads, S, S], each head summing to 1.
+pub fn cls_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tensor> {
+    let Some(vit) = encoder.backbone.vit() else { bail!("attention maps need a ViT encoder") };
+    let size = encoder.config.model.img_size;
+    let input = Tensor::from_slice(&crate::probe::eval_preprocess(frame, size as u32)).view([1, 3, size, size]).to_device(encoder.device());
+    let out = tch::no_grad(|| vit.forward_full(&input, false, true));
+    let attn = out.last_attention.expect("asked for attention").to(Device::Cpu); // [1, H, 1+N, 1+N]
+    let heads = attn.size()[1];
+    let grid = ((attn.size()[2] - 1) as f64).sqrt() as i64;
+    let cls = attn.select(0, 0).select(1, 0).narrow(1, 1, grid * grid); // [H, N]
+    let maps = cls.view([1, heads, grid, grid]).upsample_bilinear2d([size, size], false, None, None).squeeze_dim(0);
+    let sums = maps.sum_dim_intlist([1i64, 2].as_slice(), true, Kind::Float);
+    Ok(maps / sums)
+}
+
+/// Keeps, per head, the smallest set of pixels holding `mass` of the attention (1 there, 0 elsewhere).
+pub fn top_mass_mask(maps: &Tensor, mass: f64) -> Tensor {
+    let (h, s) = (maps.size()[0], maps.size()[1]);
+    let flat = maps.view([h, s * s]);
+    let (sorted, order) = flat.sort(1, true);
+    let keep_sorted = (sorted.cumsum(1, Kind::Float) - &sorted).lt(mass).to_kind(Kind::Float);
+    Tensor::zeros_like(&flat).scatter(1, &order, &keep_sorted).view([h, s, s])
+}
+
+/// A frame-sized mask brought to the encoder's input geometry (eval crop at `size`).
+pub fn mask_to_input(mask: &[bool], frame_size: u32, size: u32) -> Vec<bool> {
+    let img = image::RgbImage::from_fn(frame_size, frame_size, |x, y| {
+        let v = if mask[(y * frame_size + x) as usize] { 255 } else { 0 };
+        image::Rgb([v, v, v])
+    });
+    crate::probe::eval_crop(&img, size).pixels().map(|p| p[0] > 127).collect()
+}
+
+/// Fraction of each head's attention on the pixels where `mask` (S x S booleans) is true.
+pub fn mass_on(maps: &Tensor, mask: &[bool]) -> Vec<f64> {
+    let s = maps.size()[1];
+    let m = Tensor::from_slice(&mask.iter().map(|&b| b as i32 as f32).collect::<Vec<_>>()).view([1, s, s]);
+    let on = (maps * m).sum_dim_intlist([1i64, 2].as_slice(), false, Kind::Float);
+    Vec::<f32>::try_from(on).unwrap_or_default().into_iter().map(|v| v as f64).collect()
+}
+
+/// The door's pixels in `view` (at the env's frame size): where painting
+/// the door geom magenta changes the frame.
+pub fn door_mask(env: &mut Kitchen, view: View) -> Result<Vec<bool>> {
+    let door = env.door_geom;
+    let (matid, rgba) = (env.model().geom_matid()[door], env.model().geom_rgba()[door]);
+    let plain = env.render(view)?;
+    // SAFETY: -1 (no material) and the saved id are valid material indices.
+    unsafe { env.model_mut().geom_matid_mut()[door] = -1 };
+    env.model_mut().geom_rgba_mut()[door] = [1.0, 0.0, 1.0, 1.0];
+    let painted = env.render(view)?;
+    unsafe { env.model_mut().geom_matid_mut()[door] = matid };
+    env.model_mut().geom_rgba_mut()[door] = rgba;
+    Ok(plain.pixels().zip(painted.pixels()).map(|(a, b)| (0..3).map(|c| (a[c] as i32 - b[c] as i32).abs()).sum::<i32>() > 24).collect())
+}
+
+/// A PNG row: the frame, then one tile per head (frame darkened, attention in red).
+pub fn heatmap_grid(frame: &image::RgbImage, maps: &Tensor, threshold: Option<f64>) -> image::RgbImage {
+    let (h, s) = (maps.size()[0], maps.size()[1] as u32);
+    let base = crate::probe::eval_crop(frame, s);
+    let shown = match threshold {
+        Some(mass) => maps * top_mass_mask(maps, mass),
+        None => maps.shallow_clone(),
+    };
+    let mut sheet = image::RgbImage::new(s * (h as u32 + 1), s);
+    image::imageops::replace(&mut sheet, &base, 0, 0);
+    for head in 0..h {
+        let m = shown.get(head);
+        let peak = m.max().double_value(&[]).max(1e-12);
+        let values = Vec::<f32>::try_from(m.flatten(0, -1)).unwrap_or_default();
+        let tile = image::RgbImage::from_fn(s, s, |x, y| {
+            let a = (values[(y * s + x) as usize] as f64 / peak).clamp(0.0, 1.0);
+            let p = base.get_pixel(x, y);
+            let dim = |c: u8| (c as f64 * 0.35) as u8;
+            image::Rgb([(dim(p[0]) as f64 + a * 255.0).min(255.0) as u8, dim(p[1]), dim(p[2])])
+        });
+        image::imageops::replace(&mut sheet, &tile, (s * (head as u32 + 1)) as i64, 0);
+    }
+    sheet
+}

@@ -189,6 +189,19 @@ impl Encoder {
         Ok(Self { backbone, config, vs })
     }
 
+    /// The seed paper's head masking: zero the q/k/v weights of every head of
+    /// the last block but those in `keep` (ViT only).
+    pub fn keep_last_block_heads(&mut self, keep: &[i64]) -> Result<()> {
+        let Some(vit) = self.backbone.vit() else { bail!("head masking needs a ViT") };
+        vit.mask_heads(vit.num_blocks() - 1, keep);
+        self.config.source.insert("kept_heads".into(), json!(keep));
+        Ok(())
+    }
+
+    pub fn heads(&self) -> Option<i64> {
+        self.backbone.vit().map(|_| self.config.embed_dim / 64)
+    }
+
     pub fn device(&self) -> Device {
         self.vs.device()
     }

@@ -203,6 +203,10 @@ enum Command {
         episodes: Option<usize>,
         #[arg(long, value_enum, num_args = 1..)]
         shifts: Option<Vec<egossl::eval::shifts::Shift>>,
+        /// Figure 3: also each ViT with only its door-attending last-block head kept (ranked on the
+        /// left view of placement 0), and with one other head kept at random.
+        #[arg(long)]
+        head_masking: bool,
     },
     /// Per-head heat maps of a ViT's last-block CLS attention on a frame (an image, or a kitchen view with a shift).
     Attention {
@@ -378,7 +382,7 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
-        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts } => {
+        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts, head_masking } => {
             let mut p = egossl::eval::protocol::Protocol::by_name(&protocol)?;
             p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
             p.eval_every = p.eval_every.min(p.bc_steps);
@@ -386,7 +390,7 @@ fn main() -> Result<()> {
             if let Some(s) = shifts {
                 p.shifts = s;
             }
-            eval_command(&sources, &p, &out, &demos, random_baseline)?;
+            eval_command(&sources, &p, &out, &demos, random_baseline, head_masking)?;
         }
         Command::Attention { source, image, view, shift, seed, threshold, out } => attention(&source, image.as_deref(), view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => kitchen_render(&out, seed, size, shift)?,
@@ -483,7 +487,7 @@ fn demo(dir: &Path) -> Result<()> {
         probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() })?;
     }
     println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init");
-    eval_command(&[run], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true)?;
+    eval_command(&[run], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
     Ok(())
 }
 
@@ -556,13 +560,31 @@ fn encoder_name(path: &Path) -> String {
     name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
 }
 
-fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool) -> Result<()> {
+fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
     use egossl::eval::protocol;
     use egossl::export::{Encoder, Network};
     let device = egossl::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
     let mut encoders = Vec::new();
     for s in sources {
         encoders.push((encoder_name(s), Encoder::load(s, device, Network::Teacher, None)?));
+    }
+    if head_masking {
+        let mut env = egossl::eval::kitchen::Kitchen::new(p.image_size)?;
+        env.reset(&egossl::eval::kitchen::Placement::sample(0));
+        for s in sources {
+            let encoder = Encoder::load(s, device, Network::Teacher, None)?;
+            let Some(heads) = encoder.heads() else { continue };
+            let ranked = egossl::eval::attention::rank_heads_on_door(&encoder, &mut env, egossl::eval::kitchen::View::Left)?;
+            let best = ranked[0].0 as i64;
+            let others: Vec<i64> = (0..heads).filter(|h| *h != best).collect();
+            let other = others[rand::Rng::gen_range(&mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0), 0..others.len())];
+            println!("[eval] {}: door-attending head {best} ({:.1}% of its mass on the door), random other head {other}", encoder_name(s), 100.0 * ranked[0].1);
+            for (keep, label) in [(best, "door_head"), (other, "random_head")] {
+                let mut masked = Encoder::load(s, device, Network::Teacher, None)?;
+                masked.keep_last_block_heads(&[keep])?;
+                encoders.push((format!("{}_{label}{keep}", encoder_name(s)), masked));
+            }
+        }
     }
     if random_baseline {
         let random = Encoder::random_like(&encoders[0].1, 0)?;

@@ -215,12 +215,8 @@ pub fn bar_plot(table: &[(String, Vec<(String, f64, f64)>)], path: &Path) -> Res
         .y_label_area_size(40)
         .build_cartesian_2d(0f64..groups as f64, 0f64..100f64)?;
     let labels: Vec<String> = first.iter().map(|c| c.0.clone()).collect();
-    chart
-        .configure_mesh()
-        .x_labels(groups)
-        .x_label_formatter(&|x| labels.get(x.floor() as usize).cloned().unwrap_or_default())
-        .y_desc("success %")
-        .draw()?;
+    chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc("success %").draw()?;
+    chart.draw_series(labels.iter().enumerate().map(|(g, l)| Text::new(l.clone(), (g as f64 + 0.1, 97.0), ("sans-serif", 14))))?;
     let width = 0.8 / table.len() as f64;
     for (i, (enc, cols)) in table.iter().enumerate() {
         let colour = Palette99::pick(i).to_rgba();

@@ -203,6 +203,15 @@ enum Command {
         episodes: Option<usize>,
         #[arg(long, value_enum, num_args = 1..)]
         shifts: Option<Vec<egossl::eval::shifts::Shift>>,
+        /// Override the protocol's grid.
+        #[arg(long, num_args = 1..)]
+        seeds: Option<Vec<u64>>,
+        #[arg(long, num_args = 1..)]
+        demo_counts: Option<Vec<usize>>,
+        #[arg(long, value_enum, num_args = 1..)]
+        views: Option<Vec<egossl::eval::kitchen::View>>,
+        #[arg(long)]
+        eval_every: Option<usize>,
         /// Figure 3: also each ViT with only its door-attending last-block head kept (ranked on the
         /// left view of placement 0), and with one other head kept at random.
         #[arg(long)]
@@ -382,10 +391,13 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
-        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts, head_masking } => {
+        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts, seeds, demo_counts, views, eval_every, head_masking } => {
             let mut p = egossl::eval::protocol::Protocol::by_name(&protocol)?;
             p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
-            p.eval_every = p.eval_every.min(p.bc_steps);
+            p.eval_every = eval_every.unwrap_or(p.eval_every).min(p.bc_steps).max(1);
+            p.seeds = seeds.unwrap_or(p.seeds);
+            p.demo_counts = demo_counts.unwrap_or(p.demo_counts);
+            p.views = views.unwrap_or(p.views);
             p.episodes = episodes.unwrap_or(p.episodes);
             if let Some(s) = shifts {
                 p.shifts = s;

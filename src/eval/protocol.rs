@@ -1,7 +1,8 @@
 //! The evaluation grid: encoders x seeds x demo counts x views, each cell a
 //! BC policy evaluated every `eval_every` steps under every shift; results
 //! as JSON, a Figure-2 style markdown table and a PNG bar plot. Finished
-//! cells are saved one file each and skipped when the run is restarted.
+//! cells are saved one file each, with the encoder's source and the
+//! protocol they came from, and reused when both match.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -77,6 +78,13 @@ pub struct RunResult {
     pub max_success: f64,
 }
 
+/// A finished cell on disk: what it was computed from, and its runs.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Cell {
+    key: serde_json::Value,
+    runs: Vec<RunResult>,
+}
+
 /// Training demos use placement seeds 1000.., evaluation episodes 0.. (+ 100 x policy seed).
 const DEMO_SEED_BASE: u64 = 1000;
 
@@ -129,15 +137,18 @@ pub fn run(encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: 
         let (name, encoder) = &encoders[e];
         bar.set_message(format!("{name} seed {seed} demos {n} {}", view.name()));
         let file = cell_file(out, name, seed, n, view);
-        let cell: Vec<RunResult> = match std::fs::read_to_string(&file) {
-            Ok(text) => serde_json::from_str(&text).with_context(|| format!("{}: corrupt cell; delete it to rerun", file.display()))?,
-            Err(_) => {
-                let cell = run_cell(&mut env, encoder, name, &demos[..n], seed, view, p)?;
+        // A cell is reused only for the same encoder weights (source) and protocol.
+        let key = serde_json::json!({"source": encoder.config.source, "model": encoder.config.model, "protocol": p});
+        let saved: Option<Cell> = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str(&t).ok());
+        let cell = match saved.filter(|c| c.key == key) {
+            Some(c) => c,
+            None => {
+                let cell = Cell { key, runs: run_cell(&mut env, encoder, name, &demos[..n], seed, view, p)? };
                 crate::util::write_atomic(&file, serde_json::to_string_pretty(&cell)?.as_bytes())?;
                 cell
             }
         };
-        results.extend(cell);
+        results.extend(cell.runs);
         bar.inc(1);
     }
     bar.finish_and_clear();

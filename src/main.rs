@@ -609,6 +609,18 @@ fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: 
     std::fs::create_dir_all(out)?;
     egossl::util::write_atomic(&out.join("results.json"), serde_json::to_string_pretty(&serde_json::json!({"protocol": p, "runs": results}))?.as_bytes())?;
     let report = format!("# Sliding door, protocol `{}`\n\nMax success (%) over evaluations; mean ± standard error over seeds {:?} after averaging demo counts {:?} and views {:?}; {} episodes per evaluation.\n\n{md}\n![figure 2](figure2.png)\n", p.name, p.seeds, p.demo_counts, p.views, p.episodes);
+    let mut report = report;
+    if head_masking {
+        // Figure 3: all heads vs the door-attending head vs a random head, no shift and mean over shifts.
+        let keep = |c: &(String, f64, f64)| c.0 == "none" || c.0 == "mean_shifted";
+        let fig3: Vec<(String, Vec<(String, f64, f64)>)> = table
+            .iter()
+            .filter(|(name, _)| !name.ends_with("_random_init"))
+            .map(|(name, cols)| (name.clone(), cols.iter().filter(|c| keep(c)).cloned().collect()))
+            .collect();
+        report.push_str(&format!("\n## Head masking (Figure 3)\n\nLast block: all heads, only the door-attending head, only a random other head.\n\n{}\n![figure 3](figure3.png)\n", protocol::markdown_table(&fig3)));
+        protocol::bar_plot(&fig3, &out.join("figure3.png"))?;
+    }
     egossl::util::write_atomic(&out.join("report.md"), report.as_bytes())?;
     protocol::bar_plot(&table, &out.join("figure2.png"))?;
     println!("{md}");

@@ -243,13 +243,14 @@ impl Demo {
         Ok(Self { seed: meta.seed, placement: meta.placement, frames, proprio, actions, episode: meta.episode })
     }
 
-    /// The demo from the cache, recorded first when missing.
+    /// The demo from the cache, recorded first when missing, lacking a view, or unreadable.
     pub fn cached(env: &mut Kitchen, root: &Path, seed: u64, views: &[View], horizon: usize) -> Result<Self> {
         let dir = demo_dir(root, seed);
         if dir.join("meta.json").is_file() {
-            let demo = Self::load(&dir)?;
-            if views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) {
-                return Ok(demo);
+            match Self::load(&dir) {
+                Ok(demo) if views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok(demo),
+                Ok(_) => {}
+                Err(e) => eprintln!("[eval] cached demo {} is unreadable ({e:#}); recording it again", dir.display()),
             }
         }
         let demo = record(env, seed, views, horizon)?;

@@ -147,3 +147,22 @@ fn attention_top_mass_and_door_mass_follow_their_definitions() {
     let on = mass_on(&maps, &[false, true, true, false]);
     assert!((on[0] - 0.45).abs() < 1e-6, "{on:?}");
 }
+
+#[test]
+fn cached_demos_round_trip_and_a_corrupt_one_is_recorded_again() {
+    use egossl::eval::expert::{demo_dir, Demo};
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = Kitchen::new(64).unwrap();
+    let first = Demo::cached(&mut env, dir.path(), 7, &[View::Front], HORIZON).unwrap();
+    assert!(first.episode.success);
+    assert_eq!(first.frames[0].1.len(), first.actions.len());
+    let loaded = Demo::load(&demo_dir(dir.path(), 7)).unwrap();
+    assert_eq!(loaded.actions.len(), first.actions.len());
+    let max_diff = loaded.actions.iter().zip(&first.actions).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0.0, f64::max);
+    assert!(max_diff < 1e-6, "actions changed on disk by {max_diff}");
+    assert_eq!(loaded.frames[0].1.len(), first.frames[0].1.len(), "every frame decodes back");
+    std::fs::write(demo_dir(dir.path(), 7).join("front.mp4"), b"not a video").unwrap();
+    let again = Demo::cached(&mut env, dir.path(), 7, &[View::Front], HORIZON).unwrap();
+    assert_eq!(again.actions.len(), first.actions.len(), "the corrupt demo was not re-recorded");
+    assert!(Demo::load(&demo_dir(dir.path(), 7)).is_ok());
+}

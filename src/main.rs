@@ -546,6 +546,8 @@ fn probe(run: &Path, source: &ProbeSource) -> Result<()> {
     println!("k-NN probe ({}, {} train / {} test, chance {:.1}%):", probe_set.description, t.train_items, t.test_items, 100.0 * t.chance);
     println!("  trained {}: {:.1}%", ckpt.display(), 100.0 * t.accuracy);
     println!("  random init:   {:.1}%", 100.0 * r.accuracy);
+    let pixels = egossl::probe::knn_on_embeddings(&egossl::probe::pixel_embeddings(&probe_set.images, 16), &probe_set)?;
+    println!("  raw pixels (16 x 16): {:.1}%", 100.0 * pixels.accuracy);
     Ok(())
 }
 

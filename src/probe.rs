@@ -141,7 +141,19 @@ pub fn embed_images(encoder: &Backbone, images: &[image::RgbImage], size: u32, d
 /// Cosine k-NN (k = 5, majority vote, ties to the first label in sort order)
 /// from the train split to the test split.
 pub fn knn_probe(encoder: &Backbone, set: &ProbeSet, size: u32, device: Device) -> Result<ProbeResult> {
-    let emb = embed_images(encoder, &set.images, size, device);
+    knn_on_embeddings(&embed_images(encoder, &set.images, size, device), set)
+}
+
+/// The low-level baseline: each image as its normalised pixels at `size`
+/// x `size` (eval crop), L2-normalised. What any useful encoder should beat.
+pub fn pixel_embeddings(images: &[image::RgbImage], size: u32) -> Tensor {
+    let rows: Vec<f32> = images.iter().flat_map(|img| eval_preprocess(img, size)).collect();
+    let emb = Tensor::from_slice(&rows).view([images.len() as i64, -1]);
+    &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12)
+}
+
+/// Cosine k-NN on given L2-normalised embeddings [N, D] of the set's images.
+pub fn knn_on_embeddings(emb: &Tensor, set: &ProbeSet) -> Result<ProbeResult> {
     let (test, train): (Vec<usize>, Vec<usize>) = (0..set.labels.len()).partition(|&i| set.is_test[i]);
     if test.is_empty() || train.is_empty() {
         bail!("the probe needs both train and test items");

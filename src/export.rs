@@ -199,7 +199,7 @@ impl Encoder {
     }
 
     pub fn heads(&self) -> Option<i64> {
-        self.backbone.vit().map(|_| self.config.embed_dim / 64)
+        self.backbone.vit().map(|v| v.cfg.heads)
     }
 
     pub fn device(&self) -> Device {

@@ -653,8 +653,7 @@ fn attention(source: &Path, image: Option<&Path>, view: egossl::eval::kitchen::V
     att::heatmap_grid(&frame, &maps, threshold).save(out)?;
     println!("wrote {} (frame, then heads 0..{})", out.display(), maps.size()[0] - 1);
     if let Some(mask) = door {
-        let mut ranked: Vec<(usize, f64)> = att::mass_on(&maps, &mask).into_iter().enumerate().collect();
-        ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let ranked = att::rank_by_mass(&maps, &mask);
         let door_share = mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
         println!("heads by attention mass on the door ({:.1}% of the pixels):", 100.0 * door_share);
         ranked.iter().for_each(|(h, m)| println!("  head {h}: {:.1}%", 100.0 * m));

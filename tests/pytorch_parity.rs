@@ -185,15 +185,8 @@ fn fake_run(dir: &Path, objective_section: &str, model: &str) -> std::path::Path
 
 /// Embeddings of `images` from an encoder folder, computed by PyTorch with the folder's own load lines.
 fn pytorch_embeddings(folder: &Path, images: &Tensor) -> Tensor {
-    let dir = tempfile::tempdir().unwrap();
-    let (input, output) = (dir.path().join("images.safetensors"), dir.path().join("emb.safetensors"));
-    Tensor::write_safetensors(&[("images", images)], &input).unwrap();
-    let status = std::process::Command::new(".deps/venv/bin/python")
-        .args(["tests/python/encoder_embed.py", folder.to_str().unwrap(), input.to_str().unwrap(), output.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(status.status.success(), "encoder_embed.py: {}", String::from_utf8_lossy(&status.stderr));
-    Tensor::read_safetensors(&output).unwrap().remove(0).1
+    let out = python("encoder_embed.py", &[("images".into(), images.shallow_clone())], &[folder.display().to_string()]);
+    out["embeddings"].shallow_clone()
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {

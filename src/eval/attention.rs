@@ -96,8 +96,12 @@ pub fn heatmap_grid(frame: &image::RgbImage, maps: &Tensor, threshold: Option<f6
 pub fn rank_heads_on_door(encoder: &Encoder, env: &mut Kitchen, view: View) -> Result<Vec<(usize, f64)>> {
     let size = encoder.config.model.img_size as u32;
     let mask = mask_to_input(&door_mask(env, view)?, env.image_size as u32, size);
-    let maps = cls_attention(encoder, &env.render(view)?)?;
-    let mut ranked: Vec<(usize, f64)> = mass_on(&maps, &mask).into_iter().enumerate().collect();
+    Ok(rank_by_mass(&cls_attention(encoder, &env.render(view)?)?, &mask))
+}
+
+/// Heads ordered by their attention mass on `mask`, best first: (head, mass).
+pub fn rank_by_mass(maps: &Tensor, mask: &[bool]) -> Vec<(usize, f64)> {
+    let mut ranked: Vec<(usize, f64)> = mass_on(maps, mask).into_iter().enumerate().collect();
     ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
-    Ok(ranked)
+    ranked
 }

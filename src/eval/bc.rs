@@ -8,6 +8,7 @@ use anyhow::Result;
 use tch::nn::{self, Module, ModuleT, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
+pub use super::expert::rows;
 use super::expert::{Demo, Episode};
 use super::kitchen::{Kitchen, Placement, View};
 use crate::export::Encoder;
@@ -88,11 +89,6 @@ pub fn training_rows(encoder: &Encoder, demos: &[Demo], view: View) -> (Tensor, 
         ys.push(rows(&demo.actions));
     }
     (Tensor::cat(&xs, 0), Tensor::cat(&ys, 0))
-}
-
-pub fn rows(v: &[[f64; 9]]) -> Tensor {
-    let flat: Vec<f32> = v.iter().flat_map(|r| r.iter().map(|&x| x as f32)).collect();
-    Tensor::from_slice(&flat).view([v.len() as i64, 9])
 }
 
 /// Closed-loop env steps taken and nanoseconds spent in them (render + encoder + policy + physics), process-wide.

@@ -156,6 +156,12 @@ pub fn run_expert(env: &mut Kitchen, placement: &Placement, horizon: usize, mut 
     Ok(Episode { success: env.success(), steps: env.steps, max_opening })
 }
 
+/// Rows of 9 values (joint positions, actions) as a float tensor [T, 9].
+pub fn rows(v: &[[f64; 9]]) -> Tensor {
+    let flat: Vec<f32> = v.iter().flat_map(|r| r.iter().map(|&x| x as f32)).collect();
+    Tensor::from_slice(&flat).view([v.len() as i64, 9])
+}
+
 /// One recorded demonstration.
 pub struct Demo {
     pub seed: u64,
@@ -194,11 +200,6 @@ pub fn record(env: &mut Kitchen, seed: u64, views: &[View], horizon: usize) -> R
         Ok(())
     })?;
     Ok(Demo { seed, placement, frames, proprio, actions, episode })
-}
-
-fn rows(v: &[[f64; 9]]) -> Tensor {
-    let flat: Vec<f32> = v.iter().flat_map(|r| r.iter().map(|&x| x as f32)).collect();
-    Tensor::from_slice(&flat).view([v.len() as i64, 9])
 }
 
 fn unrows(t: &Tensor) -> Result<Vec<[f64; 9]>> {

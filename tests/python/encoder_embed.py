@@ -8,7 +8,7 @@ import sys
 import torch
 from safetensors.torch import load_file, save_file
 
-folder, images_path, out_path = sys.argv[1], os.path.abspath(sys.argv[2]), os.path.abspath(sys.argv[3])
+images_path, out_path, folder = os.path.abspath(sys.argv[1]), os.path.abspath(sys.argv[2]), sys.argv[3]
 import json
 
 os.chdir(folder)

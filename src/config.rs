@@ -532,7 +532,7 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), Strin
     Ok(())
 }
 
-fn line_of_offset(text: &str, offset: usize) -> usize {
+pub fn line_of_offset(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
 }
 
@@ -554,4 +554,29 @@ pub fn find_key_line(text: &str, field: &str) -> Option<usize> {
         }
     }
     None
+}
+
+/// The 1-based line of `key` in the `index`-th `[[array]]` table (or of that
+/// table's header when the key is not written there).
+pub fn find_line_in_table_array(text: &str, array: &str, index: usize, key: &str) -> Option<usize> {
+    let header = format!("[[{array}]]");
+    let mut seen = 0;
+    let mut header_line = None;
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.starts_with('[') {
+            if header_line.is_some() {
+                return header_line;
+            }
+            if line.replace(' ', "") == header {
+                if seen == index {
+                    header_line = Some(i + 1);
+                }
+                seen += 1;
+            }
+        } else if header_line.is_some() && line.split_once('=').is_some_and(|(k, _)| k.trim().trim_matches('"') == key) {
+            return Some(i + 1);
+        }
+    }
+    header_line
 }

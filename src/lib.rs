@@ -9,5 +9,6 @@ pub mod inspect;
 pub mod models;
 pub mod objectives;
 pub mod probe;
+pub mod study;
 pub mod train;
 pub mod util;

@@ -257,6 +257,13 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// A study: pretrain, import, evaluate and report as STUDY.toml says, reusing what exists (docs/STUDY.md).
+    Study {
+        study: PathBuf,
+        /// Run one stage only (each reads the previous one's outputs from the study folder).
+        #[arg(long, value_enum)]
+        only: Option<egossl::study::Stage>,
+    },
     /// The main job: synthesise a small Ego4D-layout dataset, prepare it, inspect it.
     Demo {
         /// Work folder for the demo's data.
@@ -391,6 +398,12 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
         Command::Demo { dir } => demo(&dir)?,
+        Command::Study { study, only } => {
+            let t = std::time::Instant::now();
+            egossl::study::Study::load(&study)?.run(only)?;
+            print_rollout_rate();
+            println!("[study] took {:.0} s", t.elapsed().as_secs_f64());
+        }
         Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts, seeds, demo_counts, views, eval_every, head_masking } => {
             let mut p = egossl::eval::protocol::Protocol::by_name(&protocol)?;
             p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
@@ -464,28 +477,11 @@ fn inspect(manifest: &Path, objective: &str, sheet: Option<&Path>, items: usize,
 }
 
 fn demo(dir: &Path) -> Result<()> {
-    let raw = dir.join("raw");
-    if raw.join("narration.json").is_file() {
-        println!("[demo] synthetic raw dataset present: {}", raw.display());
-    } else {
-        println!("[demo] synthesising a raw Ego4D-layout dataset in {}", raw.display());
-        let out = synthesize(&raw, &SynthConfig { videos: 15, seconds: 30.0, ..SynthConfig::default() })?;
-        println!("[demo] {} videos, {} narrations to keep", out.video_uids.len(), out.clean_narrations);
-    }
-    let objects = raw.join(PROBE_OBJECTS);
-    if !objects.join("labels.csv").is_file() {
-        let n = write_object_probe(&objects, 60, 128, 7)?;
-        println!("[demo] wrote {n} single-object probe renders to {}", objects.display());
-    }
-    let clips = dir.join("clips");
-    let mut opts = PrepareOptions::new(&raw, &clips);
-    opts.short_side = 128;
-    let summary = prepare(&opts)?;
-    println!("[demo] prepared {} clips ({} reused) -> {}", summary.clips, summary.reused, clips.join(MANIFEST).display());
-    println!("[demo] caption rules dropped {}, video problems skipped {}", summary.dropped.total(), summary.skipped.total());
+    let manifest = egossl::data::demo_dataset(dir)?;
+    let objects = dir.join("raw").join(PROBE_OBJECTS);
     let sheet = dir.join("contact_sheet_dino.png");
-    inspect(&clips.join(MANIFEST), "dino", Some(&sheet), 6, 0)?;
-    let recipe = Recipe::load(Path::new("recipes/demo_dino.toml"), &[format!("data.manifest={}", clips.join(MANIFEST).display())])?;
+    inspect(&manifest, "dino", Some(&sheet), 6, 0)?;
+    let recipe = Recipe::load(Path::new("recipes/demo_dino.toml"), &[format!("data.manifest={}", manifest.display())])?;
     println!("[demo] DINO pretraining: recipes/demo_dino.toml -> {}", egossl::train::run_dir(&recipe).display());
     let done = egossl::train::run_dir(&recipe).join("ckpt").join("final.json").is_file();
     if done {
@@ -575,7 +571,7 @@ fn encoder_name(path: &Path) -> String {
 }
 
 fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
-    use egossl::eval::protocol;
+    use egossl::eval::{attention, kitchen::View, protocol, report};
     use egossl::export::{Encoder, Network};
     let device = egossl::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
     let mut encoders = Vec::new();
@@ -583,21 +579,8 @@ fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: 
         encoders.push((encoder_name(s), Encoder::load(s, device, Network::Teacher, None)?));
     }
     if head_masking {
-        let mut env = egossl::eval::kitchen::Kitchen::new(p.image_size)?;
-        env.reset(&egossl::eval::kitchen::Placement::sample(0));
         for s in sources {
-            let encoder = Encoder::load(s, device, Network::Teacher, None)?;
-            let Some(heads) = encoder.heads() else { continue };
-            let ranked = egossl::eval::attention::rank_heads_on_door(&encoder, &mut env, egossl::eval::kitchen::View::Left)?;
-            let best = ranked[0].0 as i64;
-            let others: Vec<i64> = (0..heads).filter(|h| *h != best).collect();
-            let other = others[rand::Rng::gen_range(&mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0), 0..others.len())];
-            println!("[eval] {}: door-attending head {best} ({:.1}% of its mass on the door), random other head {other}", encoder_name(s), 100.0 * ranked[0].1);
-            for (keep, label) in [(best, "door_head"), (other, "random_head")] {
-                let mut masked = Encoder::load(s, device, Network::Teacher, None)?;
-                masked.keep_last_block_heads(&[keep])?;
-                encoders.push((format!("{}_{label}{keep}", encoder_name(s)), masked));
-            }
+            encoders.extend(attention::head_masking_variants(&encoder_name(s), || Encoder::load(s, device, Network::Teacher, None), p.image_size, View::Left)?);
         }
     }
     if random_baseline {
@@ -606,32 +589,19 @@ fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: 
     }
     let t = std::time::Instant::now();
     let results = protocol::run(&encoders, p, &demos.join(format!("size{}", p.image_size)), out, true)?;
-    let table = protocol::figure2(&results, &p.shifts);
-    let md = protocol::markdown_table(&table);
-    std::fs::create_dir_all(out)?;
-    egossl::util::write_atomic(&out.join("results.json"), serde_json::to_string_pretty(&serde_json::json!({"protocol": p, "runs": results}))?.as_bytes())?;
-    let report = format!("# Sliding door, protocol `{}`\n\nMax success (%) over evaluations; mean ± standard error over seeds {:?} after averaging demo counts {:?} and views {:?}; {} episodes per evaluation.\n\n{md}\n![figure 2](figure2.png)\n", p.name, p.seeds, p.demo_counts, p.views, p.episodes);
-    let mut report = report;
-    if head_masking {
-        // Figure 3: all heads vs the door-attending head vs a random head, no shift and mean over shifts.
-        let keep = |c: &(String, f64, f64)| c.0 == "none" || c.0 == "mean_shifted";
-        let fig3: Vec<(String, Vec<(String, f64, f64)>)> = table
-            .iter()
-            .filter(|(name, _)| !name.ends_with("_random_init"))
-            .map(|(name, cols)| (name.clone(), cols.iter().filter(|c| keep(c)).cloned().collect()))
-            .collect();
-        report.push_str(&format!("\n## Head masking (Figure 3)\n\nLast block: all heads, only the door-attending head, only a random other head.\n\n{}\n![figure 3](figure3.png)\n", protocol::markdown_table(&fig3)));
-        protocol::bar_plot(&fig3, &out.join("figure3.png"))?;
-    }
-    egossl::util::write_atomic(&out.join("report.md"), report.as_bytes())?;
-    protocol::bar_plot(&table, &out.join("figure2.png"))?;
-    println!("{md}");
+    report::save_results(&out.join("results.json"), p, &results)?;
+    report::write(out, "Sliding door eval", p, &results)?;
+    println!("{}", report::markdown_table(&report::figure2(&results, &p.shifts)));
+    print_rollout_rate();
+    println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());
+    Ok(())
+}
+
+fn print_rollout_rate() {
     let (steps, nanos) = (egossl::eval::bc::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed), egossl::eval::bc::ROLLOUT_NANOS.load(std::sync::atomic::Ordering::Relaxed));
     if steps > 0 {
         println!("closed-loop rollouts: {steps} env steps at {:.1} steps/s (render + encoder + policy + physics)", steps as f64 / (nanos as f64 * 1e-9));
     }
-    println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());
-    Ok(())
 }
 
 fn attention(source: &Path, image: Option<&Path>, view: egossl::eval::kitchen::View, shift: egossl::eval::shifts::Shift, seed: u64, threshold: Option<f64>, out: &Path) -> Result<()> {

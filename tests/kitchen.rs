@@ -4,7 +4,8 @@
 use egossl::eval::bc::{rows, Policy};
 use egossl::eval::expert::run_expert;
 use egossl::eval::kitchen::{is_success, Kitchen, Placement, View, HORIZON, SUCCESS_OPENING};
-use egossl::eval::protocol::{figure2, markdown_table, RunResult};
+use egossl::eval::protocol::RunResult;
+use egossl::eval::report::{figure2, markdown_table};
 use egossl::eval::shifts::{self, Baseline, Shift};
 use tch::Tensor;
 
@@ -111,7 +112,7 @@ fn bc_overfits_a_handful_of_frames() {
 
 #[test]
 fn figure2_averages_demos_and_views_then_takes_mean_and_se_over_seeds() {
-    let r = |seed, demos, view, shift, s| RunResult { encoder: "dino".into(), seed, demos, view, shift, curve: vec![(1000, s)], max_success: s };
+    let r = |seed, demos, view, shift, s| RunResult { encoder: "dino".into(), seed, demos, view, shift, eval_view: None, curve: vec![(1000, s)], max_success: s };
     let results = vec![
         r(0, 5, View::Left, Shift::None, 0.4),
         r(0, 10, View::Left, Shift::None, 0.8),
@@ -132,6 +133,57 @@ fn figure2_averages_demos_and_views_then_takes_mean_and_se_over_seeds() {
     assert!((cols[2].1 - 0.1).abs() < 1e-12);
     let md = markdown_table(&table);
     assert!(md.contains("| dino | 40.0 ± 20.0 | 10.0 ± 10.0 | 10.0 ± 10.0 |"), "{md}");
+}
+
+#[test]
+fn figure3_reads_the_last_evaluation_and_viewpoint_columns_average_other_views() {
+    use egossl::eval::report::{figure3, viewpoint};
+    let r = |enc: &str, shift, eval_view, curve: Vec<(usize, f64)>| {
+        let max_success = curve.iter().map(|c| c.1).fold(0.0, f64::max);
+        RunResult { encoder: enc.into(), seed: 0, demos: 5, view: View::Left, shift, eval_view, curve, max_success }
+    };
+    let results = vec![
+        r("dino", Shift::None, None, vec![(500, 0.75), (1000, 0.5)]),
+        r("dino", Shift::Wood, None, vec![(500, 0.5), (1000, 0.25)]),
+        r("dino", Shift::None, Some(View::Front), vec![(500, 0.0), (1000, 0.2)]),
+        r("dino", Shift::None, Some(View::Right), vec![(500, 0.4), (1000, 0.0)]),
+        r("dino_door_head1", Shift::None, None, vec![(500, 1.0), (1000, 0.75)]),
+        r("dino_door_head1", Shift::Wood, None, vec![(500, 0.0), (1000, 0.5)]),
+        r("dino_random_head2", Shift::None, None, vec![(500, 0.25), (1000, 0.0)]),
+        r("dino_random_head2", Shift::Wood, None, vec![(500, 0.25), (1000, 0.25)]),
+        r("mae", Shift::None, None, vec![(1000, 1.0)]),
+        r("mae", Shift::Wood, None, vec![(1000, 1.0)]),
+    ];
+    let fig3 = figure3(&results, &[Shift::None, Shift::Wood]);
+    let rows: Vec<(&str, Vec<f64>)> = fig3.iter().map(|(e, c)| (e.as_str(), c.iter().map(|c| c.1).collect())).collect();
+    // Final evaluation, not the maximum; mae has no masked variants, so it is not in Figure 3.
+    assert_eq!(rows, vec![("dino", vec![0.5, 0.25]), ("dino_door_head1", vec![0.75, 0.5]), ("dino_random_head2", vec![0.0, 0.25])]);
+    assert_eq!(fig3[0].1.iter().map(|c| c.0.as_str()).collect::<Vec<_>>(), ["none", "mean_shifted"]);
+    let views = viewpoint(&results);
+    let dino = &views.iter().find(|(e, _)| e == "dino").unwrap().1;
+    let cols: Vec<(&str, f64)> = dino.iter().map(|c| (c.0.as_str(), c.1)).collect();
+    // Max success: same view 0.75, front 0.2, right 0.4, their mean 0.3.
+    assert_eq!(cols.len(), 4);
+    for ((name, value), (want_name, want)) in cols.iter().zip([("same_view", 0.75), ("to_front", 0.2), ("to_right", 0.4), ("mean_viewpoint", 0.3)]) {
+        assert!(*name == want_name && (value - want).abs() < 1e-12, "{cols:?}");
+    }
+    // The viewpoint runs stay out of Figure 2's `none` column.
+    let fig2 = figure2(&results, &[Shift::None, Shift::Wood]);
+    assert_eq!(fig2[0].1[0].1, 0.75);
+}
+
+#[test]
+fn the_summary_names_the_winner_and_its_binomial_uncertainty_for_one_seed() {
+    use egossl::eval::protocol::Protocol;
+    use egossl::eval::report::summary;
+    let p = Protocol { shifts: vec![Shift::None, Shift::Wood], ..Protocol::quick() };
+    let row = |name: &str, shifted: f64| (name.to_owned(), vec![("none".to_owned(), 1.0, 0.0), ("wood".to_owned(), shifted, 0.0), ("mean_shifted".to_owned(), shifted, 0.0)]);
+    let text = summary(&vec![row("b", 0.25), row("a", 0.5), row("a_door_head0", 1.0)], &p);
+    // 4 episodes x 1 shift x 1 demo count x 1 view: sqrt(0.5 * 0.5 / 4 + 0.25 * 0.75 / 4) = 0.3307.
+    assert!(text.contains("**a** wins with 50.0%") && text.contains("25.0 points above b (25.0%)"), "{text}");
+    assert!(text.contains("±33.1 points") && text.contains("not a clear win"), "{text}");
+    let zero = summary(&vec![row("b", 0.0), row("a", 0.0)], &p);
+    assert!(zero.contains("cannot tell the encoders apart"), "{zero}");
 }
 
 #[test]

@@ -7,3 +7,30 @@ pub mod loader;
 pub mod prepare;
 pub mod synth;
 pub mod video;
+
+/// The demo dataset in `dir`: a synthetic raw Ego4D layout (`raw/`, 15
+/// videos of 30 s, plus single-object probe renders) prepared into
+/// `clips/` at 128 px; each part is skipped when present. Returns the manifest.
+pub fn demo_dataset(dir: &std::path::Path) -> anyhow::Result<std::path::PathBuf> {
+    use synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS};
+    let raw = dir.join("raw");
+    if raw.join("narration.json").is_file() {
+        println!("[data] synthetic raw dataset present: {}", raw.display());
+    } else {
+        println!("[data] synthesising a raw Ego4D-layout dataset in {}", raw.display());
+        let out = synthesize(&raw, &SynthConfig { videos: 15, seconds: 30.0, ..SynthConfig::default() })?;
+        println!("[data] {} videos, {} narrations to keep", out.video_uids.len(), out.clean_narrations);
+    }
+    let objects = raw.join(PROBE_OBJECTS);
+    if !objects.join("labels.csv").is_file() {
+        let n = write_object_probe(&objects, 60, 128, 7)?;
+        println!("[data] wrote {n} single-object probe renders to {}", objects.display());
+    }
+    let clips = dir.join("clips");
+    let mut opts = prepare::PrepareOptions::new(&raw, &clips);
+    opts.short_side = 128;
+    let summary = prepare::prepare(&opts)?;
+    println!("[data] prepared {} clips ({} reused) -> {}", summary.clips, summary.reused, clips.join(prepare::MANIFEST).display());
+    println!("[data] caption rules dropped {}, video problems skipped {}", summary.dropped.total(), summary.skipped.total());
+    Ok(clips.join(prepare::MANIFEST))
+}

@@ -105,3 +105,27 @@ pub fn rank_by_mass(maps: &Tensor, mask: &[bool]) -> Vec<(usize, f64)> {
     ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
     ranked
 }
+
+/// Figure 3's masked variants of a ViT: only its door-attending last-block
+/// head kept (ranked on `view` of placement 0), and only one other head kept
+/// at random (seeded). Named with `report::DOOR_HEAD` / `RANDOM_HEAD` and the
+/// head; empty for a ResNet. `load` gives a fresh copy of the encoder.
+pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, image_size: usize, view: View) -> Result<Vec<(String, Encoder)>> {
+    use rand::{Rng, SeedableRng};
+    let encoder = load()?;
+    let Some(heads) = encoder.heads() else { return Ok(Vec::new()) };
+    let mut env = Kitchen::new(image_size)?;
+    env.reset(&super::kitchen::Placement::sample(0));
+    let ranked = rank_heads_on_door(&encoder, &mut env, view)?;
+    let best = ranked[0].0 as i64;
+    let others: Vec<i64> = (0..heads).filter(|h| *h != best).collect();
+    let other = others[rand_chacha::ChaCha8Rng::seed_from_u64(0).gen_range(0..others.len())];
+    println!("[eval] {name}: door-attending head {best} ({:.1}% of its mass on the door), random other head {other}", 100.0 * ranked[0].1);
+    let mut variants = Vec::new();
+    for (keep, label) in [(best, super::report::DOOR_HEAD), (other, super::report::RANDOM_HEAD)] {
+        let mut masked = load()?;
+        masked.keep_last_block_heads(&[keep])?;
+        variants.push((format!("{name}{label}{keep}"), masked));
+    }
+    Ok(variants)
+}

@@ -7,4 +7,5 @@ pub mod bc;
 pub mod expert;
 pub mod kitchen;
 pub mod protocol;
+pub mod report;
 pub mod shifts;

@@ -1,6 +1,6 @@
 //! The evaluation grid: encoders x seeds x demo counts x views, each cell a
 //! BC policy evaluated every `eval_every` steps under every shift; results
-//! as JSON, a Figure-2 style markdown table and a PNG bar plot. Finished
+//! as JSON (`report` turns them into tables and plots). Finished
 //! cells are saved one file each, with the encoder's source and the
 //! protocol they came from, and reused when both match.
 
@@ -25,6 +25,10 @@ pub struct Protocol {
     pub eval_every: usize,
     pub episodes: usize,
     pub shifts: Vec<Shift>,
+    /// Viewpoint shift: a policy trained on each of `views` is also evaluated
+    /// (no scene shift) on each of these other views.
+    #[serde(default)]
+    pub viewpoint_views: Vec<View>,
     pub horizon: usize,
     /// Rendered frame size (the encoder resizes to its own input size).
     pub image_size: usize,
@@ -44,6 +48,7 @@ impl Protocol {
             eval_every: 1000,
             episodes: 50,
             shifts: Shift::ALL.to_vec(),
+            viewpoint_views: View::ALL.to_vec(),
             horizon: HORIZON,
             image_size: 224,
             batch_size: 32,
@@ -53,7 +58,7 @@ impl Protocol {
 
     /// CPU-sized: 1 seed, 5 demos, the left view, 1000 BC steps, one evaluation of 4 episodes per shift.
     pub fn quick() -> Self {
-        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![5], views: vec![View::Left], bc_steps: 1000, eval_every: 1000, episodes: 4, image_size: 128, ..Self::r3m() }
+        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![5], views: vec![View::Left], bc_steps: 1000, eval_every: 1000, episodes: 4, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
     }
 
     pub fn by_name(name: &str) -> Result<Self> {
@@ -71,11 +76,22 @@ pub struct RunResult {
     pub encoder: String,
     pub seed: u64,
     pub demos: usize,
+    /// The view the policy was trained on.
     pub view: View,
     pub shift: Shift,
+    /// The view it was evaluated on when that is another one (viewpoint shift; `shift` is then `none`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_view: Option<View>,
     /// (BC step, success rate) at each evaluation.
     pub curve: Vec<(usize, f64)>,
     pub max_success: f64,
+}
+
+impl RunResult {
+    /// Success at the last evaluation (the seed paper's Figure 3 reads the policy after a fixed number of BC steps).
+    pub fn final_success(&self) -> f64 {
+        self.curve.last().map(|c| c.1).unwrap_or(0.0)
+    }
 }
 
 /// A finished cell on disk: what it was computed from, and its runs.
@@ -92,31 +108,38 @@ fn cell_file(out: &Path, encoder: &str, seed: u64, demos: usize, view: View) -> 
     out.join("cells").join(format!("{encoder}__seed{seed}__demos{demos}__{}.json", view.name()))
 }
 
-/// Runs one cell: BC on `demos` demos of `view`, evaluated under every shift.
+/// Runs one cell: BC on `demos` demos of `view`, evaluated under every
+/// shift, and on every other view of `p.viewpoint_views`.
 pub fn run_cell(env: &mut Kitchen, encoder: &Encoder, name: &str, demos: &[Demo], seed: u64, view: View, p: &Protocol) -> Result<Vec<RunResult>> {
     let (x, y) = training_rows(encoder, demos, view);
     let policy = Policy::new(x.size()[1], seed as i64);
     let baseline = shifts::Baseline::of(env);
-    let mut curves: BTreeMap<Shift, Vec<(usize, f64)>> = BTreeMap::new();
+    let conditions: Vec<(Shift, Option<View>)> = p
+        .shifts
+        .iter()
+        .map(|&s| (s, None))
+        .chain(p.viewpoint_views.iter().filter(|&&v| v != view).map(|&v| (Shift::None, Some(v))))
+        .collect();
+    let mut curves: BTreeMap<(Shift, Option<View>), Vec<(usize, f64)>> = BTreeMap::new();
     policy.fit(&x, &y, p.bc_steps, p.batch_size, p.lr, seed as i64 + 1, |step, _loss, policy| {
         if step % p.eval_every != 0 && step != p.bc_steps {
             return Ok(());
         }
-        for &shift in &p.shifts {
+        for &(shift, eval_view) in &conditions {
             shifts::apply(env, &baseline, shift)?;
             let mut wins = 0;
             for e in 0..p.episodes as u64 {
-                wins += rollout(env, encoder, policy, view, &Placement::sample(e + 100 * seed), p.horizon)?.success as usize;
+                wins += rollout(env, encoder, policy, eval_view.unwrap_or(view), &Placement::sample(e + 100 * seed), p.horizon)?.success as usize;
             }
-            curves.entry(shift).or_default().push((step, wins as f64 / p.episodes as f64));
+            curves.entry((shift, eval_view)).or_default().push((step, wins as f64 / p.episodes as f64));
         }
         shifts::apply(env, &baseline, Shift::None)
     })?;
     Ok(curves
         .into_iter()
-        .map(|(shift, curve)| {
+        .map(|((shift, eval_view), curve)| {
             let max_success = curve.iter().map(|c| c.1).fold(0.0, f64::max);
-            RunResult { encoder: name.to_owned(), seed, demos: demos.len(), view, shift, curve, max_success }
+            RunResult { encoder: name.to_owned(), seed, demos: demos.len(), view, shift, eval_view, curve, max_success }
         })
         .collect())
 }
@@ -153,96 +176,4 @@ pub fn run(encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: 
     }
     bar.finish_and_clear();
     Ok(results)
-}
-
-/// Figure 2: per encoder and shift, the mean and standard error over seeds
-/// of (max success averaged over demo counts and views). Columns are the
-/// shifts in `shifts` order plus `mean_shifted` (the mean over all shifts
-/// but `none`, per seed).
-pub fn figure2(results: &[RunResult], shifts: &[Shift]) -> Vec<(String, Vec<(String, f64, f64)>)> {
-    let mut encoders: Vec<String> = Vec::new();
-    for r in results {
-        if !encoders.contains(&r.encoder) {
-            encoders.push(r.encoder.clone());
-        }
-    }
-    let per_seed = |enc: &str, shift: Shift| -> BTreeMap<u64, f64> {
-        let mut acc: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
-        for r in results.iter().filter(|r| r.encoder == enc && r.shift == shift) {
-            let e = acc.entry(r.seed).or_default();
-            e.0 += r.max_success;
-            e.1 += 1;
-        }
-        acc.into_iter().map(|(s, (sum, n))| (s, sum / n as f64)).collect()
-    };
-    let stats = |values: Vec<f64>| -> (f64, f64) {
-        let n = values.len() as f64;
-        let mean = values.iter().sum::<f64>() / n.max(1.0);
-        let se = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() / n.sqrt() } else { 0.0 };
-        (mean, se)
-    };
-    encoders
-        .into_iter()
-        .map(|enc| {
-            let mut cols: Vec<(String, f64, f64)> = shifts.iter().map(|&s| {
-                let (m, se) = stats(per_seed(&enc, s).into_values().collect());
-                (s.name().to_owned(), m, se)
-            }).collect();
-            let shifted: Vec<Shift> = shifts.iter().copied().filter(|s| *s != Shift::None).collect();
-            if !shifted.is_empty() {
-                let tables: Vec<BTreeMap<u64, f64>> = shifted.iter().map(|&s| per_seed(&enc, s)).collect();
-                let seeds: Vec<u64> = tables[0].keys().copied().collect();
-                let means = seeds.iter().map(|s| tables.iter().map(|t| t[s]).sum::<f64>() / tables.len() as f64).collect();
-                let (m, se) = stats(means);
-                cols.push(("mean_shifted".into(), m, se));
-            }
-            (enc, cols)
-        })
-        .collect()
-}
-
-/// The markdown table of `figure2` (success in %, mean +- s.e. over seeds).
-pub fn markdown_table(table: &[(String, Vec<(String, f64, f64)>)]) -> String {
-    let Some((_, first)) = table.first() else { return String::new() };
-    let mut md = format!("| encoder | {} |\n|---|{}\n", first.iter().map(|c| c.0.as_str()).collect::<Vec<_>>().join(" | "), "---|".repeat(first.len()));
-    for (enc, cols) in table {
-        let cells: Vec<String> = cols.iter().map(|(_, m, se)| format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * se)).collect();
-        md.push_str(&format!("| {enc} | {} |\n", cells.join(" | ")));
-    }
-    md
-}
-
-/// Grouped bar plot of the table (one group per column, one bar per encoder).
-pub fn bar_plot(table: &[(String, Vec<(String, f64, f64)>)], path: &Path) -> Result<()> {
-    use plotters::prelude::*;
-    let Some((_, first)) = table.first() else { return Ok(()) };
-    let groups = first.len();
-    let root = BitMapBackend::new(path, (120 * groups as u32 + 160, 420)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption("sliding door: max success (%), mean ± s.e. over seeds", ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(40)
-        .y_label_area_size(40)
-        .build_cartesian_2d(0f64..groups as f64, 0f64..100f64)?;
-    let labels: Vec<String> = first.iter().map(|c| c.0.clone()).collect();
-    chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc("success %").draw()?;
-    chart.draw_series(labels.iter().enumerate().map(|(g, l)| Text::new(l.clone(), (g as f64 + 0.1, 97.0), ("sans-serif", 14))))?;
-    let width = 0.8 / table.len() as f64;
-    for (i, (enc, cols)) in table.iter().enumerate() {
-        let colour = Palette99::pick(i).to_rgba();
-        let bars = cols.iter().enumerate().map(|(g, (_, m, _))| {
-            let x0 = g as f64 + 0.1 + i as f64 * width;
-            Rectangle::new([(x0, 0.0), (x0 + width, 100.0 * m)], colour.filled())
-        });
-        chart.draw_series(bars)?.label(enc.clone()).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled()));
-        let errors = cols.iter().enumerate().map(|(g, (_, m, se))| {
-            let x = g as f64 + 0.1 + (i as f64 + 0.5) * width;
-            PathElement::new(vec![(x, 100.0 * (m - se)), (x, 100.0 * (m + se))], BLACK)
-        });
-        chart.draw_series(errors)?;
-    }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
-    root.present()?;
-    Ok(())
 }

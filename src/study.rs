@@ -1,0 +1,374 @@
+//! `egossl study STUDY.toml`: one file names the data, the encoders (recipes
+//! to pretrain, existing runs or encoder folders, public checkpoints to
+//! import, random-init baselines) and the eval protocol; one command runs
+//! what is missing and ends with the seed paper's report.
+//!
+//! Stages, each reading the previous one's outputs from the study folder:
+//! - `pretrain`: the data (synthesised when asked and absent), every recipe
+//!   encoder trained into `runs/<name>/` (skipped when its final checkpoint
+//!   is there, resumed from its latest checkpoint when a run was cut off),
+//!   every import written to `encoders/<name>/`;
+//! - `eval`: the BC grid on all encoders (+ head-masking variants), demos
+//!   cached in `kitchen_demos/`, finished cells kept in `eval/cells/`, all
+//!   runs in `eval/results.json`;
+//! - `report`: `report.md`, `figure2.png`, `figure3.png`, `viewpoint.png`.
+//!
+//! A study killed at any point and restarted gives the results of an
+//! uninterrupted one: training resumes exactly, demos and cells are written
+//! atomically and reused only when what made them matches.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+use crate::config::{find_line_in_table_array, line_of_offset, Recipe, RecipeError};
+use crate::eval::kitchen::View;
+use crate::eval::protocol::{self, Protocol};
+use crate::eval::{attention, report};
+use crate::export::{Encoder, Network, PublicLayout};
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudyFile {
+    pub study: StudySection,
+    pub data: DataSection,
+    #[serde(rename = "encoder")]
+    pub encoders: Vec<EncoderSpec>,
+    /// `protocol = "quick" | "r3m"` plus any `Protocol` field to override.
+    pub eval: toml::Table,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudySection {
+    pub name: String,
+    /// The study folder (default `studies/<name>`).
+    #[serde(default)]
+    pub out: Option<PathBuf>,
+    /// Device for eval encoders (`auto`, `cpu`, `cuda`, `cuda:N`); recipes name their own.
+    #[serde(default = "auto")]
+    pub device: String,
+}
+
+fn auto() -> String {
+    "auto".into()
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// Prepared clips (`egossl prepare`'s manifest.jsonl); every recipe encoder trains on it.
+    pub manifest: PathBuf,
+    /// When the manifest is absent, synthesise and prepare the demo dataset
+    /// (as `egossl demo` does) in the folder above `clips/`.
+    #[serde(default)]
+    pub synthesize: bool,
+}
+
+/// One encoder of the study: exactly one of `recipe`, `path`, `import`, `random_like`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderSpec {
+    pub name: String,
+    /// Pretrain with this recipe (its `data.manifest` becomes the study's).
+    #[serde(default)]
+    pub recipe: Option<PathBuf>,
+    /// Recipe overrides, `section.key=value`.
+    #[serde(default)]
+    pub set: Vec<String>,
+    /// An existing run, checkpoint or encoder folder.
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+    /// A public checkpoint layout (`dino`, `mae`, `r3m`) to import from `file` (safetensors).
+    #[serde(default)]
+    pub import: Option<String>,
+    #[serde(default)]
+    pub file: Option<PathBuf>,
+    /// The named encoder's architecture at random init (seed 0).
+    #[serde(default)]
+    pub random_like: Option<String>,
+    /// A `path` or `file` that does not exist skips this encoder (with a notice) instead of failing.
+    #[serde(default)]
+    pub optional: bool,
+    /// Also evaluate Figure 3's head-masked variants (ViT only).
+    #[serde(default)]
+    pub head_masking: bool,
+    /// DINO: which network to evaluate (teacher, the default, or student).
+    #[serde(default)]
+    pub student: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Stage {
+    Pretrain,
+    Eval,
+    Report,
+}
+
+/// A study file, validated, with its folder.
+pub struct Study {
+    pub file: PathBuf,
+    pub spec: StudyFile,
+    pub protocol: Protocol,
+    pub dir: PathBuf,
+}
+
+enum Kind<'a> {
+    Recipe(&'a Path),
+    Path(&'a Path),
+    Import(PublicLayout, &'a Path),
+    RandomLike(&'a str),
+}
+
+impl EncoderSpec {
+    fn kind(&self) -> Result<Kind<'_>, String> {
+        let given = [self.recipe.is_some(), self.path.is_some(), self.import.is_some(), self.random_like.is_some()];
+        if given.iter().filter(|g| **g).count() != 1 {
+            return Err("give exactly one of `recipe`, `path`, `import` (with `file`) or `random_like`".into());
+        }
+        Ok(match (&self.recipe, &self.path, &self.import, &self.random_like) {
+            (Some(r), ..) => Kind::Recipe(r),
+            (_, Some(p), ..) => Kind::Path(p),
+            (_, _, Some(layout), _) => {
+                let layout = <PublicLayout as clap::ValueEnum>::from_str(layout, true).map_err(|_| format!("unknown layout `{layout}` (dino, mae, r3m)"))?;
+                Kind::Import(layout, self.file.as_deref().ok_or("`import` needs `file`")?)
+            }
+            (.., Some(other)) => Kind::RandomLike(other),
+            _ => unreachable!("one is given"),
+        })
+    }
+}
+
+impl Study {
+    pub fn load(file: &Path) -> Result<Self, RecipeError> {
+        let text = std::fs::read_to_string(file).map_err(|e| RecipeError { file: file.to_owned(), line: None, field: None, message: format!("cannot read study: {e}") })?;
+        Self::parse(file, &text)
+    }
+
+    pub fn parse(file: &Path, text: &str) -> Result<Self, RecipeError> {
+        let error = |line: Option<usize>, field: &str, message: String| RecipeError { file: file.to_owned(), line, field: Some(field.to_owned()), message };
+        let spec: StudyFile = toml::from_str(text).map_err(|e| RecipeError { file: file.to_owned(), line: e.span().map(|s| line_of_offset(text, s.start)), field: None, message: e.message().to_owned() })?;
+        let mut names: Vec<&str> = Vec::new();
+        for (i, enc) in spec.encoders.iter().enumerate() {
+            let field = |key: &str| format!("encoder[{i}].{key}");
+            let line = |key: &str| find_line_in_table_array(text, "encoder", i, key);
+            if names.contains(&enc.name.as_str()) || !enc.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') || enc.name.is_empty() {
+                return Err(error(line("name"), &field("name"), format!("`{}`: names must be unique and use only letters, digits, `_` and `-`", enc.name)));
+            }
+            names.push(&enc.name);
+            match enc.kind() {
+                Err(m) => return Err(error(line("name"), &field("name"), m)),
+                Ok(Kind::RandomLike(other)) if !spec.encoders.iter().any(|e| e.name == other && e.random_like.is_none()) => {
+                    return Err(error(line("random_like"), &field("random_like"), format!("no encoder named `{other}` (that is not itself random) to copy the architecture of")));
+                }
+                Ok(_) => {}
+            }
+        }
+        let protocol = eval_protocol(&spec.eval).map_err(|(key, m)| error(find_line_in_table(text, "eval", &key), &format!("eval.{key}"), m))?;
+        let dir = spec.study.out.clone().unwrap_or_else(|| Path::new("studies").join(&spec.study.name));
+        Ok(Self { file: file.to_owned(), spec, protocol, dir })
+    }
+
+    fn runs_dir(&self) -> PathBuf {
+        self.dir.join("runs")
+    }
+
+    fn eval_dir(&self) -> PathBuf {
+        self.dir.join("eval")
+    }
+
+    /// The recipe of a pretraining encoder: its own recipe, the study's data and run folder, then its overrides.
+    pub fn recipe(&self, enc: &EncoderSpec, recipe: &Path) -> Result<Recipe> {
+        let mut set = vec![
+            format!("data.manifest={}", toml_string(&self.spec.data.manifest)),
+            format!("run.output_dir={}", toml_string(&self.runs_dir())),
+            format!("run.name={}", toml_string(Path::new(&enc.name))),
+        ];
+        set.extend(enc.set.iter().cloned());
+        Ok(Recipe::load(recipe, &set).with_context(|| format!("study encoder `{}`", enc.name))?)
+    }
+
+    /// Runs the stages (all when `only` is None).
+    pub fn run(&self, only: Option<Stage>) -> Result<()> {
+        std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create {}", self.dir.display()))?;
+        let text = std::fs::read(&self.file)?;
+        crate::util::write_atomic(&self.dir.join("study.toml"), &text)?;
+        if only.is_none() || only == Some(Stage::Pretrain) {
+            self.pretrain()?;
+        }
+        if only.is_none() || only == Some(Stage::Eval) {
+            self.eval()?;
+        }
+        if only.is_none() || only == Some(Stage::Report) {
+            self.report()?;
+        }
+        Ok(())
+    }
+
+    fn pretrain(&self) -> Result<()> {
+        let manifest = &self.spec.data.manifest;
+        if !manifest.is_file() {
+            if !self.spec.data.synthesize {
+                bail!("{}: data.manifest {} does not exist (prepare it with `egossl prepare`, or set data.synthesize = true for the demo data)", self.file.display(), manifest.display());
+            }
+            let root = manifest.parent().and_then(Path::parent).context("data.manifest must be DIR/clips/manifest.jsonl to synthesise into DIR")?;
+            crate::data::demo_dataset(root)?;
+        }
+        for enc in &self.spec.encoders {
+            match enc.kind().map_err(anyhow::Error::msg)? {
+                Kind::Recipe(path) => self.pretrain_one(enc, path)?,
+                Kind::Import(layout, file) => self.import_one(enc, layout, file)?,
+                Kind::Path(_) | Kind::RandomLike(_) => {}
+            }
+        }
+        Ok(())
+    }
+
+    fn pretrain_one(&self, enc: &EncoderSpec, recipe_path: &Path) -> Result<()> {
+        let recipe = self.recipe(enc, recipe_path)?;
+        let run = crate::train::run_dir(&recipe);
+        let saved = std::fs::read_to_string(run.join("recipe.toml")).ok();
+        if saved.as_deref().is_some_and(|s| s != recipe.to_toml()) {
+            bail!("study encoder `{}`: {} was trained with another recipe than {} now resolves to; delete that run folder (or rename the encoder) to retrain", enc.name, run.display(), recipe_path.display());
+        }
+        if run.join("ckpt").join("final.json").is_file() {
+            println!("[study] {}: final checkpoint present, not retraining", enc.name);
+            return Ok(());
+        }
+        let resume = crate::train::checkpoint::resolve(&run).ok().map(|_| run.clone());
+        println!("[study] {}: {} {} -> {}", enc.name, if resume.is_some() { "resuming" } else { "pretraining" }, recipe_path.display(), run.display());
+        let summary = crate::train::train(&recipe, &crate::train::TrainOptions { resume, progress: true, stop_after: None })?;
+        if summary.interrupted {
+            bail!("study interrupted while pretraining `{}` (step {}); run the study again to resume", enc.name, summary.steps);
+        }
+        if summary.skipped_clips > 0 {
+            println!("[study] {}: skipped {} clips that failed to decode", enc.name, summary.skipped_clips);
+        }
+        Ok(())
+    }
+
+    fn import_one(&self, enc: &EncoderSpec, layout: PublicLayout, file: &Path) -> Result<()> {
+        let out = self.dir.join("encoders").join(&enc.name);
+        if out.join(crate::export::CONFIG).is_file() {
+            return Ok(());
+        }
+        if !file.is_file() && enc.optional {
+            println!("[study] {}: {} not found, skipping this optional encoder", enc.name, file.display());
+            return Ok(());
+        }
+        let cfg = crate::export::import(layout, file, &out)?;
+        println!("[study] {}: imported {} ({}) -> {}", enc.name, file.display(), cfg.model.arch, out.display());
+        Ok(())
+    }
+
+    /// Where an encoder's weights are for eval; None for random-init and skipped optional ones.
+    fn encoder_source(&self, enc: &EncoderSpec) -> Result<Option<PathBuf>> {
+        let path = match enc.kind().map_err(anyhow::Error::msg)? {
+            Kind::Recipe(recipe) => {
+                let run = crate::train::run_dir(&self.recipe(enc, recipe)?);
+                if !run.join("ckpt").join("final.json").is_file() {
+                    bail!("study encoder `{}`: pretraining has not finished ({} has no final checkpoint); run `egossl study {} --only pretrain`", enc.name, run.display(), self.file.display());
+                }
+                run
+            }
+            Kind::Import(_, file) => {
+                let dir = self.dir.join("encoders").join(&enc.name);
+                if !dir.join(crate::export::CONFIG).is_file() {
+                    if enc.optional && !file.is_file() {
+                        return Ok(None);
+                    }
+                    bail!("study encoder `{}`: not imported yet; run `egossl study {} --only pretrain`", enc.name, self.file.display());
+                }
+                dir
+            }
+            Kind::Path(path) if enc.optional && !path.exists() => {
+                println!("[study] {}: {} not found, skipping this optional encoder", enc.name, path.display());
+                return Ok(None);
+            }
+            Kind::Path(path) => path.to_owned(),
+            Kind::RandomLike(_) => return Ok(None),
+        };
+        Ok(Some(path))
+    }
+
+    /// The encoders to evaluate, in the file's order, head-masking variants after them.
+    fn encoders(&self) -> Result<Vec<(String, Encoder)>> {
+        let device = crate::config::parse_device(&self.spec.study.device).with_context(|| format!("study.device `{}`", self.spec.study.device))?;
+        let mut loaded: Vec<(String, Encoder)> = Vec::new();
+        let mut variants = Vec::new();
+        for enc in &self.spec.encoders {
+            let network = if enc.student { Network::Student } else { Network::Teacher };
+            if let Some(other) = &enc.random_like {
+                let Some(idx) = self.spec.encoders.iter().position(|e| &e.name == other) else { unreachable!("validated") };
+                let Some(path) = self.encoder_source(&self.spec.encoders[idx])? else {
+                    println!("[study] {}: `{other}` is skipped, so is its random-init copy", enc.name);
+                    continue;
+                };
+                loaded.push((enc.name.clone(), Encoder::random_like(&Encoder::load(&path, device, Network::Teacher, None)?, 0)?));
+                continue;
+            }
+            let Some(path) = self.encoder_source(enc)? else { continue };
+            loaded.push((enc.name.clone(), Encoder::load(&path, device, network, None)?));
+            if enc.head_masking {
+                variants.extend(attention::head_masking_variants(&enc.name, || Encoder::load(&path, device, network, None), self.protocol.image_size, View::Left)?);
+            }
+        }
+        loaded.extend(variants);
+        Ok(loaded)
+    }
+
+    fn eval(&self) -> Result<()> {
+        let encoders = self.encoders()?;
+        let p = &self.protocol;
+        let demos = self.dir.join("kitchen_demos").join(format!("size{}", p.image_size));
+        println!("[study] eval: {} encoders, protocol `{}` -> {}", encoders.len(), p.name, self.eval_dir().display());
+        let results = protocol::run(&encoders, p, &demos, &self.eval_dir(), true)?;
+        report::save_results(&self.eval_dir().join("results.json"), p, &results)
+    }
+
+    fn report(&self) -> Result<()> {
+        let (p, results) = report::load_results(&self.eval_dir().join("results.json"))?;
+        let md = report::write(&self.dir, &format!("Study `{}`", self.spec.study.name), &p, &results)?;
+        println!("{md}");
+        println!("[study] wrote {}", self.dir.join("report.md").display());
+        Ok(())
+    }
+}
+
+/// `protocol` names the base; every other key overrides that field of it.
+fn eval_protocol(eval: &toml::Table) -> Result<Protocol, (String, String)> {
+    let name = match eval.get("protocol") {
+        Some(toml::Value::String(n)) => n.as_str(),
+        Some(_) => return Err(("protocol".into(), "must be a string: quick or r3m".into())),
+        None => "quick",
+    };
+    let base = Protocol::by_name(name).map_err(|e| ("protocol".to_owned(), e.to_string()))?;
+    let toml::Value::Table(base) = toml::Value::try_from(&base).expect("a protocol serialises") else { unreachable!("a struct is a table") };
+    let mut table = base.clone();
+    for (key, value) in eval.iter().filter(|(k, _)| *k != "protocol") {
+        if key == "name" || !base.contains_key(key) {
+            return Err((key.clone(), format!("not a protocol field (fields: {})", base.keys().filter(|k| *k != "name").cloned().collect::<Vec<_>>().join(", "))));
+        }
+        // Each field is checked alone against the base, so the error names it.
+        let mut alone = base.clone();
+        alone.insert(key.clone(), value.clone());
+        toml::Value::Table(alone).try_into::<Protocol>().map_err(|e| (key.clone(), e.message().to_owned()))?;
+        table.insert(key.clone(), value.clone());
+    }
+    let p: Protocol = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| ("protocol".to_owned(), e.message().to_owned()))?;
+    let checks = [("bc_steps", p.bc_steps > 0), ("eval_every", p.eval_every > 0), ("episodes", p.episodes > 0), ("horizon", p.horizon > 0), ("seeds", !p.seeds.is_empty()), ("demo_counts", !p.demo_counts.is_empty() && !p.demo_counts.contains(&0)), ("views", !p.views.is_empty()), ("shifts", !p.shifts.is_empty())];
+    if let Some((key, _)) = checks.iter().find(|c| !c.1) {
+        return Err((key.to_string(), "must be > 0 (lists: non-empty, demo counts > 0)".into()));
+    }
+    Ok(p)
+}
+
+fn find_line_in_table(text: &str, table: &str, key: &str) -> Option<usize> {
+    crate::config::find_key_line(text, &format!("{table}.{key}"))
+}
+
+/// A path as a TOML string literal for `--set`.
+fn toml_string(path: &Path) -> String {
+    toml::Value::String(path.display().to_string()).to_string()
+}

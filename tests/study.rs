@@ -1,0 +1,153 @@
+//! `egossl study`: a tiny study end to end (DINO and MAE pretrained a few
+//! steps, a random-init ViT, one seed, two shifts, the viewpoint shift and
+//! head masking), killed in the middle of eval and restarted, ends with the
+//! results of an uninterrupted one; bad study files name the field and line.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use egossl::eval::report;
+use egossl::study::Study;
+
+/// Recipe overrides that make the demo recipes a few steps at 32 px.
+const TINY: &str = r#""run.max_steps=3", "run.epochs=100", "data.batch_size=4", "data.workers=1", "model.img_size=32", "checkpoint.every_steps=2", "log.images_every_steps=0""#;
+const TINY_DINO: &str = r#""dino.global_size=32", "dino.local_size=16", "dino.local_crops=2", "dino.out_dim=64", "dino.hidden_dim=64", "dino.bottleneck_dim=32""#;
+
+fn study_file(dir: &Path, manifest: &Path) -> PathBuf {
+    let text = format!(
+        r#"[study]
+name = "tiny"
+out = "{out}"
+device = "cpu"
+
+[data]
+manifest = "{manifest}"
+
+[[encoder]]
+name = "dino"
+recipe = "recipes/demo_dino.toml"
+set = [{TINY}, {TINY_DINO}]
+head_masking = true
+
+[[encoder]]
+name = "mae"
+recipe = "recipes/demo_mae.toml"
+set = [{TINY}]
+
+[[encoder]]
+name = "random_vit"
+random_like = "dino"
+
+[eval]
+protocol = "quick"
+demo_counts = [1]
+bc_steps = 20
+eval_every = 10
+episodes = 1
+horizon = 25
+image_size = 64
+shifts = ["none", "wood"]
+viewpoint_views = ["front"]
+"#,
+        out = dir.join("study").display(),
+        manifest = manifest.display(),
+    );
+    let file = dir.join("tiny.toml");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+fn run_study(file: &Path) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_egossl")).arg("study").arg(file).output().unwrap();
+    assert!(out.status.success(), "study failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn cells(study: &Path) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(study.join("eval").join("cells")).map(|d| d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "json")).collect()).unwrap_or_default();
+    files.sort();
+    files
+}
+
+#[test]
+fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
+    let data = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(data.path());
+
+    // Uninterrupted.
+    let straight = tempfile::tempdir().unwrap();
+    run_study(&study_file(straight.path(), &manifest));
+    let straight_results = std::fs::read_to_string(straight.path().join("study/eval/results.json")).unwrap();
+
+    // Killed as soon as the first eval cell is written, then restarted.
+    let killed = tempfile::tempdir().unwrap();
+    let file = study_file(killed.path(), &manifest);
+    let study = killed.path().join("study");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_egossl")).arg("study").arg(&file).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let started = Instant::now();
+    while cells(&study).is_empty() {
+        assert!(child.try_wait().unwrap().is_none(), "the study ended before its first cell was seen");
+        assert!(started.elapsed() < Duration::from_secs(600), "no eval cell after 10 minutes");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let done_before = cells(&study);
+    assert!(!study.join("eval/results.json").exists(), "killed after the eval finished: the test proves nothing");
+    assert!(done_before.len() < 5, "all {} cells were done before the kill", done_before.len());
+    let first = done_before[0].clone();
+    let (bytes, mtime) = (std::fs::read(&first).unwrap(), std::fs::metadata(&first).unwrap().modified().unwrap());
+
+    let out = run_study(&file);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("dino: final checkpoint present, not retraining"), "{stdout}");
+    assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), mtime, "a finished cell was recomputed");
+    assert_eq!(std::fs::read(&first).unwrap(), bytes);
+    let restarted_results = std::fs::read_to_string(study.join("eval/results.json")).unwrap();
+    assert_eq!(restarted_results, straight_results, "restarted study differs from the uninterrupted one");
+
+    // What the results hold, and the report drawn from them.
+    let (p, results) = report::load_results(&study.join("eval/results.json")).unwrap();
+    let encoders: Vec<&str> = results.iter().map(|r| r.encoder.as_str()).collect();
+    for name in ["dino", "mae", "random_vit"] {
+        assert!(encoders.contains(&name), "{name} missing from {encoders:?}");
+    }
+    assert!(encoders.iter().any(|e| e.starts_with("dino_door_head")) && encoders.iter().any(|e| e.starts_with("dino_random_head")), "{encoders:?}");
+    // 5 encoders x (2 shifts + 1 other view), each with evaluations at BC steps 10 and 20.
+    assert_eq!(results.len(), 5 * 3);
+    assert!(results.iter().all(|r| r.curve.iter().map(|c| c.0).collect::<Vec<_>>() == [10, 20]));
+    assert_eq!(results.iter().filter(|r| r.eval_view == Some(egossl::eval::kitchen::View::Front)).count(), 5);
+    let md = std::fs::read_to_string(study.join("report.md")).unwrap();
+    assert!(md.contains(&report::markdown_table(&report::figure2(&results, &p.shifts))), "report.md lacks the Figure-2 table of results.json:\n{md}");
+    assert!(md.contains(&report::markdown_table(&report::figure3(&results, &p.shifts))));
+    assert!(md.contains(&report::markdown_table(&report::viewpoint(&results))));
+    for png in ["figure2.png", "figure3.png", "viewpoint.png"] {
+        let img = image::open(study.join(png)).unwrap();
+        assert!(img.width() > 200, "{png}");
+    }
+    // Pretraining went to the study folder, with the study's data.
+    let recipe = std::fs::read_to_string(study.join("runs/mae/recipe.toml")).unwrap();
+    assert!(recipe.contains(&manifest.display().to_string()));
+}
+
+#[test]
+fn a_bad_study_file_names_the_field_and_line() {
+    let err = |text: &str| Study::parse(Path::new("s.toml"), text).err().expect("should fail").to_string();
+    let head = "[study]\nname = \"s\"\n\n[data]\nmanifest = \"m.jsonl\"\n\n";
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[[encoder]]\nname = \"b\"\nrecipe = \"r.toml\"\npath = \"x\"\n\n[eval]\n"));
+    assert!(e.contains("s.toml:12") && e.contains("encoder[1].name") && e.contains("exactly one"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrandom_like = \"nobody\"\n\n[eval]\n"));
+    assert!(e.contains("s.toml:9") && e.contains("encoder[0].random_like") && e.contains("nobody"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nprotocol = \"quick\"\nbc_stepz = 10\n"));
+    assert!(e.contains("s.toml:13") && e.contains("eval.bc_stepz") && e.contains("not a protocol field"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nepisodes = \"four\"\n"));
+    assert!(e.contains("s.toml:12") && e.contains("eval.episodes"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipy = \"r.toml\"\n\n[eval]\n"));
+    assert!(e.contains("s.toml:9") && e.contains("recipy"), "{e}");
+    let ok = Study::parse(Path::new("s.toml"), &format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nprotocol = \"r3m\"\nepisodes = 7\n")).unwrap();
+    assert_eq!((ok.protocol.episodes, ok.protocol.bc_steps, ok.protocol.name.as_str()), (7, 20000, "r3m"));
+    assert_eq!(ok.dir, Path::new("studies/s"));
+}

@@ -64,7 +64,7 @@ pub struct RunConfig {
     /// `cpu`, `cuda`, `cuda:N` or `auto` (CUDA when libtorch sees a GPU).
     #[serde(default = "defaults::device")]
     pub device: String,
-    /// `fp32` or `fp16` (autocast; only takes effect on CUDA).
+    /// `fp32`, `fp16` (autocast + loss scaling, CUDA only) or `bf16` (autocast on CPU or CUDA); train/amp.rs.
     #[serde(default = "defaults::precision")]
     pub precision: String,
     #[serde(default = "defaults::output_dir")]
@@ -405,12 +405,8 @@ impl Recipe {
             "must be a plain folder name (no slashes)",
         )?;
         src.check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
-        src.check(
-            self.run.precision != "bf16",
-            "run.precision",
-            "bf16 needs libtorch's autocast dtype setter, which tch 0.26 does not expose; use fp16 or fp32",
-        )?;
-        src.check(["fp32", "fp16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16")?;
+
+        src.check(["fp32", "fp16", "bf16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16, bf16")?;
         src.check(self.run.epochs >= 1, "run.epochs", "must be at least 1")?;
         src.check(
             ["clips", "r3m_frames"].contains(&self.data.format.as_str()),

@@ -182,11 +182,23 @@ impl Encoder {
 
     /// The same architecture at random initialisation (seeded): the baseline eval compares against.
     pub fn random_like(other: &Encoder, seed: i64) -> Result<Self> {
+        Self::random(&other.config.model, other.device(), other.config.pooling, seed)
+    }
+
+    /// A `model` at random initialisation (seeded).
+    pub fn random(model: &ModelConfig, device: Device, pooling: Pooling, seed: i64) -> Result<Self> {
         tch::manual_seed(seed);
-        let (vs, backbone) = Self::build(&other.config.model, other.device())?;
+        let (vs, backbone) = Self::build(model, device)?;
         let source = BTreeMap::from([("random_init_seed".to_owned(), json!(seed))]);
-        let config = EncoderConfig::new(&other.config.model, backbone.embed_dim(), other.config.pooling, source)?;
+        let config = EncoderConfig::new(model, backbone.embed_dim(), pooling, source)?;
         Ok(Self { backbone, config, vs })
+    }
+
+    /// An independent copy (same weights, config and device), e.g. for another thread.
+    pub fn try_clone(&self) -> Result<Self> {
+        let (mut vs, backbone) = Self::build(&self.config.model, self.device())?;
+        vs.copy(&self.vs)?;
+        Ok(Self { backbone, config: self.config.clone(), vs })
     }
 
     /// The seed paper's head masking: zero the q/k/v weights of every head of
@@ -208,10 +220,21 @@ impl Encoder {
 
     /// [B, 3, S, S] normalised images -> [B, D] embeddings, in eval mode.
     pub fn embed(&self, images: &Tensor) -> Tensor {
-        tch::no_grad(|| match (self.config.pooling, self.backbone.vit()) {
+        tch::no_grad(|| self.forward(images))
+    }
+
+    /// `embed` with gradients to the weights (BatchNorm and drop-path stay in
+    /// eval mode): for fine-tuning the encoder in BC.
+    pub fn forward(&self, images: &Tensor) -> Tensor {
+        match (self.config.pooling, self.backbone.vit()) {
             (Pooling::Mean, Some(vit)) => vit.forward_full(images, false, false).patches.mean_dim([1i64].as_slice(), false, Kind::Float),
             _ => self.backbone.forward(images, false),
-        })
+        }
+    }
+
+    /// The weights, for an optimiser that fine-tunes them.
+    pub fn var_store(&self) -> &VarStore {
+        &self.vs
     }
 
     /// The state dict in timm / torchvision names (ResNet BatchNorms get

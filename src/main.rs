@@ -210,12 +210,20 @@ enum Command {
         demo_counts: Option<Vec<usize>>,
         #[arg(long, value_enum, num_args = 1..)]
         views: Option<Vec<egossl::eval::kitchen::View>>,
+        /// Viewpoint shift: also evaluate each policy on these other views.
+        #[arg(long, value_enum, num_args = 1..)]
+        viewpoint_views: Option<Vec<egossl::eval::kitchen::View>>,
         #[arg(long)]
         eval_every: Option<usize>,
         /// Figure 3: also each ViT with only its door-attending last-block head kept (ranked on the
         /// left view of placement 0), and with one other head kept at random.
         #[arg(long)]
         head_masking: bool,
+        /// Fine-tune the encoder end to end with the BC policy (Adam at --finetune-lr) instead of freezing it.
+        #[arg(long)]
+        finetune: bool,
+        #[arg(long)]
+        finetune_lr: Option<f64>,
     },
     /// Per-head heat maps of a ViT's last-block CLS attention on a frame (an image, or a kitchen view with a shift).
     Attention {
@@ -404,14 +412,17 @@ fn main() -> Result<()> {
             print_rollout_rate();
             println!("[study] took {:.0} s", t.elapsed().as_secs_f64());
         }
-        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts, seeds, demo_counts, views, eval_every, head_masking } => {
+        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts, seeds, demo_counts, views, viewpoint_views, eval_every, head_masking, finetune, finetune_lr } => {
             let mut p = egossl::eval::protocol::Protocol::by_name(&protocol)?;
             p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
             p.eval_every = eval_every.unwrap_or(p.eval_every).min(p.bc_steps).max(1);
             p.seeds = seeds.unwrap_or(p.seeds);
             p.demo_counts = demo_counts.unwrap_or(p.demo_counts);
             p.views = views.unwrap_or(p.views);
+            p.viewpoint_views = viewpoint_views.unwrap_or(p.viewpoint_views);
             p.episodes = episodes.unwrap_or(p.episodes);
+            p.finetune = finetune;
+            p.finetune_lr = finetune_lr.unwrap_or(p.finetune_lr);
             if let Some(s) = shifts {
                 p.shifts = s;
             }
@@ -588,7 +599,7 @@ fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: 
         encoders.push((format!("{}_random_init", encoders[0].0), random));
     }
     let t = std::time::Instant::now();
-    let results = protocol::run(&encoders, p, &demos.join(format!("size{}", p.image_size)), out, true)?;
+    let results = protocol::run(&encoders, p, &demos.join(format!("size{}", p.image_size)), out, egossl::eval::rollouts::default_workers(), true)?;
     report::save_results(&out.join("results.json"), p, &results)?;
     report::write(out, "Sliding door eval", p, &results)?;
     println!("{}", report::markdown_table(&report::figure2(&results, &p.shifts)));

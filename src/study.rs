@@ -323,7 +323,7 @@ impl Study {
         let p = &self.protocol;
         let demos = self.dir.join("kitchen_demos").join(format!("size{}", p.image_size));
         println!("[study] eval: {} encoders, protocol `{}` -> {}", encoders.len(), p.name, self.eval_dir().display());
-        let results = protocol::run(&encoders, p, &demos, &self.eval_dir(), true)?;
+        let results = protocol::run(&encoders, p, &demos, &self.eval_dir(), crate::eval::rollouts::default_workers(), true)?;
         report::save_results(&self.eval_dir().join("results.json"), p, &results)
     }
 

@@ -1,7 +1,7 @@
 //! FrankaKitchen on real MuJoCo: the scene, the expert, the success rule,
 //! the shifts' pixels, BC fitting and the Figure-2 aggregation.
 
-use egossl::eval::bc::{rows, Policy};
+use egossl::eval::bc::{rows, Inputs, Policy};
 use egossl::eval::expert::run_expert;
 use egossl::eval::kitchen::{is_success, Kitchen, Placement, View, HORIZON, SUCCESS_OPENING};
 use egossl::eval::protocol::RunResult;
@@ -100,7 +100,7 @@ fn bc_overfits_a_handful_of_frames() {
     let y = rows(&targets);
     let policy = Policy::new(40, 0);
     let mut losses = Vec::new();
-    policy.fit(&x, &y, 1500, 24, 1e-3, 1, |_, loss, _| {
+    policy.fit(&Inputs::Frozen(x), &y, 1500, 24, 1e-3, 1, |_, loss, _| {
         losses.push(loss);
         Ok(())
     })
@@ -108,6 +108,41 @@ fn bc_overfits_a_handful_of_frames() {
     let (first, last) = (losses[0], *losses.last().unwrap());
     assert!(first > 0.2, "initial loss {first} (outputs start near zero: ~mean(y^2) = 0.32)");
     assert!(last < 0.01, "BC did not overfit 24 rows: loss {first} -> {last}");
+}
+
+#[test]
+fn bc_fine_tuning_trains_a_copy_of_the_encoder_with_the_policy() {
+    use egossl::export::{Encoder, Pooling};
+    let model = egossl::config::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let encoder = Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 0).unwrap();
+    let weights = |e: &Encoder| e.state_dict().into_iter().map(|(k, v)| (k, v.copy())).collect::<Vec<_>>();
+    let before = weights(&encoder);
+    tch::manual_seed(1);
+    let images = Tensor::randn([16, 3, 32, 32], (tch::Kind::Float, tch::Device::Cpu));
+    let proprio = Tensor::randn([16, 9], (tch::Kind::Float, tch::Device::Cpu));
+    let targets: Vec<[f64; 9]> = (0..16).map(|i| std::array::from_fn(|j| ((i * 9 + j) as f64 * 0.37).sin() * 0.8)).collect();
+    let y = rows(&targets);
+    let run = |lr: f64| {
+        let tuned = encoder.try_clone().unwrap();
+        let inputs = Inputs::Finetune { encoder: &tuned, images: images.shallow_clone(), proprio: proprio.shallow_clone(), lr };
+        let policy = Policy::new(inputs.width(), 0);
+        assert_eq!(inputs.width(), 192 + 9);
+        let mut losses = Vec::new();
+        policy.fit(&inputs, &y, 300, 16, 1e-3, 1, |_, loss, _| {
+            losses.push(loss);
+            Ok(())
+        })
+        .unwrap();
+        let moved = before.iter().zip(weights(&tuned)).map(|((_, a), (_, b))| (a - b).abs().max().double_value(&[])).fold(0.0, f64::max);
+        (losses[0], *losses.last().unwrap(), moved)
+    };
+    let (first, last, moved) = run(1e-4);
+    assert!(moved > 1e-3, "the encoder did not train: max weight change {moved}");
+    assert!(last < 0.3 * first, "fine-tuned BC did not fit 16 rows: {first} -> {last}");
+    let (_, _, still) = run(0.0);
+    assert_eq!(still, 0.0, "encoder lr 0 must leave the encoder as it was");
+    // The original encoder is untouched by either run.
+    assert!(before.iter().zip(weights(&encoder)).all(|((_, a), (_, b))| a.equal(&b)));
 }
 
 #[test]
@@ -182,6 +217,8 @@ fn the_summary_names_the_winner_and_its_binomial_uncertainty_for_one_seed() {
     // 4 episodes x 1 shift x 1 demo count x 1 view: sqrt(0.5 * 0.5 / 4 + 0.25 * 0.75 / 4) = 0.3307.
     assert!(text.contains("**a** wins with 50.0%") && text.contains("25.0 points above b (25.0%)"), "{text}");
     assert!(text.contains("±33.1 points") && text.contains("not a clear win"), "{text}");
+    let tie = summary(&vec![row("b", 0.25), row("a", 0.25)], &p);
+    assert!(tie.contains("**b**, **a** tie at 25.0%") && tie.contains("does not pick a winner"), "{tie}");
     let zero = summary(&vec![row("b", 0.0), row("a", 0.0)], &p);
     assert!(zero.contains("cannot tell the encoders apart"), "{zero}");
 }

@@ -261,3 +261,61 @@ fn sigterm_writes_a_checkpoint_and_exits_cleanly() {
     assert!(meta.step >= 2 && meta.step < 200 * 3, "{meta:?}");
     assert!(!run_dir.join("ckpt/final.json").exists(), "an interrupted run is not final");
 }
+
+#[test]
+fn bf16_autocast_casts_matmuls_on_cpu_nests_and_restores() {
+    use egossl::train::amp::{autocast, Precision};
+    use tch::{Device, Kind, Tensor};
+    let _serial = serial();
+    let a = Tensor::randn([8, 8], (Kind::Float, Device::Cpu));
+    let kind = |t: Tensor| t.kind();
+    assert_eq!(autocast(Precision::Bf16, Device::Cpu, || kind(a.matmul(&a))), Kind::BFloat16);
+    let (inner, after_inner) = autocast(Precision::Bf16, Device::Cpu, || {
+        let inner = autocast(Precision::Bf16, Device::Cpu, || kind(a.matmul(&a)));
+        (inner, kind(a.matmul(&a)))
+    });
+    assert_eq!((inner, after_inner), (Kind::BFloat16, Kind::BFloat16), "the outer scope must survive the inner one's exit");
+    assert_eq!(kind(a.matmul(&a)), Kind::Float, "autocast must be off after the scope");
+    // fp16 autocasts on CUDA only; on CPU it computes in fp32.
+    assert_eq!(autocast(Precision::Fp16, Device::Cpu, || kind(a.matmul(&a))), Kind::Float);
+    // CPU autocast leaves softmax in bf16; DINO's loss asks for fp32 explicitly and gets it.
+    assert_eq!(autocast(Precision::Bf16, Device::Cpu, || kind(a.matmul(&a).log_softmax(-1, None))), Kind::BFloat16);
+    assert_eq!(autocast(Precision::Bf16, Device::Cpu, || kind(a.matmul(&a).log_softmax(-1, Kind::Float))), Kind::Float);
+}
+
+#[test]
+fn the_loss_scaler_follows_grad_scaler_rules() {
+    use egossl::train::amp::LossScaler;
+    use tch::Tensor;
+    let mut s = LossScaler { scale: 8.0, good_steps: 0, growth_interval: 2 };
+    let g = Tensor::from_slice(&[4.0f32, -2.0]);
+    assert!(s.unscale(&[g.shallow_clone()]));
+    assert_eq!(Vec::<f32>::try_from(&g).unwrap(), [0.5, -0.25], "gradients are divided by the scale in place");
+    s.update(true);
+    assert_eq!((s.scale, s.good_steps), (8.0, 1));
+    s.update(true);
+    assert_eq!((s.scale, s.good_steps), (16.0, 0), "doubles after growth_interval good steps");
+    let overflow = Tensor::from_slice(&[1.0f32, f32::INFINITY]);
+    assert!(!s.unscale(&[overflow]), "an inf gradient must skip the step");
+    s.update(false);
+    assert_eq!((s.scale, s.good_steps), (8.0, 0), "halves on overflow");
+    assert!(!s.unscale(&[Tensor::from_slice(&[f32::NAN])]));
+    let mut restored = LossScaler::default();
+    restored.restore(&s.state());
+    assert_eq!(restored, LossScaler { growth_interval: 2000, ..s });
+}
+
+#[test]
+fn a_bf16_run_trains_on_cpu_close_to_fp32() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let out = dir.path().join("runs");
+    let run = |name: &str, precision: &str| train(&recipe(&manifest, &out, name, &["run.max_steps=3", &format!("run.precision={precision}")]), &quiet()).unwrap().losses;
+    let (full, half) = (run("fp32", "fp32"), run("bf16", "bf16"));
+    assert_eq!(full.len(), 3);
+    for ((_, a), (_, b)) in full.iter().zip(&half) {
+        assert!(b.is_finite() && (a - b).abs() / a.abs() < 0.05, "bf16 {b} vs fp32 {a}");
+    }
+    assert!(full.iter().zip(&half).any(|((_, a), (_, b))| a != b), "bf16 losses equal fp32's exactly: autocast did nothing");
+}

@@ -8,4 +8,5 @@ pub mod expert;
 pub mod kitchen;
 pub mod protocol;
 pub mod report;
+pub mod rollouts;
 pub mod shifts;

@@ -9,10 +9,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 
-use super::bc::{rollout, training_rows, Policy};
+use super::bc::{demo_rows, preprocess_frames, training_rows, Inputs, Policy};
+use super::rollouts::{RolloutPool, Task};
 use super::expert::Demo;
 use super::kitchen::{Kitchen, Placement, View, HORIZON};
-use super::shifts::{self, Shift};
+use super::shifts::Shift;
 use crate::export::Encoder;
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -34,6 +35,15 @@ pub struct Protocol {
     pub image_size: usize,
     pub batch_size: i64,
     pub lr: f64,
+    /// Fine-tune the encoder end to end with the policy (Adam at `finetune_lr`) instead of freezing it.
+    #[serde(default)]
+    pub finetune: bool,
+    #[serde(default = "default_finetune_lr")]
+    pub finetune_lr: f64,
+}
+
+fn default_finetune_lr() -> f64 {
+    1e-4
 }
 
 impl Protocol {
@@ -53,12 +63,17 @@ impl Protocol {
             image_size: 224,
             batch_size: 32,
             lr: 1e-3,
+            finetune: false,
+            finetune_lr: default_finetune_lr(),
         }
     }
 
-    /// CPU-sized: 1 seed, 5 demos, the left view, 1000 BC steps, one evaluation of 4 episodes per shift.
+    /// CPU-sized: 1 seed, 25 demos, the left view, 1000 BC steps, one
+    /// evaluation of 4 episodes per shift. 25 demos, not 5: with 5, no
+    /// policy here succeeded at all (docs/EVAL.md), and more demos cost little
+    /// (rollouts dominate, demos are recorded once).
     pub fn quick() -> Self {
-        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![5], views: vec![View::Left], bc_steps: 1000, eval_every: 1000, episodes: 4, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
+        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![25], views: vec![View::Left], bc_steps: 1000, eval_every: 1000, episodes: 4, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
     }
 
     pub fn by_name(name: &str) -> Result<Self> {
@@ -110,30 +125,39 @@ fn cell_file(out: &Path, encoder: &str, seed: u64, demos: usize, view: View) -> 
 
 /// Runs one cell: BC on `demos` demos of `view`, evaluated under every
 /// shift, and on every other view of `p.viewpoint_views`.
-pub fn run_cell(env: &mut Kitchen, encoder: &Encoder, name: &str, demos: &[Demo], seed: u64, view: View, p: &Protocol) -> Result<Vec<RunResult>> {
-    let (x, y) = training_rows(encoder, demos, view);
-    let policy = Policy::new(x.size()[1], seed as i64);
-    let baseline = shifts::Baseline::of(env);
+pub fn run_cell(pool: &RolloutPool, encoder: &Encoder, name: &str, demos: &[Demo], seed: u64, view: View, p: &Protocol) -> Result<Vec<RunResult>> {
+    // A fine-tuned copy per cell: every cell starts from the same pretrained encoder.
+    let tuned;
+    let (inputs, y, encoder) = if p.finetune {
+        tuned = encoder.try_clone()?;
+        let (images, proprio, y) = demo_rows(demos, view, |f| preprocess_frames(&tuned, f));
+        (Inputs::Finetune { encoder: &tuned, images, proprio, lr: p.finetune_lr }, y, &tuned)
+    } else {
+        let (x, y) = training_rows(encoder, demos, view);
+        (Inputs::Frozen(x), y, encoder)
+    };
+    let policy = Policy::new(inputs.width(), seed as i64);
     let conditions: Vec<(Shift, Option<View>)> = p
         .shifts
         .iter()
         .map(|&s| (s, None))
         .chain(p.viewpoint_views.iter().filter(|&&v| v != view).map(|&v| (Shift::None, Some(v))))
         .collect();
+    let tasks: Vec<Task> = conditions
+        .iter()
+        .flat_map(|&(shift, eval_view)| (0..p.episodes as u64).map(move |e| Task { shift, view: eval_view.unwrap_or(view), placement: Placement::sample(e + 100 * seed) }))
+        .collect();
     let mut curves: BTreeMap<(Shift, Option<View>), Vec<(usize, f64)>> = BTreeMap::new();
-    policy.fit(&x, &y, p.bc_steps, p.batch_size, p.lr, seed as i64 + 1, |step, _loss, policy| {
+    policy.fit(&inputs, &y, p.bc_steps, p.batch_size, p.lr, seed as i64 + 1, |step, _loss, policy| {
         if step % p.eval_every != 0 && step != p.bc_steps {
             return Ok(());
         }
-        for &(shift, eval_view) in &conditions {
-            shifts::apply(env, &baseline, shift)?;
-            let mut wins = 0;
-            for e in 0..p.episodes as u64 {
-                wins += rollout(env, encoder, policy, eval_view.unwrap_or(view), &Placement::sample(e + 100 * seed), p.horizon)?.success as usize;
-            }
-            curves.entry((shift, eval_view)).or_default().push((step, wins as f64 / p.episodes as f64));
+        let successes = pool.run(encoder, policy, tasks.clone(), p.horizon)?;
+        for (condition, wins) in conditions.iter().zip(successes.chunks(p.episodes)) {
+            let rate = wins.iter().filter(|w| **w).count() as f64 / p.episodes as f64;
+            curves.entry(*condition).or_default().push((step, rate));
         }
-        shifts::apply(env, &baseline, Shift::None)
+        Ok(())
     })?;
     Ok(curves
         .into_iter()
@@ -144,12 +168,20 @@ pub fn run_cell(env: &mut Kitchen, encoder: &Encoder, name: &str, demos: &[Demo]
         .collect())
 }
 
-/// The whole grid for named encoders; cells already in `out/cells` are read, not rerun.
-pub fn run(encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: &Path, progress: bool) -> Result<Vec<RunResult>> {
+/// The whole grid for named encoders, rollouts on `workers` threads; cells
+/// already in `out/cells` are read, not rerun.
+pub fn run(encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool) -> Result<Vec<RunResult>> {
     std::fs::create_dir_all(out.join("cells"))?;
     let mut env = Kitchen::new(p.image_size)?;
+    std::thread::scope(|scope| {
+        let pool = RolloutPool::start(scope, workers, p.image_size)?;
+        grid(&pool, &mut env, encoders, p, demo_root, out, progress)
+    })
+}
+
+fn grid(pool: &RolloutPool, env: &mut Kitchen, encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: &Path, progress: bool) -> Result<Vec<RunResult>> {
     let max_demos = p.demo_counts.iter().copied().max().unwrap_or(0);
-    let demos: Vec<Demo> = (0..max_demos as u64).map(|i| Demo::cached(&mut env, demo_root, DEMO_SEED_BASE + i, &p.views, p.horizon)).collect::<Result<_>>()?;
+    let demos: Vec<Demo> = (0..max_demos as u64).map(|i| Demo::cached(env, demo_root, DEMO_SEED_BASE + i, &p.views, p.horizon)).collect::<Result<_>>()?;
     let cells: Vec<(usize, u64, usize, View)> = (0..encoders.len())
         .flat_map(|e| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (e, s, d, v)))))
         .collect();
@@ -166,7 +198,7 @@ pub fn run(encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: 
         let cell = match saved.filter(|c| c.key == key) {
             Some(c) => c,
             None => {
-                let cell = Cell { key, runs: run_cell(&mut env, encoder, name, &demos[..n], seed, view, p)? };
+                let cell = Cell { key, runs: run_cell(pool, encoder, name, &demos[..n], seed, view, p)? };
                 crate::util::write_atomic(&file, serde_json::to_string_pretty(&cell)?.as_bytes())?;
                 cell
             }

@@ -169,6 +169,16 @@ pub fn summary(figure2: &Table, p: &Protocol) -> String {
         ((binomial(best.1) + binomial(runner.1)).sqrt(), format!("binomial standard error of {n} rollouts per number; one seed, so no seed-to-seed variation is included"))
     };
     let diff = best.1 - runner.1;
+    let tied: Vec<&str> = rows.iter().filter(|r| r.1 == best.1).map(|r| r.0).collect();
+    if tied.len() > 1 {
+        return format!(
+            "Under shift (mean over the {} shifts), {} tie at {:.1}% success (±{:.1} points, {how}), so this run does not pick a winner.",
+            p.shifts.iter().filter(|s| **s != Shift::None).count(),
+            tied.iter().map(|t| format!("**{t}**")).collect::<Vec<_>>().join(", "),
+            100.0 * best.1,
+            100.0 * best.2.max(se / 2f64.sqrt()),
+        );
+    }
     let verdict = if diff > 2.0 * se { "more than two standard errors" } else { "within two standard errors, so not a clear win" };
     format!(
         "Under shift (mean over the {} shifts), **{}** wins with {:.1}% success, {:.1} points above {} ({:.1}%); the difference's uncertainty is ±{:.1} points ({how}): {verdict}.",

@@ -9,6 +9,7 @@
 //! centre). Non-finite losses stop the run naming the step, the terms and
 //! the last good checkpoint. SIGINT/SIGTERM save a checkpoint and return.
 
+pub mod amp;
 pub mod checkpoint;
 pub mod dist;
 pub mod log;
@@ -74,6 +75,9 @@ fn step_seed(seed: u64, step: u64) -> i64 {
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     ((z ^ (z >> 31)) >> 1) as i64
 }
+
+/// The fp16 loss scaler's state in a checkpoint.
+const AMP_SCALER: &str = "amp_loss_scaler";
 
 pub fn run_dir(recipe: &Recipe) -> PathBuf {
     recipe.run.output_dir.join(&recipe.run.name)
@@ -146,6 +150,8 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         constant: recipe.optim.schedule == "constant",
     };
     let mut optimizer = AdamW::new(objective.trainable(), recipe.optim.betas);
+    let precision = amp::Precision::parse(&recipe.run.precision).context("run.precision")?;
+    let mut scaler = precision.scales_loss_on(device).then(amp::LossScaler::default);
 
     let mut step = 0u64;
     let mut samples_seen = 0u64;
@@ -155,6 +161,9 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         checkpoint::restore_stores(&objective.stores(), &ckpt.weights)?;
         optimizer.load_state(&ckpt.state)?;
         objective.load_state(&ckpt.state)?;
+        if let (Some(s), Some(t)) = (scaler.as_mut(), ckpt.state.get(AMP_SCALER)) {
+            s.restore(t);
+        }
         step = ckpt.meta.step;
         samples_seen = ckpt.meta.samples_seen;
         eprintln!("resumed from {} at step {step}", ckpt.dir.display());
@@ -181,7 +190,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     let steps_at_start = step;
     let mut last_loss = f64::NAN;
     let mut interrupted = false;
-    let save = |objective: &dyn Objective, optimizer: &AdamW, step: u64, loss: f64, samples_seen: u64| -> Result<PathBuf> {
+    let save = |objective: &dyn Objective, optimizer: &AdamW, scaler: &Option<amp::LossScaler>, step: u64, loss: f64, samples_seen: u64| -> Result<PathBuf> {
         let meta = CheckpointMeta {
             step,
             loss,
@@ -191,6 +200,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         };
         let mut state = optimizer.state();
         state.extend(objective.state());
+        state.extend(scaler.as_ref().map(|s| (AMP_SCALER.to_owned(), s.state())));
         let path = checkpoint::save(&ckpt_root, &meta, checkpoint::store_tensors(&objective.stores()), state)?;
         checkpoint::prune(&ckpt_root, recipe.checkpoint.keep_last)?;
         Ok(path)
@@ -212,7 +222,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
             for _ in 0..accum {
                 let batch = batches.next().context("loader ended early")??;
                 samples_seen += (batch.clip_index.len() * world) as u64;
-                let l = tch::autocast(recipe.run.precision != "fp32", || objective.loss(&batch, &ctx))?;
+                let l = amp::autocast(precision, device, || objective.loss(&batch, &ctx))?;
                 let total = l.total.double_value(&[]);
                 if !l.terms.values().all(|v| v.is_finite()) || !total.is_finite() {
                     bail!(
@@ -221,7 +231,8 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
                         last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into())
                     );
                 }
-                (l.total / accum as f64).backward();
+                let loss_scale = scaler.as_ref().map_or(1.0, |s| s.scale);
+                (l.total * (loss_scale / accum as f64)).backward();
                 loss += total / accum as f64;
                 for (k, v) in l.terms {
                     *terms.entry(k).or_default() += v / accum as f64;
@@ -235,6 +246,11 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
                 g.all_reduce_sum(std::slice::from_ref(&mean_loss))?;
                 loss = mean_loss.double_value(&[0]) / world as f64;
             }
+            // fp16: unscale; a step with overflowed gradients is skipped (the schedules still advance).
+            let finite = match &scaler {
+                Some(s) => s.unscale(&optimizer.params.iter().map(|p| p.tensor.grad()).collect::<Vec<_>>()),
+                None => true,
+            };
             objective.before_step(&ctx);
             let grad_norm = optimizer.grad_norm();
             if recipe.optim.clip_grad > 0.0 {
@@ -243,7 +259,12 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
             if recipe.optim.clip_grad_global > 0.0 {
                 optimizer.clip_global(recipe.optim.clip_grad_global);
             }
-            optimizer.step(lr, wd);
+            if finite {
+                optimizer.step(lr, wd);
+            }
+            if let Some(s) = scaler.as_mut() {
+                s.update(finite);
+            }
             objective.after_step(&ctx, reduce)?;
             if let Some(g) = &group {
                 g.broadcast(&batch_norm_buffers(&*objective), 0)?;
@@ -273,7 +294,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
                 }
             }
             if is_main && step % recipe.checkpoint.every_steps == 0 && step < total_steps {
-                last_good = Some(save(&*objective, &optimizer, step, loss, samples_seen)?);
+                last_good = Some(save(&*objective, &optimizer, &scaler, step, loss, samples_seen)?);
             }
             let mut stop = INTERRUPTED.load(Ordering::SeqCst) || opts.stop_after.is_some_and(|n| step - steps_at_start >= n);
             if let Some(g) = &group {
@@ -287,7 +308,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     }
     bar.finish_and_clear();
     let final_checkpoint = if is_main && (interrupted || step == total_steps) {
-        let path = save(&*objective, &optimizer, step, last_loss, samples_seen)?;
+        let path = save(&*objective, &optimizer, &scaler, step, last_loss, samples_seen)?;
         if !interrupted {
             let name = path.file_name().expect("named").to_string_lossy().to_string();
             checkpoint::set_pointer(&ckpt_root, "final", &name, step)?;

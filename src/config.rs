@@ -316,6 +316,8 @@ mod defaults {
 struct Source<'a> {
     file: &'a Path,
     text: &'a str,
+    /// Whether `data.manifest` must exist (not for a finished run's saved recipe).
+    check_data: bool,
 }
 
 impl Source<'_> {
@@ -351,8 +353,18 @@ impl Recipe {
         Self::parse(path, &text, overrides)
     }
 
+    /// A run's saved `recipe.toml`, to rebuild its model: its training data need not be here.
+    pub fn load_saved(path: &Path, overrides: &[String]) -> Result<Self, RecipeError> {
+        let text = std::fs::read_to_string(path).map_err(|e| RecipeError { file: path.to_owned(), line: None, field: None, message: format!("cannot read recipe: {e}") })?;
+        Self::parse_checked(path, &text, overrides, false)
+    }
+
     pub fn parse(file: &Path, text: &str, overrides: &[String]) -> Result<Self, RecipeError> {
-        let src = Source { file, text };
+        Self::parse_checked(file, text, overrides, true)
+    }
+
+    fn parse_checked(file: &Path, text: &str, overrides: &[String], check_data: bool) -> Result<Self, RecipeError> {
+        let src = Source { file, text, check_data };
         let toml_error = |e: toml::de::Error| RecipeError {
             file: file.to_owned(),
             line: e.span().map(|s| line_of_offset(text, s.start)),
@@ -414,7 +426,7 @@ impl Recipe {
             "allowed: clips, r3m_frames",
         )?;
         src.check(
-            self.data.manifest.is_file(),
+            !src.check_data || self.data.manifest.is_file(),
             "data.manifest",
             &format!("no such file: {} (run `egossl prepare` first)", self.data.manifest.display()),
         )?;

@@ -226,10 +226,7 @@ impl Encoder {
     /// `embed` with gradients to the weights (BatchNorm and drop-path stay in
     /// eval mode): for fine-tuning the encoder in BC.
     pub fn forward(&self, images: &Tensor) -> Tensor {
-        match (self.config.pooling, self.backbone.vit()) {
-            (Pooling::Mean, Some(vit)) => vit.forward_full(images, false, false).patches.mean_dim([1i64].as_slice(), false, Kind::Float),
-            _ => self.backbone.forward(images, false),
-        }
+        self.backbone.forward_pooled(images, false, self.config.pooling == Pooling::Mean)
     }
 
     /// The weights, for an optimiser that fine-tunes them.

@@ -108,12 +108,18 @@ enum Command {
         /// Probe on the single-object renders in DIR (synth's probe_objects/), labelled by shape.
         #[arg(long, conflicts_with_all = ["manifest", "label"])]
         objects: Option<PathBuf>,
+        /// With --objects: keep the central 1/ZOOM of each render, so the object fills more of the frame.
+        #[arg(long, default_value_t = 1.0)]
+        zoom: f32,
         /// Probe on one frame per clip of these prepared synthetic clips (default: the run recipe's data.manifest).
         #[arg(long)]
         manifest: Option<PathBuf>,
         /// What to predict on clips: shape, colour (of the narrated object) or verb.
         #[arg(long, default_value = "shape")]
         label: String,
+        /// ViT embedding: the CLS token (cls) or the mean of the patch tokens (mean).
+        #[arg(long, value_enum, default_value_t = Pooling::Cls)]
+        pooling: Pooling,
     },
     /// Write a run's encoder for PyTorch: model.safetensors (timm / torchvision names) + config.json.
     Export {
@@ -456,12 +462,12 @@ fn main() -> Result<()> {
             println!("wrote {n} embeddings of {} dims to {}", encoder.config.embed_dim, out.display());
         }
         Command::MaeVisualize { run, out, items, seed } => mae_visualize(&run, &out, items, seed)?,
-        Command::Probe { run, manifest, label, objects } => {
+        Command::Probe { run, manifest, label, objects, zoom, pooling } => {
             let source = match objects {
-                Some(dir) => ProbeSource::Objects(dir),
+                Some(dir) => ProbeSource::Objects(dir, zoom),
                 None => ProbeSource::Clips { manifest, label },
             };
-            probe(&run, &source)?
+            probe(&run, &source, pooling)?
         }
         Command::Train { recipe, set, resume } => {
             let r = Recipe::load(&recipe, &set)?;
@@ -501,9 +507,9 @@ fn demo(dir: &Path) -> Result<()> {
         run_training(&recipe, None)?;
     }
     let run = egossl::train::run_dir(&recipe);
-    probe(&run, &ProbeSource::Objects(objects))?;
+    probe(&run, &ProbeSource::Objects(objects, 1.0), Pooling::Cls)?;
     for label in ["shape", "colour", "verb"] {
-        probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() })?;
+        probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() }, Pooling::Cls)?;
     }
     println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init");
     eval_command(&[run], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
@@ -531,26 +537,27 @@ fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> 
 }
 
 enum ProbeSource {
-    Objects(PathBuf),
+    Objects(PathBuf, f32),
     Clips { manifest: Option<PathBuf>, label: String },
 }
 
-fn probe(run: &Path, source: &ProbeSource) -> Result<()> {
+fn probe(run: &Path, source: &ProbeSource, pooling: Pooling) -> Result<()> {
+    let mean = pooling == Pooling::Mean;
     let mut set = Vec::new();
     if let ProbeSource::Clips { manifest: Some(m), .. } = source {
         set.push(format!("data.manifest={}", m.display()));
     }
     let (ckpt, recipe, device) = load_run(run, &set)?;
     let probe_set = match source {
-        ProbeSource::Objects(dir) => ProbeSet::from_object_renders(dir)?,
+        ProbeSource::Objects(dir, zoom) => ProbeSet::from_object_renders(dir, *zoom)?,
         ProbeSource::Clips { label, .. } => ProbeSet::from_clips(&recipe.data.manifest, label)?,
     };
     let size = recipe.model.img_size as u32;
     let trained = egossl::probe::load_objective(&recipe, Some(&ckpt), device)?;
-    let t = knn_probe(trained.encoder(), &probe_set, size, device)?;
+    let t = knn_probe(trained.encoder(), &probe_set, size, mean, device)?;
     let random = egossl::probe::load_objective(&recipe, None, device)?;
-    let r = knn_probe(random.encoder(), &probe_set, size, device)?;
-    println!("k-NN probe ({}, {} train / {} test, chance {:.1}%):", probe_set.description, t.train_items, t.test_items, 100.0 * t.chance);
+    let r = knn_probe(random.encoder(), &probe_set, size, mean, device)?;
+    println!("k-NN probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%):", probe_set.description, t.train_items, t.test_items, 100.0 * t.chance);
     println!("  trained {}: {:.1}%", ckpt.display(), 100.0 * t.accuracy);
     println!("  random init:   {:.1}%", 100.0 * r.accuracy);
     let pixels = egossl::probe::knn_on_embeddings(&egossl::probe::pixel_embeddings(&probe_set.images, 16), &probe_set)?;

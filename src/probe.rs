@@ -112,14 +112,17 @@ impl ProbeSet {
     }
 
     /// The object renders `synth` writes (`labels.csv`: file, shape, colour),
-    /// labelled by shape; every third image is held out.
-    pub fn from_object_renders(dir: &Path) -> Result<Self> {
+    /// labelled by shape; every third image is held out. `zoom` > 1 keeps
+    /// the central 1/zoom of each render (the object is centred), so the
+    /// object covers more of the encoder's patches.
+    pub fn from_object_renders(dir: &Path, zoom: f32) -> Result<Self> {
         let mut reader = csv::Reader::from_path(dir.join("labels.csv")).with_context(|| format!("no probe labels in {}", dir.display()))?;
         let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: "object shape, single-object renders".into() };
         for (i, row) in reader.records().enumerate() {
             let row = row?;
             let file = dir.join(&row[0]);
-            set.images.push(image::open(&file).with_context(|| format!("cannot read {}", file.display()))?.to_rgb8());
+            let img = image::open(&file).with_context(|| format!("cannot read {}", file.display()))?.to_rgb8();
+            set.images.push(zoom_centre(&img, zoom));
             set.labels.push(row[1].to_owned());
             set.is_test.push(i % 3 == 2);
         }
@@ -127,12 +130,22 @@ impl ProbeSet {
     }
 }
 
-/// Frozen embeddings (eval preprocessing at `size`), L2-normalised: [N, D].
-pub fn embed_images(encoder: &Backbone, images: &[image::RgbImage], size: u32, device: Device) -> Tensor {
+/// The central 1/zoom of an image (itself for zoom <= 1).
+fn zoom_centre(img: &image::RgbImage, zoom: f32) -> image::RgbImage {
+    if zoom <= 1.0 {
+        return img.clone();
+    }
+    let (w, h) = ((img.width() as f32 / zoom).round() as u32, (img.height() as f32 / zoom).round() as u32);
+    image::imageops::crop_imm(img, (img.width() - w) / 2, (img.height() - h) / 2, w, h).to_image()
+}
+
+/// Frozen embeddings (eval preprocessing at `size`; ViT: CLS, or the patch
+/// mean with `mean_patches`), L2-normalised: [N, D].
+pub fn embed_images(encoder: &Backbone, images: &[image::RgbImage], size: u32, mean_patches: bool, device: Device) -> Tensor {
     let inputs: Vec<f32> = images.iter().flat_map(|img| eval_preprocess(img, size)).collect();
     let batch = Tensor::from_slice(&inputs).view([images.len() as i64, 3, size as i64, size as i64]);
     let emb = tch::no_grad(|| {
-        let chunks: Vec<Tensor> = batch.split(64, 0).iter().map(|b| encoder.forward(&b.to_device(device), false).to(Device::Cpu)).collect();
+        let chunks: Vec<Tensor> = batch.split(64, 0).iter().map(|b| encoder.forward_pooled(&b.to_device(device), false, mean_patches).to(Device::Cpu)).collect();
         Tensor::cat(&chunks, 0)
     });
     &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12)
@@ -140,8 +153,8 @@ pub fn embed_images(encoder: &Backbone, images: &[image::RgbImage], size: u32, d
 
 /// Cosine k-NN (k = 5, majority vote, ties to the first label in sort order)
 /// from the train split to the test split.
-pub fn knn_probe(encoder: &Backbone, set: &ProbeSet, size: u32, device: Device) -> Result<ProbeResult> {
-    knn_on_embeddings(&embed_images(encoder, &set.images, size, device), set)
+pub fn knn_probe(encoder: &Backbone, set: &ProbeSet, size: u32, mean_patches: bool, device: Device) -> Result<ProbeResult> {
+    knn_on_embeddings(&embed_images(encoder, &set.images, size, mean_patches, device), set)
 }
 
 /// The low-level baseline: each image as its normalised pixels at `size`

@@ -157,6 +157,9 @@ impl Study {
                 return Err(error(line("name"), &field("name"), format!("`{}`: names must be unique and use only letters, digits, `_` and `-`", enc.name)));
             }
             names.push(&enc.name);
+            if let Some(bad) = enc.set.iter().find(|s| ["run.name", "run.output_dir", "data.manifest"].contains(&s.split('=').next().unwrap_or("").trim())) {
+                return Err(error(line("set"), &field("set"), format!("`{bad}`: the study decides the run folder and the data")));
+            }
             match enc.kind() {
                 Err(m) => return Err(error(line("name"), &field("name"), m)),
                 Ok(Kind::RandomLike(other)) if !spec.encoders.iter().any(|e| e.name == other && e.random_like.is_none()) => {
@@ -265,8 +268,9 @@ impl Study {
     /// Where an encoder's weights are for eval; None for random-init and skipped optional ones.
     fn encoder_source(&self, enc: &EncoderSpec) -> Result<Option<PathBuf>> {
         let path = match enc.kind().map_err(anyhow::Error::msg)? {
-            Kind::Recipe(recipe) => {
-                let run = crate::train::run_dir(&self.recipe(enc, recipe)?);
+            Kind::Recipe(_) => {
+                // Not through the recipe: an eval-only job need not have the training data.
+                let run = self.runs_dir().join(&enc.name);
                 if !run.join("ckpt").join("final.json").is_file() {
                     bail!("study encoder `{}`: pretraining has not finished ({} has no final checkpoint); run `egossl study {} --only pretrain`", enc.name, run.display(), self.file.display());
                 }

@@ -109,6 +109,14 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     let restarted_results = std::fs::read_to_string(study.join("eval/results.json")).unwrap();
     assert_eq!(restarted_results, straight_results, "restarted study differs from the uninterrupted one");
 
+    // The eval stage alone, as a job on a machine without the training data: every cell is reused.
+    let moved = manifest.with_extension("moved");
+    std::fs::rename(&manifest, &moved).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--only", "eval"]).output().unwrap();
+    std::fs::rename(&moved, &manifest).unwrap();
+    assert!(out.status.success(), "eval-only study without the data failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(std::fs::read_to_string(study.join("eval/results.json")).unwrap(), straight_results);
+
     // What the results hold, and the report drawn from them.
     let (p, results) = report::load_results(&study.join("eval/results.json")).unwrap();
     let encoders: Vec<&str> = results.iter().map(|r| r.encoder.as_str()).collect();
@@ -145,6 +153,8 @@ fn a_bad_study_file_names_the_field_and_line() {
     assert!(e.contains("s.toml:13") && e.contains("eval.bc_stepz") && e.contains("not a protocol field"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nepisodes = \"four\"\n"));
     assert!(e.contains("s.toml:12") && e.contains("eval.episodes"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\nset = [\"run.name=b\"]\n\n[eval]\n"));
+    assert!(e.contains("s.toml:10") && e.contains("encoder[0].set") && e.contains("run folder"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipy = \"r.toml\"\n\n[eval]\n"));
     assert!(e.contains("s.toml:9") && e.contains("recipy"), "{e}");
     let ok = Study::parse(Path::new("s.toml"), &format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nprotocol = \"r3m\"\nepisodes = 7\n")).unwrap();

@@ -232,6 +232,10 @@ pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
     Ok(())
 }
 
+fn view_names(views: &[View]) -> Vec<&'static str> {
+    views.iter().map(|v| v.name()).collect()
+}
+
 /// results.json: the protocol and every run.
 pub fn save_results(path: &Path, p: &Protocol, results: &[RunResult]) -> Result<()> {
     let json = serde_json::json!({"protocol": p, "runs": results});
@@ -262,7 +266,7 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult]) -> Re
         p.episodes,
         p.seeds,
         p.demo_counts,
-        p.views,
+        view_names(&p.views),
         markdown_table(&fig2),
         summary(&fig2, p),
     );
@@ -280,7 +284,7 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult]) -> Re
     if !views.is_empty() {
         md.push_str(&format!(
             "\n## Viewpoint shift\n\nPolicies trained on views {:?}, evaluated (no scene shift) on the training view and on each other view.\n\n{}\n![viewpoint](viewpoint.png)\n",
-            p.views,
+            view_names(&p.views),
             markdown_table(&views)
         ));
         bar_plot(&views, "viewpoint shift: max success (%)", &dir.join("viewpoint.png"))?;

@@ -54,6 +54,15 @@ impl Backbone {
         }
     }
 
+    /// `forward`, or for a ViT with `mean_patches` the mean of the normed
+    /// patch tokens instead of the CLS token (a ResNet always pools).
+    pub fn forward_pooled(&self, images: &Tensor, train: bool, mean_patches: bool) -> Tensor {
+        match (self, mean_patches) {
+            (Backbone::Vit(v), true) => v.forward_full(images, train, false).patches.mean_dim([1i64].as_slice(), false, tch::Kind::Float),
+            _ => self.forward(images, train),
+        }
+    }
+
     pub fn vit(&self) -> Option<&VisionTransformer> {
         match self {
             Backbone::Vit(v) => Some(v),

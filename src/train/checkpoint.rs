@@ -144,7 +144,7 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
 pub fn run_of(path: &Path, overrides: &[String]) -> Result<(PathBuf, crate::config::Recipe)> {
     let ckpt = resolve(path)?;
     let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(path);
-    let recipe = crate::config::Recipe::load(&run_dir.join("recipe.toml"), overrides)?;
+    let recipe = crate::config::Recipe::load_saved(&run_dir.join("recipe.toml"), overrides)?;
     Ok((ckpt, recipe))
 }
 

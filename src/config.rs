@@ -344,19 +344,12 @@ impl Recipe {
     /// Reads, overrides (`section.key=value`), validates. Relative data paths
     /// are resolved against the current directory, as a user typed them.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, RecipeError> {
-        let text = std::fs::read_to_string(path).map_err(|e| RecipeError {
-            file: path.to_owned(),
-            line: None,
-            field: None,
-            message: format!("cannot read recipe: {e}"),
-        })?;
-        Self::parse(path, &text, overrides)
+        Self::parse(path, &read_text(path, "recipe")?, overrides)
     }
 
     /// A run's saved `recipe.toml`, to rebuild its model: its training data need not be here.
     pub fn load_saved(path: &Path, overrides: &[String]) -> Result<Self, RecipeError> {
-        let text = std::fs::read_to_string(path).map_err(|e| RecipeError { file: path.to_owned(), line: None, field: None, message: format!("cannot read recipe: {e}") })?;
-        Self::parse_checked(path, &text, overrides, false)
+        Self::parse_checked(path, &read_text(path, "recipe")?, overrides, false)
     }
 
     pub fn parse(file: &Path, text: &str, overrides: &[String]) -> Result<Self, RecipeError> {
@@ -417,7 +410,6 @@ impl Recipe {
             "must be a plain folder name (no slashes)",
         )?;
         src.check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
-
         src.check(["fp32", "fp16", "bf16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16, bf16")?;
         src.check(self.run.epochs >= 1, "run.epochs", "must be at least 1")?;
         src.check(
@@ -538,6 +530,11 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), Strin
     }
     node.insert(last.to_owned(), value);
     Ok(())
+}
+
+/// A recipe or study file's text, or the error naming it (`what`: "recipe", "study").
+pub fn read_text(path: &Path, what: &str) -> Result<String, RecipeError> {
+    std::fs::read_to_string(path).map_err(|e| RecipeError { file: path.to_owned(), line: None, field: None, message: format!("cannot read {what}: {e}") })
 }
 
 pub fn line_of_offset(text: &str, offset: usize) -> usize {

@@ -142,8 +142,7 @@ impl EncoderSpec {
 
 impl Study {
     pub fn load(file: &Path) -> Result<Self, RecipeError> {
-        let text = std::fs::read_to_string(file).map_err(|e| RecipeError { file: file.to_owned(), line: None, field: None, message: format!("cannot read study: {e}") })?;
-        Self::parse(file, &text)
+        Self::parse(file, &crate::config::read_text(file, "study")?)
     }
 
     pub fn parse(file: &Path, text: &str) -> Result<Self, RecipeError> {

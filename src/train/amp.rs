@@ -85,16 +85,20 @@ impl Default for LossScaler {
 }
 
 impl LossScaler {
-    /// Divides the gradients by the scale; true when all are finite (the step may go ahead).
+    /// Divides the gradients by the scale; true when all are finite (the step
+    /// may go ahead). One device-to-host read per step, not one per tensor.
     pub fn unscale(&self, grads: &[Tensor]) -> bool {
-        let mut finite = true;
         tch::no_grad(|| {
-            for g in grads.iter().filter(|g| g.defined()) {
-                let _ = g.shallow_clone().g_div_scalar_(self.scale);
-                finite &= g.isfinite().all().int64_value(&[]) == 1;
-            }
-        });
-        finite
+            let finite: Vec<Tensor> = grads
+                .iter()
+                .filter(|g| g.defined())
+                .map(|g| {
+                    let _ = g.shallow_clone().g_div_scalar_(self.scale);
+                    g.isfinite().all()
+                })
+                .collect();
+            finite.is_empty() || Tensor::stack(&finite, 0).all().int64_value(&[]) == 1
+        })
     }
 
     /// After a step: halve on overflow (and restart counting), double after `growth_interval` good steps.

@@ -149,6 +149,9 @@ pub struct DinoConfig {
     pub local_size: u32,
     pub global_scale: [f32; 2],
     pub local_scale: [f32; 2],
+    /// Weight of the KoLeo regulariser on the student's backbone embeddings
+    /// of the global crops (DINOv2's 0.1); 0, the DINO paper, switches it off.
+    pub koleo_weight: f64,
 }
 
 impl Default for DinoConfig {
@@ -171,6 +174,7 @@ impl Default for DinoConfig {
             local_size: 96,
             global_scale: [0.4, 1.0],
             local_scale: [0.05, 0.4],
+            koleo_weight: 0.0,
         }
     }
 }
@@ -489,6 +493,7 @@ impl Recipe {
         src.check(d.teacher_temp > 0.0 && d.teacher_temp <= 0.07 + 1e-12, "dino.teacher_temp", "must be in (0, 0.07]; above 0.07 DINO is unstable")?;
         src.check(d.warmup_teacher_temp > 0.0, "dino.warmup_teacher_temp", "must be > 0")?;
         src.check(d.student_temp > 0.0, "dino.student_temp", "must be > 0")?;
+        src.check(d.koleo_weight >= 0.0, "dino.koleo_weight", "must be >= 0")?;
         src.check((0.0..1.0).contains(&d.center_momentum), "dino.center_momentum", "must be in [0, 1)")?;
         src.check((0.0..=1.0).contains(&d.momentum_teacher), "dino.momentum_teacher", "must be in [0, 1]")?;
         src.check(d.global_crops == 2, "dino.global_crops", "must be 2 (the teacher sees two global views)")?;

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use egossl::config::Recipe;
-use egossl::export::{Network, Pooling, PublicLayout};
+use egossl::export::{Encoder, Network, Pooling, PublicLayout};
 use egossl::data::ego4d::NarrationRules;
 use egossl::data::loader::{format_of_manifest, open_source, ClipSource};
 use egossl::inspect::{contact_sheet, dataset_stats};
@@ -16,7 +16,7 @@ use egossl::objectives::sample_spec;
 use egossl::train::{train, TrainOptions};
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
 use egossl::data::synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS};
-use egossl::probe::{knn_probe, ProbeSet};
+use egossl::probe::ProbeSet;
 
 #[derive(Parser)]
 #[command(name = "egossl", version, about = "Self-supervised pretraining on egocentric video, evaluated on FrankaKitchen")]
@@ -105,8 +105,8 @@ enum Command {
     Probe {
         /// A run folder or checkpoint folder.
         run: PathBuf,
-        /// Probe on the single-object renders in DIR (synth's probe_objects/), labelled by shape.
-        #[arg(long, conflicts_with_all = ["manifest", "label"])]
+        /// Probe on the single-object renders in DIR (synth's probe_objects/).
+        #[arg(long, conflicts_with = "manifest")]
         objects: Option<PathBuf>,
         /// With --objects: keep the central 1/ZOOM of each render, so the object fills more of the frame.
         #[arg(long, default_value_t = 1.0)]
@@ -114,12 +114,15 @@ enum Command {
         /// Probe on one frame per clip of these prepared synthetic clips (default: the run recipe's data.manifest).
         #[arg(long)]
         manifest: Option<PathBuf>,
-        /// What to predict on clips: shape, colour (of the narrated object) or verb.
+        /// What to predict: shape or colour of the (narrated) object; on renders also pattern or table (texture), on clips verb.
         #[arg(long, default_value = "shape")]
         label: String,
         /// ViT embedding: the CLS token (cls) or the mean of the patch tokens (mean).
         #[arg(long, value_enum, default_value_t = Pooling::Cls)]
         pooling: Pooling,
+        /// DINO: which network to probe.
+        #[arg(long, value_enum, default_value_t = Network::Teacher)]
+        network: Network,
     },
     /// Write a run's encoder for PyTorch: model.safetensors (timm / torchvision names) + config.json.
     Export {
@@ -462,12 +465,12 @@ fn main() -> Result<()> {
             println!("wrote {n} embeddings of {} dims to {}", encoder.config.embed_dim, out.display());
         }
         Command::MaeVisualize { run, out, items, seed } => mae_visualize(&run, &out, items, seed)?,
-        Command::Probe { run, manifest, label, objects, zoom, pooling } => {
+        Command::Probe { run, manifest, label, objects, zoom, pooling, network } => {
             let source = match objects {
-                Some(dir) => ProbeSource::Objects(dir, zoom),
+                Some(dir) => ProbeSource::Objects { dir, zoom, label },
                 None => ProbeSource::Clips { manifest, label },
             };
-            probe(&run, &source, pooling)?
+            probe(&run, &source, pooling, network)?
         }
         Command::Train { recipe, set, resume } => {
             let r = Recipe::load(&recipe, &set)?;
@@ -507,9 +510,11 @@ fn demo(dir: &Path) -> Result<()> {
         run_training(&recipe, None)?;
     }
     let run = egossl::train::run_dir(&recipe);
-    probe(&run, &ProbeSource::Objects(objects, 1.0), Pooling::Cls)?;
+    for label in ["shape", "table"] {
+        probe(&run, &ProbeSource::Objects { dir: objects.clone(), zoom: 1.0, label: label.into() }, Pooling::Cls, Network::Teacher)?;
+    }
     for label in ["shape", "colour", "verb"] {
-        probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() }, Pooling::Cls)?;
+        probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() }, Pooling::Cls, Network::Teacher)?;
     }
     println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init");
     eval_command(&[run], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
@@ -537,31 +542,36 @@ fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> 
 }
 
 enum ProbeSource {
-    Objects(PathBuf, f32),
+    Objects { dir: PathBuf, zoom: f32, label: String },
     Clips { manifest: Option<PathBuf>, label: String },
 }
 
-fn probe(run: &Path, source: &ProbeSource, pooling: Pooling) -> Result<()> {
-    let mean = pooling == Pooling::Mean;
+fn probe(run: &Path, source: &ProbeSource, pooling: Pooling, network: Network) -> Result<()> {
     let mut set = Vec::new();
     if let ProbeSource::Clips { manifest: Some(m), .. } = source {
         set.push(format!("data.manifest={}", m.display()));
     }
     let (ckpt, recipe, device) = load_run(run, &set)?;
     let probe_set = match source {
-        ProbeSource::Objects(dir, zoom) => ProbeSet::from_object_renders(dir, *zoom)?,
+        ProbeSource::Objects { dir, zoom, label } => ProbeSet::from_object_renders(dir, *zoom, label)?,
         ProbeSource::Clips { label, .. } => ProbeSet::from_clips(&recipe.data.manifest, label)?,
     };
     let size = recipe.model.img_size as u32;
-    let trained = egossl::probe::load_objective(&recipe, Some(&ckpt), device)?;
-    let t = knn_probe(trained.encoder(), &probe_set, size, mean, device)?;
-    let random = egossl::probe::load_objective(&recipe, None, device)?;
-    let r = knn_probe(random.encoder(), &probe_set, size, mean, device)?;
-    println!("k-NN probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%):", probe_set.description, t.train_items, t.test_items, 100.0 * t.chance);
-    println!("  trained {}: {:.1}%", ckpt.display(), 100.0 * t.accuracy);
-    println!("  random init:   {:.1}%", 100.0 * r.accuracy);
-    let pixels = egossl::probe::knn_on_embeddings(&egossl::probe::pixel_embeddings(&probe_set.images, 16), &probe_set)?;
-    println!("  raw pixels (16 x 16): {:.1}%", 100.0 * pixels.accuracy);
+    use egossl::probe::{effective_rank, embed_images, knn_on_embeddings, linear_on_embeddings, pixel_embeddings};
+    let trained = Encoder::from_checkpoint(&ckpt, &recipe, device, network, pooling)?;
+    let random = Encoder::random(&recipe.model, device, pooling, recipe.run.seed as i64)?;
+    let net = if recipe.objective.kind == "dino" { format!(" ({network:?})").to_lowercase() } else { String::new() };
+    let rows = [
+        (format!("trained {}{net}", ckpt.display()), embed_images(&trained, &probe_set.images, size)),
+        ("random init".to_owned(), embed_images(&random, &probe_set.images, size)),
+        ("raw pixels (16 x 16)".to_owned(), pixel_embeddings(&probe_set.images, 16)),
+    ];
+    let knn = knn_on_embeddings(&rows[0].1, &probe_set)?;
+    println!("probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%): 5-NN | linear | effective rank", probe_set.description, knn.train_items, knn.test_items, 100.0 * knn.chance);
+    for (name, emb) in &rows {
+        let (k, l) = (knn_on_embeddings(emb, &probe_set)?, linear_on_embeddings(emb, &probe_set)?);
+        println!("  {name}: {:.1}% | {:.1}% | {:.1}", 100.0 * k.accuracy, 100.0 * l.accuracy, effective_rank(emb));
+    }
     Ok(())
 }
 
@@ -590,7 +600,6 @@ fn encoder_name(path: &Path) -> String {
 
 fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
     use egossl::eval::{attention, kitchen::View, protocol, report};
-    use egossl::export::{Encoder, Network};
     let device = egossl::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
     let mut encoders = Vec::new();
     for s in sources {

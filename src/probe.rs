@@ -1,8 +1,9 @@
 //! The learning check: a k-NN probe of frozen embeddings on a property the
 //! synthetic data controls. Two probe sets:
 //! - single-object renders from `synth` (`probe_objects/`), labelled by
-//!   shape, with colour, pattern, table and lighting drawn independently so
-//!   that only shape information helps (every third image held out);
+//!   the object's shape, colour or pattern or the table's texture, all drawn
+//!   independently (with lighting), so only that property's information
+//!   helps (every third image held out);
 //! - one frame per prepared clip (the narrated moment), labelled by the
 //!   narrated object's shape or colour or the verb; every third video held
 //!   out so no near-duplicate frames cross the split.
@@ -17,14 +18,11 @@ use anyhow::{bail, Context, Result};
 use image::imageops::{self, FilterType};
 use tch::{Device, Tensor};
 
-use crate::config::Recipe;
 use crate::data::augment::normalise_into;
 use crate::data::prepare::{read_manifest, ClipRecord};
 use crate::data::synth::caption_object;
 use crate::data::video::{FrameSize, VideoReader};
-use crate::models::Backbone;
-use crate::objectives::{self, Objective};
-use crate::train::checkpoint;
+use crate::export::Encoder;
 
 #[derive(Debug, serde::Serialize)]
 pub struct ProbeResult {
@@ -63,19 +61,9 @@ pub fn label(r: &ClipRecord, property: &str) -> Option<String> {
     match property {
         "colour" => words.next().map(str::to_owned),
         "verb" => r.caption.split_whitespace().next().map(str::to_owned),
+        "video" => Some(r.video_uid.clone()),
         _ => words.nth(1).map(str::to_owned),
     }
-}
-
-/// Builds the run's objective and loads a checkpoint into it (None: random init).
-pub fn load_objective(recipe: &Recipe, ckpt: Option<&Path>, device: Device) -> Result<Box<dyn Objective>> {
-    tch::manual_seed(recipe.run.seed as i64);
-    let objective = objectives::build(recipe, device)?;
-    if let Some(ckpt) = ckpt {
-        let loaded = checkpoint::load(&checkpoint::resolve(ckpt)?)?;
-        checkpoint::restore_stores(&objective.stores(), &loaded.weights)?;
-    }
-    Ok(objective)
 }
 
 /// Labelled images for a k-NN probe, with a fixed train/test split.
@@ -106,24 +94,31 @@ impl ProbeSet {
             let t = (r.narration_sec - r.start_sec).clamp(0.0, (r.frames.max(1) - 1) as f64 / r.fps);
             set.images.push(reader.frames_at(&[t], FrameSize::Native)?.remove(0));
             set.labels.push(l);
-            set.is_test.push(videos.iter().position(|v| *v == r.video_uid).is_some_and(|i| i % 3 == 2));
+            let held_out = if property == "video" { set.images.len() % 3 == 0 } else { videos.iter().position(|v| *v == r.video_uid).is_some_and(|i| i % 3 == 2) };
+            set.is_test.push(held_out);
         }
         Ok(set)
     }
 
-    /// The object renders `synth` writes (`labels.csv`: file, shape, colour),
-    /// labelled by shape; every third image is held out. `zoom` > 1 keeps
-    /// the central 1/zoom of each render (the object is centred), so the
-    /// object covers more of the encoder's patches.
-    pub fn from_object_renders(dir: &Path, zoom: f32) -> Result<Self> {
+    /// The object renders `synth` writes (`labels.csv`: file, shape, colour,
+    /// pattern, table), labelled by the `property` column; every third image
+    /// is held out. `zoom` > 1 keeps the central 1/zoom of each render (the
+    /// object is centred), so the object covers more of the encoder's patches.
+    pub fn from_object_renders(dir: &Path, zoom: f32, property: &str) -> Result<Self> {
         let mut reader = csv::Reader::from_path(dir.join("labels.csv")).with_context(|| format!("no probe labels in {}", dir.display()))?;
-        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: "object shape, single-object renders".into() };
+        let headers = reader.headers()?.clone();
+        let column = headers.iter().skip(1).position(|h| h == property).map(|i| i + 1).with_context(|| {
+            let known: Vec<&str> = headers.iter().skip(1).collect();
+            format!("{}: no label '{property}' (labels: {})", dir.join("labels.csv").display(), known.join(", "))
+        })?;
+        let what = if property == "table" { "table texture" } else { property };
+        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: format!("{what}, single-object renders") };
         for (i, row) in reader.records().enumerate() {
             let row = row?;
             let file = dir.join(&row[0]);
             let img = image::open(&file).with_context(|| format!("cannot read {}", file.display()))?.to_rgb8();
             set.images.push(zoom_centre(&img, zoom));
-            set.labels.push(row[1].to_owned());
+            set.labels.push(row[column].to_owned());
             set.is_test.push(i % 3 == 2);
         }
         Ok(set)
@@ -139,22 +134,14 @@ fn zoom_centre(img: &image::RgbImage, zoom: f32) -> image::RgbImage {
     image::imageops::crop_imm(img, (img.width() - w) / 2, (img.height() - h) / 2, w, h).to_image()
 }
 
-/// Frozen embeddings (eval preprocessing at `size`; ViT: CLS, or the patch
-/// mean with `mean_patches`), L2-normalised: [N, D].
-pub fn embed_images(encoder: &Backbone, images: &[image::RgbImage], size: u32, mean_patches: bool, device: Device) -> Tensor {
+/// Frozen embeddings (eval preprocessing at `size`, the encoder's pooling),
+/// L2-normalised: [N, D].
+pub fn embed_images(encoder: &Encoder, images: &[image::RgbImage], size: u32) -> Tensor {
     let inputs: Vec<f32> = images.iter().flat_map(|img| eval_preprocess(img, size)).collect();
     let batch = Tensor::from_slice(&inputs).view([images.len() as i64, 3, size as i64, size as i64]);
-    let emb = tch::no_grad(|| {
-        let chunks: Vec<Tensor> = batch.split(64, 0).iter().map(|b| encoder.forward_pooled(&b.to_device(device), false, mean_patches).to(Device::Cpu)).collect();
-        Tensor::cat(&chunks, 0)
-    });
+    let chunks: Vec<Tensor> = batch.split(64, 0).iter().map(|b| encoder.embed(&b.to_device(encoder.device())).to(Device::Cpu)).collect();
+    let emb = Tensor::cat(&chunks, 0);
     &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12)
-}
-
-/// Cosine k-NN (k = 5, majority vote, ties to the first label in sort order)
-/// from the train split to the test split.
-pub fn knn_probe(encoder: &Backbone, set: &ProbeSet, size: u32, mean_patches: bool, device: Device) -> Result<ProbeResult> {
-    knn_on_embeddings(&embed_images(encoder, &set.images, size, mean_patches, device), set)
 }
 
 /// The low-level baseline: each image as its normalised pixels at `size`
@@ -165,14 +152,12 @@ pub fn pixel_embeddings(images: &[image::RgbImage], size: u32) -> Tensor {
     &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12)
 }
 
-/// Cosine k-NN on given L2-normalised embeddings [N, D] of the set's images.
+/// Cosine k-NN (k = 5, majority vote, ties to the first label in sort order)
+/// from the train split to the test split, on L2-normalised embeddings [N, D]
+/// of the set's images.
 pub fn knn_on_embeddings(emb: &Tensor, set: &ProbeSet) -> Result<ProbeResult> {
-    let (test, train): (Vec<usize>, Vec<usize>) = (0..set.labels.len()).partition(|&i| set.is_test[i]);
-    if test.is_empty() || train.is_empty() {
-        bail!("the probe needs both train and test items");
-    }
-    let idx = |v: &[usize]| Tensor::from_slice(&v.iter().map(|&i| i as i64).collect::<Vec<_>>());
-    let sims = emb.index_select(0, &idx(&test)).matmul(&emb.index_select(0, &idx(&train)).tr());
+    let (train, test) = set.split()?;
+    let sims = emb.index_select(0, &indices(&test)).matmul(&emb.index_select(0, &indices(&train)).tr());
     let k = 5.min(train.len() as i64);
     let (_, nearest) = sims.topk(k, 1, true, true);
     let mut correct = 0;
@@ -185,10 +170,69 @@ pub fn knn_on_embeddings(emb: &Tensor, set: &ProbeSet) -> Result<ProbeResult> {
         let best = votes.iter().rev().max_by_key(|(_, c)| **c).map(|(l, _)| *l).unwrap_or("");
         correct += (best == set.labels[ti]) as usize;
     }
-    let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
-    for &i in &test {
-        *counts.entry(set.labels[i].as_str()).or_default() += 1;
+    Ok(set.result(correct, &train, &test))
+}
+
+/// The linear probe: multinomial logistic regression on the embeddings [N, D],
+/// standardised with the train split's mean and std, fitted full-batch
+/// (Adam, lr 0.01, 500 steps, weight decay 1e-3, fixed seed; no tuning on
+/// the test split), scored on the test split.
+pub fn linear_on_embeddings(emb: &Tensor, set: &ProbeSet) -> Result<ProbeResult> {
+    use tch::nn::{self, Module, OptimizerConfig};
+    let (train, test) = set.split()?;
+    let classes: Vec<&str> = set.labels.iter().map(String::as_str).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+    let targets = |rows: &[usize]| Tensor::from_slice(&rows.iter().map(|&i| classes.iter().position(|c| *c == set.labels[i]).unwrap_or(0) as i64).collect::<Vec<_>>());
+    let x_train = emb.index_select(0, &indices(&train)).to_kind(tch::Kind::Float);
+    let mean = x_train.mean_dim([0i64].as_slice(), true, tch::Kind::Float);
+    let std = x_train.std_dim([0i64].as_slice(), false, true).clamp_min(1e-6);
+    let standardise = |x: &Tensor| (x.to_kind(tch::Kind::Float) - &mean) / &std;
+    let (x_train, y_train) = (standardise(&x_train), targets(&train));
+    tch::manual_seed(0);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let layer = nn::linear(vs.root(), emb.size()[1], classes.len() as i64, Default::default());
+    let mut opt = nn::Adam { wd: 1e-3, ..Default::default() }.build(&vs, 0.01)?;
+    for _ in 0..500 {
+        opt.backward_step(&layer.forward(&x_train).cross_entropy_for_logits(&y_train));
     }
-    let chance = *counts.values().max().unwrap_or(&0) as f64 / test.len() as f64;
-    Ok(ProbeResult { accuracy: correct as f64 / test.len() as f64, chance, train_items: train.len(), test_items: test.len() })
+    let predicted = tch::no_grad(|| layer.forward(&standardise(&emb.index_select(0, &indices(&test)))).argmax(1, false));
+    let correct = predicted.eq_tensor(&targets(&test)).sum(tch::Kind::Int64).int64_value(&[]) as usize;
+    Ok(set.result(correct, &train, &test))
+}
+
+/// How many directions the embeddings [N, D] really use: exp of the entropy
+/// of the centred embeddings' variance spectrum (the normalised squared
+/// singular values; Roy & Vetterli 2007). D for isotropic features, 1 when
+/// all the variance lies along one direction.
+pub fn effective_rank(emb: &Tensor) -> f64 {
+    let centred = emb.to_kind(tch::Kind::Float) - emb.to_kind(tch::Kind::Float).mean_dim([0i64].as_slice(), true, tch::Kind::Float);
+    let (_, singular, _) = centred.svd(true, false);
+    let variance = singular.square();
+    let p = &variance / variance.sum(tch::Kind::Float).clamp_min(1e-12);
+    let entropy = -(&p * p.clamp_min(1e-12).log()).sum(tch::Kind::Float);
+    entropy.exp().double_value(&[])
+}
+
+fn indices(rows: &[usize]) -> Tensor {
+    Tensor::from_slice(&rows.iter().map(|&i| i as i64).collect::<Vec<_>>())
+}
+
+impl ProbeSet {
+    /// (train rows, test rows).
+    fn split(&self) -> Result<(Vec<usize>, Vec<usize>)> {
+        let (test, train): (Vec<usize>, Vec<usize>) = (0..self.labels.len()).partition(|&i| self.is_test[i]);
+        if test.is_empty() || train.is_empty() {
+            bail!("the probe needs both train and test items");
+        }
+        Ok((train, test))
+    }
+
+    /// Accuracy of `correct` test predictions; chance is the majority class of the test split.
+    fn result(&self, correct: usize, train: &[usize], test: &[usize]) -> ProbeResult {
+        let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+        for &i in test {
+            *counts.entry(self.labels[i].as_str()).or_default() += 1;
+        }
+        let chance = *counts.values().max().unwrap_or(&0) as f64 / test.len() as f64;
+        ProbeResult { accuracy: correct as f64 / test.len() as f64, chance, train_items: train.len(), test_items: test.len() }
+    }
 }

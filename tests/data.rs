@@ -561,3 +561,62 @@ fn loader_output_matches_normalisation_statistics() {
         assert!(got.std(false).double_value(&[]) < 0.02);
     }
 }
+
+// ---------------------------------------------------------------- probes
+
+#[test]
+fn object_probe_renders_carry_every_label_and_an_unknown_label_is_named() {
+    use egossl::data::synth::{write_object_probe, SHAPES, TABLES};
+    use egossl::probe::ProbeSet;
+    let dir = tempfile::tempdir().unwrap();
+    assert_eq!(write_object_probe(dir.path(), 3, 32, 1).unwrap(), 15);
+    let csv = std::fs::read_to_string(dir.path().join("labels.csv")).unwrap();
+    assert_eq!(csv.lines().next(), Some("file,shape,colour,pattern,table"));
+    let tables = ProbeSet::from_object_renders(dir.path(), 1.0, "table").unwrap();
+    assert_eq!(tables.images.len(), 15);
+    assert!(tables.labels.iter().all(|l| TABLES.contains(&l.as_str())), "{:?}", tables.labels);
+    assert_eq!(tables.is_test.iter().filter(|t| **t).count(), 5, "every third image is held out");
+    let shapes = ProbeSet::from_object_renders(dir.path(), 2.0, "shape").unwrap();
+    assert_eq!(shapes.labels.iter().collect::<BTreeSet<_>>().len(), SHAPES.len());
+    assert_eq!(shapes.images[0].dimensions(), (16, 16), "zoom 2 keeps the central half");
+    let err = ProbeSet::from_object_renders(dir.path(), 1.0, "material").err().unwrap().to_string();
+    assert!(err.contains("no label 'material'") && err.contains("shape, colour, pattern, table"), "{err}");
+}
+
+/// Two classes that differ only along a low-variance axis, next to a
+/// high-variance nuisance axis: cosine k-NN follows the nuisance, the
+/// (standardised) linear probe finds the class axis.
+#[test]
+fn the_linear_probe_finds_a_low_variance_class_axis_that_knn_misses() {
+    use egossl::probe::{knn_on_embeddings, linear_on_embeddings, ProbeSet};
+    let n = 90;
+    let labels: Vec<String> = (0..n).map(|i| if (i / 2) % 2 == 0 { "a" } else { "b" }.to_owned()).collect();
+    let rows: Vec<f32> = (0..n)
+        .flat_map(|i| {
+            let class = if labels[i] == "a" { 1.0 } else { -1.0 };
+            [10.0, 6.0 * ((i as f32) * 2.39).sin(), 0.05 * class]
+        })
+        .collect();
+    let emb = tch::Tensor::from_slice(&rows).view([n as i64, 3]);
+    let emb = &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true);
+    let set = ProbeSet { images: Vec::new(), labels, is_test: (0..n).map(|i| i % 3 == 2).collect(), description: "hand-made".into() };
+    let knn = knn_on_embeddings(&emb, &set).unwrap();
+    let linear = linear_on_embeddings(&emb, &set).unwrap();
+    assert_eq!((knn.test_items, knn.train_items), (30, 60));
+    assert_eq!(linear.accuracy, 1.0, "linear {linear:?}");
+    assert!(knn.accuracy < 0.8, "k-NN should follow the nuisance axis: {knn:?}");
+}
+
+#[test]
+fn effective_rank_counts_the_directions_the_variance_uses() {
+    use egossl::probe::effective_rank;
+    // Four points at +-1 on two axes of a 5-d space: two directions of equal variance.
+    let two = tch::Tensor::from_slice(&[1.0f32, 0., 0., 0., 0., -1., 0., 0., 0., 0., 0., 1., 0., 0., 0., 0., -1., 0., 0., 0.]).view([4, 5]);
+    assert!((effective_rank(&two) - 2.0).abs() < 1e-4, "{}", effective_rank(&two));
+    // A constant offset does not count (embeddings are centred); one axis only: rank 1.
+    let one = tch::Tensor::from_slice(&[3.0f32, 5.0, -1.0, 5.0, 1.0, 5.0, 7.0, 5.0]).view([4, 2]);
+    assert!((effective_rank(&one) - 1.0).abs() < 1e-4, "{}", effective_rank(&one));
+    // Variances 4:1 on two axes: exp(-(0.8 ln 0.8 + 0.2 ln 0.2)) = 1.649.
+    let skewed = tch::Tensor::from_slice(&[2.0f32, 0., -2., 0., 0., 1., 0., -1.]).view([4, 2]);
+    assert!((effective_rank(&skewed) - 1.6494).abs() < 1e-3, "{}", effective_rank(&skewed));
+}

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use egossl::config::{ModelConfig, Recipe};
 use egossl::models::{Backbone, VisionTransformer, VitConfig};
-use egossl::objectives::dino::{cosine, dino_loss, teacher_temp, Dino};
+use egossl::objectives::dino::{cosine, dino_loss, koleo_loss, teacher_temp, Dino};
 use egossl::objectives::{NoReduce, Objective};
 use egossl::train::optim::{decays, AdamW};
 use egossl::train::schedule::Schedules;
@@ -225,6 +225,25 @@ fn dino_loss_equals_the_formula_by_hand() {
     let flat = |rows: &[[f64; 3]]| Tensor::from_slice(&rows.concat()).view([rows.len() as i64, 3]).to_kind(Kind::Float);
     let got = dino_loss(&flat(&s), &flat(&t), &Tensor::from_slice(&c).view([1, 3]).to_kind(Kind::Float), tau_s, tau_t, 3);
     assert!((got.double_value(&[]) - want).abs() < 1e-4, "{} vs {want}", got.double_value(&[]));
+}
+
+#[test]
+fn koleo_loss_equals_the_nearest_neighbour_formula_by_hand() {
+    let rows = |r: &[[f64; 2]]| Tensor::from_slice(&r.concat()).view([r.len() as i64, 2]).to_kind(Kind::Float);
+    // On the unit circle at 0, 90 and 180 degrees every nearest neighbour is sqrt(2) away.
+    let spread = koleo_loss(&rows(&[[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])).double_value(&[]);
+    assert!((spread - -(2f64.sqrt().ln())).abs() < 1e-5, "{spread}");
+    // Rows are normalised first: (2, 0), (0, 3), (1, 1) sit at 0, 90 and 45 degrees, so every
+    // nearest neighbour is the chord of 45 degrees, 2 sin(22.5 deg).
+    let chord = 2.0 * (std::f64::consts::PI / 8.0).sin();
+    let closer = koleo_loss(&rows(&[[2.0, 0.0], [0.0, 3.0], [1.0, 1.0]])).double_value(&[]);
+    assert!((closer - -chord.ln()).abs() < 1e-5, "{closer} vs {}", -chord.ln());
+    // Two coinciding rows: a large loss, and gradients that stay finite.
+    let x = rows(&[[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]).set_requires_grad(true);
+    let loss = koleo_loss(&x);
+    assert!(loss.double_value(&[]) > 5.0);
+    loss.backward();
+    assert!(x.grad().isfinite().all().int64_value(&[]) == 1, "{:?}", x.grad());
 }
 
 #[test]

@@ -8,6 +8,7 @@ mod common;
 use std::path::Path;
 
 use egossl::config::Recipe;
+use egossl::export::{Encoder, Network, Pooling};
 use egossl::models::text::{locate, SentenceEncoder};
 use egossl::models::vit::sincos_2d;
 use egossl::objectives::mae::{gather_tokens, mae_loss, norm_pix_targets, patchify, random_masking, unpatchify};
@@ -310,14 +311,12 @@ fn mae_and_r3m_encoders_load_from_checkpoints_in_the_eval_path() {
         let recipe = Recipe::parse(Path::new("t.toml"), &text, &[]).unwrap();
         let summary = egossl::train::train(&recipe, &egossl::train::TrainOptions { resume: None, progress: false, stop_after: None }).unwrap();
         let ckpt = summary.final_checkpoint.unwrap();
-        let trained = egossl::probe::load_objective(&recipe, Some(&ckpt), tch::Device::Cpu).unwrap();
-        let random = egossl::probe::load_objective(&recipe, None, tch::Device::Cpu).unwrap();
+        let trained = Encoder::from_checkpoint(&ckpt, &recipe, tch::Device::Cpu, Network::Teacher, Pooling::Cls).unwrap();
+        let random = Encoder::random(&recipe.model, tch::Device::Cpu, Pooling::Cls, recipe.run.seed as i64).unwrap();
         let images = Tensor::ones([2, 3, 32, 32], (Kind::Float, tch::Device::Cpu));
-        let a = tch::no_grad(|| trained.encoder().forward(&images, false));
-        let b = tch::no_grad(|| random.encoder().forward(&images, false));
+        let a = trained.embed(&images);
+        let b = random.embed(&images);
         assert_eq!(a.size()[0], 2);
         assert!((a - b).abs().max().double_value(&[]) > 1e-6, "{kind}: checkpoint weights reached the encoder");
-        let weights = egossl::train::checkpoint::load(&ckpt).unwrap().weights;
-        assert!(weights.keys().any(|k| k.starts_with(trained.encoder_prefix())), "{kind}: encoder prefix {}", trained.encoder_prefix());
     }
 }

@@ -22,7 +22,9 @@ pub fn demo_dataset(dir: &std::path::Path) -> anyhow::Result<std::path::PathBuf>
         println!("[data] {} videos, {} narrations to keep", out.video_uids.len(), out.clean_narrations);
     }
     let objects = raw.join(PROBE_OBJECTS);
-    if !objects.join("labels.csv").is_file() {
+    let header = std::fs::read_to_string(objects.join("labels.csv")).unwrap_or_default();
+    // Older probe sets lack the pattern and table labels: rewrite them (same renders).
+    if !header.lines().next().is_some_and(|h| h.ends_with(",table")) {
         let n = write_object_probe(&objects, 60, 128, 7)?;
         println!("[data] wrote {n} single-object probe renders to {}", objects.display());
     }

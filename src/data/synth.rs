@@ -50,11 +50,24 @@ pub const COLOURS: [(&str, [f32; 3]); 6] = [
     ("orange", [0.95, 0.50, 0.10]),
 ];
 
+/// Table textures, by `Scene::table_kind`.
+pub const TABLES: [&str; 3] = ["wood", "tiles", "mottled"];
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Pattern {
     Solid,
     Stripes,
     Dots,
+}
+
+impl Pattern {
+    fn name(self) -> &'static str {
+        match self {
+            Pattern::Solid => "solid",
+            Pattern::Stripes => "stripes",
+            Pattern::Dots => "dots",
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -337,8 +350,9 @@ pub const PROBE_OBJECTS: &str = "probe_objects";
 
 /// Writes the object-recognition probe set: `per_shape` PNGs of each shape
 /// (`{dir}/{shape}_{i}.png`, `size` pixels square) and `labels.csv`
-/// (file, shape, colour). Colour, pattern, table and lighting are drawn
-/// independently of the shape, so only shape information predicts the label.
+/// (file, shape, colour, pattern, table). Shape, colour, pattern, table
+/// texture and lighting are drawn independently of each other, so each
+/// label can only be predicted from its own visual property.
 pub fn write_object_probe(dir: &Path, per_shape: usize, size: u32, seed: u64) -> Result<usize> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let items: Vec<(usize, usize)> = (0..SHAPES.len()).flat_map(|s| (0..per_shape).map(move |i| (s, i))).collect();
@@ -349,10 +363,11 @@ pub fn write_object_probe(dir: &Path, per_shape: usize, size: u32, seed: u64) ->
             let (scene, pose) = object_scene(&mut rng, shape);
             let file = format!("{}_{i:04}.png", SHAPES[shape]);
             scene.render_pose(&pose, size, size).save(dir.join(&file)).with_context(|| format!("cannot write {file}"))?;
-            Ok(format!("{file},{},{}", SHAPES[shape], COLOURS[scene.objects[0].colour].0))
+            let object = &scene.objects[0];
+            Ok(format!("{file},{},{},{},{}", SHAPES[shape], COLOURS[object.colour].0, object.pattern.name(), TABLES[scene.table_kind as usize]))
         })
         .collect();
-    let mut csv = String::from("file,shape,colour\n");
+    let mut csv = String::from("file,shape,colour,pattern,table\n");
     for row in rows {
         csv.push_str(&row?);
         csv.push('\n');

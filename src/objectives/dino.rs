@@ -52,6 +52,21 @@ pub fn dino_loss(student: &Tensor, teacher: &Tensor, center: &Tensor, student_te
     total / pairs as f64
 }
 
+/// The KoLeo regulariser (Sablayrolles et al. 2019, as DINOv2 uses it):
+/// -mean_i log(min_{j != i} ||x_i - x_j|| + eps) over the L2-normalised rows
+/// of `x` [N, D]. It grows when two rows coincide, so it spreads a batch's
+/// features over the sphere and counters dimensional collapse.
+pub fn koleo_loss(x: &Tensor) -> Tensor {
+    let n = x.size()[0];
+    let x = x / x.norm_scalaropt_dim(2, [-1i64].as_slice(), true).clamp_min(1e-8);
+    let squared = (x.unsqueeze(1) - x.unsqueeze(0)).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+    // The diagonal (a row's distance to itself) can never be the nearest
+    // neighbour; the floor keeps sqrt's gradient finite for coinciding rows.
+    let squared = squared + Tensor::eye(n, (Kind::Float, x.device())) * 1e4;
+    let nearest = squared.clamp_min(1e-12).sqrt().min_dim(1, false).0;
+    -(nearest + 1e-8).log().mean(Kind::Float)
+}
+
 /// Collapse monitors (DINO paper, Sec. 5.3): the mean entropy of the
 /// teacher's sharpened distributions, and the entropy of their batch mean.
 /// Uniform collapse: both near ln K. One-dimension collapse: both near 0.
@@ -123,8 +138,9 @@ impl Dino {
         cosine(self.cfg.momentum_teacher, 1.0, ctx.step, ctx.total_steps)
     }
 
-    /// Backbone over crops grouped by resolution (one pass per crop size), then the head on all.
-    fn forward(net: &Network, crops: &[Tensor], train: bool) -> Tensor {
+    /// Backbone over crops grouped by resolution (one pass per crop size),
+    /// then the head on all: (backbone embeddings, head outputs).
+    fn forward(net: &Network, crops: &[Tensor], train: bool) -> (Tensor, Tensor) {
         let mut outputs = Vec::new();
         let mut start = 0;
         while start < crops.len() {
@@ -133,7 +149,9 @@ impl Dino {
             outputs.push(net.backbone.forward(&Tensor::cat(&crops[start..end], 0), train));
             start = end;
         }
-        net.head.forward(&Tensor::cat(&outputs, 0))
+        let embeddings = Tensor::cat(&outputs, 0);
+        let head = net.head.forward(&embeddings);
+        (embeddings, head)
     }
 
     /// EMA update of every teacher variable (BatchNorm statistics included)
@@ -184,15 +202,22 @@ impl Objective for Dino {
     fn loss(&mut self, batch: &Batch, ctx: &StepContext) -> Result<Losses> {
         let device = self.student_vs.device();
         let crops: Vec<Tensor> = batch.views.iter().map(|v| v.select(1, 0).to_device(device)).collect();
-        let student_out = Self::forward(&self.student, &crops, true);
+        let (student_emb, student_out) = Self::forward(&self.student, &crops, true);
         // Train mode as in DINO: BatchNorm (ResNet) uses batch statistics; the teacher has no drop-path.
-        let teacher_out = tch::no_grad(|| Self::forward(&self.teacher, &crops[..2], true));
+        let (_, teacher_out) = tch::no_grad(|| Self::forward(&self.teacher, &crops[..2], true));
         let tau_t = teacher_temp(&self.cfg, ctx.epoch());
-        let loss = dino_loss(&student_out, &teacher_out, &self.center, self.cfg.student_temp, tau_t, crops.len() as i64);
+        let mut loss = dino_loss(&student_out, &teacher_out, &self.center, self.cfg.student_temp, tau_t, crops.len() as i64);
         let (entropy, mean_entropy) = teacher_entropies(&teacher_out, &self.center, tau_t);
         self.pending_teacher_out.push(teacher_out);
         let mut terms = BTreeMap::new();
         terms.insert("dino".to_owned(), loss.double_value(&[]));
+        if self.cfg.koleo_weight > 0.0 {
+            // DINOv2: on the student's backbone embeddings, per global crop.
+            let per_crop: Vec<Tensor> = student_emb.narrow(0, 0, 2 * crops[0].size()[0]).chunk(2, 0).iter().map(koleo_loss).collect();
+            let koleo = Tensor::stack(&per_crop, 0).mean(Kind::Float);
+            terms.insert("koleo".to_owned(), koleo.double_value(&[]));
+            loss = loss + koleo * self.cfg.koleo_weight;
+        }
         terms.insert("teacher_entropy".to_owned(), entropy);
         terms.insert("teacher_mean_entropy".to_owned(), mean_entropy);
         Ok(Losses { total: loss, terms })

@@ -130,6 +130,22 @@ const R3M: &[&str] = &[
 ];
 
 #[test]
+fn dino_with_koleo_logs_the_term_and_adds_it_to_the_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "koleo", &["dino.koleo_weight=0.5", "run.max_steps=2"]);
+    let run = train(&r, &quiet()).unwrap().run_dir;
+    let log = read_log(&run).unwrap();
+    assert_eq!(log.len(), 2);
+    for (step, v) in &log {
+        assert!(v["koleo"].is_finite() && v["koleo"] > -(2f64.ln()), "step {step}: koleo {}", v["koleo"]);
+        let want = v["dino"] + 0.5 * v["koleo"];
+        assert!((v["loss"] - want).abs() < 1e-4 * want.abs().max(1.0), "step {step}: loss {} vs dino + 0.5 koleo {want}", v["loss"]);
+    }
+}
+
+#[test]
 fn mae_resumes_exactly() {
     assert_resume_is_exact(MAE);
 }

@@ -114,7 +114,7 @@ enum Command {
         /// Probe on one frame per clip of these prepared synthetic clips (default: the run recipe's data.manifest).
         #[arg(long)]
         manifest: Option<PathBuf>,
-        /// What to predict: shape or colour of the (narrated) object; on renders also pattern or table (texture), on clips verb.
+        /// What to predict: shape or colour of the (narrated) object; on renders also pattern or table (texture), on clips verb or video.
         #[arg(long, default_value = "shape")]
         label: String,
         /// ViT embedding: the CLS token (cls) or the mean of the patch tokens (mean).

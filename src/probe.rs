@@ -1,15 +1,18 @@
-//! The learning check: a k-NN probe of frozen embeddings on a property the
-//! synthetic data controls. Two probe sets:
+//! The learning check: k-NN and linear probes of frozen embeddings on a
+//! property the synthetic data controls. Two probe sets:
 //! - single-object renders from `synth` (`probe_objects/`), labelled by
 //!   the object's shape, colour or pattern or the table's texture, all drawn
 //!   independently (with lighting), so only that property's information
 //!   helps (every third image held out);
 //! - one frame per prepared clip (the narrated moment), labelled by the
 //!   narrated object's shape or colour or the verb; every third video held
-//!   out so no near-duplicate frames cross the split.
+//!   out so no near-duplicate frames cross the split (or by the video
+//!   itself, every third clip held out).
 //! Images are resized and centre-cropped as eval does; cosine k-NN with
-//! k = 5, majority vote. A trained encoder should beat the same
-//! architecture at random initialisation.
+//! k = 5, majority vote, and logistic regression on standardised
+//! embeddings. A trained encoder should beat the same architecture at
+//! random initialisation; the effective rank of the embeddings tells how
+//! many directions they use.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -77,7 +80,8 @@ pub struct ProbeSet {
 
 impl ProbeSet {
     /// One frame per clip (the narrated moment), labelled by `property` of
-    /// the narration; every third video is held out.
+    /// the narration; every third video is held out (for `video`, every
+    /// third clip).
     pub fn from_clips(manifest: &Path, property: &str) -> Result<Self> {
         let records = read_manifest(manifest)?;
         let root = manifest.parent().unwrap_or(Path::new("."));
@@ -88,7 +92,7 @@ impl ProbeSet {
         let mut videos: Vec<&str> = labelled.iter().map(|(r, _)| r.video_uid.as_str()).collect();
         videos.sort();
         videos.dedup();
-        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: format!("narrated object {property}, clips") };
+        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: clip_label_description(property) };
         for (r, l) in labelled {
             let mut reader = VideoReader::open(&root.join(&r.clip), 1)?;
             let t = (r.narration_sec - r.start_sec).clamp(0.0, (r.frames.max(1) - 1) as f64 / r.fps);
@@ -122,6 +126,14 @@ impl ProbeSet {
             set.is_test.push(i % 3 == 2);
         }
         Ok(set)
+    }
+}
+
+fn clip_label_description(property: &str) -> String {
+    match property {
+        "video" => "video identity, clips (every third clip held out)".into(),
+        "verb" => "narrated verb, clips".into(),
+        _ => format!("narrated object {property}, clips"),
     }
 }
 

@@ -566,11 +566,14 @@ fn probe(run: &Path, source: &ProbeSource, pooling: Pooling, network: Network) -
         ("random init".to_owned(), embed_images(&random, &probe_set.images, size)),
         ("raw pixels (16 x 16)".to_owned(), pixel_embeddings(&probe_set.images, 16)),
     ];
-    let knn = knn_on_embeddings(&rows[0].1, &probe_set)?;
-    println!("probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%): 5-NN | linear | effective rank", probe_set.description, knn.train_items, knn.test_items, 100.0 * knn.chance);
+    let mut results = Vec::new();
     for (name, emb) in &rows {
-        let (k, l) = (knn_on_embeddings(emb, &probe_set)?, linear_on_embeddings(emb, &probe_set)?);
-        println!("  {name}: {:.1}% | {:.1}% | {:.1}", 100.0 * k.accuracy, 100.0 * l.accuracy, effective_rank(emb));
+        results.push((name, knn_on_embeddings(emb, &probe_set)?, linear_on_embeddings(emb, &probe_set)?, effective_rank(emb)));
+    }
+    let first = &results[0].1;
+    println!("probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%): 5-NN | linear | effective rank", probe_set.description, first.train_items, first.test_items, 100.0 * first.chance);
+    for (name, k, l, rank) in &results {
+        println!("  {name}: {:.1}% | {:.1}% | {rank:.1}", 100.0 * k.accuracy, 100.0 * l.accuracy);
     }
     Ok(())
 }

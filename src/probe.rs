@@ -216,7 +216,8 @@ pub fn linear_on_embeddings(emb: &Tensor, set: &ProbeSet) -> Result<ProbeResult>
 /// singular values; Roy & Vetterli 2007). D for isotropic features, 1 when
 /// all the variance lies along one direction.
 pub fn effective_rank(emb: &Tensor) -> f64 {
-    let centred = emb.to_kind(tch::Kind::Float) - emb.to_kind(tch::Kind::Float).mean_dim([0i64].as_slice(), true, tch::Kind::Float);
+    let emb = emb.to_kind(tch::Kind::Float);
+    let centred = &emb - emb.mean_dim([0i64].as_slice(), true, tch::Kind::Float);
     let (_, singular, _) = centred.svd(true, false);
     let variance = singular.square();
     let p = &variance / variance.sum(tch::Kind::Float).clamp_min(1e-12);

@@ -158,6 +158,7 @@ impl Encoder {
             ("run".to_owned(), json!(recipe.run.name)),
             ("checkpoint".to_owned(), json!(ckpt.display().to_string())),
             ("step".to_owned(), json!(loaded.meta.step)),
+            ("weights_sha256".to_owned(), json!(checkpoint::weights_sha256(ckpt)?)),
             ("objective".to_owned(), json!(kind)),
             ("network".to_owned(), json!(if kind == "dino" { format!("{network:?}").to_lowercase() } else { "encoder".into() })),
         ]);

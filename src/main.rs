@@ -15,7 +15,7 @@ use egossl::inspect::{contact_sheet, dataset_stats};
 use egossl::objectives::sample_spec;
 use egossl::train::{train, TrainOptions};
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
-use egossl::data::synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS};
+use egossl::data::synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS, PROBE_PER_SHAPE};
 use egossl::probe::ProbeSet;
 
 #[derive(Parser)]
@@ -369,7 +369,7 @@ fn main() -> Result<()> {
             let cfg = SynthConfig { videos, seconds, fps, width, height, seed };
             let t = std::time::Instant::now();
             let written = synthesize(&out, &cfg)?;
-            write_object_probe(&out.join(PROBE_OBJECTS), 60, 128, seed)?;
+            write_object_probe(&out.join(PROBE_OBJECTS), PROBE_PER_SHAPE, 128, seed)?;
             println!(
                 "wrote {} videos ({} clean narrations) to {} in {:.1}s",
                 written.video_uids.len(),
@@ -510,11 +510,9 @@ fn demo(dir: &Path) -> Result<()> {
         run_training(&recipe, None)?;
     }
     let run = egossl::train::run_dir(&recipe);
-    for label in ["shape", "table"] {
+    println!("[demo] the learning check (docs/TRAINING.md): frozen teacher vs random init on the object renders");
+    for label in ["colour", "table", "shape"] {
         probe(&run, &ProbeSource::Objects { dir: objects.clone(), zoom: 1.0, label: label.into() }, Pooling::Cls, Network::Teacher)?;
-    }
-    for label in ["shape", "colour", "verb"] {
-        probe(&run, &ProbeSource::Clips { manifest: None, label: label.into() }, Pooling::Cls, Network::Teacher)?;
     }
     println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init");
     eval_command(&[run], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
@@ -556,24 +554,15 @@ fn probe(run: &Path, source: &ProbeSource, pooling: Pooling, network: Network) -
         ProbeSource::Objects { dir, zoom, label } => ProbeSet::from_object_renders(dir, *zoom, label)?,
         ProbeSource::Clips { label, .. } => ProbeSet::from_clips(&recipe.data.manifest, label)?,
     };
-    let size = recipe.model.img_size as u32;
-    use egossl::probe::{effective_rank, embed_images, knn_on_embeddings, linear_on_embeddings, pixel_embeddings};
     let trained = Encoder::from_checkpoint(&ckpt, &recipe, device, network, pooling)?;
     let random = Encoder::random(&recipe.model, device, pooling, recipe.run.seed as i64)?;
     let net = if recipe.objective.kind == "dino" { format!(" ({network:?})").to_lowercase() } else { String::new() };
-    let rows = [
-        (format!("trained {}{net}", ckpt.display()), embed_images(&trained, &probe_set.images, size)),
-        ("random init".to_owned(), embed_images(&random, &probe_set.images, size)),
-        ("raw pixels (16 x 16)".to_owned(), pixel_embeddings(&probe_set.images, 16)),
-    ];
-    let mut results = Vec::new();
-    for (name, emb) in &rows {
-        results.push((name, knn_on_embeddings(emb, &probe_set)?, linear_on_embeddings(emb, &probe_set)?, effective_rank(emb)));
-    }
-    let first = &results[0].1;
+    let name = format!("trained {}{net}", ckpt.display());
+    let rows = egossl::probe::compare((&name, &trained), &random, &probe_set, recipe.model.img_size as u32)?;
+    let first = &rows[0].knn;
     println!("probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%): 5-NN | linear | effective rank", probe_set.description, first.train_items, first.test_items, 100.0 * first.chance);
-    for (name, k, l, rank) in &results {
-        println!("  {name}: {:.1}% | {:.1}% | {rank:.1}", 100.0 * k.accuracy, 100.0 * l.accuracy);
+    for r in &rows {
+        println!("  {}: {:.1}% | {:.1}% | {:.1}", r.name, 100.0 * r.knn.accuracy, 100.0 * r.linear.accuracy, r.effective_rank);
     }
     Ok(())
 }

@@ -225,6 +225,31 @@ pub fn effective_rank(emb: &Tensor) -> f64 {
     entropy.exp().double_value(&[])
 }
 
+/// One row of a probe comparison: what was embedded, its 5-NN and linear
+/// results and the embeddings' effective rank.
+#[derive(Debug)]
+pub struct ProbeRow {
+    pub name: String,
+    pub knn: ProbeResult,
+    pub linear: ProbeResult,
+    pub effective_rank: f64,
+}
+
+/// The learning check on `set`: the trained encoder, the same architecture
+/// at random init and raw pixels (16 x 16), in that order.
+pub fn compare(trained: (&str, &Encoder), random: &Encoder, set: &ProbeSet, size: u32) -> Result<Vec<ProbeRow>> {
+    let embedded = [
+        (trained.0.to_owned(), embed_images(trained.1, &set.images, size)),
+        ("random init".to_owned(), embed_images(random, &set.images, size)),
+        ("raw pixels (16 x 16)".to_owned(), pixel_embeddings(&set.images, 16)),
+    ];
+    let mut rows = Vec::new();
+    for (name, emb) in embedded {
+        rows.push(ProbeRow { knn: knn_on_embeddings(&emb, set)?, linear: linear_on_embeddings(&emb, set)?, effective_rank: effective_rank(&emb), name });
+    }
+    Ok(rows)
+}
+
 fn indices(rows: &[usize]) -> Tensor {
     Tensor::from_slice(&rows.iter().map(|&i| i as i64).collect::<Vec<_>>())
 }

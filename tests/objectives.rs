@@ -318,5 +318,9 @@ fn mae_and_r3m_encoders_load_from_checkpoints_in_the_eval_path() {
         let b = random.embed(&images);
         assert_eq!(a.size()[0], 2);
         assert!((a - b).abs().max().double_value(&[]) > 1e-6, "{kind}: checkpoint weights reached the encoder");
+        // Eval reuses results only for the same weights: the source names the checkpoint file's SHA-256.
+        let sha256sum = std::process::Command::new("sha256sum").arg(ckpt.join("weights.safetensors")).output().unwrap();
+        let expected = String::from_utf8(sha256sum.stdout).unwrap().split_whitespace().next().unwrap().to_owned();
+        assert_eq!(trained.config.source["weights_sha256"], serde_json::json!(expected), "{kind}");
     }
 }

@@ -12,7 +12,7 @@ pub mod video;
 /// videos of 30 s, plus single-object probe renders) prepared into
 /// `clips/` at 128 px; each part is skipped when present. Returns the manifest.
 pub fn demo_dataset(dir: &std::path::Path) -> anyhow::Result<std::path::PathBuf> {
-    use synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS};
+    use synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS, PROBE_PER_SHAPE, SHAPES};
     let raw = dir.join("raw");
     if raw.join("narration.json").is_file() {
         println!("[data] synthetic raw dataset present: {}", raw.display());
@@ -22,10 +22,11 @@ pub fn demo_dataset(dir: &std::path::Path) -> anyhow::Result<std::path::PathBuf>
         println!("[data] {} videos, {} narrations to keep", out.video_uids.len(), out.clean_narrations);
     }
     let objects = raw.join(PROBE_OBJECTS);
-    let header = std::fs::read_to_string(objects.join("labels.csv")).unwrap_or_default();
-    // Older probe sets lack the pattern and table labels: rewrite them (same renders).
-    if !header.lines().next().is_some_and(|h| h.ends_with(",table")) {
-        let n = write_object_probe(&objects, 60, 128, 7)?;
+    let labels = std::fs::read_to_string(objects.join("labels.csv")).unwrap_or_default();
+    // Older probe sets lack the pattern and table labels or have fewer renders: rewrite them.
+    let current = labels.lines().next().is_some_and(|h| h.ends_with(",table")) && labels.lines().count() == 1 + SHAPES.len() * PROBE_PER_SHAPE;
+    if !current {
+        let n = write_object_probe(&objects, PROBE_PER_SHAPE, 128, 7)?;
         println!("[data] wrote {n} single-object probe renders to {}", objects.display());
     }
     let clips = dir.join("clips");

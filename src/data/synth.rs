@@ -348,6 +348,10 @@ fn object_scene(rng: &mut ChaCha8Rng, shape: usize) -> (Scene, Pose) {
 /// Where `synth` and the demo put the object probe set, under the raw root.
 pub const PROBE_OBJECTS: &str = "probe_objects";
 
+/// Renders per shape in the probe set: 1000 images, so the probe's test
+/// split (a third) has a binomial standard error of about 2.5 points.
+pub const PROBE_PER_SHAPE: usize = 200;
+
 /// Writes the object-recognition probe set: `per_shape` PNGs of each shape
 /// (`{dir}/{shape}_{i}.png`, `size` pixels square) and `labels.csv`
 /// (file, shape, colour, pattern, table). Shape, colour, pattern, table

@@ -148,6 +148,17 @@ pub fn run_of(path: &Path, overrides: &[String]) -> Result<(PathBuf, crate::conf
     Ok((ckpt, recipe))
 }
 
+/// SHA-256 (hex) of a checkpoint's `weights.safetensors`: what identifies
+/// its weights, e.g. for reusing eval results only for the same weights.
+pub fn weights_sha256(dir: &Path) -> Result<String> {
+    use sha2::Digest;
+    let path = dir.join("weights.safetensors");
+    let mut file = std::fs::File::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut hasher = sha2::Sha256::new();
+    std::io::copy(&mut file, &mut hasher)?;
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
 pub fn load(dir: &Path) -> Result<Loaded> {
     let meta: CheckpointMeta = serde_json::from_str(
         &std::fs::read_to_string(dir.join("meta.json")).with_context(|| format!("{}: no meta.json", dir.display()))?,

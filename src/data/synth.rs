@@ -349,7 +349,7 @@ fn object_scene(rng: &mut ChaCha8Rng, shape: usize) -> (Scene, Pose) {
 pub const PROBE_OBJECTS: &str = "probe_objects";
 
 /// Renders per shape in the probe set: 1000 images, so the probe's test
-/// split (a third) has a binomial standard error of about 2.5 points.
+/// split (a third, 333) has a binomial standard error of at most 2.7 points.
 pub const PROBE_PER_SHAPE: usize = 200;
 
 /// Writes the object-recognition probe set: `per_shape` PNGs of each shape

@@ -231,6 +231,11 @@ impl Encoder {
     }
 
     /// The weights, for an optimiser that fine-tunes them.
+    /// The backbone in training mode (BatchNorm statistics update): for training an encoder inside egossl.
+    pub fn forward_train(&self, images: &Tensor) -> Tensor {
+        self.backbone.forward_pooled(images, true, self.config.pooling == Pooling::Mean)
+    }
+
     pub fn var_store(&self) -> &VarStore {
         &self.vs
     }

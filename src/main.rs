@@ -191,8 +191,11 @@ enum Command {
     /// FrankaKitchen BC probe + shift suite on encoders (runs, checkpoints, encoder folders); docs/EVAL.md.
     Eval {
         /// Runs, checkpoints or encoder folders to compare.
-        #[arg(required = true)]
         sources: Vec<PathBuf>,
+        /// The probe's controls to evaluate beside them: state, blind, pixels, privileged
+        /// (privileged trains its encoder into OUT/privileged first when it is not there).
+        #[arg(long, num_args = 1..)]
+        controls: Vec<String>,
         /// quick (CPU: 1 seed, 5 demos, left view, 1000 BC steps, 4 episodes per shift) or r3m (the full grid).
         #[arg(long, default_value = "quick")]
         protocol: String,
@@ -210,6 +213,12 @@ enum Command {
         bc_steps: Option<usize>,
         #[arg(long)]
         episodes: Option<usize>,
+        /// Test episodes per shift and per other view.
+        #[arg(long)]
+        shift_episodes: Option<usize>,
+        /// Validation episodes at each evaluation during BC training.
+        #[arg(long)]
+        val_episodes: Option<usize>,
         #[arg(long, value_enum, num_args = 1..)]
         shifts: Option<Vec<egossl::eval::shifts::Shift>>,
         /// Override the protocol's grid.
@@ -421,7 +430,7 @@ fn main() -> Result<()> {
             print_rollout_rate();
             println!("[study] took {:.0} s", t.elapsed().as_secs_f64());
         }
-        Command::Eval { sources, protocol, out, demos, random_baseline, bc_steps, episodes, shifts, seeds, demo_counts, views, viewpoint_views, eval_every, head_masking, finetune, finetune_lr } => {
+        Command::Eval { sources, controls, protocol, out, demos, random_baseline, bc_steps, episodes, shift_episodes, val_episodes, shifts, seeds, demo_counts, views, viewpoint_views, eval_every, head_masking, finetune, finetune_lr } => {
             let mut p = egossl::eval::protocol::Protocol::by_name(&protocol)?;
             p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
             p.eval_every = eval_every.unwrap_or(p.eval_every).min(p.bc_steps).max(1);
@@ -430,12 +439,14 @@ fn main() -> Result<()> {
             p.views = views.unwrap_or(p.views);
             p.viewpoint_views = viewpoint_views.unwrap_or(p.viewpoint_views);
             p.episodes = episodes.unwrap_or(p.episodes);
+            p.shift_episodes = shift_episodes.unwrap_or(p.shift_episodes);
+            p.val_episodes = val_episodes.unwrap_or(p.val_episodes);
             p.finetune = finetune;
             p.finetune_lr = finetune_lr.unwrap_or(p.finetune_lr);
             if let Some(s) = shifts {
                 p.shifts = s;
             }
-            eval_command(&sources, &p, &out, &demos, random_baseline, head_masking)?;
+            eval_command(&sources, &controls, &p, &out, &demos, random_baseline, head_masking)?;
         }
         Command::Attention { source, image, view, shift, seed, threshold, out } => attention(&source, image.as_deref(), view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => kitchen_render(&out, seed, size, shift)?,
@@ -515,7 +526,7 @@ fn demo(dir: &Path) -> Result<()> {
         probe(&run, &ProbeSource::Objects { dir: objects.clone(), zoom: 1.0, label: label.into() }, Pooling::Cls, Network::Teacher)?;
     }
     println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init");
-    eval_command(&[run], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
+    eval_command(&[run], &[], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
     Ok(())
 }
 
@@ -590,27 +601,50 @@ fn encoder_name(path: &Path) -> String {
     name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
 }
 
-fn eval_command(sources: &[PathBuf], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
+/// The one eval path of `eval` and `demo`: encoders from `sources`, their
+/// head-masked variants, a random-init copy of the first, and the controls;
+/// then the grid, results.json and the report.
+fn eval_command(sources: &[PathBuf], controls: &[String], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
+    use egossl::eval::bc::{Control, Representation};
     use egossl::eval::{attention, kitchen::View, protocol, report};
+    let p = p.clone().validated()?;
+    if sources.is_empty() && controls.is_empty() {
+        anyhow::bail!("give encoders to evaluate, or --controls");
+    }
     let device = egossl::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
-    let mut encoders = Vec::new();
+    let mut reps: Vec<(String, Representation)> = Vec::new();
     for s in sources {
-        encoders.push((encoder_name(s), Encoder::load(s, device, Network::Teacher, None)?));
+        reps.push((encoder_name(s), Representation::Encoder(Encoder::load(s, device, Network::Teacher, None)?)));
     }
     if head_masking {
         for s in sources {
-            encoders.extend(attention::head_masking_variants(&encoder_name(s), || Encoder::load(s, device, Network::Teacher, None), p.image_size, View::Left)?);
+            let variants = attention::head_masking_variants(&encoder_name(s), || Encoder::load(s, device, Network::Teacher, None), p.image_size, View::Left)?;
+            reps.extend(variants.into_iter().map(|(n, e)| (n, Representation::Encoder(e))));
         }
     }
     if random_baseline {
-        let random = Encoder::random_like(&encoders[0].1, 0)?;
-        encoders.push((format!("{}_random_init", encoders[0].0), random));
+        if let Some(first) = sources.first() {
+            let random = Encoder::random_like(&Encoder::load(first, device, Network::Teacher, None)?, 0)?;
+            reps.push((format!("{}_random_init", encoder_name(first)), Representation::Encoder(random)));
+        }
+    }
+    for c in controls {
+        if c == "privileged" {
+            let dir = out.join("privileged");
+            if !dir.join(egossl::export::CONFIG).is_file() {
+                egossl::eval::privileged::train(&dir, &p.views, p.image_size, p.horizon, &Default::default())?;
+            }
+            reps.push((c.clone(), Representation::Encoder(Encoder::load(&dir, device, Network::Teacher, None)?)));
+        } else {
+            let control = <Control as clap::ValueEnum>::from_str(c, false).map_err(|_| anyhow::anyhow!("unknown control `{c}` (state, blind, pixels, privileged)"))?;
+            reps.push((c.clone(), Representation::Control(control)));
+        }
     }
     let t = std::time::Instant::now();
-    let results = protocol::run(&encoders, p, &demos.join(format!("size{}", p.image_size)), out, egossl::eval::rollouts::default_workers(), true)?;
-    report::save_results(&out.join("results.json"), p, &results)?;
-    report::write(out, "Sliding door eval", p, &results)?;
-    println!("{}", report::markdown_table(&report::figure2(&results, &p.shifts)));
+    let results = protocol::run(&reps, &p, &demos.join(format!("size{}", p.image_size)), out, egossl::eval::rollouts::default_workers(), true)?;
+    report::save_results(&out.join("results.json"), &p, &results)?;
+    let md = report::write(out, "Sliding door eval", &p, &results)?;
+    println!("{md}");
     print_rollout_rate();
     println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());
     Ok(())
@@ -631,7 +665,8 @@ fn attention(source: &Path, image: Option<&Path>, view: egossl::eval::kitchen::V
         Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None),
         None => {
             let mut env = kitchen::Kitchen::new(224)?;
-            env.reset(&kitchen::Placement::sample(seed));
+            let placement = env.placement(seed)?;
+            env.reset(&placement);
             let baseline = shifts::Baseline::of(&env);
             shifts::apply(&mut env, &baseline, shift)?;
             let mask = att::door_mask(&mut env, view)?;
@@ -653,7 +688,11 @@ fn attention(source: &Path, image: Option<&Path>, view: egossl::eval::kitchen::V
 fn kitchen_render(out: &Path, seed: Option<u64>, size: usize, shift: egossl::eval::shifts::Shift) -> Result<()> {
     use egossl::eval::kitchen::{Kitchen, Placement, View};
     let mut env = Kitchen::new(size)?;
-    env.reset(&seed.map(Placement::sample).unwrap_or_else(Placement::nominal));
+    let placement = match seed {
+        Some(seed) => env.placement(seed)?,
+        None => Placement::nominal(),
+    };
+    env.reset(&placement);
     let baseline = egossl::eval::shifts::Baseline::of(&env);
     egossl::eval::shifts::apply(&mut env, &baseline, shift)?;
     let t = std::time::Instant::now();
@@ -674,14 +713,15 @@ fn kitchen_render(out: &Path, seed: Option<u64>, size: usize, shift: egossl::eva
 
 fn kitchen_expert(episodes: u64, horizon: usize) -> Result<()> {
     use egossl::eval::expert::run_expert;
-    use egossl::eval::kitchen::{Kitchen, Placement};
+    use egossl::eval::kitchen::Kitchen;
     let mut env = Kitchen::new(64)?;
     let bar = indicatif::ProgressBar::new(episodes);
     let (mut wins, mut steps, mut win_steps) = (0, 0, Vec::new());
     let t = std::time::Instant::now();
     let mut failures = Vec::new();
     for seed in 0..episodes {
-        let ep = run_expert(&mut env, &Placement::sample(seed), horizon, |_, _| Ok(()))?;
+        let placement = env.placement(seed)?;
+        let ep = run_expert(&mut env, &placement, horizon, |_, _| Ok(()))?;
         steps += ep.steps;
         if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: door {:.3} m", ep.max_opening)) }
         bar.inc(1);

@@ -23,6 +23,7 @@ use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
 use crate::config::{find_line_in_table_array, line_of_offset, Recipe, RecipeError};
+use crate::eval::bc::{Control, Representation};
 use crate::eval::kitchen::View;
 use crate::eval::protocol::{self, Protocol};
 use crate::eval::{attention, report};
@@ -66,7 +67,7 @@ pub struct DataSection {
     pub synthesize: bool,
 }
 
-/// One encoder of the study: exactly one of `recipe`, `path`, `import`, `random_like`.
+/// One encoder of the study: exactly one of `recipe`, `path`, `import`, `random_like`, `control`.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EncoderSpec {
@@ -88,6 +89,9 @@ pub struct EncoderSpec {
     /// The named encoder's architecture at random init (seed 0).
     #[serde(default)]
     pub random_like: Option<String>,
+    /// One of the probe's controls (`state`, `blind`, `pixels`, `privileged`); `name` must be the control's name.
+    #[serde(default)]
+    pub control: Option<String>,
     /// A `path` or `file` that does not exist skips this encoder (with a notice) instead of failing.
     #[serde(default)]
     pub optional: bool,
@@ -119,13 +123,31 @@ enum Kind<'a> {
     Path(&'a Path),
     Import(PublicLayout, &'a Path),
     RandomLike(&'a str),
+    Control(ControlKind),
+}
+
+/// A control row: a fixed representation, or the privileged encoder the study trains.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum ControlKind {
+    Fixed(Control),
+    Privileged,
 }
 
 impl EncoderSpec {
     fn kind(&self) -> Result<Kind<'_>, String> {
-        let given = [self.recipe.is_some(), self.path.is_some(), self.import.is_some(), self.random_like.is_some()];
+        let given = [self.recipe.is_some(), self.path.is_some(), self.import.is_some(), self.random_like.is_some(), self.control.is_some()];
         if given.iter().filter(|g| **g).count() != 1 {
-            return Err("give exactly one of `recipe`, `path`, `import` (with `file`) or `random_like`".into());
+            return Err("give exactly one of `recipe`, `path`, `import` (with `file`), `random_like` or `control`".into());
+        }
+        if let Some(c) = &self.control {
+            let kind = match c.as_str() {
+                "privileged" => ControlKind::Privileged,
+                other => ControlKind::Fixed(<Control as clap::ValueEnum>::from_str(other, false).map_err(|_| format!("unknown control `{other}` (state, blind, pixels, privileged)"))?),
+            };
+            if &self.name != c {
+                return Err(format!("a control's row is named after it: name = \"{c}\""));
+            }
+            return Ok(Kind::Control(kind));
         }
         Ok(match (&self.recipe, &self.path, &self.import, &self.random_like) {
             (Some(r), ..) => Kind::Recipe(r),
@@ -221,9 +243,26 @@ impl Study {
             match enc.kind().map_err(anyhow::Error::msg)? {
                 Kind::Recipe(path) => self.pretrain_one(enc, path)?,
                 Kind::Import(layout, file) => self.import_one(enc, layout, file)?,
-                Kind::Path(_) | Kind::RandomLike(_) => {}
+                Kind::Control(ControlKind::Privileged) => self.train_privileged()?,
+                Kind::Path(_) | Kind::RandomLike(_) | Kind::Control(_) => {}
             }
         }
+        Ok(())
+    }
+
+    fn privileged_dir(&self) -> PathBuf {
+        self.dir.join("encoders").join("privileged")
+    }
+
+    /// The privileged control's encoder, trained once on renders of the protocol's views.
+    fn train_privileged(&self) -> Result<()> {
+        let dir = self.privileged_dir();
+        if dir.join(crate::export::CONFIG).is_file() {
+            println!("[study] privileged: encoder present at {}, not retraining", dir.display());
+            return Ok(());
+        }
+        let p = &self.protocol;
+        crate::eval::privileged::train(&dir, &p.views, p.image_size, p.horizon, &Default::default())?;
         Ok(())
     }
 
@@ -290,15 +329,22 @@ impl Study {
                 return Ok(None);
             }
             Kind::Path(path) => path.to_owned(),
-            Kind::RandomLike(_) => return Ok(None),
+            Kind::Control(ControlKind::Privileged) => {
+                let dir = self.privileged_dir();
+                if !dir.join(crate::export::CONFIG).is_file() {
+                    bail!("study control `privileged`: not trained yet; run `egossl study {} --only pretrain`", self.file.display());
+                }
+                dir
+            }
+            Kind::RandomLike(_) | Kind::Control(ControlKind::Fixed(_)) => return Ok(None),
         };
         Ok(Some(path))
     }
 
     /// The encoders to evaluate, in the file's order, head-masking variants after them.
-    fn encoders(&self) -> Result<Vec<(String, Encoder)>> {
+    fn encoders(&self) -> Result<Vec<(String, Representation)>> {
         let device = crate::config::parse_device(&self.spec.study.device).with_context(|| format!("study.device `{}`", self.spec.study.device))?;
-        let mut loaded: Vec<(String, Encoder)> = Vec::new();
+        let mut loaded: Vec<(String, Representation)> = Vec::new();
         let mut variants = Vec::new();
         for enc in &self.spec.encoders {
             let network = if enc.student { Network::Student } else { Network::Teacher };
@@ -308,13 +354,18 @@ impl Study {
                     println!("[study] {}: `{other}` is skipped, so is its random-init copy", enc.name);
                     continue;
                 };
-                loaded.push((enc.name.clone(), Encoder::random_like(&Encoder::load(&path, device, Network::Teacher, None)?, 0)?));
+                loaded.push((enc.name.clone(), Representation::Encoder(Encoder::random_like(&Encoder::load(&path, device, Network::Teacher, None)?, 0)?)));
+                continue;
+            }
+            if let Ok(Kind::Control(ControlKind::Fixed(c))) = enc.kind() {
+                loaded.push((enc.name.clone(), Representation::Control(c)));
                 continue;
             }
             let Some(path) = self.encoder_source(enc)? else { continue };
-            loaded.push((enc.name.clone(), Encoder::load(&path, device, network, None)?));
+            loaded.push((enc.name.clone(), Representation::Encoder(Encoder::load(&path, device, network, None)?)));
             if enc.head_masking {
-                variants.extend(attention::head_masking_variants(&enc.name, || Encoder::load(&path, device, network, None), self.protocol.image_size, View::Left)?);
+                let masked = attention::head_masking_variants(&enc.name, || Encoder::load(&path, device, network, None), self.protocol.image_size, View::Left)?;
+                variants.extend(masked.into_iter().map(|(n, e)| (n, Representation::Encoder(e))));
             }
         }
         loaded.extend(variants);
@@ -360,10 +411,7 @@ fn eval_protocol(eval: &toml::Table) -> Result<Protocol, (String, String)> {
         table.insert(key.clone(), value.clone());
     }
     let p: Protocol = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| ("protocol".to_owned(), e.message().to_owned()))?;
-    let checks = [("bc_steps", p.bc_steps > 0), ("eval_every", p.eval_every > 0), ("episodes", p.episodes > 0), ("horizon", p.horizon > 0), ("seeds", !p.seeds.is_empty()), ("demo_counts", !p.demo_counts.is_empty() && !p.demo_counts.contains(&0)), ("views", !p.views.is_empty()), ("shifts", !p.shifts.is_empty())];
-    if let Some((key, _)) = checks.iter().find(|c| !c.1) {
-        return Err((key.to_string(), "must be > 0 (lists: non-empty, demo counts > 0)".into()));
-    }
+    p.validate()?;
     Ok(p)
 }
 

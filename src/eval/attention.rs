@@ -115,7 +115,8 @@ pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, ima
     let encoder = load()?;
     let Some(heads) = encoder.heads() else { return Ok(Vec::new()) };
     let mut env = Kitchen::new(image_size)?;
-    env.reset(&super::kitchen::Placement::sample(0));
+    let placement = env.placement(0)?;
+    env.reset(&placement);
     let ranked = rank_heads_on_door(&encoder, &mut env, view)?;
     let best = ranked[0].0 as i64;
     let others: Vec<i64> = (0..heads).filter(|h| *h != best).collect();

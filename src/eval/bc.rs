@@ -1,17 +1,25 @@
-//! The behaviour-cloning probe (R3M protocol): a frozen encoder's embedding
-//! of the current frame, concatenated with the 9 joint positions, through
-//! BatchNorm1d, an MLP 256-256 with tanh and a linear output whose initial
-//! weights are scaled by 1e-2; MSE to the expert's action, Adam 1e-3, batch
-//! 32. Demo-frame embeddings are computed once per (encoder, demo, view);
-//! with fine-tuning the encoder runs on every batch and trains with the policy.
+//! The behaviour-cloning probe (R3M protocol): a representation of the
+//! current frame (a frozen encoder's embedding, or a control), concatenated
+//! with the 9 joint positions, through BatchNorm1d, an MLP 256-256 with tanh
+//! and a linear output whose initial weights are scaled by 1e-2; MSE to the
+//! expert's action, Adam 1e-3, batch 32. Demo-frame features are computed
+//! once per (representation, demo, view); with fine-tuning the encoder runs
+//! on every batch and trains with the policy.
+//!
+//! Randomness is the cell's own: the policy's initial weights and every
+//! minibatch come from a ChaCha generator seeded by the cell, so cloning a
+//! policy or an encoder (for rollout workers, for the chosen checkpoint)
+//! never changes what a cell trains on.
 
 use anyhow::Result;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module, ModuleT, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 pub use super::expert::rows;
 use super::expert::{Demo, Episode};
-use super::kitchen::{Kitchen, Placement, View};
+use super::kitchen::{Kitchen, View};
 use crate::export::Encoder;
 
 /// Frames with eval preprocessing at the encoder's size: [T, 3, S, S].
@@ -27,9 +35,88 @@ pub fn embed_frames(encoder: &Encoder, frames: &[image::RgbImage]) -> Tensor {
     Tensor::cat(&rows, 0)
 }
 
+/// Side of the `pixels` control's downsampled frame.
+pub const PIXELS_SIDE: u32 = 16;
+
+/// The probe's controls: representations that need no pretrained encoder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Control {
+    /// The ground-truth desk offset and door opening (no rendering): the ceiling.
+    State,
+    /// Nothing beside proprioception (no rendering): the floor.
+    Blind,
+    /// The frame itself, downsampled to 16 x 16 x 3, in [0, 1].
+    Pixels,
+}
+
+impl Control {
+    pub fn name(self) -> &'static str {
+        match self {
+            Control::State => "state",
+            Control::Blind => "blind",
+            Control::Pixels => "pixels",
+        }
+    }
+}
+
+/// What the BC policy reads beside proprioception.
+pub enum Representation {
+    Encoder(Encoder),
+    Control(Control),
+}
+
+impl Representation {
+    /// Whether the policy needs the rendered frame (`state` and `blind` never render).
+    pub fn needs_frames(&self) -> bool {
+        !matches!(self, Representation::Control(Control::State | Control::Blind))
+    }
+
+    pub fn try_clone(&self) -> Result<Self> {
+        Ok(match self {
+            Representation::Encoder(e) => Representation::Encoder(e.try_clone()?),
+            Representation::Control(c) => Representation::Control(*c),
+        })
+    }
+
+    pub fn encoder(&self) -> Option<&Encoder> {
+        match self {
+            Representation::Encoder(e) => Some(e),
+            Representation::Control(_) => None,
+        }
+    }
+
+    /// What identifies the representation's output, for reusing eval cells.
+    pub fn key(&self) -> serde_json::Value {
+        match self {
+            Representation::Encoder(e) => serde_json::json!({"source": e.config.source, "model": e.config.model}),
+            Representation::Control(c) => serde_json::json!({"control": c.name()}),
+        }
+    }
+
+    /// Features [N, D] of N steps: their frames (empty when `needs_frames` is false) and task states.
+    pub fn features(&self, frames: &[image::RgbImage], states: &[[f64; 4]]) -> Tensor {
+        match self {
+            Representation::Encoder(e) => embed_frames(e, frames),
+            Representation::Control(Control::State) => {
+                let flat: Vec<f32> = states.iter().flat_map(|s| s.iter().map(|&v| v as f32)).collect();
+                Tensor::from_slice(&flat).view([states.len() as i64, 4])
+            }
+            Representation::Control(Control::Blind) => Tensor::zeros([states.len() as i64, 0], (Kind::Float, Device::Cpu)),
+            Representation::Control(Control::Pixels) => {
+                let flat: Vec<f32> = frames
+                    .iter()
+                    .flat_map(|f| image::imageops::resize(f, PIXELS_SIDE, PIXELS_SIDE, image::imageops::FilterType::Triangle).into_raw().into_iter().map(|v| v as f32 / 255.0))
+                    .collect();
+                Tensor::from_slice(&flat).view([frames.len() as i64, (PIXELS_SIDE * PIXELS_SIDE * 3) as i64])
+            }
+        }
+    }
+}
+
 /// What the policy reads for a batch of demo rows.
 pub enum Inputs<'a> {
-    /// Frozen encoder: embeddings concatenated with proprioception, [N, D + 9].
+    /// Fixed features concatenated with proprioception, [N, D + 9].
     Frozen(Tensor),
     /// Fine-tuning: the encoder runs on the preprocessed frames [N, 3, S, S]
     /// of each batch, with gradients, and is trained with the policy at `lr`.
@@ -70,30 +157,45 @@ pub struct Policy {
     layers: Vec<nn::Linear>,
 }
 
+/// U(-1/sqrt(fan_in), 1/sqrt(fan_in)) values for a tensor of `shape` (PyTorch's nn.Linear initialisation), from `rng`.
+fn uniform_init(rng: &mut ChaCha8Rng, shape: &[i64], fan_in: i64) -> Tensor {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    let n: i64 = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.gen_range(-bound..bound) as f32).collect();
+    Tensor::from_slice(&v).view(shape)
+}
+
 impl Policy {
-    pub fn new(input: i64, seed: i64) -> Self {
-        tch::manual_seed(seed);
+    /// The architecture with zero weights (no randomness used).
+    fn zeros(input: i64) -> Self {
         let vs = nn::VarStore::new(Device::Cpu);
         let p = vs.root();
         let norm = nn::batch_norm1d(&p / "norm", input, Default::default());
-        let layers = vec![
-            nn::linear(&p / "fc1", input, 256, Default::default()),
-            nn::linear(&p / "fc2", 256, 256, Default::default()),
-            nn::linear(&p / "out", 256, 9, Default::default()),
-        ];
+        let zero = nn::LinearConfig { ws_init: nn::Init::Const(0.0), bs_init: Some(nn::Init::Const(0.0)), bias: true };
+        let layers = vec![nn::linear(&p / "fc1", input, 256, zero), nn::linear(&p / "fc2", 256, 256, zero), nn::linear(&p / "out", 256, 9, zero)];
+        Self { input, vs, norm, layers }
+    }
+
+    /// A fresh policy whose initial weights come from `seed` alone; the output layer scaled by 1e-2.
+    pub fn new(input: i64, seed: u64) -> Self {
+        let policy = Self::zeros(input);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x706f_6c69_6379);
         tch::no_grad(|| {
-            let out = &layers[2];
-            let _ = out.ws.shallow_clone().g_mul_scalar_(1e-2);
-            if let Some(b) = &out.bs {
-                let _ = b.shallow_clone().g_mul_scalar_(1e-2);
+            for (i, layer) in policy.layers.iter().enumerate() {
+                let (out, fan_in) = (layer.ws.size()[0], layer.ws.size()[1]);
+                let scale = if i == 2 { 1e-2 } else { 1.0 };
+                layer.ws.shallow_clone().copy_(&(uniform_init(&mut rng, &[out, fan_in], fan_in) * scale));
+                if let Some(b) = &layer.bs {
+                    b.shallow_clone().copy_(&(uniform_init(&mut rng, &[out], fan_in) * scale));
+                }
             }
         });
-        Self { input, vs, norm, layers }
+        policy
     }
 
     /// An independent copy (weights and BatchNorm statistics), e.g. for another thread.
     pub fn try_clone(&self) -> Result<Self> {
-        let mut copy = Self::new(self.input, 0);
+        let mut copy = Self::zeros(self.input);
         copy.vs.copy(&self.vs)?;
         Ok(copy)
     }
@@ -105,18 +207,25 @@ impl Policy {
         self.layers[2].forward(&h)
     }
 
-    /// Adam on MSE for `steps` minibatches of `batch` rows (the encoder too
-    /// when fine-tuning); calls `on_step(step, loss, policy)` after each.
-    pub fn fit(&self, inputs: &Inputs, y: &Tensor, steps: usize, batch: i64, lr: f64, seed: i64, mut on_step: impl FnMut(usize, f64, &Self) -> Result<()>) -> Result<()> {
+    /// Mean squared action error on rows `x` (eval mode, no gradients).
+    pub fn action_error(&self, x: &Tensor, y: &Tensor) -> f64 {
+        tch::no_grad(|| (self.forward(x, false) - y).square().mean(Kind::Float).double_value(&[]))
+    }
+
+    /// Adam on MSE for `steps` minibatches of `batch` rows drawn by the
+    /// cell's own generator (`seed`); the encoder too when fine-tuning.
+    /// Calls `on_step(step, loss, policy)` after each.
+    pub fn fit(&self, inputs: &Inputs, y: &Tensor, steps: usize, batch: i64, lr: f64, seed: u64, mut on_step: impl FnMut(usize, f64, &Self) -> Result<()>) -> Result<()> {
         let mut opt = nn::Adam::default().build(&self.vs, lr)?;
         let mut encoder_opt = match inputs {
             Inputs::Finetune { encoder, lr, .. } => Some(nn::Adam::default().build(encoder.var_store(), *lr)?),
             Inputs::Frozen(_) => None,
         };
-        tch::manual_seed(seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6d69_6e69_6261_7463);
         let n = inputs.rows();
         for step in 1..=steps {
-            let idx = Tensor::randint(n, [batch.min(n)], (Kind::Int64, Device::Cpu));
+            let picks: Vec<i64> = (0..batch.min(n)).map(|_| rng.gen_range(0..n)).collect();
+            let idx = Tensor::from_slice(&picks);
             let pred = self.forward(&inputs.batch(&idx), true);
             let loss = (pred - y.index_select(0, &idx)).square().mean(Kind::Float);
             opt.zero_grad();
@@ -134,37 +243,38 @@ impl Policy {
     }
 }
 
-/// Training rows of demos for one view: inputs [N, D + 9] and actions [N, 9].
-pub fn training_rows(encoder: &Encoder, demos: &[Demo], view: View) -> (Tensor, Tensor) {
-    let (frames, proprio, actions) = demo_rows(demos, view, |f| embed_frames(encoder, f));
-    (Tensor::cat(&[frames, proprio], 1), actions)
-}
-
-/// Per demo row of one view: `frames(demo frames)` [N, ...], proprioception [N, 9], actions [N, 9].
-pub fn demo_rows(demos: &[Demo], view: View, frames: impl Fn(&[image::RgbImage]) -> Tensor) -> (Tensor, Tensor, Tensor) {
+/// Per demo row of one view: `frames(demo frames, task states)` [N, ...], proprioception [N, 9], actions [N, 9].
+pub fn demo_rows(demos: &[Demo], view: View, frames: impl Fn(&[image::RgbImage], &[[f64; 4]]) -> Tensor) -> (Tensor, Tensor, Tensor) {
     let per_demo: Vec<(Tensor, Tensor, Tensor)> = demos
         .iter()
         .map(|demo| {
-            let list = &demo.frames.iter().find(|(v, _)| *v == view).expect("demo has the view").1;
-            (frames(list), rows(&demo.proprio), rows(&demo.actions))
+            let list = demo.frames.iter().find(|(v, _)| *v == view).map(|(_, f)| f.as_slice()).unwrap_or(&[]);
+            (frames(list, &demo.states), rows(&demo.proprio), rows(&demo.actions))
         })
         .collect();
     let cat = |pick: fn(&(Tensor, Tensor, Tensor)) -> &Tensor| Tensor::cat(&per_demo.iter().map(pick).collect::<Vec<_>>(), 0);
     (cat(|t| &t.0), cat(|t| &t.1), cat(|t| &t.2))
 }
 
+/// Training rows of demos for one view: inputs [N, D + 9] and actions [N, 9].
+pub fn training_rows(rep: &Representation, demos: &[Demo], view: View) -> (Tensor, Tensor) {
+    let (features, proprio, actions) = demo_rows(demos, view, |f, s| rep.features(f, s));
+    (Tensor::cat(&[features, proprio], 1), actions)
+}
+
 /// Closed-loop env steps taken, and wall nanoseconds of the evaluations that took them (render + encoder + policy + physics, all workers), process-wide.
 pub static ROLLOUT_STEPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 pub static ROLLOUT_NANOS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
-/// One closed-loop episode of the policy from `placement` (the scene's shift already applied).
-pub fn rollout(env: &mut Kitchen, encoder: &Encoder, policy: &Policy, view: View, placement: &Placement, horizon: usize) -> Result<Episode> {
-    env.reset(placement);
+/// One closed-loop episode of the policy from placement `seed` (the scene's shift already applied).
+pub fn rollout(env: &mut Kitchen, rep: &Representation, policy: &Policy, view: View, seed: u64, horizon: usize) -> Result<Episode> {
+    let placement = env.placement(seed)?;
+    env.reset(&placement);
     let mut max_opening = env.door_opening();
     for _ in 0..horizon {
-        let frame = env.render(view)?;
-        let emb = embed_frames(encoder, std::slice::from_ref(&frame));
-        let x = Tensor::cat(&[emb, rows(&[env.proprio()])], 1);
+        let frames = if rep.needs_frames() { vec![env.render(view)?] } else { Vec::new() };
+        let features = rep.features(&frames, &[env.task_state()]);
+        let x = Tensor::cat(&[features, rows(&[env.proprio()])], 1);
         let action = tch::no_grad(|| policy.forward(&x, false));
         let action: Vec<f32> = Vec::<f32>::try_from(action.flatten(0, -1))?;
         env.step(&action.iter().map(|&a| a as f64).collect::<Vec<_>>());
@@ -174,5 +284,5 @@ pub fn rollout(env: &mut Kitchen, encoder: &Encoder, policy: &Policy, view: View
         }
     }
     ROLLOUT_STEPS.fetch_add(env.steps as u64, std::sync::atomic::Ordering::Relaxed);
-    Ok(Episode { success: env.success(), steps: env.steps, max_opening })
+    Ok(Episode::of(env, max_opening))
 }

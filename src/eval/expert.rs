@@ -1,18 +1,21 @@
 //! The scripted expert for the sliding door and its demonstrations.
 //!
 //! Damped-least-squares IK (lambda 0.05) on the `end_effector` site, 6-D
-//! with the start orientation held, Cartesian error capped at 3 cm per
-//! step; the joint change goes out as a velocity command dq / (2 rad/s x
-//! 0.08 s); fingers held closed. Waypoints relative to the door handle
-//! (`slide_site`): 8 cm left (-x) and 15 cm in front (-y); 6 cm left at the
-//! handle's depth; then push along +x until the door is fully open.
-//! Waypoints are checked on x and y only (position actuators sag ~2 cm in z).
+//! with the start orientation weighted 0.01 (held loosely), Cartesian error
+//! capped at 12 cm per step; the joint change goes out at twice its size as
+//! a velocity command 2 dq / (2 pi rad/s x 0.08 s), because the damped
+//! joints (damping 100, force limit 87 N m) reach about half of a step's
+//! target; fingers held closed. Waypoints relative to the door handle
+//! (`slide_site`): 8 cm left (-x) and 8 cm in front (-y); 6 cm left at the
+//! handle's depth; then push along +x. Waypoints are checked on x and y
+//! only (position actuators sag ~2 cm in z). Over 100 randomised starts it
+//! succeeds 100 times within the 50-step horizon (median 38 steps).
 //!
 //! A demonstration holds, per step, the frame of each view, the 9 joint
-//! positions and the action; `record` writes one as
-//! `DIR/demo_{seed}/{front,left,right}.mp4` (H.264, one frame per step) +
-//! `steps.safetensors` (`proprio` [T, 9], `actions` [T, 9]) + `meta.json`,
-//! and `load` reads it back.
+//! positions, the task state and the action; `save` writes one as
+//! `DIR/demo_{seed}/{front,left,right}/{step:03}.png` (lossless, one frame
+//! per step) + `steps.safetensors` (`proprio` [T, 9], `state` [T, 4],
+//! `actions` [T, 9]) + `meta.json`, and `load` reads it back.
 
 use std::path::{Path, PathBuf};
 
@@ -22,7 +25,14 @@ use tch::Tensor;
 use super::kitchen::{Kitchen, Placement, View, DT, MAX_JOINT_VELOCITY};
 
 const LAMBDA: f64 = 0.05;
-const MAX_CARTESIAN_STEP: f64 = 0.03;
+/// Cartesian error handed to the IK per step (the joints' force limits, 87 N m against damping 100, cap what is reached).
+const MAX_CARTESIAN_STEP: f64 = 0.12;
+/// Weight of the orientation rows in the IK: small, so the arm need not fight to hold the start orientation.
+const ORIENTATION_WEIGHT: f64 = 0.01;
+/// The joint change goes out at twice the IK's size: the damped joints reach about half a step's target.
+const COMMAND_GAIN: f64 = 2.0;
+/// The first waypoint's distance in front of the handle (-y).
+const APPROACH_FRONT: f64 = 0.08;
 const WAYPOINT_TOLERANCE: f64 = 0.015;
 
 /// Solves A x = b for a small dense system (Gaussian elimination, partial pivoting).
@@ -85,14 +95,14 @@ impl Expert {
         let handle = env.site_pos(env.handle_site);
         let offset = |dx: f64, dy: f64| [handle[0] + dx, handle[1] + dy, handle[2]];
         let reached = |t: [f64; 3]| ((hand[0] - t[0]).powi(2) + (hand[1] - t[1]).powi(2)).sqrt() < WAYPOINT_TOLERANCE;
-        if self.phase == Phase::Approach && reached(offset(-0.08, -0.15)) {
+        if self.phase == Phase::Approach && reached(offset(-0.08, -APPROACH_FRONT)) {
             self.phase = Phase::Align;
         }
         if self.phase == Phase::Align && reached(offset(-0.06, 0.0)) {
             self.phase = Phase::Push;
         }
         match self.phase {
-            Phase::Approach => offset(-0.08, -0.15),
+            Phase::Approach => offset(-0.08, -APPROACH_FRONT),
             Phase::Align => offset(-0.06, 0.0),
             Phase::Push => [hand[0] + MAX_CARTESIAN_STEP, handle[1], handle[2]],
         }
@@ -109,13 +119,13 @@ impl Expert {
             err[i] = (target[i] - hand[i]) * scale;
         }
         let rot = orientation_error(&env.data.site_xmat()[env.hand_site], &self.orientation);
-        err[3..].copy_from_slice(&rot);
+        for i in 0..3 { err[3 + i] = ORIENTATION_WEIGHT * rot[i]; }
         let (jacp, jacr) = env.data.jac_site(true, true, env.hand_site);
         let nv = env.model().ffi().nv as usize;
         let jac: Vec<[f64; 7]> = (0..6)
             .map(|r| {
-                let row = if r < 3 { &jacp[r * nv..] } else { &jacr[(r - 3) * nv..] };
-                std::array::from_fn(|c| row[c])
+                let (row, w) = if r < 3 { (&jacp[r * nv..], 1.0) } else { (&jacr[(r - 3) * nv..], ORIENTATION_WEIGHT) };
+                std::array::from_fn(|c| w * row[c])
             })
             .collect();
         // dq = J^T (J J^T + lambda^2 I)^-1 e
@@ -124,7 +134,7 @@ impl Expert {
         let y = solve(jjt, err.to_vec());
         let q = env.proprio();
         std::array::from_fn(|k| {
-            let v = if k < 7 { (0..6).map(|i| jac[i][k] * y[i]).sum::<f64>() / (MAX_JOINT_VELOCITY * DT) } else { -q[k] / (MAX_JOINT_VELOCITY * DT) };
+            let v = if k < 7 { COMMAND_GAIN * (0..6).map(|i| jac[i][k] * y[i]).sum::<f64>() / (MAX_JOINT_VELOCITY * DT) } else { -q[k] / (MAX_JOINT_VELOCITY * DT) };
             v.clamp(-1.0, 1.0)
         })
     }
@@ -134,8 +144,20 @@ impl Expert {
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Episode {
     pub success: bool,
+    /// Steps taken (the episode stops at success).
     pub steps: usize,
+    /// The largest door opening reached (m).
     pub max_opening: f64,
+    /// The step at which the episode became a success.
+    #[serde(default)]
+    pub success_step: Option<usize>,
+}
+
+impl Episode {
+    /// The outcome of the episode `env` has just run.
+    pub fn of(env: &Kitchen, max_opening: f64) -> Self {
+        Self { success: env.success(), steps: env.steps, max_opening, success_step: env.success_step }
+    }
 }
 
 /// Runs the expert for up to `horizon` steps (stopping at success), calling
@@ -153,13 +175,13 @@ pub fn run_expert(env: &mut Kitchen, placement: &Placement, horizon: usize, mut 
             break;
         }
     }
-    Ok(Episode { success: env.success(), steps: env.steps, max_opening })
+    Ok(Episode::of(env, max_opening))
 }
 
-/// Rows of 9 values (joint positions, actions) as a float tensor [T, 9].
-pub fn rows(v: &[[f64; 9]]) -> Tensor {
+/// Rows of `N` values (joint positions, actions, task states) as a float tensor [T, N].
+pub fn rows<const N: usize>(v: &[[f64; N]]) -> Tensor {
     let flat: Vec<f32> = v.iter().flat_map(|r| r.iter().map(|&x| x as f32)).collect();
-    Tensor::from_slice(&flat).view([v.len() as i64, 9])
+    Tensor::from_slice(&flat).view([v.len() as i64, N as i64])
 }
 
 /// One recorded demonstration.
@@ -169,6 +191,8 @@ pub struct Demo {
     /// Per view, one frame per step.
     pub frames: Vec<(View, Vec<image::RgbImage>)>,
     pub proprio: Vec<[f64; 9]>,
+    /// Per step, `Kitchen::task_state` (desk offset, door opening).
+    pub states: Vec<[f64; 4]>,
     pub actions: Vec<[f64; 9]>,
     pub episode: Episode,
 }
@@ -180,7 +204,13 @@ struct DemoMeta {
     episode: Episode,
     views: Vec<View>,
     image_size: usize,
+    /// The environment the demo was recorded in (`ENV_VERSION`); older demos are recorded again.
+    #[serde(default)]
+    env: String,
 }
+
+/// Names the environment's rules; demos of another version are recorded again.
+pub const ENV_VERSION: &str = "r3m-sdoor-v3/egossl-1";
 
 pub fn demo_dir(root: &Path, seed: u64) -> PathBuf {
     root.join(format!("demo_{seed:05}"))
@@ -188,27 +218,33 @@ pub fn demo_dir(root: &Path, seed: u64) -> PathBuf {
 
 /// Records the expert from placement `seed`, rendering `views`.
 pub fn record(env: &mut Kitchen, seed: u64, views: &[View], horizon: usize) -> Result<Demo> {
-    let placement = Placement::sample(seed);
+    let placement = env.placement(seed)?;
     let mut frames: Vec<(View, Vec<image::RgbImage>)> = views.iter().map(|v| (*v, Vec::new())).collect();
-    let (mut proprio, mut actions) = (Vec::new(), Vec::new());
+    let (mut proprio, mut states, mut actions) = (Vec::new(), Vec::new(), Vec::new());
     let episode = run_expert(env, &placement, horizon, |env, action| {
         for (view, list) in frames.iter_mut() {
             list.push(env.render(*view)?);
         }
         proprio.push(env.proprio());
+        states.push(env.task_state());
         actions.push(*action);
         Ok(())
     })?;
-    Ok(Demo { seed, placement, frames, proprio, actions, episode })
+    Ok(Demo { seed, placement, frames, proprio, states, actions, episode })
 }
 
-fn unrows(t: &Tensor) -> Result<Vec<[f64; 9]>> {
+fn unrows<const N: usize>(t: &Tensor) -> Result<Vec<[f64; N]>> {
     let flat = Vec::<f32>::try_from(t.flatten(0, -1))?;
-    Ok(flat.chunks(9).map(|c| std::array::from_fn(|i| c[i] as f64)).collect())
+    Ok(flat.chunks(N).map(|c| std::array::from_fn(|i| c[i] as f64)).collect())
+}
+
+fn frame_file(dir: &Path, view: View, step: usize) -> PathBuf {
+    dir.join(view.name()).join(format!("{step:03}.png"))
 }
 
 impl Demo {
     /// Writes the demo folder atomically (a temp folder renamed into place).
+    /// Frames are PNG files, so BC trains on exactly the pixels rollouts render.
     pub fn save(&self, root: &Path) -> Result<PathBuf> {
         let dest = demo_dir(root, self.seed);
         let tmp = root.join(format!(".demo_{:05}.tmp", self.seed));
@@ -216,14 +252,13 @@ impl Demo {
         std::fs::create_dir_all(&tmp)?;
         let size = self.frames.first().and_then(|(_, f)| f.first()).map(|f| f.width()).unwrap_or(0);
         for (view, list) in &self.frames {
-            let mut writer = crate::data::video::VideoWriter::create(&tmp.join(format!("{}.mp4", view.name())), size, size, 12, 1)?;
-            for f in list {
-                writer.push(f)?;
+            std::fs::create_dir_all(tmp.join(view.name()))?;
+            for (step, f) in list.iter().enumerate() {
+                f.save(frame_file(&tmp, *view, step))?;
             }
-            writer.finish()?;
         }
-        Tensor::write_safetensors(&[("proprio", rows(&self.proprio)), ("actions", rows(&self.actions))], tmp.join("steps.safetensors"))?;
-        let meta = DemoMeta { seed: self.seed, placement: self.placement, episode: self.episode.clone(), views: self.frames.iter().map(|(v, _)| *v).collect(), image_size: size as usize };
+        Tensor::write_safetensors(&[("proprio", rows(&self.proprio)), ("state", rows(&self.states)), ("actions", rows(&self.actions))], tmp.join("steps.safetensors"))?;
+        let meta = DemoMeta { seed: self.seed, placement: self.placement, episode: self.episode.clone(), views: self.frames.iter().map(|(v, _)| *v).collect(), image_size: size as usize, env: ENV_VERSION.into() };
         crate::util::write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
         let _ = std::fs::remove_dir_all(&dest);
         std::fs::rename(&tmp, &dest)?;
@@ -232,16 +267,28 @@ impl Demo {
 
     pub fn load(dir: &Path) -> Result<Self> {
         let meta: DemoMeta = serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).with_context(|| format!("{}: no meta.json", dir.display()))?)?;
+        if meta.env != ENV_VERSION {
+            anyhow::bail!("recorded in environment `{}`, not `{ENV_VERSION}`", meta.env);
+        }
         let steps: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(dir.join("steps.safetensors"))?.into_iter().collect();
-        let proprio = unrows(&steps["proprio"])?;
-        let actions = unrows(&steps["actions"])?;
+        let get = |name: &str| steps.get(name).with_context(|| format!("{}: steps.safetensors has no `{name}`", dir.display()));
+        let proprio = unrows::<9>(get("proprio")?)?;
+        let states = unrows::<4>(get("state")?)?;
+        let actions = unrows::<9>(get("actions")?)?;
+        if states.len() != proprio.len() || actions.len() != proprio.len() {
+            anyhow::bail!("{}: proprio, state and actions differ in length", dir.display());
+        }
         let mut frames = Vec::new();
         for view in &meta.views {
-            let mut reader = crate::data::video::VideoReader::open(&dir.join(format!("{}.mp4", view.name())), 1)?;
-            let times: Vec<f64> = (0..proprio.len()).map(|i| i as f64 / 12.0).collect();
-            frames.push((*view, reader.frames_at(&times, crate::data::video::FrameSize::Native)?));
+            let list = (0..proprio.len())
+                .map(|step| {
+                    let path = frame_file(dir, *view, step);
+                    Ok(image::open(&path).with_context(|| path.display().to_string())?.to_rgb8())
+                })
+                .collect::<Result<Vec<_>>>()?;
+            frames.push((*view, list));
         }
-        Ok(Self { seed: meta.seed, placement: meta.placement, frames, proprio, actions, episode: meta.episode })
+        Ok(Self { seed: meta.seed, placement: meta.placement, frames, proprio, states, actions, episode: meta.episode })
     }
 
     /// The demo from the cache, recorded first when missing, lacking a view, or unreadable.
@@ -251,7 +298,7 @@ impl Demo {
             match Self::load(&dir) {
                 Ok(demo) if views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok(demo),
                 Ok(_) => {}
-                Err(e) => eprintln!("[eval] cached demo {} is unreadable ({e:#}); recording it again", dir.display()),
+                Err(e) => eprintln!("[eval] cached demo {} is unusable ({e:#}); recording it again", dir.display()),
             }
         }
         let demo = record(env, seed, views, horizon)?;

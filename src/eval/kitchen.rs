@@ -1,21 +1,32 @@
 //! The FrankaKitchen sliding-door task on real MuJoCo (mujoco-rs, libmujoco
 //! of PyPI `mujoco==3.17.0`), with the scene of PyPI
-//! `gymnasium-robotics==1.4.2` located by the bootstrap (`.deps/kitchen`).
+//! `gymnasium-robotics==1.4.2` located by the bootstrap (`.deps/kitchen`),
+//! set up as R3M's `kitchen_sdoor_open-v3` (robohive v0.0.5,
+//! `KitchenFrankaRandomDesk`); docs/EVAL.md lists what still differs.
 //!
-//! - Control as gymnasium's FrankaKitchen: an action in [-1, 1]^9 is a joint
-//!   velocity x 2 rad/s; the 9 position actuators get target = observed
-//!   qpos + velocity x dt, dt = 40 substeps x 2 ms = 0.08 s.
-//! - Task: the `slide_cabinet` joint (0 closed .. 0.44 m). Success: the door
-//!   reaches `SUCCESS_OPENING` = 0.33 m (75% of 0.44 m) within `HORIZON`
-//!   = 200 steps (16 s); the episode ends at success. The expert needs
-//!   112-180 steps (median 133) over 100 randomised starts.
-//! - Each episode shifts the whole kitchen (`desk` body) relative to the
-//!   robot by U(+-6 cm) in x and U(+-4 cm) in y and adds U(+-0.1 rad) to
-//!   the arm's start joints, so replaying a demo does not succeed.
+//! - Control: an action in [-1, 1]^9 is a joint velocity x 2 pi rad/s (the
+//!   `vel_range` of every Franka actuator in robohive's config); each position
+//!   actuator gets target = observed qpos + velocity x dt, clipped to the
+//!   joint's range, dt = 40 substeps x 2 ms = 0.08 s.
+//! - Reset: the arm at robohive's keyframe 1 (from the relay-policy demos)
+//!   plus 0.05 x (U(0,1) - 0.5) x joint range on each of the 9 robot joints;
+//!   the `desk` body at its nominal (-0.1, 0.75, 0) + U(-0.1, 0.1)^3,
+//!   resampled until the reset state has at most 4 contacts.
+//! - Task: goal `slide_cabinet` = 0.44 m; every other object keeps its reset
+//!   value as its goal. A step is `solved` when every object joint is within
+//!   15% of its range of its goal (door past 0.374 m, nothing else
+//!   disturbed); an episode succeeds when more than 5 steps are solved,
+//!   within `HORIZON` = 50 steps. Episodes stop at that point: the outcome
+//!   cannot change after it.
+//! - Cameras as R3M's eval: `left` = `left_cap2` at (-1.4, -1.0, 1.8) aimed
+//!   at body `knob 1`, `right` = `right_cap2` at (1.3, -0.7, 3.4) aimed at
+//!   body `microwave` (both targets move with the desk), `front` = R3M's
+//!   `default` (mujoco-py's free camera: lookat the median geom position,
+//!   distance = the model's extent, azimuth 90, elevation -45). The scene's
+//!   frame is robohive's (robot base at (0, 0, 1.8), desk at (-0.1, 0.75, 0)).
 //! - Rendering through EGL (Mesa llvmpipe, no X): antialiasing, shadows and
 //!   reflections are switched off before the renderer exists (~25 fps at
-//!   224 x 224 on 2 cores instead of ~0.5). Three free cameras frame the door
-//!   and the arm: `front`, `left`, `right`.
+//!   224 x 224 on 2 cores instead of ~0.5).
 
 use std::path::{Path, PathBuf};
 
@@ -27,20 +38,35 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 pub const SLIDE_GOAL: f64 = 0.44;
-pub const SUCCESS_OPENING: f64 = 0.75 * SLIDE_GOAL;
+/// A step is solved when each object joint is within this fraction of its range of its goal.
+pub const SOLVED_TOLERANCE: f64 = 0.15;
+/// The door opening past which the door is within tolerance of its goal: 0.44 - 0.15 x 0.44 = 0.374 m.
+pub const SUCCESS_OPENING: f64 = SLIDE_GOAL - SOLVED_TOLERANCE * SLIDE_GOAL;
+/// An episode succeeds when more than this many of its steps are solved.
+pub const SOLVED_STEPS_NEEDED: usize = 5;
 pub const FRAME_SKIP: usize = 40;
 /// Control period: 40 substeps of the XML's 2 ms.
 pub const DT: f64 = 0.08;
-pub const MAX_JOINT_VELOCITY: f64 = 2.0;
+/// robohive's `vel_range` for every Franka actuator: (-2 pi, 2 pi) rad/s.
+pub const MAX_JOINT_VELOCITY: f64 = 2.0 * std::f64::consts::PI;
 /// Joint index of `slide_cabinet` in qpos.
 const SLIDE_QPOS: usize = 19;
-/// The arm's start pose (7 joints) and fingers (2), as the FrankaKitchen env starts.
-pub const START_QPOS: [f64; 9] = [0.148, -1.768, 1.844, -2.477, 0.260, 0.713, 1.595, 0.048, 0.037];
-pub const PLACEMENT_RANGE_M: [f64; 2] = [0.06, 0.04];
-pub const ARM_NOISE_RAD: f64 = 0.1;
-pub const HORIZON: usize = 200;
+/// The arm (7 joints) and fingers (2) of robohive's keyframe 1, where R3M's env starts.
+pub const START_QPOS: [f64; 9] = [0.101020992, -1.76349747, 1.88974607, -2.4766171, 0.325189114, 0.82909441, 1.62463629, 0.039976038, 0.0399791002];
+/// Each robot joint's start noise is this times (U(0,1) - 0.5) times its range.
+pub const ARM_NOISE_FRACTION: f64 = 0.05;
+/// The desk moves by U(-0.1, 0.1) m on each axis.
+pub const DESK_RANGE_M: f64 = 0.1;
+/// A desk placement is redrawn while the reset state has more contacts than this.
+pub const MAX_RESET_CONTACTS: i32 = 4;
+pub const HORIZON: usize = 50;
+/// The object joints of robohive's task (hinges and slides; the kettle is checked separately).
+const OBJECT_JOINTS: [&str; 9] = ["knob_Joint_1", "knob_Joint_2", "knob_Joint_3", "knob_Joint_4", "light_switch", "slide_cabinet", "left_hinge_cabinet", "right_hinge_cabinet", "microwave"];
+/// robohive's kettle joint ranges: 3 m on each translation axis, 2 pi on each rotation.
+const KETTLE_TRANSLATION_RANGE: f64 = 3.0;
+const KETTLE_ROTATION_RANGE: f64 = 2.0 * std::f64::consts::PI;
 
-/// The three camera views.
+/// The three camera views (R3M's `default`, `left_cap2`, `right_cap2`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum View {
@@ -52,13 +78,12 @@ pub enum View {
 impl View {
     pub const ALL: [View; 3] = [View::Front, View::Left, View::Right];
 
-    /// Free camera: lookat, distance, azimuth, elevation.
-    fn camera(self) -> ([f64; 3], f64, f64, f64) {
-        let lookat = [0.1, 0.7, 2.35];
+    /// The fixed camera position and the body it aims at (targetbody mode), or None for the free `default` camera.
+    fn target_camera(self) -> Option<([f64; 3], &'static str)> {
         match self {
-            View::Front => (lookat, 2.2, 90.0, -12.0),
-            View::Left => (lookat, 2.3, 125.0, -18.0),
-            View::Right => (lookat, 2.3, 55.0, -18.0),
+            View::Front => None,
+            View::Left => Some(([-1.4, -1.0, 1.8], "knob 1")),
+            View::Right => Some(([1.3, -0.7, 3.4], "microwave")),
         }
     }
 
@@ -69,6 +94,18 @@ impl View {
             View::Right => "right",
         }
     }
+}
+
+/// A free camera at `eye` looking at `target` (what MuJoCo's targetbody mode does: no roll about the view axis).
+fn camera_looking_at(model: &MjModel, eye: [f64; 3], target: [f64; 3]) -> MjvCamera {
+    let d = [target[0] - eye[0], target[1] - eye[1], target[2] - eye[2]];
+    let distance = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let mut camera = MjvCamera::new_free(model);
+    camera.lookat = target;
+    camera.distance = distance;
+    camera.azimuth = d[1].atan2(d[0]).to_degrees();
+    camera.elevation = (d[2] / distance).asin().to_degrees();
+    camera
 }
 
 /// Where the kitchen scene XML is: `$EGOSSL_KITCHEN` or `.deps/kitchen` (the bootstrap's link into the venv).
@@ -82,26 +119,26 @@ pub fn scene_xml() -> Result<PathBuf> {
     std::fs::canonicalize(&xml).with_context(|| xml.display().to_string())
 }
 
-/// Per-episode randomisation, reproducible from a seed.
+/// Per-episode randomisation, drawn by `Kitchen::placement` from a seed.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Placement {
-    /// Kitchen offset relative to the robot (m).
-    pub kitchen_xy: [f64; 2],
-    /// Added to the arm's 7 start joints (rad).
-    pub arm_noise: [f64; 7],
+    /// The desk's offset from its nominal position (m).
+    pub desk_offset: [f64; 3],
+    /// Added to the 9 robot joints' start positions.
+    pub arm_noise: [f64; 9],
 }
 
 impl Placement {
-    pub fn sample(seed: u64) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6b69_7463_6865_6e00);
-        let kitchen_xy = [rng.gen_range(-1.0..1.0) * PLACEMENT_RANGE_M[0], rng.gen_range(-1.0..1.0) * PLACEMENT_RANGE_M[1]];
-        let arm_noise = std::array::from_fn(|_| rng.gen_range(-1.0..1.0) * ARM_NOISE_RAD);
-        Self { kitchen_xy, arm_noise }
-    }
-
     pub fn nominal() -> Self {
-        Self { kitchen_xy: [0.0, 0.0], arm_noise: [0.0; 7] }
+        Self { desk_offset: [0.0; 3], arm_noise: [0.0; 9] }
     }
+}
+
+/// The hinge and slide joints of the task's objects: qpos address and range.
+#[derive(Clone, Debug)]
+struct ObjectJoint {
+    qpos: usize,
+    range: f64,
 }
 
 /// The simulation plus an offscreen renderer.
@@ -111,16 +148,41 @@ pub struct Kitchen {
     pub image_size: usize,
     desk_body: usize,
     desk_pos: [f64; 3],
+    robot_ranges: [[f64; 2]; 9],
+    objects: Vec<ObjectJoint>,
+    kettle_qpos: usize,
+    /// Object goals (door 0.44, every other object its reset value) and the kettle's reset pose.
+    goals: Vec<f64>,
+    kettle_start: [f64; 7],
+    /// Camera targets of the left and right views (bodies), and the default camera's lookat and distance.
+    target_bodies: [usize; 2],
+    default_camera: ([f64; 3], f64),
     pub hand_site: usize,
     pub handle_site: usize,
     /// The door panel geom (retextured by the texture shifts).
     pub door_geom: usize,
     pub door_material: i32,
     pub steps: usize,
+    /// Steps of this episode on which the task was solved.
+    pub solved_steps: usize,
+    /// The step at which the episode became a success (more than 5 solved steps).
+    pub success_step: Option<usize>,
+    pub placement: Placement,
 }
 
 fn id(model: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize> {
     model.name_to_id(kind, name).ok_or_else(|| anyhow!("the kitchen scene has no {kind:?} `{name}`"))
+}
+
+/// The success rule on a sequence of per-step `solved` flags: more than 5 solved steps.
+pub fn episode_success(solved: impl IntoIterator<Item = bool>) -> bool {
+    solved.into_iter().filter(|s| *s).count() > SOLVED_STEPS_NEEDED
+}
+
+/// Rotation angle (rad) between two unit quaternions (w, x, y, z).
+fn quat_angle(a: &[f64], b: &[f64]) -> f64 {
+    let dot: f64 = (0..4).map(|i| a[i] * b[i]).sum::<f64>().abs().min(1.0);
+    2.0 * dot.acos()
 }
 
 impl Kitchen {
@@ -140,15 +202,60 @@ impl Kitchen {
         let door_geom = (0..model.ffi().ngeom as usize)
             .find(|&g| model.geom_bodyid()[g] as usize == slidelink && model.geom_matid()[g] == blue && model.geom_type()[g] == mujoco_rs::wrappers::mj_model::MjtGeomBase::mjGEOM_BOX)
             .ok_or_else(|| anyhow!("no door panel geom (box with M_slide_blue on slidelink)"))?;
+        let robot_ranges = std::array::from_fn(|j| model.jnt_range()[j]);
+        let objects = OBJECT_JOINTS
+            .iter()
+            .map(|name| {
+                let j = id(&model, MjtObjBase::mjOBJ_JOINT, name)?;
+                let [lo, hi] = model.jnt_range()[j];
+                Ok(ObjectJoint { qpos: model.jnt_qposadr()[j] as usize, range: hi - lo })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let kettle_qpos = model.jnt_qposadr()[id(&model, MjtObjBase::mjOBJ_JOINT, "kettle")?] as usize;
+        let target_bodies = [id(&model, MjtObjBase::mjOBJ_BODY, "knob 1")?, id(&model, MjtObjBase::mjOBJ_BODY, "microwave")?];
         let renderer = MjRenderer::builder()
             .width(image_size as u32)
             .height(image_size as u32)
             .build(&model)
             .map_err(|e| anyhow!("cannot create the offscreen renderer (EGL): {e:?}"))?;
         let data = MjData::new(model);
-        let mut kitchen = Self { data, renderer, image_size, desk_body, desk_pos, hand_site, handle_site, door_geom, door_material: blue, steps: 0 };
+        let mut kitchen = Self {
+            data,
+            renderer,
+            image_size,
+            desk_body,
+            desk_pos,
+            robot_ranges,
+            objects,
+            kettle_qpos,
+            goals: Vec::new(),
+            kettle_start: [0.0; 7],
+            target_bodies,
+            default_camera: ([0.0; 3], 0.0),
+            hand_site,
+            handle_site,
+            door_geom,
+            door_material: blue,
+            steps: 0,
+            solved_steps: 0,
+            success_step: None,
+            placement: Placement::nominal(),
+        };
         kitchen.reset(&Placement::nominal());
+        kitchen.default_camera = kitchen.mujoco_py_default_camera();
         Ok(kitchen)
+    }
+
+    /// mujoco-py's free camera (R3M's `default` view): lookat the median of the geom positions, distance the model's extent.
+    fn mujoco_py_default_camera(&self) -> ([f64; 3], f64) {
+        let geoms = self.data.geom_xpos();
+        let lookat = std::array::from_fn(|axis| {
+            let mut v: Vec<f64> = geoms.iter().map(|g| g[axis]).collect();
+            v.sort_by(f64::total_cmp);
+            let n = v.len();
+            if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+        });
+        (lookat, self.model().ffi().stat.extent)
     }
 
     /// No antialiasing, shadows or reflections: ~50x faster on llvmpipe.
@@ -171,33 +278,73 @@ impl Kitchen {
         unsafe { self.data.model_mut() }
     }
 
-    /// New episode: kitchen moved, arm at its start pose plus noise, door closed.
+    /// The placement of episode `seed` as R3M's env draws it: arm noise, then
+    /// desk offsets until the reset state has at most 4 contacts. Leaves the
+    /// env reset to it.
+    pub fn placement(&mut self, seed: u64) -> Result<Placement> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6b69_7463_6865_6e00);
+        let ranges = self.robot_ranges;
+        let arm_noise = std::array::from_fn(|j| ARM_NOISE_FRACTION * (rng.gen::<f64>() - 0.5) * (ranges[j][1] - ranges[j][0]));
+        for _ in 0..1000 {
+            let desk_offset = std::array::from_fn(|_| rng.gen_range(-DESK_RANGE_M..DESK_RANGE_M));
+            let placement = Placement { desk_offset, arm_noise };
+            self.reset(&placement);
+            if self.data.ncon() <= MAX_RESET_CONTACTS {
+                return Ok(placement);
+            }
+        }
+        bail!("no desk placement with at most {MAX_RESET_CONTACTS} contacts in 1000 draws (seed {seed})")
+    }
+
+    /// New episode: desk moved, arm at its start pose plus noise, objects at rest, door closed.
     pub fn reset(&mut self, placement: &Placement) {
         self.data.reset();
         let (desk, base) = (self.desk_body, self.desk_pos);
-        self.model_mut().body_pos_mut()[desk] = [base[0] + placement.kitchen_xy[0], base[1] + placement.kitchen_xy[1], base[2]];
+        self.model_mut().body_pos_mut()[desk] = std::array::from_fn(|i| base[i] + placement.desk_offset[i]);
         let qpos = self.data.qpos_mut();
-        qpos[..9].copy_from_slice(&START_QPOS);
-        for (q, n) in qpos[..7].iter_mut().zip(placement.arm_noise) {
-            *q += n;
+        for j in 0..9 {
+            qpos[j] = START_QPOS[j] + placement.arm_noise[j];
         }
         self.data.forward();
         let start: Vec<f64> = self.data.qpos()[..9].to_vec();
         self.data.ctrl_mut()[..9].copy_from_slice(&start);
+        let qpos = self.data.qpos();
+        self.goals = self.objects.iter().map(|o| if o.qpos == SLIDE_QPOS { SLIDE_GOAL } else { qpos[o.qpos] }).collect();
+        self.kettle_start = std::array::from_fn(|i| qpos[self.kettle_qpos + i]);
         self.steps = 0;
+        self.solved_steps = 0;
+        self.success_step = None;
+        self.placement = *placement;
     }
 
-    /// One control step: joint velocities in [-1, 1] (x 2 rad/s) -> position targets, 40 substeps.
+    /// One control step: joint velocities in [-1, 1] (x 2 pi rad/s) -> position targets clipped to the joint ranges, 40 substeps.
     pub fn step(&mut self, action: &[f64]) {
         let q: Vec<f64> = self.data.qpos()[..9].to_vec();
+        let ranges = self.robot_ranges;
         let ctrl = self.data.ctrl_mut();
         for i in 0..9 {
-            ctrl[i] = q[i] + action[i].clamp(-1.0, 1.0) * MAX_JOINT_VELOCITY * DT;
+            ctrl[i] = (q[i] + action[i].clamp(-1.0, 1.0) * MAX_JOINT_VELOCITY * DT).clamp(ranges[i][0], ranges[i][1]);
         }
         for _ in 0..FRAME_SKIP {
             self.data.step();
         }
         self.steps += 1;
+        if self.solved() {
+            self.solved_steps += 1;
+            if self.solved_steps == SOLVED_STEPS_NEEDED + 1 {
+                self.success_step = Some(self.steps);
+            }
+        }
+    }
+
+    /// Every object joint within 15% of its range of its goal, and the kettle within 15% of its ranges of its start.
+    pub fn solved(&self) -> bool {
+        let qpos = self.data.qpos();
+        let objects = self.objects.iter().zip(&self.goals).all(|(o, g)| (qpos[o.qpos] - g).abs() < SOLVED_TOLERANCE * o.range);
+        let k = self.kettle_qpos;
+        let kettle_moved = (0..3).any(|i| (qpos[k + i] - self.kettle_start[i]).abs() >= SOLVED_TOLERANCE * KETTLE_TRANSLATION_RANGE);
+        let kettle_turned = quat_angle(&qpos[k + 3..k + 7], &self.kettle_start[3..]) >= SOLVED_TOLERANCE * KETTLE_ROTATION_RANGE;
+        objects && !kettle_moved && !kettle_turned
     }
 
     /// The 9 joint positions (arm + fingers): the proprioception.
@@ -205,27 +352,45 @@ impl Kitchen {
         std::array::from_fn(|i| self.data.qpos()[i])
     }
 
+    /// The ground truth a `state` policy reads beside proprioception: the desk offset (3) and the door opening.
+    pub fn task_state(&self) -> [f64; 4] {
+        let d = self.placement.desk_offset;
+        [d[0], d[1], d[2], self.door_opening()]
+    }
+
     /// How far the sliding door is open (m).
     pub fn door_opening(&self) -> f64 {
         self.data.qpos()[SLIDE_QPOS]
     }
 
+    /// The episode is a success: more than 5 solved steps so far.
     pub fn success(&self) -> bool {
-        is_success(self.door_opening())
+        self.success_step.is_some()
     }
 
     pub fn site_pos(&self, site: usize) -> [f64; 3] {
         self.data.site_xpos()[site]
     }
 
+    fn camera(&self, view: View) -> MjvCamera {
+        match view.target_camera() {
+            Some((eye, _)) => {
+                let body = self.target_bodies[if view == View::Left { 0 } else { 1 }];
+                camera_looking_at(self.model(), eye, self.data.xpos()[body])
+            }
+            None => {
+                let mut camera = MjvCamera::new_free(self.model());
+                (camera.lookat, camera.distance) = self.default_camera;
+                camera.azimuth = 90.0;
+                camera.elevation = -45.0;
+                camera
+            }
+        }
+    }
+
     /// Renders one view (image_size square; mujoco-rs hands rows top to bottom).
     pub fn render(&mut self, view: View) -> Result<image::RgbImage> {
-        let (lookat, distance, azimuth, elevation) = view.camera();
-        let mut camera = MjvCamera::new_free(self.data.model());
-        camera.lookat = lookat;
-        camera.distance = distance;
-        camera.azimuth = azimuth;
-        camera.elevation = elevation;
+        let camera = self.camera(view);
         self.renderer.set_camera(camera);
         self.renderer.sync_data(&mut self.data).map_err(|e| anyhow!("render: {e:?}"))?;
         self.renderer.render().map_err(|e| anyhow!("render: {e:?}"))?;
@@ -251,9 +416,4 @@ fn load_scene(xml: &Path) -> Result<MjModel> {
     let material = spec.add_material().with_name(super::shifts::TILE_MATERIAL).with_texrepeat([3.0, 3.0]);
     material.set_texture(MjtTextureRoleBase::mjTEXROLE_RGB, super::shifts::TILE_MATERIAL);
     spec.compile().map_err(|e| anyhow!("{}: {e}", xml.display()))
-}
-
-/// The success rule: the door at least 75% of the way to 0.44 m.
-pub fn is_success(opening: f64) -> bool {
-    opening >= SUCCESS_OPENING
 }

@@ -10,3 +10,5 @@ pub mod protocol;
 pub mod report;
 pub mod rollouts;
 pub mod shifts;
+pub mod stats;
+pub mod privileged;

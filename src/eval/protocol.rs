@@ -1,22 +1,29 @@
-//! The evaluation grid: encoders x seeds x demo counts x views, each cell a
-//! BC policy evaluated every `eval_every` steps under every shift; results
-//! as JSON (`report` turns them into tables and plots). Finished
-//! cells are saved one file each, with the encoder's source and the
-//! protocol they came from, and reused when both match.
+//! The evaluation grid: representations x seeds x demo counts x views. Each
+//! cell trains a BC policy, evaluates it every `eval_every` steps on
+//! unshifted *validation* episodes (their own start seeds) and on held-out
+//! demos' actions, keeps the checkpoint with the best validation success
+//! (ties: the lower held-out action error), and evaluates that checkpoint
+//! once on fresh *test* start seeds: unshifted, under every shift and on
+//! every other view. The test never chooses anything. Every test episode is
+//! kept (start seed, outcome, steps to success, maximum door opening), so
+//! reports can pair encoders over the same starts. Finished cells are saved
+//! one file each, keyed by the representation and the protocol, and reused
+//! when both match; each cell's BC loss, held-out action error and
+//! validation success go to `logs/<cell>/` (JSONL and TensorBoard).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 
-use super::bc::{demo_rows, preprocess_frames, training_rows, Inputs, Policy};
+use super::bc::{demo_rows, preprocess_frames, training_rows, Inputs, Policy, Representation};
+use super::expert::{Demo, Episode};
+use super::kitchen::{Kitchen, View, HORIZON};
 use super::rollouts::{RolloutPool, Task};
-use super::expert::Demo;
-use super::kitchen::{Kitchen, Placement, View, HORIZON};
 use super::shifts::Shift;
-use crate::export::Encoder;
 
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Protocol {
     pub name: String,
     pub seeds: Vec<u64>,
@@ -24,7 +31,14 @@ pub struct Protocol {
     pub views: Vec<View>,
     pub bc_steps: usize,
     pub eval_every: usize,
+    /// Unshifted validation episodes at every evaluation (checkpoint selection).
+    pub val_episodes: usize,
+    /// Held-out demos whose action error is logged and breaks validation ties.
+    pub val_demos: usize,
+    /// Unshifted test episodes at the chosen checkpoint.
     pub episodes: usize,
+    /// Test episodes per shift and per other view at the chosen checkpoint.
+    pub shift_episodes: usize,
     pub shifts: Vec<Shift>,
     /// Viewpoint shift: a policy trained on each of `views` is also evaluated
     /// (no scene shift) on each of these other views.
@@ -46,8 +60,16 @@ fn default_finetune_lr() -> f64 {
     1e-4
 }
 
+/// The largest sizes a protocol may ask for (beyond them a typo is likelier than a plan).
+const MAX_IMAGE_SIZE: usize = 1024;
+const MAX_HORIZON: usize = 10_000;
+const MAX_EPISODES: usize = 100_000;
+
 impl Protocol {
-    /// R3M's protocol (REFERENCE.md), with this env's horizon.
+    /// R3M's grid (REFERENCE.md) with the seed paper's shift evaluation:
+    /// 3 seeds x 5/10/25 demos x 3 views, 20000 BC steps evaluated every
+    /// 1000 with 50 validation episodes, then 50 test episodes unshifted and
+    /// 20 per shift at the chosen checkpoint; frames rendered at 256.
     pub fn r3m() -> Self {
         Self {
             name: "r3m".into(),
@@ -56,11 +78,14 @@ impl Protocol {
             views: View::ALL.to_vec(),
             bc_steps: 20000,
             eval_every: 1000,
+            val_episodes: 50,
+            val_demos: 5,
             episodes: 50,
+            shift_episodes: 20,
             shifts: Shift::ALL.to_vec(),
             viewpoint_views: View::ALL.to_vec(),
             horizon: HORIZON,
-            image_size: 224,
+            image_size: 256,
             batch_size: 32,
             lr: 1e-3,
             finetune: false,
@@ -68,24 +93,93 @@ impl Protocol {
         }
     }
 
-    /// CPU-sized: 1 seed, 25 demos, the left view, 1000 BC steps, one
-    /// evaluation of 4 episodes per shift. 25 demos, not 5: with 5, no
-    /// policy here succeeded at all (docs/EVAL.md), and more demos cost little
-    /// (rollouts dominate, demos are recorded once).
+    /// CPU-sized (the demo study in under an hour): 1 seed, 25 demos, the
+    /// left view, 2000 BC steps evaluated every 500 on 10 validation
+    /// episodes, 50 unshifted test episodes and 20 per shift, frames at 128.
     pub fn quick() -> Self {
-        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![25], views: vec![View::Left], bc_steps: 1000, eval_every: 1000, episodes: 4, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
+        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![25], views: vec![View::Left], bc_steps: 2000, eval_every: 500, val_episodes: 10, episodes: 50, shift_episodes: 20, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
     }
 
     pub fn by_name(name: &str) -> Result<Self> {
         match name {
             "quick" => Ok(Self::quick()),
             "r3m" => Ok(Self::r3m()),
-            other => anyhow::bail!("unknown protocol `{other}` (quick, r3m)"),
+            other => bail!("unknown protocol `{other}` (quick, r3m)"),
+        }
+    }
+
+    /// Every range the grid relies on; the error names the field.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let positive = |name: &str, v: usize, max: usize| if v == 0 || v > max { Err((name.to_owned(), format!("must be between 1 and {max} (got {v})"))) } else { Ok(()) };
+        positive("bc_steps", self.bc_steps, usize::MAX)?;
+        positive("eval_every", self.eval_every, usize::MAX)?;
+        positive("val_episodes", self.val_episodes, MAX_EPISODES)?;
+        positive("episodes", self.episodes, MAX_EPISODES)?;
+        positive("shift_episodes", self.shift_episodes, MAX_EPISODES)?;
+        positive("horizon", self.horizon, MAX_HORIZON)?;
+        positive("image_size", self.image_size, MAX_IMAGE_SIZE)?;
+        if self.val_demos > MAX_EPISODES {
+            return Err(("val_demos".into(), format!("must be at most {MAX_EPISODES}")));
+        }
+        if self.batch_size < 1 {
+            return Err(("batch_size".into(), format!("must be at least 1 (got {})", self.batch_size)));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) || !(self.finetune_lr > 0.0 && self.finetune_lr.is_finite()) {
+            return Err(("lr".into(), "lr and finetune_lr must be positive and finite".into()));
+        }
+        let nonempty = [("seeds", self.seeds.is_empty()), ("demo_counts", self.demo_counts.is_empty()), ("views", self.views.is_empty()), ("shifts", self.shifts.is_empty())];
+        if let Some((name, _)) = nonempty.iter().find(|c| c.1) {
+            return Err((name.to_string(), "must not be empty".into()));
+        }
+        if self.demo_counts.contains(&0) {
+            return Err(("demo_counts".into(), "every demo count must be at least 1".into()));
+        }
+        if !self.shifts.contains(&Shift::None) {
+            return Err(("shifts".into(), "must include `none` (the unshifted test)".into()));
+        }
+        Ok(())
+    }
+
+    /// `validate` as an anyhow error naming the field.
+    pub fn validated(self) -> Result<Self> {
+        match self.validate() {
+            Ok(()) => Ok(self),
+            Err((field, message)) => bail!("protocol field `{field}`: {message}"),
         }
     }
 }
 
-/// One (encoder, seed, demos, view, shift) result.
+/// One test episode at the chosen checkpoint.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeRecord {
+    /// The start (placement) seed: the same for every representation, so comparisons pair on it.
+    pub start: u64,
+    pub success: bool,
+    pub steps: usize,
+    #[serde(default)]
+    pub success_step: Option<usize>,
+    pub max_opening: f64,
+}
+
+impl EpisodeRecord {
+    fn of(start: u64, e: &Episode) -> Self {
+        Self { start, success: e.success, steps: e.steps, success_step: e.success_step, max_opening: e.max_opening }
+    }
+}
+
+/// One evaluation during BC training (validation data only).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Evaluation {
+    pub step: usize,
+    /// Mean training loss over the steps since the previous evaluation.
+    pub train_loss: f64,
+    /// Mean squared action error on the held-out demos (NaN without them).
+    pub val_action_error: f64,
+    pub val_successes: usize,
+    pub val_episodes: usize,
+}
+
+/// One (representation, seed, demos, view, condition) result.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RunResult {
     pub encoder: String,
@@ -97,15 +191,26 @@ pub struct RunResult {
     /// The view it was evaluated on when that is another one (viewpoint shift; `shift` is then `none`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eval_view: Option<View>,
-    /// (BC step, success rate) at each evaluation.
-    pub curve: Vec<(usize, f64)>,
-    pub max_success: f64,
+    /// The BC step of the checkpoint chosen on validation.
+    pub chosen_step: usize,
+    /// Test episodes at that checkpoint.
+    pub episodes: Vec<EpisodeRecord>,
+    /// The cell's evaluations during training (the same for every condition of a cell).
+    pub evaluations: Vec<Evaluation>,
 }
 
 impl RunResult {
-    /// Success at the last evaluation (the seed paper's Figure 3 reads the policy after a fixed number of BC steps).
-    pub fn final_success(&self) -> f64 {
-        self.curve.last().map(|c| c.1).unwrap_or(0.0)
+    pub fn successes(&self) -> usize {
+        self.episodes.iter().filter(|e| e.success).count()
+    }
+
+    pub fn success_rate(&self) -> f64 {
+        self.successes() as f64 / self.episodes.len().max(1) as f64
+    }
+
+    /// R3M's number: the best validation success over evaluations (not a test result).
+    pub fn best_validation(&self) -> f64 {
+        self.evaluations.iter().map(|e| e.val_successes as f64 / e.val_episodes.max(1) as f64).fold(0.0, f64::max)
     }
 }
 
@@ -116,89 +221,181 @@ struct Cell {
     runs: Vec<RunResult>,
 }
 
-/// Training demos use placement seeds 1000.., evaluation episodes 0.. (+ 100 x policy seed).
-const DEMO_SEED_BASE: u64 = 1000;
+/// Start seeds: training demos 1000.., held-out demos 5000.., validation
+/// episodes 10000 + 1000 x policy seed.., test episodes 20000.. (the same for every policy seed and condition).
+pub const DEMO_SEED_BASE: u64 = 1000;
+pub const VAL_DEMO_SEED_BASE: u64 = 5000;
+pub const VAL_SEED_BASE: u64 = 10_000;
+pub const TEST_SEED_BASE: u64 = 20_000;
 
-fn cell_file(out: &Path, encoder: &str, seed: u64, demos: usize, view: View) -> PathBuf {
-    out.join("cells").join(format!("{encoder}__seed{seed}__demos{demos}__{}.json", view.name()))
+fn cell_name(encoder: &str, seed: u64, demos: usize, view: View) -> String {
+    format!("{encoder}__seed{seed}__demos{demos}__{}", view.name())
 }
 
-/// Runs one cell: BC on `demos` demos of `view`, evaluated under every
-/// shift, and on every other view of `p.viewpoint_views`.
-pub fn run_cell(pool: &RolloutPool, encoder: &Encoder, name: &str, demos: &[Demo], seed: u64, view: View, p: &Protocol) -> Result<Vec<RunResult>> {
+/// The conditions a cell is tested under: every shift on its view, then each other view unshifted.
+fn conditions(p: &Protocol, view: View) -> Vec<(Shift, Option<View>)> {
+    p.shifts.iter().map(|&s| (s, None)).chain(p.viewpoint_views.iter().filter(|&&v| v != view).map(|&v| (Shift::None, Some(v)))).collect()
+}
+
+/// The demos a cell trains and validates on.
+pub struct DemoSet {
+    pub train: Vec<Demo>,
+    pub held_out: Vec<Demo>,
+    /// Expert episodes that failed and were left out (their seeds).
+    pub failed: Vec<u64>,
+}
+
+impl DemoSet {
+    /// `train` successful demos from seeds 1000.. and `held_out` from 5000.., skipping (and counting) failed ones.
+    pub fn collect(env: &mut Kitchen, root: &Path, views: &[View], horizon: usize, train: usize, held_out: usize) -> Result<Self> {
+        let mut failed = Vec::new();
+        let mut take = |base: u64, n: usize, failed: &mut Vec<u64>| -> Result<Vec<Demo>> {
+            let mut demos = Vec::new();
+            let mut seed = base;
+            while demos.len() < n {
+                if seed >= base + 4 * n as u64 + 20 {
+                    bail!("the expert failed {} of {} demos from seed {base}: the environment or the expert is broken", failed.len(), seed - base);
+                }
+                let demo = Demo::cached(env, root, seed, views, horizon)?;
+                if demo.episode.success {
+                    demos.push(demo);
+                } else {
+                    failed.push(seed);
+                }
+                seed += 1;
+            }
+            Ok(demos)
+        };
+        let train = take(DEMO_SEED_BASE, train, &mut failed)?;
+        let held_out = take(VAL_DEMO_SEED_BASE, held_out, &mut failed)?;
+        if !failed.is_empty() {
+            println!("[eval] left out {} failed expert demos (seeds {:?})", failed.len(), failed);
+        }
+        Ok(Self { train, held_out, failed })
+    }
+}
+
+/// Runs one cell: BC on `demos`, checkpoint chosen on validation, then the test under every condition.
+pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path) -> Result<Vec<RunResult>> {
+    let train = &demos.train[..n];
     // A fine-tuned copy per cell: every cell starts from the same pretrained encoder.
     let tuned;
-    let (inputs, y, encoder) = if p.finetune {
-        tuned = encoder.try_clone()?;
-        let (images, proprio, y) = demo_rows(demos, view, |f| preprocess_frames(&tuned, f));
-        (Inputs::Finetune { encoder: &tuned, images, proprio, lr: p.finetune_lr }, y, &tuned)
-    } else {
-        let (x, y) = training_rows(encoder, demos, view);
-        (Inputs::Frozen(x), y, encoder)
+    let (inputs, y, rep) = match (p.finetune, rep) {
+        (true, Representation::Encoder(encoder)) => {
+            tuned = Representation::Encoder(encoder.try_clone()?);
+            let e = tuned.encoder().expect("an encoder");
+            let (images, proprio, y) = demo_rows(train, view, |f, _| preprocess_frames(e, f));
+            (Inputs::Finetune { encoder: e, images, proprio, lr: p.finetune_lr }, y, &tuned)
+        }
+        _ => {
+            let (x, y) = training_rows(rep, train, view);
+            (Inputs::Frozen(x), y, rep)
+        }
     };
-    let policy = Policy::new(inputs.width(), seed as i64);
-    let conditions: Vec<(Shift, Option<View>)> = p
-        .shifts
-        .iter()
-        .map(|&s| (s, None))
-        .chain(p.viewpoint_views.iter().filter(|&&v| v != view).map(|&v| (Shift::None, Some(v))))
-        .collect();
-    let tasks: Vec<Task> = conditions
-        .iter()
-        .flat_map(|&(shift, eval_view)| (0..p.episodes as u64).map(move |e| Task { shift, view: eval_view.unwrap_or(view), placement: Placement::sample(e + 100 * seed) }))
-        .collect();
-    let mut curves: BTreeMap<(Shift, Option<View>), Vec<(usize, f64)>> = BTreeMap::new();
-    policy.fit(&inputs, &y, p.bc_steps, p.batch_size, p.lr, seed as i64 + 1, |step, _loss, policy| {
+    let held_out = (!demos.held_out.is_empty()).then(|| training_rows(rep, &demos.held_out, view));
+    let policy = Policy::new(inputs.width(), seed);
+    let val_tasks: Vec<Task> = (0..p.val_episodes as u64).map(|e| Task { shift: Shift::None, view, seed: VAL_SEED_BASE + 1000 * seed + e }).collect();
+    let mut log = crate::train::log::RunLog::open(&log_dir.join(cell_name(name, seed, n, view)))?;
+    let mut evaluations = Vec::new();
+    let mut best: Option<(usize, f64, Policy, Option<Representation>)> = None;
+    let mut loss_sum = (0.0, 0usize);
+    policy.fit(&inputs, &y, p.bc_steps, p.batch_size, p.lr, seed, |step, loss, policy| {
+        loss_sum = (loss_sum.0 + loss, loss_sum.1 + 1);
+        if step % 50 == 0 {
+            log.scalars(step as u64, &BTreeMap::from([("bc/loss".to_owned(), loss)]))?;
+        }
         if step % p.eval_every != 0 && step != p.bc_steps {
             return Ok(());
         }
-        let successes = pool.run(encoder, policy, tasks.clone(), p.horizon)?;
-        for (condition, wins) in conditions.iter().zip(successes.chunks(p.episodes)) {
-            let rate = wins.iter().filter(|w| **w).count() as f64 / p.episodes as f64;
-            curves.entry(*condition).or_default().push((step, rate));
+        let val_action_error = held_out.as_ref().map(|(x, y)| policy.action_error(x, y)).unwrap_or(f64::NAN);
+        let episodes = pool.run(rep, policy, val_tasks.clone(), p.horizon)?;
+        let val_successes = episodes.iter().filter(|e| e.success).count();
+        let evaluation = Evaluation { step, train_loss: loss_sum.0 / loss_sum.1.max(1) as f64, val_action_error, val_successes, val_episodes: p.val_episodes };
+        loss_sum = (0.0, 0);
+        log.scalars(step as u64, &BTreeMap::from([("val/action_error".to_owned(), val_action_error), ("val/success".to_owned(), val_successes as f64 / p.val_episodes as f64)]))?;
+        let better = match &best {
+            None => true,
+            Some((_, error, ..)) => {
+                let best_successes = evaluations.iter().map(|e: &Evaluation| e.val_successes).max().unwrap_or(0);
+                val_successes > best_successes || (val_successes == best_successes && val_action_error < *error)
+            }
+        };
+        if better {
+            let encoder_copy = if p.finetune { Some(rep.try_clone()?) } else { None };
+            best = Some((step, val_action_error, policy.try_clone()?, encoder_copy));
         }
+        evaluations.push(evaluation);
         Ok(())
     })?;
-    Ok(curves
+    let Some((chosen_step, _, chosen, tuned_copy)) = best else { bail!("no evaluation ran (bc_steps 0?)") };
+    let rep = tuned_copy.as_ref().unwrap_or(rep);
+    let conditions = conditions(p, view);
+    let tasks: Vec<Task> = conditions
+        .iter()
+        .flat_map(|&(shift, eval_view)| {
+            let count = if shift == Shift::None && eval_view.is_none() { p.episodes } else { p.shift_episodes };
+            (0..count as u64).map(move |e| Task { shift, view: eval_view.unwrap_or(view), seed: TEST_SEED_BASE + e })
+        })
+        .collect();
+    let episodes = pool.run(rep, &chosen, tasks.clone(), p.horizon)?;
+    let mut by_condition: BTreeMap<(Shift, Option<View>), Vec<EpisodeRecord>> = BTreeMap::new();
+    for (task, episode) in tasks.iter().zip(&episodes) {
+        let eval_view = (task.view != view).then_some(task.view);
+        by_condition.entry((task.shift, eval_view)).or_default().push(EpisodeRecord::of(task.seed, episode));
+    }
+    Ok(conditions
         .into_iter()
-        .map(|((shift, eval_view), curve)| {
-            let max_success = curve.iter().map(|c| c.1).fold(0.0, f64::max);
-            RunResult { encoder: name.to_owned(), seed, demos: demos.len(), view, shift, eval_view, curve, max_success }
+        .map(|(shift, eval_view)| RunResult {
+            encoder: name.to_owned(),
+            seed,
+            demos: n,
+            view,
+            shift,
+            eval_view,
+            chosen_step,
+            episodes: by_condition.remove(&(shift, eval_view)).unwrap_or_default(),
+            evaluations: evaluations.clone(),
         })
         .collect())
 }
 
-/// The whole grid for named encoders, rollouts on `workers` threads; cells
-/// already in `out/cells` are read, not rerun.
-pub fn run(encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool) -> Result<Vec<RunResult>> {
+/// The whole grid for named representations, rollouts on `workers` threads;
+/// cells already in `out/cells` are read, not rerun.
+pub fn run(reps: &[(String, Representation)], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool) -> Result<Vec<RunResult>> {
+    let p = p.clone().validated()?;
     std::fs::create_dir_all(out.join("cells"))?;
     let mut env = Kitchen::new(p.image_size)?;
     std::thread::scope(|scope| {
         let pool = RolloutPool::start(scope, workers, p.image_size)?;
-        grid(&pool, &mut env, encoders, p, demo_root, out, progress)
+        grid(&pool, &mut env, reps, &p, demo_root, out, progress)
     })
 }
 
-fn grid(pool: &RolloutPool, env: &mut Kitchen, encoders: &[(String, Encoder)], p: &Protocol, demo_root: &Path, out: &Path, progress: bool) -> Result<Vec<RunResult>> {
+fn cell_file(out: &Path, name: &str) -> PathBuf {
+    out.join("cells").join(format!("{name}.json"))
+}
+
+fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)], p: &Protocol, demo_root: &Path, out: &Path, progress: bool) -> Result<Vec<RunResult>> {
     let max_demos = p.demo_counts.iter().copied().max().unwrap_or(0);
-    let demos: Vec<Demo> = (0..max_demos as u64).map(|i| Demo::cached(env, demo_root, DEMO_SEED_BASE + i, &p.views, p.horizon)).collect::<Result<_>>()?;
-    let cells: Vec<(usize, u64, usize, View)> = (0..encoders.len())
+    let demos = DemoSet::collect(env, demo_root, &p.views, p.horizon, max_demos, p.val_demos)?;
+    let cells: Vec<(usize, u64, usize, View)> = (0..reps.len())
         .flat_map(|e| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (e, s, d, v)))))
         .collect();
     let bar = if progress { indicatif::ProgressBar::new(cells.len() as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("eval {bar:30} {pos}/{len} cells  {per_sec}  ETA {eta}  {msg}").expect("template"));
     let mut results = Vec::new();
     for (e, seed, n, view) in cells {
-        let (name, encoder) = &encoders[e];
-        bar.set_message(format!("{name} seed {seed} demos {n} {}", view.name()));
-        let file = cell_file(out, name, seed, n, view);
-        // A cell is reused only for the same encoder weights (source) and protocol.
-        let key = serde_json::json!({"source": encoder.config.source, "model": encoder.config.model, "protocol": p});
+        let (name, rep) = &reps[e];
+        let cell = cell_name(name, seed, n, view);
+        bar.set_message(cell.clone());
+        let file = cell_file(out, &cell);
+        // A cell is reused only for the same representation and protocol.
+        let key = serde_json::json!({"representation": rep.key(), "protocol": p});
         let saved: Option<Cell> = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str(&t).ok());
         let cell = match saved.filter(|c| c.key == key) {
             Some(c) => c,
             None => {
-                let cell = Cell { key, runs: run_cell(pool, encoder, name, &demos[..n], seed, view, p)? };
+                let cell = Cell { key, runs: run_cell(pool, rep, name, &demos, n, seed, view, p, &out.join("logs"))? };
                 crate::util::write_atomic(&file, serde_json::to_string_pretty(&cell)?.as_bytes())?;
                 cell
             }

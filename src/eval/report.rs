@@ -1,11 +1,15 @@
-//! Reports of eval results in the seed paper's layout: Figure 2 (rows
-//! encoders; columns no shift, each shift, mean over shifts), Figure 3 (head
-//! masking: all heads vs the door head vs a random head) and the viewpoint
-//! shift, each as a markdown table and a PNG bar plot, plus a short summary
-//! of which encoder wins under shift and by how much.
+//! Reports of eval results in the seed paper's layout, with the instrument
+//! check first: the controls' rows (state, blind, pixels, privileged) and a
+//! verdict on whether this probe can tell representations apart at all;
+//! then Figure 2 (rows representations; columns no shift, each shift, all
+//! shifts pooled), Figure 3 (head masking) and the viewpoint shift, each a
+//! markdown table and a PNG bar plot; then paired comparisons.
 //!
-//! Every number is a success rate; per seed it is averaged over demo counts
-//! and training views, then the table shows mean ± standard error over seeds.
+//! Every number is a success count k/n of test episodes at the checkpoint
+//! chosen on validation, pooled over seeds, demo counts and views, with its
+//! 95% Wilson interval. Comparisons between two rows are paired over the
+//! episodes both ran (same seed, demos, view, condition and start) and use
+//! a bootstrap over seeds and episodes (`stats::paired_bootstrap`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -15,22 +19,46 @@ use anyhow::{Context, Result};
 use super::kitchen::View;
 use super::protocol::{Protocol, RunResult};
 use super::shifts::Shift;
+use super::stats::{self, Paired};
 
-/// Rows (encoder, columns (name, mean, standard error)), success in [0, 1].
-pub type Table = Vec<(String, Vec<(String, f64, f64)>)>;
+/// One table cell: successes, episodes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Count {
+    pub k: usize,
+    pub n: usize,
+}
+
+impl Count {
+    pub fn rate(&self) -> f64 {
+        self.k as f64 / self.n.max(1) as f64
+    }
+
+    pub fn interval(&self) -> (f64, f64) {
+        stats::wilson(self.k, self.n)
+    }
+}
+
+/// Rows (representation, columns (name, count)).
+pub type Table = Vec<(String, Vec<(String, Count)>)>;
 
 /// Head-masking rows are named `{encoder}{DOOR_HEAD}{h}` and `{encoder}{RANDOM_HEAD}{h}`.
 pub const DOOR_HEAD: &str = "_door_head";
 pub const RANDOM_HEAD: &str = "_random_head";
 
-/// One table column: the runs it averages, and whether it enters the row's mean column.
+/// Rows with these names are the probe's controls (a control's row carries its name).
+pub const CONTROLS: [&str; 4] = ["state", "blind", "pixels", "privileged"];
+
+/// The calibration thresholds: `state` at least 90% unshifted, `privileged` at least 20 points above `blind`.
+pub const STATE_CEILING_MIN: f64 = 0.9;
+pub const PRIVILEGED_MARGIN_MIN: f64 = 0.2;
+
+/// One table column: the runs it pools.
 struct Column {
     name: String,
     select: Box<dyn Fn(&RunResult) -> bool>,
-    in_mean: bool,
 }
 
-fn encoders_in_order(results: &[RunResult]) -> Vec<String> {
+fn names_in_order(results: &[RunResult]) -> Vec<String> {
     let mut names: Vec<String> = Vec::new();
     for r in results {
         if !names.contains(&r.encoder) {
@@ -40,74 +68,49 @@ fn encoders_in_order(results: &[RunResult]) -> Vec<String> {
     names
 }
 
-/// Per seed, the mean of `metric` over the encoder's runs that `select` keeps.
-fn per_seed(results: &[RunResult], encoder: &str, select: &dyn Fn(&RunResult) -> bool, metric: fn(&RunResult) -> f64) -> BTreeMap<u64, f64> {
-    let mut acc: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
-    for r in results.iter().filter(|r| r.encoder == encoder && select(r)) {
-        let e = acc.entry(r.seed).or_default();
-        e.0 += metric(r);
-        e.1 += 1;
-    }
-    acc.into_iter().map(|(s, (sum, n))| (s, sum / n as f64)).collect()
+fn is_masked(name: &str) -> bool {
+    name.contains(DOOR_HEAD) || name.contains(RANDOM_HEAD)
 }
 
-/// Mean and standard error of the mean (sample standard deviation / sqrt n; 0 for one value).
-fn mean_se(values: &[f64]) -> (f64, f64) {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n.max(1.0);
-    let se = if values.len() > 1 { (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() / n.sqrt() } else { 0.0 };
-    (mean, se)
+/// Successes and episodes of `encoder`'s runs that `select` keeps.
+fn count(results: &[RunResult], encoder: &str, select: &dyn Fn(&RunResult) -> bool) -> Count {
+    results.iter().filter(|r| r.encoder == encoder && select(r)).fold(Count { k: 0, n: 0 }, |c, r| Count { k: c.k + r.successes(), n: c.n + r.episodes.len() })
 }
 
-fn build(results: &[RunResult], encoders: &[String], columns: &[Column], mean_name: &str, metric: fn(&RunResult) -> f64) -> Table {
-    encoders
-        .iter()
-        .map(|enc| {
-            let seeds: Vec<BTreeMap<u64, f64>> = columns.iter().map(|c| per_seed(results, enc, &*c.select, metric)).collect();
-            let mut cols: Vec<(String, f64, f64)> = columns
-                .iter()
-                .zip(&seeds)
-                .map(|(c, s)| {
-                    let (m, se) = mean_se(&s.values().copied().collect::<Vec<_>>());
-                    (c.name.clone(), m, se)
-                })
-                .collect();
-            let in_mean: Vec<&BTreeMap<u64, f64>> = columns.iter().zip(&seeds).filter(|(c, _)| c.in_mean).map(|(_, s)| s).collect();
-            if let Some(first) = in_mean.first() {
-                // The mean over columns is taken per seed first, over the seeds every column has.
-                let common: Vec<u64> = first.keys().copied().filter(|s| in_mean.iter().all(|t| t.contains_key(s))).collect();
-                let means: Vec<f64> = common.iter().map(|s| in_mean.iter().map(|t| t[s]).sum::<f64>() / in_mean.len() as f64).collect();
-                let (m, se) = mean_se(&means);
-                cols.push((mean_name.to_owned(), m, se));
-            }
-            (enc.clone(), cols)
-        })
-        .collect()
+fn build(results: &[RunResult], rows: &[String], columns: &[Column]) -> Table {
+    rows.iter().map(|row| (row.clone(), columns.iter().map(|c| (c.name.clone(), count(results, row, &*c.select))).collect())).collect()
+}
+
+fn unshifted(r: &RunResult) -> bool {
+    r.shift == Shift::None && r.eval_view.is_none()
+}
+
+fn shifted(r: &RunResult) -> bool {
+    r.shift != Shift::None && r.eval_view.is_none()
 }
 
 fn shift_columns(shifts: &[Shift]) -> Vec<Column> {
-    shifts
-        .iter()
-        .map(|&s| Column { name: s.name().to_owned(), select: Box::new(move |r: &RunResult| r.shift == s && r.eval_view.is_none()), in_mean: s != Shift::None })
-        .collect()
+    let mut columns: Vec<Column> = shifts.iter().map(|&s| Column { name: s.name().to_owned(), select: Box::new(move |r: &RunResult| r.shift == s && r.eval_view.is_none()) }).collect();
+    if shifts.iter().any(|s| *s != Shift::None) {
+        columns.push(Column { name: "all_shifts".into(), select: Box::new(shifted) });
+    }
+    columns
 }
 
-/// Figure 2: per encoder and shift, mean ± s.e. over seeds of max success
-/// (averaged over demo counts and views); the last column `mean_shifted` is
-/// the per-seed mean over every shift but `none`.
+/// Figure 2: per representation, test success unshifted, under each shift, and pooled over every shift but `none`.
 pub fn figure2(results: &[RunResult], shifts: &[Shift]) -> Table {
-    build(results, &encoders_in_order(results), &shift_columns(shifts), "mean_shifted", |r| r.max_success)
+    let rows: Vec<String> = names_in_order(results).into_iter().filter(|n| !is_masked(n)).collect();
+    build(results, &rows, &shift_columns(shifts))
 }
 
 /// The encoders that have head-masking rows.
 pub fn head_masked(results: &[RunResult]) -> Vec<String> {
-    encoders_in_order(results).iter().filter_map(|n| n.split_once(DOOR_HEAD).map(|(base, _)| base.to_owned())).collect()
+    names_in_order(results).iter().filter_map(|n| n.split_once(DOOR_HEAD).map(|(base, _)| base.to_owned())).collect()
 }
 
-/// Figure 3: for each head-masked encoder, all heads vs its door head vs a
-/// random head; success after the last BC step, no shift and mean over shifts.
+/// Figure 3: for each head-masked encoder, all heads vs its door head vs a random head; unshifted and all shifts.
 pub fn figure3(results: &[RunResult], shifts: &[Shift]) -> Table {
-    let all = encoders_in_order(results);
+    let all = names_in_order(results);
     let rows: Vec<String> = head_masked(results)
         .into_iter()
         .flat_map(|base| {
@@ -115,119 +118,181 @@ pub fn figure3(results: &[RunResult], shifts: &[Shift]) -> Table {
             std::iter::once(base).chain(masked)
         })
         .collect();
-    let table = build(results, &rows, &shift_columns(shifts), "mean_shifted", RunResult::final_success);
-    table.into_iter().map(|(enc, cols)| (enc, cols.into_iter().filter(|c| c.0 == "none" || c.0 == "mean_shifted").collect())).collect()
+    let columns: Vec<Column> = shift_columns(shifts).into_iter().filter(|c| c.name == "none" || c.name == "all_shifts").collect();
+    build(results, &rows, &columns)
 }
 
-/// The viewpoint shift: the training view itself (`same_view`, no shift),
-/// each other view (`to_{view}`) and their per-seed mean (`mean_viewpoint`).
+/// The viewpoint shift: the training view itself (`same_view`), each other view (`to_{view}`) and all other views pooled.
 pub fn viewpoint(results: &[RunResult]) -> Table {
     let views: Vec<View> = View::ALL.into_iter().filter(|v| results.iter().any(|r| r.eval_view == Some(*v))).collect();
     if views.is_empty() {
         return Vec::new();
     }
-    let mut columns = vec![Column { name: "same_view".into(), select: Box::new(|r: &RunResult| r.shift == Shift::None && r.eval_view.is_none()), in_mean: false }];
-    columns.extend(views.into_iter().map(|v| Column { name: format!("to_{}", v.name()), select: Box::new(move |r: &RunResult| r.eval_view == Some(v)), in_mean: true }));
-    build(results, &encoders_in_order(results), &columns, "mean_viewpoint", |r| r.max_success)
+    let mut columns = vec![Column { name: "same_view".into(), select: Box::new(unshifted) }];
+    columns.extend(views.into_iter().map(|v| Column { name: format!("to_{}", v.name()), select: Box::new(move |r: &RunResult| r.eval_view == Some(v)) }));
+    columns.push(Column { name: "other_views".into(), select: Box::new(|r: &RunResult| r.eval_view.is_some()) });
+    let rows: Vec<String> = names_in_order(results).into_iter().filter(|n| !is_masked(n) && results.iter().any(|r| &r.encoder == n && r.eval_view.is_some())).collect();
+    build(results, &rows, &columns)
 }
 
-/// The markdown table (success in %, mean ± s.e. over seeds).
+/// The markdown table: k/n (rate%, 95% Wilson interval).
 pub fn markdown_table(table: &Table) -> String {
     let Some((_, first)) = table.first() else { return String::new() };
-    let mut md = format!("| encoder | {} |\n|---|{}\n", first.iter().map(|c| c.0.as_str()).collect::<Vec<_>>().join(" | "), "---|".repeat(first.len()));
-    for (enc, cols) in table {
-        let cells: Vec<String> = cols.iter().map(|(_, m, se)| format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * se)).collect();
-        md.push_str(&format!("| {enc} | {} |\n", cells.join(" | ")));
+    let mut md = format!("| representation | {} |\n|---|{}\n", first.iter().map(|c| c.0.as_str()).collect::<Vec<_>>().join(" | "), "---|".repeat(first.len()));
+    for (row, cols) in table {
+        let cells: Vec<String> = cols.iter().map(|(_, c)| stats::format_rate(c.k, c.n)).collect();
+        md.push_str(&format!("| {row} | {} |\n", cells.join(" | ")));
     }
     md
 }
 
-/// Which encoder has the highest `mean_shifted`, by how much over the
-/// runner-up, and how uncertain that is: the standard errors over seeds when
-/// there are several, else the binomial standard error of the rollouts behind
-/// each number (one seed says nothing about seed-to-seed variation).
-pub fn summary(figure2: &Table, p: &Protocol) -> String {
-    let mut rows: Vec<(&str, f64, f64)> = figure2
-        .iter()
-        .filter(|(name, _)| !name.contains(DOOR_HEAD) && !name.contains(RANDOM_HEAD))
-        .filter_map(|(name, cols)| cols.iter().find(|c| c.0 == "mean_shifted").map(|c| (name.as_str(), c.1, c.2)))
-        .collect();
-    if rows.len() < 2 {
-        return "Fewer than two encoders were evaluated under shift; there is nothing to compare.".into();
-    }
-    rows.sort_by(|a, b| b.1.total_cmp(&a.1));
-    let (best, runner) = (rows[0], rows[1]);
-    if best.1 == 0.0 {
-        return format!("No encoder opened the door in any shifted episode ({} rollouts each), so this run cannot tell the encoders apart.", rollouts_per_number(p));
-    }
-    let seeds = p.seeds.len();
-    let (se, how) = if seeds > 1 {
-        ((best.2.powi(2) + runner.2.powi(2)).sqrt(), format!("standard error over {seeds} seeds"))
-    } else {
-        let n = rollouts_per_number(p) as f64;
-        let binomial = |m: f64| m * (1.0 - m) / n;
-        ((binomial(best.1) + binomial(runner.1)).sqrt(), format!("binomial standard error of {n} rollouts per number; one seed, so no seed-to-seed variation is included"))
+/// The paired comparison of rows `a` and `b` over the test episodes both ran that `select` keeps.
+pub fn compare(results: &[RunResult], a: &str, b: &str, select: &dyn Fn(&RunResult) -> bool) -> Option<Paired> {
+    type Key = (u64, usize, View, Shift, Option<View>, u64);
+    let outcomes = |name: &str| -> BTreeMap<Key, bool> {
+        results
+            .iter()
+            .filter(|r| r.encoder == name && select(r))
+            .flat_map(|r| r.episodes.iter().map(move |e| ((r.seed, r.demos, r.view, r.shift, r.eval_view, e.start), e.success)))
+            .collect()
     };
-    let diff = best.1 - runner.1;
-    let tied: Vec<&str> = rows.iter().filter(|r| r.1 == best.1).map(|r| r.0).collect();
-    if tied.len() > 1 {
-        return format!(
-            "Under shift (mean over the {} shifts), {} tie at {:.1}% success (±{:.1} points, {how}), so this run does not pick a winner.",
-            p.shifts.iter().filter(|s| **s != Shift::None).count(),
-            tied.iter().map(|t| format!("**{t}**")).collect::<Vec<_>>().join(", "),
-            100.0 * best.1,
-            100.0 * best.2.max(se / 2f64.sqrt()),
-        );
+    let (oa, ob) = (outcomes(a), outcomes(b));
+    let mut groups: BTreeMap<u64, Vec<(bool, bool)>> = BTreeMap::new();
+    for (key, sa) in &oa {
+        if let Some(sb) = ob.get(key) {
+            groups.entry(key.0).or_default().push((*sa, *sb));
+        }
     }
-    let verdict = if diff > 2.0 * se { "more than two standard errors" } else { "within two standard errors, so not a clear win" };
-    format!(
-        "Under shift (mean over the {} shifts), **{}** wins with {:.1}% success, {:.1} points above {} ({:.1}%); the difference's uncertainty is ±{:.1} points ({how}): {verdict}.",
-        p.shifts.iter().filter(|s| **s != Shift::None).count(),
-        best.0,
-        100.0 * best.1,
-        100.0 * diff,
-        runner.0,
-        100.0 * runner.1,
-        100.0 * se,
-    )
+    stats::paired_bootstrap(&groups, 2000)
 }
 
-/// Rollouts behind one seed's `mean_shifted`: episodes x shifted conditions x demo counts x views (one evaluation).
-fn rollouts_per_number(p: &Protocol) -> usize {
-    p.episodes * p.shifts.iter().filter(|s| **s != Shift::None).count().max(1) * p.demo_counts.len() * p.views.len()
+fn format_paired(p: &Paired) -> String {
+    format!("{:+.1} points (95% CI {:+.1} to {:+.1}, {} paired episodes)", 100.0 * p.diff, 100.0 * p.lo, 100.0 * p.hi, p.pairs)
 }
 
-/// Grouped bar plot of a table (one group per column, one bar per encoder, error bars ± s.e.).
+/// The instrument check: (calibrated, the explanation).
+pub fn instrument_check(results: &[RunResult]) -> (bool, String) {
+    let has = |name: &str| results.iter().any(|r| r.encoder == name);
+    let mut reasons = Vec::new();
+    let mut ok = true;
+    if has("state") {
+        let c = count(results, "state", &unshifted);
+        if c.rate() >= STATE_CEILING_MIN {
+            reasons.push(format!("`state` reaches {} with no shift (needed: at least 90%)", stats::format_rate(c.k, c.n)));
+        } else {
+            ok = false;
+            reasons.push(format!("`state` reaches only {} with no shift (needed: at least 90%), so the behaviour cloning itself falls short", stats::format_rate(c.k, c.n)));
+        }
+    } else {
+        ok = false;
+        reasons.push("no `state` control was evaluated".into());
+    }
+    match (has("privileged"), has("blind")) {
+        (true, true) => match compare(results, "privileged", "blind", &unshifted) {
+            Some(p) if p.diff >= PRIVILEGED_MARGIN_MIN && p.lo > 0.0 => reasons.push(format!("`privileged` beats `blind` by {} with no shift (needed: at least 20 points, interval above zero)", format_paired(&p))),
+            Some(p) => {
+                ok = false;
+                reasons.push(format!("`privileged` vs `blind` with no shift: {} (needed: at least 20 points, interval above zero), so the visual pathway of this probe is not shown to work", format_paired(&p)));
+            }
+            None => {
+                ok = false;
+                reasons.push("`privileged` and `blind` share no test episodes".into());
+            }
+        },
+        _ => {
+            ok = false;
+            reasons.push("the `privileged` and `blind` controls were not both evaluated".into());
+        }
+    }
+    (ok, reasons.join("; "))
+}
+
+/// Paired comparisons of every two non-control representations, unshifted and under all shifts.
+pub fn comparisons(results: &[RunResult]) -> String {
+    let rows: Vec<String> = names_in_order(results).into_iter().filter(|n| !is_masked(n) && !CONTROLS.contains(&n.as_str())).collect();
+    let mut md = String::from("| a vs b | no shift: a − b | all shifts: a − b |\n|---|---|---|\n");
+    let mut any = false;
+    for (i, a) in rows.iter().enumerate() {
+        for b in &rows[i + 1..] {
+            let cell = |select: &dyn Fn(&RunResult) -> bool| match compare(results, a, b, select) {
+                Some(p) => format!("{}{}", format_paired(&p), if p.separates() { "" } else { ": within the noise" }),
+                None => "no shared episodes".into(),
+            };
+            md.push_str(&format!("| {a} vs {b} | {} | {} |\n", cell(&unshifted), cell(&shifted)));
+            any = true;
+        }
+    }
+    if any { md } else { String::new() }
+}
+
+/// The summary: the instrument verdict first, then which representation leads under shift and whether that is outside the noise.
+pub fn summary(results: &[RunResult]) -> String {
+    let (calibrated, why) = instrument_check(results);
+    let verdict = if calibrated {
+        format!("**Instrument check: passed.** {why}.")
+    } else {
+        format!("**Instrument check: failed — the comparisons below between encoders are not trustworthy.** {why}.")
+    };
+    let rows: Vec<(String, Count)> = names_in_order(results).into_iter().filter(|n| !is_masked(n) && !CONTROLS.contains(&n.as_str())).map(|n| { let c = count(results, &n, &shifted); (n, c) }).filter(|(_, c)| c.n > 0).collect();
+    if rows.len() < 2 {
+        return format!("{verdict}\n\nFewer than two encoders were evaluated under shift; there is nothing to compare.");
+    }
+    let mut sorted = rows.clone();
+    sorted.sort_by(|a, b| b.1.rate().total_cmp(&a.1.rate()));
+    let (best, runner) = (&sorted[0], &sorted[1]);
+    let line = match compare(results, &best.0, &runner.0, &shifted) {
+        Some(p) if p.separates() => format!("Under shift (all shifts pooled), **{}** leads with {}, ahead of {} ({}) by {}: outside the noise.", best.0, stats::format_rate(best.1.k, best.1.n), runner.0, stats::format_rate(runner.1.k, runner.1.n), format_paired(&p)),
+        Some(p) => format!("Under shift (all shifts pooled), {} ({}) and {} ({}) differ by {}: within the noise, so this run does not rank them.", best.0, stats::format_rate(best.1.k, best.1.n), runner.0, stats::format_rate(runner.1.k, runner.1.n), format_paired(&p)),
+        None => "The encoders share no shifted test episodes; there is nothing to compare.".into(),
+    };
+    format!("{verdict}\n\n{line}")
+}
+
+/// Grouped bar plot of a table: one group per column (its name under it), one bar per row, 95% Wilson intervals.
 pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
     use plotters::prelude::*;
     let Some((_, first)) = table.first() else { return Ok(()) };
     let groups = first.len();
-    let root = BitMapBackend::new(path, (120 * groups as u32 + 160, 420)).into_drawing_area();
+    let root = BitMapBackend::new(path, (110 * groups as u32 + 260, 460)).into_drawing_area();
     root.fill(&WHITE)?;
+    let labels: Vec<String> = first.iter().map(|c| c.0.clone()).collect();
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(40)
-        .y_label_area_size(40)
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(48)
         .build_cartesian_2d(0f64..groups as f64, 0f64..100f64)?;
-    let labels: Vec<String> = first.iter().map(|c| c.0.clone()).collect();
-    chart.configure_mesh().disable_x_mesh().x_labels(0).y_desc("success %").draw()?;
-    chart.draw_series(labels.iter().enumerate().map(|(g, l)| Text::new(l.clone(), (g as f64 + 0.1, 97.0), ("sans-serif", 14))))?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .y_labels(6)
+        .y_max_light_lines(0)
+        .light_line_style(WHITE)
+        .bold_line_style(BLACK.mix(0.12))
+        .x_labels(groups * 2 + 1)
+        .x_label_formatter(&|x| {
+            let g = (x - 0.5).round();
+            if (x - 0.5 - g).abs() < 1e-6 && g >= 0.0 && (g as usize) < labels.len() { labels[g as usize].clone() } else { String::new() }
+        })
+        .y_desc("success % (95% Wilson interval)")
+        .label_style(("sans-serif", 13))
+        .draw()?;
     let width = 0.8 / table.len() as f64;
-    for (i, (enc, cols)) in table.iter().enumerate() {
+    for (i, (row, cols)) in table.iter().enumerate() {
         let colour = Palette99::pick(i).to_rgba();
-        let bars = cols.iter().enumerate().map(|(g, (_, m, _))| {
+        let bars = cols.iter().enumerate().map(|(g, (_, c))| {
             let x0 = g as f64 + 0.1 + i as f64 * width;
-            Rectangle::new([(x0, 0.0), (x0 + width, 100.0 * m)], colour.filled())
+            Rectangle::new([(x0, 0.0), (x0 + width * 0.92, 100.0 * c.rate())], colour.filled())
         });
-        chart.draw_series(bars)?.label(enc.clone()).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled()));
-        let errors = cols.iter().enumerate().map(|(g, (_, m, se))| {
-            let x = g as f64 + 0.1 + (i as f64 + 0.5) * width;
-            PathElement::new(vec![(x, 100.0 * (m - se)), (x, 100.0 * (m + se))], BLACK)
+        chart.draw_series(bars)?.label(row.clone()).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled()));
+        let errors = cols.iter().enumerate().filter(|(_, (_, c))| c.n > 0).map(|(g, (_, c))| {
+            let x = g as f64 + 0.1 + (i as f64 + 0.46) * width;
+            let (lo, hi) = c.interval();
+            PathElement::new(vec![(x, 100.0 * lo), (x, 100.0 * hi)], BLACK.stroke_width(1))
         });
         chart.draw_series(errors)?;
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw()?;
+    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
     root.present()?;
     Ok(())
 }
@@ -236,7 +301,7 @@ fn view_names(views: &[View]) -> Vec<&'static str> {
     views.iter().map(|v| v.name()).collect()
 }
 
-/// results.json: the protocol and every run.
+/// results.json: the protocol and every run (each with its test episodes and training evaluations).
 pub fn save_results(path: &Path, p: &Protocol, results: &[RunResult]) -> Result<()> {
     let json = serde_json::json!({"protocol": p, "runs": results});
     crate::util::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())
@@ -249,8 +314,20 @@ pub fn load_results(path: &Path) -> Result<(Protocol, Vec<RunResult>)> {
         runs: Vec<RunResult>,
     }
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {} (has the eval stage run?)", path.display()))?;
-    let saved: Saved = serde_json::from_str(&text).with_context(|| format!("{}: not an egossl results file", path.display()))?;
+    let saved: Saved = serde_json::from_str(&text).with_context(|| format!("{}: not an egossl results file of this version (rerun the eval stage)", path.display()))?;
     Ok((saved.protocol, saved.runs))
+}
+
+/// The chosen checkpoints and R3M's best-over-evaluations number (validation episodes), per representation.
+fn selection_table(results: &[RunResult]) -> String {
+    let mut md = String::from("| representation | chosen BC step(s) | best validation success over evaluations (R3M's number; not a test result) |\n|---|---|---|\n");
+    for name in names_in_order(results) {
+        let cells: Vec<&RunResult> = results.iter().filter(|r| r.encoder == name && unshifted(r)).collect();
+        let steps: Vec<String> = cells.iter().map(|r| r.chosen_step.to_string()).collect();
+        let best: Vec<String> = cells.iter().map(|r| format!("{:.0}%", 100.0 * r.best_validation())).collect();
+        md.push_str(&format!("| {name} | {} | {} |\n", steps.join(", "), best.join(", ")));
+    }
+    md
 }
 
 /// Writes `dir/report.md` with figure2.png, and figure3.png / viewpoint.png
@@ -258,37 +335,48 @@ pub fn load_results(path: &Path) -> Result<(Protocol, Vec<RunResult>)> {
 pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult]) -> Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let fig2 = figure2(results, &p.shifts);
+    let controls: Table = fig2.iter().filter(|(n, _)| CONTROLS.contains(&n.as_str())).cloned().collect();
     let mut md = format!(
-        "# {title}\n\nSliding door, protocol `{}`: {} BC steps, evaluated every {} steps with {} episodes. Max success (%) over evaluations; mean ± standard error over seeds {:?} after averaging demo counts {:?} and views {:?}.\n\n## Figure 2: visual shifts\n\n{}\n![figure 2](figure2.png)\n\n{}\n",
+        "# {title}\n\n{}\n\nSliding door (R3M's `kitchen_sdoor_open-v3` rules, horizon {}), protocol `{}`: {} BC steps; every {} steps the policy is evaluated on {} unshifted validation episodes, and the best is tested once on {} unshifted episodes and {} per shift and per other view (fresh start seeds). Success k/n (rate, 95% Wilson interval), pooled over seeds {:?}, demo counts {:?} and views {:?}.\n",
+        summary(results),
+        p.horizon,
         p.name,
         p.bc_steps,
         p.eval_every,
+        p.val_episodes,
         p.episodes,
+        p.shift_episodes,
         p.seeds,
         p.demo_counts,
         view_names(&p.views),
-        markdown_table(&fig2),
-        summary(&fig2, p),
     );
-    bar_plot(&fig2, "sliding door under visual shift: max success (%)", &dir.join("figure2.png"))?;
+    if !controls.is_empty() {
+        md.push_str(&format!("\n## Instrument check: the controls\n\n`state`: proprioception + desk offset + door opening (no rendering, the ceiling). `blind`: proprioception only (the floor). `pixels`: the frame at 16 x 16. `privileged`: an encoder trained by egossl to regress the desk offset and the handle position from frames.\n\n{}", markdown_table(&controls)));
+    }
+    md.push_str(&format!("\n## Figure 2: visual shifts\n\n{}\n![figure 2](figure2.png)\n", markdown_table(&fig2)));
+    bar_plot(&fig2, "sliding door under visual shift: test success (%)", &dir.join("figure2.png"))?;
+    let pairs = comparisons(results);
+    if !pairs.is_empty() {
+        md.push_str(&format!("\n## Paired comparisons\n\nDifference in success, paired over the test episodes both ran, 95% bootstrap interval over seeds and episodes.\n\n{pairs}"));
+    }
     let fig3 = figure3(results, &p.shifts);
     if !fig3.is_empty() {
         md.push_str(&format!(
-            "\n## Figure 3: head masking\n\nLast block: all heads, only the head whose attention mass is most on the door, only one other head at random. Success after {} BC steps.\n\n{}\n![figure 3](figure3.png)\n",
-            p.bc_steps,
+            "\n## Figure 3: head masking\n\nLast block: all heads, only the head whose attention mass is most on the door, only one other head at random. Test success at the chosen checkpoint.\n\n{}\n![figure 3](figure3.png)\n",
             markdown_table(&fig3)
         ));
-        bar_plot(&fig3, &format!("head masking: success (%) after {} BC steps", p.bc_steps), &dir.join("figure3.png"))?;
+        bar_plot(&fig3, "head masking: test success (%)", &dir.join("figure3.png"))?;
     }
     let views = viewpoint(results);
     if !views.is_empty() {
         md.push_str(&format!(
-            "\n## Viewpoint shift\n\nPolicies trained on views {:?}, evaluated (no scene shift) on the training view and on each other view.\n\n{}\n![viewpoint](viewpoint.png)\n",
+            "\n## Viewpoint shift\n\nPolicies trained on views {:?}, tested (no scene shift) on the training view and on each other view.\n\n{}\n![viewpoint](viewpoint.png)\n",
             view_names(&p.views),
             markdown_table(&views)
         ));
-        bar_plot(&views, "viewpoint shift: max success (%)", &dir.join("viewpoint.png"))?;
+        bar_plot(&views, "viewpoint shift: test success (%)", &dir.join("viewpoint.png"))?;
     }
+    md.push_str(&format!("\n## Checkpoint selection\n\n{}", selection_table(results)));
     crate::util::write_atomic(&dir.join("report.md"), md.as_bytes())?;
     Ok(md)
 }

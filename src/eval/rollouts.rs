@@ -11,26 +11,27 @@ use std::sync::{mpsc, Arc};
 
 use anyhow::{anyhow, Result};
 
-use super::bc::{rollout, Policy};
-use super::kitchen::{Kitchen, Placement, View};
+use super::bc::{rollout, Policy, Representation};
+use super::expert::Episode;
+use super::kitchen::{Kitchen, View};
 use super::shifts::{self, Shift};
-use crate::export::Encoder;
 
 /// One episode to run: the scene shift, the rendered view, the start.
 #[derive(Clone, Copy, Debug)]
 pub struct Task {
     pub shift: Shift,
     pub view: View,
-    pub placement: Placement,
+    /// The episode's placement seed.
+    pub seed: u64,
 }
 
 struct Batch {
-    encoder: Encoder,
+    rep: Representation,
     policy: Policy,
     tasks: Arc<Vec<Task>>,
     next: Arc<AtomicUsize>,
     horizon: usize,
-    results: mpsc::Sender<(usize, Result<bool>)>,
+    results: mpsc::Sender<(usize, Result<Episode>)>,
 }
 
 /// Worker threads, each owning a Kitchen; lives inside a `std::thread::scope`.
@@ -71,19 +72,19 @@ impl RolloutPool {
         Ok(Self { workers: senders })
     }
 
-    /// Success of each task, in task order.
-    pub fn run(&self, encoder: &Encoder, policy: &Policy, tasks: Vec<Task>, horizon: usize) -> Result<Vec<bool>> {
+    /// The episode of each task, in task order.
+    pub fn run(&self, rep: &Representation, policy: &Policy, tasks: Vec<Task>, horizon: usize) -> Result<Vec<Episode>> {
         let started = std::time::Instant::now();
         let n = tasks.len();
         let tasks = Arc::new(tasks);
         let next = Arc::new(AtomicUsize::new(0));
         let (tx, rx) = mpsc::channel();
         for worker in self.workers.iter().take(n.max(1)) {
-            let batch = Batch { encoder: encoder.try_clone()?, policy: policy.try_clone()?, tasks: tasks.clone(), next: next.clone(), horizon, results: tx.clone() };
+            let batch = Batch { rep: rep.try_clone()?, policy: policy.try_clone()?, tasks: tasks.clone(), next: next.clone(), horizon, results: tx.clone() };
             worker.send(batch).map_err(|_| anyhow!("a rollout worker has stopped"))?;
         }
         drop(tx);
-        let mut done: Vec<Option<bool>> = vec![None; n];
+        let mut done: Vec<Option<Episode>> = vec![None; n];
         for (i, result) in rx {
             done[i] = Some(result?);
         }
@@ -96,7 +97,7 @@ fn work(env: &mut Kitchen, baseline: &shifts::Baseline, batch: Batch) {
     loop {
         let i = batch.next.fetch_add(1, Ordering::SeqCst);
         let Some(task) = batch.tasks.get(i) else { return };
-        let result = shifts::apply(env, baseline, task.shift).and_then(|_| rollout(env, &batch.encoder, &batch.policy, task.view, &task.placement, batch.horizon)).map(|e| e.success);
+        let result = shifts::apply(env, baseline, task.shift).and_then(|_| rollout(env, &batch.rep, &batch.policy, task.view, task.seed, batch.horizon));
         if batch.results.send((i, result)).is_err() {
             return;
         }

@@ -1,0 +1,116 @@
+//! The `privileged` control: an image encoder trained by egossl with labels
+//! the simulator gives for free, to show that the probe's visual pathway
+//! works at the protocol's image size. Frames come from the expert's
+//! episodes (random placements, every 5th step, so arm poses and door
+//! openings are those rollouts see), rendered from the protocol's views;
+//! the encoder (ResNet-18 at 64 px, random init) with a linear head
+//! regresses the standardised desk offset (3) and door-handle position (3)
+//! with MSE (Adam). The result is an ordinary encoder folder
+//! (`config.json` + `model.safetensors`), so `eval`, `probe`, `embed` and
+//! `attention` take it like any other.
+
+use std::path::Path;
+
+use anyhow::Result;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+use super::bc::preprocess_frames;
+use super::expert::run_expert;
+use super::kitchen::{Kitchen, View};
+use crate::config::ModelConfig;
+use crate::export::{Encoder, Pooling};
+
+/// Placement seeds of the privileged training frames (disjoint from demos, validation and test).
+pub const SEED_BASE: u64 = 50_000;
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Settings {
+    pub episodes: usize,
+    pub steps: usize,
+    pub batch: i64,
+    pub lr: f64,
+    pub arch: String,
+    pub img_size: i64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self { episodes: 200, steps: 1500, batch: 32, lr: 1e-3, arch: "resnet18".into(), img_size: 64 }
+    }
+}
+
+/// Frames and labels [N, 6] (desk offset, handle position) from `s.episodes` expert episodes.
+fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> Result<(Vec<image::RgbImage>, Vec<[f64; 6]>)> {
+    let (mut frames, mut labels) = (Vec::new(), Vec::new());
+    for e in 0..s.episodes as u64 {
+        let placement = env.placement(SEED_BASE + e)?;
+        let view = views[e as usize % views.len()];
+        run_expert(env, &placement, horizon, |env, _| {
+            if env.steps % 5 == 0 {
+                frames.push(env.render(view)?);
+                let (d, h) = (env.placement.desk_offset, env.site_pos(env.handle_site));
+                labels.push([d[0], d[1], d[2], h[0], h[1], h[2]]);
+            }
+            Ok(())
+        })?;
+    }
+    Ok((frames, labels))
+}
+
+/// Trains the privileged encoder on renders at `image_size` from `views` and writes it to `out`; returns the final validation MSE (standardised units).
+pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &Settings) -> Result<f64> {
+    let mut env = Kitchen::new(image_size)?;
+    println!("[privileged] rendering {} expert episodes from views {:?}", s.episodes, views.iter().map(|v| v.name()).collect::<Vec<_>>());
+    let (frames, labels) = dataset(&mut env, views, horizon, s)?;
+    let model = ModelConfig { arch: s.arch.clone(), img_size: s.img_size, ..ModelConfig::default() };
+    let encoder = Encoder::random(&model, Device::Cpu, Pooling::Cls, 0)?;
+    let images = preprocess_frames(&encoder, &frames);
+    let y = super::bc::rows(&labels);
+    let (mean, std) = (y.mean_dim([0i64].as_slice(), true, Kind::Float), y.std_dim([0i64].as_slice(), true, true) + 1e-6);
+    let y = (y - &mean) / &std;
+    // The last 10% of the frames (whole episodes) are the validation split.
+    let n = frames.len() as i64;
+    let n_train = n * 9 / 10;
+    let head_vs = nn::VarStore::new(Device::Cpu);
+    let head = nn::linear(head_vs.root() / "head", encoder.config.embed_dim, 6, Default::default());
+    let mut opt = nn::Adam::default().build(encoder.var_store(), s.lr)?;
+    let mut head_opt = nn::Adam::default().build(&head_vs, s.lr)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0x7072_6976);
+    let bar = indicatif::ProgressBar::new(s.steps as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("privileged {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"));
+    for step in 1..=s.steps {
+        let idx: Vec<i64> = (0..s.batch.min(n_train)).map(|_| rng.gen_range(0..n_train)).collect();
+        let idx = Tensor::from_slice(&idx);
+        let pred = head.forward(&encoder.forward_train(&images.index_select(0, &idx)));
+        let loss = (pred - y.index_select(0, &idx)).square().mean(Kind::Float);
+        opt.zero_grad();
+        head_opt.zero_grad();
+        loss.backward();
+        opt.step();
+        head_opt.step();
+        if step % 50 == 0 {
+            bar.set_message(format!("loss {:.3}", loss.double_value(&[])));
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let val = Tensor::arange_start(n_train, n, (Kind::Int64, Device::Cpu));
+    let val_mse = tch::no_grad(|| (head.forward(&encoder.embed(&images.index_select(0, &val))) - y.index_select(0, &val)).square().mean(Kind::Float).double_value(&[]));
+    let source = [
+        ("control".to_owned(), serde_json::json!("privileged")),
+        ("labels".to_owned(), serde_json::json!("desk offset (3) + door-handle position (3), standardised")),
+        ("settings".to_owned(), serde_json::to_value(s)?),
+        ("views".to_owned(), serde_json::to_value(views)?),
+        ("render_size".to_owned(), serde_json::json!(image_size)),
+        ("frames".to_owned(), serde_json::json!(n)),
+        ("val_mse".to_owned(), serde_json::json!(val_mse)),
+    ];
+    let mut encoder = encoder;
+    encoder.config.source = source.into_iter().collect();
+    encoder.save(out)?;
+    println!("[privileged] {} frames, validation MSE {val_mse:.3} (standardised; 1.0 = predicting the mean) -> {}", n, out.display());
+    Ok(val_mse)
+}

@@ -1,32 +1,39 @@
 //! FrankaKitchen on real MuJoCo: the scene, the expert, the success rule,
-//! the shifts' pixels, BC fitting and the Figure-2 aggregation.
+//! the shifts' pixels, BC fitting and its randomness, the statistics and
+//! the report tables.
 
 use egossl::eval::bc::{rows, Inputs, Policy};
 use egossl::eval::expert::run_expert;
-use egossl::eval::kitchen::{is_success, Kitchen, Placement, View, HORIZON, SUCCESS_OPENING};
-use egossl::eval::protocol::RunResult;
-use egossl::eval::report::{figure2, markdown_table};
+use egossl::eval::kitchen::{episode_success, Kitchen, Placement, View, HORIZON, SUCCESS_OPENING};
+use egossl::eval::protocol::{EpisodeRecord, Evaluation, RunResult};
+use egossl::eval::report::{figure2, markdown_table, Count};
 use egossl::eval::shifts::{self, Baseline, Shift};
 use tch::Tensor;
 
 #[test]
-fn the_expert_opens_the_door_and_its_replay_fails_elsewhere() {
+fn the_expert_succeeds_within_the_50_step_horizon_and_its_replay_fails_elsewhere() {
     let mut env = Kitchen::new(64).unwrap();
+    assert_eq!(HORIZON, 50);
     assert!(env.door_opening().abs() < 1e-6, "door starts closed");
+    let mut wins = 0;
+    for seed in 0..100 {
+        let placement = env.placement(seed).unwrap();
+        assert!(placement.desk_offset.iter().all(|d| d.abs() <= 0.1) && env.data.ncon() <= 4, "seed {seed}: {placement:?}");
+        let ep = run_expert(&mut env, &placement, HORIZON, |_, _| Ok(())).unwrap();
+        wins += ep.success as usize;
+        assert!(ep.steps <= HORIZON);
+    }
+    assert!(wins >= 98, "the expert succeeded on only {wins} of 100 starts");
+    // Its actions from one start, replayed open loop with the desk elsewhere.
     let mut actions = Vec::new();
-    let a = Placement { kitchen_xy: [0.05, 0.035], arm_noise: [0.0; 7] };
+    let a = Placement::nominal();
     let ep = run_expert(&mut env, &a, HORIZON, |_, act| {
         actions.push(*act);
         Ok(())
     })
     .unwrap();
-    assert!(ep.success && env.door_opening() >= SUCCESS_OPENING, "expert failed: {ep:?}");
-    for seed in [3, 4] {
-        let ep = run_expert(&mut env, &Placement::sample(seed), HORIZON, |_, _| Ok(())).unwrap();
-        assert!(ep.success, "seed {seed}: {ep:?}");
-    }
-    // The same actions, open loop, with the kitchen elsewhere.
-    env.reset(&Placement { kitchen_xy: [-0.05, -0.035], arm_noise: [0.0; 7] });
+    assert!(ep.success, "expert failed: {ep:?}");
+    env.reset(&Placement { desk_offset: [0.0, 0.09, 0.06], arm_noise: [0.0; 9] });
     for act in &actions {
         env.step(act);
     }
@@ -34,15 +41,40 @@ fn the_expert_opens_the_door_and_its_replay_fails_elsewhere() {
 }
 
 #[test]
-fn success_is_decided_at_75_percent_of_the_goal() {
-    assert!(!is_success(0.329) && is_success(0.331) && (SUCCESS_OPENING - 0.33).abs() < 1e-12);
+fn success_needs_more_than_five_solved_steps_and_nothing_else_disturbed() {
+    // Hand-made door trajectories over the 0.374 m line: 4 steps fail, 6 succeed.
+    let solved = |door: &[f64]| door.iter().map(|d| *d > SUCCESS_OPENING).collect::<Vec<_>>();
+    assert!((SUCCESS_OPENING - 0.374).abs() < 1e-12);
+    assert!(!episode_success(solved(&[0.1, 0.3, 0.38, 0.4, 0.41, 0.42, 0.3])));
+    assert!(episode_success(solved(&[0.1, 0.38, 0.4, 0.41, 0.42, 0.43, 0.44])));
+    assert!(!episode_success(solved(&[0.38, 0.4, 0.41, 0.42, 0.43, 0.2])), "5 solved steps are not enough");
+    // `solved` on the simulator: the door past the line, and nothing else moved.
     let mut env = Kitchen::new(64).unwrap();
-    for (opening, expected) in [(0.32, false), (0.34, true)] {
+    for (door, expected) in [(0.37, false), (0.38, true)] {
         env.reset(&Placement::nominal());
-        env.data.qpos_mut()[19] = opening;
+        env.data.qpos_mut()[19] = door;
         env.data.forward();
-        assert_eq!(env.success(), expected, "door at {opening}");
+        assert_eq!(env.solved(), expected, "door at {door}");
     }
+    env.reset(&Placement::nominal());
+    env.data.qpos_mut()[19] = 0.42;
+    env.data.qpos_mut()[22] = -0.4; // microwave opened by 0.4 rad, more than 15% of its 2.094 rad range
+    env.data.forward();
+    assert!(!env.solved(), "a disturbed microwave must fail the step");
+    env.reset(&Placement::nominal());
+    env.data.qpos_mut()[19] = 0.42;
+    env.data.qpos_mut()[23] += 0.5; // kettle moved 0.5 m in x (more than 15% of 3 m)
+    env.data.forward();
+    assert!(!env.solved(), "a moved kettle must fail the step");
+    // Stepping counts solved steps and marks the 6th as the success.
+    env.reset(&Placement::nominal());
+    for step in 1..=7 {
+        env.data.qpos_mut()[19] = 0.43;
+        env.data.qvel_mut()[19] = 0.0;
+        env.step(&[0.0; 9]);
+        assert_eq!(env.success(), step >= 6, "after {step} solved steps");
+    }
+    assert_eq!(env.success_step, Some(6));
 }
 
 fn pixels(img: &image::RgbImage) -> Vec<[f32; 3]> {
@@ -145,82 +177,139 @@ fn bc_fine_tuning_trains_a_copy_of_the_encoder_with_the_policy() {
     assert!(before.iter().zip(weights(&encoder)).all(|((_, a), (_, b))| a.equal(&b)));
 }
 
+fn run(enc: &str, seed: u64, shift: Shift, eval_view: Option<View>, outcomes: &[bool]) -> RunResult {
+    let episodes = outcomes.iter().enumerate().map(|(i, &success)| EpisodeRecord { start: 20_000 + i as u64, success, steps: 50, success_step: None, max_opening: 0.0 }).collect();
+    let evaluations = vec![Evaluation { step: 1000, train_loss: 0.1, val_action_error: 0.1, val_successes: 3, val_episodes: 4 }];
+    RunResult { encoder: enc.into(), seed, demos: 5, view: View::Left, shift, eval_view, chosen_step: 1000, episodes, evaluations }
+}
+
+fn outcomes(k: usize, n: usize) -> Vec<bool> {
+    (0..n).map(|i| i < k).collect()
+}
+
 #[test]
-fn figure2_averages_demos_and_views_then_takes_mean_and_se_over_seeds() {
-    let r = |seed, demos, view, shift, s| RunResult { encoder: "dino".into(), seed, demos, view, shift, eval_view: None, curve: vec![(1000, s)], max_success: s };
+fn figure2_pools_episodes_into_k_of_n_with_wilson_intervals() {
     let results = vec![
-        r(0, 5, View::Left, Shift::None, 0.4),
-        r(0, 10, View::Left, Shift::None, 0.8),
-        r(1, 5, View::Left, Shift::None, 0.2),
-        r(1, 10, View::Left, Shift::None, 0.2),
-        r(0, 5, View::Left, Shift::Wood, 0.1),
-        r(0, 10, View::Left, Shift::Wood, 0.3),
-        r(1, 5, View::Left, Shift::Wood, 0.0),
-        r(1, 10, View::Left, Shift::Wood, 0.0),
+        run("dino", 0, Shift::None, None, &outcomes(1, 5)),
+        run("dino", 1, Shift::None, None, &outcomes(1, 5)),
+        run("dino", 0, Shift::Wood, None, &outcomes(0, 5)),
+        run("dino", 1, Shift::Wood, None, &outcomes(2, 5)),
+        run("dino", 0, Shift::None, Some(View::Front), &outcomes(5, 5)),
     ];
     let table = figure2(&results, &[Shift::None, Shift::Wood]);
     let cols = &table[0].1;
-    // none: seed means 0.6 and 0.2 -> mean 0.4, s.e. = sd / sqrt(2) = 0.28284 / 1.41421 = 0.2.
-    assert!((cols[0].1 - 0.4).abs() < 1e-12 && (cols[0].2 - 0.2).abs() < 1e-12, "{cols:?}");
-    // wood: 0.2 and 0.0 -> 0.1 +- 0.1; mean over shifts = wood alone.
-    assert!((cols[1].1 - 0.1).abs() < 1e-12 && (cols[1].2 - 0.1).abs() < 1e-12);
-    assert_eq!(cols[2].0, "mean_shifted");
-    assert!((cols[2].1 - 0.1).abs() < 1e-12);
+    // none pools both seeds (2/10) and leaves out the viewpoint run.
+    assert_eq!(cols[0], ("none".to_owned(), Count { k: 2, n: 10 }));
+    assert_eq!(cols[1], ("wood".to_owned(), Count { k: 2, n: 10 }));
+    assert_eq!(cols[2].0, "all_shifts");
+    // Wilson 95% for 2/10 by hand: centre (0.2 + 1.96^2/20) / (1 + 1.96^2/10) = 0.28326,
+    // half-width 1.96 / 1.38415 x sqrt(0.016 + 1.96^2/400) = 0.22658 -> (0.0567, 0.5098).
+    let (lo, hi) = cols[0].1.interval();
+    assert!((lo - 0.0567).abs() < 5e-4 && (hi - 0.5098).abs() < 5e-4, "({lo}, {hi})");
     let md = markdown_table(&table);
-    assert!(md.contains("| dino | 40.0 ± 20.0 | 10.0 ± 10.0 | 10.0 ± 10.0 |"), "{md}");
+    assert!(md.contains("| dino | 2/10 (20.0%, 5.7–51.0) | 2/10 (20.0%, 5.7–51.0) | 2/10 (20.0%, 5.7–51.0) |"), "{md}");
+    // Zero successes still print an interval, never a bare 0 ± 0.
+    assert_eq!(egossl::eval::stats::format_rate(0, 20), "0/20 (0.0%, 0.0–16.1)");
 }
 
 #[test]
-fn figure3_reads_the_last_evaluation_and_viewpoint_columns_average_other_views() {
+fn figure3_and_the_viewpoint_table_pool_their_conditions() {
     use egossl::eval::report::{figure3, viewpoint};
-    let r = |enc: &str, shift, eval_view, curve: Vec<(usize, f64)>| {
-        let max_success = curve.iter().map(|c| c.1).fold(0.0, f64::max);
-        RunResult { encoder: enc.into(), seed: 0, demos: 5, view: View::Left, shift, eval_view, curve, max_success }
-    };
     let results = vec![
-        r("dino", Shift::None, None, vec![(500, 0.75), (1000, 0.5)]),
-        r("dino", Shift::Wood, None, vec![(500, 0.5), (1000, 0.25)]),
-        r("dino", Shift::None, Some(View::Front), vec![(500, 0.0), (1000, 0.2)]),
-        r("dino", Shift::None, Some(View::Right), vec![(500, 0.4), (1000, 0.0)]),
-        r("dino_door_head1", Shift::None, None, vec![(500, 1.0), (1000, 0.75)]),
-        r("dino_door_head1", Shift::Wood, None, vec![(500, 0.0), (1000, 0.5)]),
-        r("dino_random_head2", Shift::None, None, vec![(500, 0.25), (1000, 0.0)]),
-        r("dino_random_head2", Shift::Wood, None, vec![(500, 0.25), (1000, 0.25)]),
-        r("mae", Shift::None, None, vec![(1000, 1.0)]),
-        r("mae", Shift::Wood, None, vec![(1000, 1.0)]),
+        run("dino", 0, Shift::None, None, &outcomes(3, 4)),
+        run("dino", 0, Shift::Wood, None, &outcomes(1, 4)),
+        run("dino", 0, Shift::None, Some(View::Front), &outcomes(1, 4)),
+        run("dino", 0, Shift::None, Some(View::Right), &outcomes(2, 4)),
+        run("dino_door_head1", 0, Shift::None, None, &outcomes(4, 4)),
+        run("dino_door_head1", 0, Shift::Wood, None, &outcomes(2, 4)),
+        run("dino_random_head2", 0, Shift::None, None, &outcomes(0, 4)),
+        run("dino_random_head2", 0, Shift::Wood, None, &outcomes(1, 4)),
+        run("mae", 0, Shift::None, None, &outcomes(4, 4)),
+        run("mae", 0, Shift::Wood, None, &outcomes(4, 4)),
     ];
     let fig3 = figure3(&results, &[Shift::None, Shift::Wood]);
-    let rows: Vec<(&str, Vec<f64>)> = fig3.iter().map(|(e, c)| (e.as_str(), c.iter().map(|c| c.1).collect())).collect();
-    // Final evaluation, not the maximum; mae has no masked variants, so it is not in Figure 3.
-    assert_eq!(rows, vec![("dino", vec![0.5, 0.25]), ("dino_door_head1", vec![0.75, 0.5]), ("dino_random_head2", vec![0.0, 0.25])]);
-    assert_eq!(fig3[0].1.iter().map(|c| c.0.as_str()).collect::<Vec<_>>(), ["none", "mean_shifted"]);
+    let rows: Vec<(&str, Vec<usize>)> = fig3.iter().map(|(e, c)| (e.as_str(), c.iter().map(|c| c.1.k).collect())).collect();
+    assert_eq!(rows, vec![("dino", vec![3, 1]), ("dino_door_head1", vec![4, 2]), ("dino_random_head2", vec![0, 1])]);
+    assert_eq!(fig3[0].1.iter().map(|c| c.0.as_str()).collect::<Vec<_>>(), ["none", "all_shifts"]);
     let views = viewpoint(&results);
-    let dino = &views.iter().find(|(e, _)| e == "dino").unwrap().1;
-    let cols: Vec<(&str, f64)> = dino.iter().map(|c| (c.0.as_str(), c.1)).collect();
-    // Max success: same view 0.75, front 0.2, right 0.4, their mean 0.3.
-    assert_eq!(cols.len(), 4);
-    for ((name, value), (want_name, want)) in cols.iter().zip([("same_view", 0.75), ("to_front", 0.2), ("to_right", 0.4), ("mean_viewpoint", 0.3)]) {
-        assert!(*name == want_name && (value - want).abs() < 1e-12, "{cols:?}");
-    }
-    // The viewpoint runs stay out of Figure 2's `none` column.
-    let fig2 = figure2(&results, &[Shift::None, Shift::Wood]);
-    assert_eq!(fig2[0].1[0].1, 0.75);
+    assert_eq!(views.len(), 1, "only dino has viewpoint runs");
+    let cols: Vec<(&str, usize, usize)> = views[0].1.iter().map(|c| (c.0.as_str(), c.1.k, c.1.n)).collect();
+    assert_eq!(cols, [("same_view", 3, 4), ("to_front", 1, 4), ("to_right", 2, 4), ("other_views", 3, 8)]);
+    // Masked variants stay out of Figure 2.
+    assert_eq!(figure2(&results, &[Shift::None]).iter().map(|r| r.0.as_str()).collect::<Vec<_>>(), ["dino", "mae"]);
 }
 
 #[test]
-fn the_summary_names_the_winner_and_its_binomial_uncertainty_for_one_seed() {
-    use egossl::eval::protocol::Protocol;
-    use egossl::eval::report::summary;
-    let p = Protocol { shifts: vec![Shift::None, Shift::Wood], ..Protocol::quick() };
-    let row = |name: &str, shifted: f64| (name.to_owned(), vec![("none".to_owned(), 1.0, 0.0), ("wood".to_owned(), shifted, 0.0), ("mean_shifted".to_owned(), shifted, 0.0)]);
-    let text = summary(&vec![row("b", 0.25), row("a", 0.5), row("a_door_head0", 1.0)], &p);
-    // 4 episodes x 1 shift x 1 demo count x 1 view: sqrt(0.5 * 0.5 / 4 + 0.25 * 0.75 / 4) = 0.3307.
-    assert!(text.contains("**a** wins with 50.0%") && text.contains("25.0 points above b (25.0%)"), "{text}");
-    assert!(text.contains("±33.1 points") && text.contains("not a clear win"), "{text}");
-    let tie = summary(&vec![row("b", 0.25), row("a", 0.25)], &p);
-    assert!(tie.contains("**b**, **a** tie at 25.0%") && tie.contains("does not pick a winner"), "{tie}");
-    let zero = summary(&vec![row("b", 0.0), row("a", 0.0)], &p);
-    assert!(zero.contains("cannot tell the encoders apart"), "{zero}");
+fn the_paired_bootstrap_follows_its_definition() {
+    use egossl::eval::stats::paired_bootstrap;
+    use std::collections::BTreeMap;
+    // a always wins where b loses: the difference is 1 in every resample.
+    let all = BTreeMap::from([(0, vec![(true, false); 20])]);
+    let p = paired_bootstrap(&all, 500).unwrap();
+    assert_eq!((p.diff, p.lo, p.hi, p.pairs), (1.0, 1.0, 1.0, 20));
+    // Equal outcomes on every pair: 0 with no spread, so nothing separates.
+    let same = BTreeMap::from([(0, vec![(true, true), (false, false), (true, true)])]);
+    let p = paired_bootstrap(&same, 500).unwrap();
+    assert_eq!((p.diff, p.lo, p.hi), (0.0, 0.0, 0.0));
+    assert!(!p.separates());
+    // 10 pairs a-only and 10 b-only: mean 0, a wide interval around it.
+    let mixed = BTreeMap::from([(0, [vec![(true, false); 10], vec![(false, true); 10]].concat())]);
+    let p = paired_bootstrap(&mixed, 2000).unwrap();
+    assert!(p.diff == 0.0 && p.lo < -0.2 && p.hi > 0.2 && !p.separates(), "{p:?}");
+}
+
+#[test]
+fn the_instrument_check_needs_the_state_ceiling_and_privileged_above_blind() {
+    use egossl::eval::report::{instrument_check, summary};
+    let base = |state: usize, privileged: usize| {
+        vec![
+            run("state", 0, Shift::None, None, &outcomes(state, 50)),
+            run("blind", 0, Shift::None, None, &outcomes(10, 50)),
+            run("privileged", 0, Shift::None, None, &outcomes(privileged, 50)),
+            run("dino", 0, Shift::None, None, &outcomes(20, 50)),
+            run("dino", 0, Shift::Wood, None, &outcomes(20, 20)),
+            run("mae", 0, Shift::None, None, &outcomes(20, 50)),
+            run("mae", 0, Shift::Wood, None, &outcomes(2, 20)),
+        ]
+    };
+    let (ok, why) = instrument_check(&base(46, 40));
+    assert!(ok, "{why}");
+    let (ok, why) = instrument_check(&base(44, 40));
+    assert!(!ok && why.contains("44/50") && why.contains("behaviour cloning"), "88% is below the 90% ceiling: {why}");
+    let (ok, why) = instrument_check(&base(46, 18));
+    assert!(!ok && why.contains("visual pathway"), "16 points over blind is below 20: {why}");
+    let text = summary(&base(46, 18));
+    assert!(text.starts_with("**Instrument check: failed"), "{text}");
+    // dino 20/20 vs mae 2/20 under shift, paired on the same starts: outside the noise.
+    let text = summary(&base(46, 40));
+    assert!(text.starts_with("**Instrument check: passed"), "{text}");
+    assert!(text.contains("**dino** leads") && text.contains("outside the noise"), "{text}");
+}
+
+#[test]
+fn two_cell_seeds_diverge_and_an_evaluation_clone_does_not_move_a_cell_s_stream() {
+    let x = Tensor::from_slice(&(0..24 * 12).map(|i| ((i * 7919) % 97) as f32 / 97.0).collect::<Vec<_>>()).view([24, 12]);
+    let targets: Vec<[f64; 9]> = (0..24).map(|i| std::array::from_fn(|j| ((i * 9 + j) as f64 * 0.37).sin() * 0.8)).collect();
+    let y = rows(&targets);
+    // eval_every = 5 < bc_steps = 20: the callback clones the policy (as an evaluation does) every 5 steps.
+    let losses = |seed: u64, clone_every: usize| {
+        let policy = Policy::new(12, seed);
+        let mut out = Vec::new();
+        policy
+            .fit(&Inputs::Frozen(x.shallow_clone()), &y, 20, 8, 1e-3, seed, |step, loss, p| {
+                if clone_every > 0 && step % clone_every == 0 {
+                    let _copy = p.try_clone()?;
+                    tch::manual_seed(0);
+                }
+                out.push(loss);
+                Ok(())
+            })
+            .unwrap();
+        out
+    };
+    let (a, b) = (losses(1, 5), losses(2, 5));
+    assert!(a[5..].iter().zip(&b[5..]).all(|(x, y)| x != y), "seeds 1 and 2 share losses after the first evaluation: {a:?} {b:?}");
+    assert_eq!(losses(1, 5), losses(1, 0), "cloning (and torch's global seed) changed a cell's minibatches");
 }
 
 #[test]
@@ -238,20 +327,53 @@ fn attention_top_mass_and_door_mass_follow_their_definitions() {
 }
 
 #[test]
-fn cached_demos_round_trip_and_a_corrupt_one_is_recorded_again() {
+fn cached_demos_keep_exact_frames_and_a_corrupt_one_is_recorded_again() {
     use egossl::eval::expert::{demo_dir, Demo};
     let dir = tempfile::tempdir().unwrap();
     let mut env = Kitchen::new(64).unwrap();
     let first = Demo::cached(&mut env, dir.path(), 7, &[View::Front], HORIZON).unwrap();
     assert!(first.episode.success);
     assert_eq!(first.frames[0].1.len(), first.actions.len());
+    assert_eq!(first.states.len(), first.actions.len());
     let loaded = Demo::load(&demo_dir(dir.path(), 7)).unwrap();
-    assert_eq!(loaded.actions.len(), first.actions.len());
     let max_diff = loaded.actions.iter().zip(&first.actions).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs())).fold(0.0, f64::max);
     assert!(max_diff < 1e-6, "actions changed on disk by {max_diff}");
-    assert_eq!(loaded.frames[0].1.len(), first.frames[0].1.len(), "every frame decodes back");
-    std::fs::write(demo_dir(dir.path(), 7).join("front.mp4"), b"not a video").unwrap();
+    // Lossless: the frame BC trains on is the frame the renderer gave, pixel for pixel.
+    assert!(loaded.frames[0].1 == first.frames[0].1, "stored frames differ from the rendered ones");
+    // The door opening in the task state follows the episode.
+    assert!(loaded.states.last().unwrap()[3] > 0.3 && loaded.states[0][3].abs() < 1e-3);
+    std::fs::write(demo_dir(dir.path(), 7).join("front").join("003.png"), b"not a png").unwrap();
     let again = Demo::cached(&mut env, dir.path(), 7, &[View::Front], HORIZON).unwrap();
     assert_eq!(again.actions.len(), first.actions.len(), "the corrupt demo was not re-recorded");
     assert!(Demo::load(&demo_dir(dir.path(), 7)).is_ok());
+}
+
+#[test]
+fn eval_overrides_out_of_range_are_errors_naming_the_field() {
+    for (flag, value, field) in [("--episodes", "0", "episodes"), ("--shift-episodes", "0", "shift_episodes"), ("--bc-steps", "0", "bc_steps"), ("--val-episodes", "0", "val_episodes")] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_egossl"))
+            .args(["eval", "--controls", "blind", "--out", dir.path().to_str().unwrap(), "--demos", dir.path().join("demos").to_str().unwrap(), flag, value])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(&format!("protocol field `{field}`")), "{flag} {value}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+        assert!(!dir.path().join("demos").exists(), "{flag} {value}: demos were recorded before the check");
+    }
+}
+
+#[test]
+fn the_state_control_reaches_the_calibration_ceiling_on_a_small_grid() {
+    use egossl::eval::bc::{Control, Representation};
+    use egossl::eval::protocol::{run, Protocol};
+    // The quick protocol's BC (100 demos, 10000 steps), unshifted only: `state` never renders, so this is physics and a small MLP.
+    let p = Protocol { shifts: vec![Shift::None], ..Protocol::quick() };
+    let dir = tempfile::tempdir().unwrap();
+    let reps = vec![("state".to_owned(), Representation::Control(Control::State))];
+    let results = run(&reps, &p, &dir.path().join("demos"), &dir.path().join("eval"), 2, false).unwrap();
+    let k: usize = results.iter().map(|r| r.successes()).sum();
+    let n: usize = results.iter().map(|r| r.episodes.len()).sum();
+    assert_eq!(n, 50);
+    assert!(k >= 45, "the state oracle reached only {k}/{n}: the probe's behaviour cloning falls short of 90%");
 }

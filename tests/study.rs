@@ -41,12 +41,19 @@ set = [{TINY}]
 name = "random_vit"
 random_like = "dino"
 
+[[encoder]]
+name = "blind"
+control = "blind"
+
 [eval]
 protocol = "quick"
 demo_counts = [1]
+val_demos = 1
 bc_steps = 20
 eval_every = 10
+val_episodes = 1
 episodes = 1
+shift_episodes = 1
 horizon = 25
 image_size = 64
 shifts = ["none", "wood"]
@@ -120,14 +127,20 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     // What the results hold, and the report drawn from them.
     let (p, results) = report::load_results(&study.join("eval/results.json")).unwrap();
     let encoders: Vec<&str> = results.iter().map(|r| r.encoder.as_str()).collect();
-    for name in ["dino", "mae", "random_vit"] {
+    for name in ["dino", "mae", "random_vit", "blind"] {
         assert!(encoders.contains(&name), "{name} missing from {encoders:?}");
     }
     assert!(encoders.iter().any(|e| e.starts_with("dino_door_head")) && encoders.iter().any(|e| e.starts_with("dino_random_head")), "{encoders:?}");
-    // 5 encoders x (2 shifts + 1 other view), each with evaluations at BC steps 10 and 20.
-    assert_eq!(results.len(), 5 * 3);
-    assert!(results.iter().all(|r| r.curve.iter().map(|c| c.0).collect::<Vec<_>>() == [10, 20]));
-    assert_eq!(results.iter().filter(|r| r.eval_view == Some(egossl::eval::kitchen::View::Front)).count(), 5);
+    // 6 rows x (2 shifts + 1 other view), each with evaluations at BC steps 10 and 20, one test episode each.
+    assert_eq!(results.len(), 6 * 3);
+    assert!(results.iter().all(|r| r.evaluations.iter().map(|e| e.step).collect::<Vec<_>>() == [10, 20]));
+    assert!(results.iter().all(|r| r.episodes.len() == 1 && [10, 20].contains(&r.chosen_step)));
+    assert_eq!(results.iter().filter(|r| r.eval_view == Some(egossl::eval::kitchen::View::Front)).count(), 6);
+    // The checkpoint is chosen on validation: the test start seeds are never among the validation ones.
+    assert!(results.iter().all(|r| r.episodes.iter().all(|e| e.start >= egossl::eval::protocol::TEST_SEED_BASE)));
+    // Each cell logged its BC loss and validation numbers.
+    let log = std::fs::read_to_string(study.join("eval/logs/blind__seed0__demos1__left/log.jsonl")).unwrap();
+    assert!(log.contains("bc/loss") && log.contains("val/success") && log.contains("val/action_error"), "{log}");
     let md = std::fs::read_to_string(study.join("report.md")).unwrap();
     assert!(md.contains(&report::markdown_table(&report::figure2(&results, &p.shifts))), "report.md lacks the Figure-2 table of results.json:\n{md}");
     assert!(md.contains(&report::markdown_table(&report::figure3(&results, &p.shifts))));
@@ -157,7 +170,28 @@ fn a_bad_study_file_names_the_field_and_line() {
     assert!(e.contains("s.toml:10") && e.contains("encoder[0].set") && e.contains("run folder"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipy = \"r.toml\"\n\n[eval]\n"));
     assert!(e.contains("s.toml:9") && e.contains("recipy"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"floor\"\ncontrol = \"blind\"\n\n[eval]\n"));
+    assert!(e.contains("s.toml:8") && e.contains("encoder[0].name") && e.contains("named after it"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\ncontrol = \"oracle\"\n\n[eval]\n"));
+    assert!(e.contains("unknown control `oracle`"), "{e}");
+    for (field, value) in [("image_size", "0"), ("batch_size", "-5"), ("horizon", "99999999"), ("episodes", "0"), ("shift_episodes", "0")] {
+        let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\n{field} = {value}\n"));
+        assert!(e.contains(&format!("eval.{field}")), "{field} = {value}: {e}");
+    }
     let ok = Study::parse(Path::new("s.toml"), &format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nprotocol = \"r3m\"\nepisodes = 7\n")).unwrap();
     assert_eq!((ok.protocol.episodes, ok.protocol.bc_steps, ok.protocol.name.as_str()), (7, 20000, "r3m"));
     assert_eq!(ok.dir, Path::new("studies/s"));
+}
+
+#[test]
+fn the_shipped_studies_parse_and_the_demo_study_is_sized_to_answer() {
+    for file in ["recipes/study_demo.toml", "recipes/study_ego4d.toml"] {
+        let study = Study::load(Path::new(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        let names: Vec<&str> = study.spec.encoders.iter().map(|e| e.name.as_str()).collect();
+        for control in ["state", "blind", "pixels", "privileged"] {
+            assert!(names.contains(&control), "{file} lacks the `{control}` control: {names:?}");
+        }
+    }
+    let p = Study::load(Path::new("recipes/study_demo.toml")).unwrap().protocol;
+    assert!(p.episodes >= 50 && p.shift_episodes >= 20 && p.shifts.len() == 8, "{p:?}");
 }

@@ -405,6 +405,8 @@ fn load_scene(xml: &Path) -> Result<MjModel> {
     use mujoco_rs::wrappers::mj_editing::MjtBuiltin;
     use mujoco_rs::wrappers::mj_model::{MjtTexture, MjtTextureRoleBase};
     let mut spec = MjSpec::from_xml(xml).map_err(|e| anyhow!("{}: {e}", xml.display()))?;
+    let meshdir = xml.parent().unwrap_or(Path::new(".")).join("../franka_assets/meshes");
+    super::meshes::simplify_visual_meshes(&mut spec, &meshdir)?;
     spec.add_texture()
         .with_name(super::shifts::TILE_MATERIAL)
         .with_type(MjtTexture::mjTEXTURE_CUBE)

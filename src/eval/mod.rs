@@ -12,3 +12,4 @@ pub mod rollouts;
 pub mod shifts;
 pub mod stats;
 pub mod privileged;
+pub mod meshes;

@@ -93,11 +93,13 @@ impl Protocol {
         }
     }
 
-    /// CPU-sized (the demo study in under an hour): 1 seed, 25 demos, the
-    /// left view, 2000 BC steps evaluated every 500 on 10 validation
-    /// episodes, 50 unshifted test episodes and 20 per shift, frames at 128.
+    /// CPU-sized: 1 seed, 100 demos, the left view, 10000 BC steps
+    /// evaluated every 2500 on 10 validation episodes, 50 unshifted test
+    /// episodes and 20 per shift, frames at 128. 100 demos and 10000 steps,
+    /// not R3M's 25 and 20000: with 25 demos the `state` control stays near
+    /// 80% (docs/EVAL.md), below the calibration ceiling.
     pub fn quick() -> Self {
-        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![25], views: vec![View::Left], bc_steps: 2000, eval_every: 500, val_episodes: 10, episodes: 50, shift_episodes: 20, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
+        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![100], views: vec![View::Left], bc_steps: 10000, eval_every: 2500, val_episodes: 10, episodes: 50, shift_episodes: 20, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
     }
 
     pub fn by_name(name: &str) -> Result<Self> {
@@ -377,7 +379,9 @@ fn cell_file(out: &Path, name: &str) -> PathBuf {
 
 fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)], p: &Protocol, demo_root: &Path, out: &Path, progress: bool) -> Result<Vec<RunResult>> {
     let max_demos = p.demo_counts.iter().copied().max().unwrap_or(0);
-    let demos = DemoSet::collect(env, demo_root, &p.views, p.horizon, max_demos, p.val_demos)?;
+    // Demos render the views only when some representation reads frames.
+    let views: &[View] = if reps.iter().any(|(_, r)| r.needs_frames()) { &p.views } else { &[] };
+    let demos = DemoSet::collect(env, demo_root, views, p.horizon, max_demos, p.val_demos)?;
     let cells: Vec<(usize, u64, usize, View)> = (0..reps.len())
         .flat_map(|e| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (e, s, d, v)))))
         .collect();

@@ -377,3 +377,28 @@ fn the_state_control_reaches_the_calibration_ceiling_on_a_small_grid() {
     assert_eq!(n, 50);
     assert!(k >= 45, "the state oracle reached only {k}/{n}: the probe's behaviour cloning falls short of 90%");
 }
+
+#[test]
+fn clustered_visual_meshes_keep_their_shape_with_far_fewer_triangles() {
+    use egossl::eval::meshes::{cluster, read_stl, CELLS};
+    let scene = egossl::eval::kitchen::scene_xml().unwrap();
+    let stl = scene.parent().unwrap().join("../franka_assets/meshes/visual/link0.stl");
+    let triangles = read_stl(&stl).unwrap();
+    let (verts, faces) = cluster(&triangles, CELLS);
+    assert!(triangles.len() > 10_000, "{} triangles in link0", triangles.len());
+    assert!(faces.len() / 3 * 4 < triangles.len(), "{} -> {} triangles", triangles.len(), faces.len() / 3);
+    assert!(faces.iter().all(|&f| f >= 0 && (f as usize) < verts.len() / 3));
+    // The bounding box moves by less than one grid cell on every side.
+    let bbox = |pts: &mut dyn Iterator<Item = [f32; 3]>| {
+        pts.fold(([f32::MAX; 3], [f32::MIN; 3]), |(lo, hi), p| (std::array::from_fn(|a| lo[a].min(p[a])), std::array::from_fn(|a| hi[a].max(p[a]))))
+    };
+    let (lo0, hi0) = bbox(&mut triangles.iter().flat_map(|t| [[t[0], t[1], t[2]], [t[3], t[4], t[5]], [t[6], t[7], t[8]]]));
+    let (lo1, hi1) = bbox(&mut verts.chunks(3).map(|v| [v[0], v[1], v[2]]));
+    let cell = (0..3).map(|a| hi0[a] - lo0[a]).fold(0.0f32, f32::max) / CELLS;
+    for a in 0..3 {
+        assert!((lo0[a] - lo1[a]).abs() <= cell && (hi0[a] - hi1[a]).abs() <= cell, "axis {a}: {lo0:?}..{hi0:?} vs {lo1:?}..{hi1:?}");
+    }
+    // A single triangle much larger than a cell survives unchanged.
+    let (v, f) = cluster(&[[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]], CELLS);
+    assert_eq!((v.len(), f), (9, vec![0, 1, 2]));
+}

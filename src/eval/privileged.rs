@@ -38,7 +38,7 @@ pub struct Settings {
 
 impl Default for Settings {
     fn default() -> Self {
-        Self { episodes: 200, steps: 1500, batch: 32, lr: 1e-3, arch: "resnet18".into(), img_size: 64 }
+        Self { episodes: 200, steps: 1000, batch: 32, lr: 1e-3, arch: "resnet18".into(), img_size: 64 }
     }
 }
 

@@ -196,7 +196,7 @@ enum Command {
         /// (privileged trains its encoder into OUT/privileged first when it is not there).
         #[arg(long, num_args = 1..)]
         controls: Vec<String>,
-        /// quick (CPU: 1 seed, 5 demos, left view, 1000 BC steps, 4 episodes per shift) or r3m (the full grid).
+        /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 50 test episodes + 20 per shift) or r3m (the full grid).
         #[arg(long, default_value = "quick")]
         protocol: String,
         /// Results folder (results.json, report.md, figure2.png, cells/).
@@ -369,6 +369,20 @@ enum BenchCommand {
         #[arg(long, default_value_t = 224)]
         size: u32,
     },
+    /// Closed-loop FrankaKitchen env steps/s (render + representation + policy + physics) at the quick protocol's settings.
+    Rollouts {
+        /// A run, checkpoint or encoder folder; without it, a random-init ViT-Tiny/16 at 64 px (the demo's architecture).
+        source: Option<PathBuf>,
+        /// A control instead of an encoder: state, blind, pixels.
+        #[arg(long, value_enum)]
+        control: Option<egossl::eval::bc::Control>,
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        #[arg(long, default_value_t = 128)]
+        image_size: usize,
+        #[arg(long)]
+        workers: Option<usize>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -419,6 +433,19 @@ fn main() -> Result<()> {
             let r = Recipe::load(&recipe, &set)?;
             print!("{}", r.to_toml());
             eprintln!("{}: ok", recipe.display());
+        }
+        Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers } } => {
+            use egossl::eval::bc::Representation;
+            let (rep, name) = match (control, &source) {
+                (Some(c), _) => (Representation::Control(c), c.name().to_owned()),
+                (None, Some(s)) => (Representation::Encoder(Encoder::load(s, tch::Device::Cpu, Network::Teacher, None)?), encoder_name(s)),
+                (None, None) => {
+                    let model = egossl::config::ModelConfig { arch: "vit_tiny".into(), img_size: 64, ..Default::default() };
+                    (Representation::Encoder(Encoder::random(&model, tch::Device::Cpu, egossl::export::Pooling::Cls, 0)?), "random vit_tiny/16 at 64 px".to_owned())
+                }
+            };
+            let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
+            egossl::bench::rollouts(rep, &name, image_size, egossl::eval::kitchen::HORIZON, episodes, workers)?;
         }
         Command::Bench { command: BenchCommand::Loader { manifest, objective, batch_size, workers, batches, size } } => {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
@@ -525,8 +552,9 @@ fn demo(dir: &Path) -> Result<()> {
     for label in ["colour", "table", "shape"] {
         probe(&run, &ProbeSource::Objects { dir: objects.clone(), zoom: 1.0, label: label.into() }, Pooling::Cls, Network::Teacher)?;
     }
-    println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init");
-    eval_command(&[run], &[], &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
+    println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init, with the state / blind / privileged controls");
+    let controls = ["state", "blind", "privileged"].map(String::from);
+    eval_command(&[run], &controls, &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
     Ok(())
 }
 

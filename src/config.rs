@@ -409,9 +409,9 @@ impl Recipe {
     fn validate(&self, src: &Source) -> Result<(), RecipeError> {
         src.check(!self.run.name.trim().is_empty(), "run.name", "must not be empty")?;
         src.check(
-            !self.run.name.contains(['/', '\\']),
+            crate::util::is_safe_name(&self.run.name),
             "run.name",
-            "must be a plain folder name (no slashes)",
+            "must be a plain folder name: letters, digits, `_`, `-`, `.`, and not `.` or `..`",
         )?;
         src.check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
         src.check(["fp32", "fp16", "bf16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16, bf16")?;
@@ -446,6 +446,7 @@ impl Recipe {
             _ => self.validate_r3m(src)?,
         }
         src.check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
+        src.check(self.checkpoint.every_steps >= 1, "checkpoint.every_steps", "must be at least 1")?;
         src.check(self.log.every_steps >= 1, "log.every_steps", "must be at least 1")?;
         Ok(())
     }

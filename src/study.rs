@@ -170,6 +170,9 @@ impl Study {
     pub fn parse(file: &Path, text: &str) -> Result<Self, RecipeError> {
         let error = |line: Option<usize>, field: &str, message: String| RecipeError { file: file.to_owned(), line, field: Some(field.to_owned()), message };
         let spec: StudyFile = toml::from_str(text).map_err(|e| RecipeError { file: file.to_owned(), line: e.span().map(|s| line_of_offset(text, s.start)), field: None, message: e.message().to_owned() })?;
+        if !crate::util::is_safe_name(&spec.study.name) {
+            return Err(error(crate::config::find_key_line(text, "study.name"), "study.name", format!("`{}`: a plain folder name (letters, digits, `_`, `-`, `.`; not `.` or `..`)", spec.study.name)));
+        }
         let mut names: Vec<&str> = Vec::new();
         for (i, enc) in spec.encoders.iter().enumerate() {
             let field = |key: &str| format!("encoder[{i}].{key}");

@@ -1,4 +1,4 @@
-//! Small shared helpers: crash-safe file writes.
+//! Small shared helpers: crash-safe file writes, names that may become paths.
 
 use std::io::Write;
 use std::path::Path;
@@ -34,4 +34,9 @@ pub fn fsync_file(path: &Path) -> Result<()> {
 pub fn fsync_dir(dir: &Path) -> Result<()> {
     std::fs::File::open(dir)?.sync_all()?;
     Ok(())
+}
+
+/// A name that may become one path component: `[A-Za-z0-9_.-]+`, not `.` or `..`.
+pub fn is_safe_name(name: &str) -> bool {
+    !name.is_empty() && name != "." && name != ".." && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
 }

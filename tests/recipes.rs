@@ -157,3 +157,16 @@ fn shipped_recipes_parse_apart_from_their_data() {
         Recipe::parse(&path, &text, &[set]).unwrap_or_else(|e| panic!("{e}"));
     }
 }
+
+#[test]
+fn a_zero_checkpoint_interval_and_run_names_that_escape_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "");
+    let e = parse(&text, &["checkpoint.every_steps=0"]).unwrap_err().to_string();
+    assert!(e.contains("checkpoint.every_steps") && e.contains("at least 1"), "{e}");
+    for name in ["..", ".", "a/b", "../x", ""] {
+        let e = parse(&text, &[&format!("run.name=\"{name}\"")]).unwrap_err().to_string();
+        assert!(e.contains("run.name"), "run.name = {name:?}: {e}");
+    }
+    assert!(parse(&text, &["run.name=\"dino_v1.2-a\""]).is_ok());
+}

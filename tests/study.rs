@@ -170,6 +170,8 @@ fn a_bad_study_file_names_the_field_and_line() {
     assert!(e.contains("s.toml:10") && e.contains("encoder[0].set") && e.contains("run folder"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipy = \"r.toml\"\n\n[eval]\n"));
     assert!(e.contains("s.toml:9") && e.contains("recipy"), "{e}");
+    let e = err("[study]\nname = \"../../x\"\n\n[data]\nmanifest = \"m.jsonl\"\n\n[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\n");
+    assert!(e.contains("s.toml:2") && e.contains("study.name"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"floor\"\ncontrol = \"blind\"\n\n[eval]\n"));
     assert!(e.contains("s.toml:8") && e.contains("encoder[0].name") && e.contains("named after it"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\ncontrol = \"oracle\"\n\n[eval]\n"));

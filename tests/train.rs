@@ -99,7 +99,7 @@ fn assert_resume_is_exact(extra: &[&str]) {
     }
     // The final weights agree too.
     let wa = checkpoint::load(&straight.final_checkpoint.unwrap()).unwrap().weights;
-    let wb = checkpoint::load(&second.final_checkpoint.unwrap()).unwrap().weights;
+    let wb = checkpoint::load(second.final_checkpoint.as_ref().unwrap()).unwrap().weights;
     for (k, t) in &wa {
         let diff = (t - &wb[k]).abs().max().double_value(&[]);
         assert!(diff < 1e-5, "{k}: {diff}");
@@ -108,6 +108,17 @@ fn assert_resume_is_exact(extra: &[&str]) {
     let ckpts: Vec<PathBuf> = std::fs::read_dir(second.run_dir.join("ckpt")).unwrap().flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
     assert!(ckpts.len() <= 3, "{ckpts:?}");
     assert!(second.run_dir.join("recipe.toml").is_file());
+
+    // Resuming the finished run (a requeued job that always passes --resume) trains nothing and changes nothing.
+    let final_meta = std::fs::read_to_string(second.final_checkpoint.as_ref().unwrap().join("meta.json")).unwrap();
+    let log_before = std::fs::read_to_string(second.run_dir.join("log.jsonl")).unwrap();
+    let third = train(&r, &TrainOptions { resume: Some(second.run_dir.clone()), ..quiet() }).unwrap();
+    assert_eq!(third.steps, straight.steps);
+    assert_eq!(third.final_checkpoint, second.final_checkpoint);
+    assert_eq!(std::fs::read_to_string(third.final_checkpoint.as_ref().unwrap().join("meta.json")).unwrap(), final_meta);
+    assert!(!final_meta.contains("null"), "{final_meta}");
+    assert_eq!(std::fs::read_to_string(second.run_dir.join("log.jsonl")).unwrap(), log_before);
+    assert!(checkpoint::load(&checkpoint::resolve(&second.run_dir).unwrap()).is_ok());
 }
 
 #[test]

@@ -156,6 +156,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     let mut step = 0u64;
     let mut samples_seen = 0u64;
     let mut last_good: Option<PathBuf> = None;
+    let mut resumed_loss = f64::NAN;
     if let Some(resume) = &opts.resume {
         let ckpt = checkpoint::load(&checkpoint::resolve(resume)?)?;
         checkpoint::restore_stores(&objective.stores(), &ckpt.weights)?;
@@ -166,6 +167,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         }
         step = ckpt.meta.step;
         samples_seen = ckpt.meta.samples_seen;
+        resumed_loss = ckpt.meta.loss;
         eprintln!("resumed from {} at step {step}", ckpt.dir.display());
         last_good = Some(ckpt.dir);
     }
@@ -188,7 +190,12 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     let started = Instant::now();
     let wait_at_start = loader.stats.wait();
     let steps_at_start = step;
-    let mut last_loss = f64::NAN;
+    // A resumed run that had already finished trains nothing and keeps its final checkpoint as it is.
+    let already_finished = opts.resume.is_some() && step >= total_steps;
+    if already_finished && is_main {
+        eprintln!("the run already finished at step {step} of {total_steps}: nothing to train, the final checkpoint is kept as it is");
+    }
+    let mut last_loss = resumed_loss;
     let mut interrupted = false;
     let save = |objective: &dyn Objective, optimizer: &AdamW, scaler: &Option<amp::LossScaler>, step: u64, loss: f64, samples_seen: u64| -> Result<PathBuf> {
         let meta = CheckpointMeta {
@@ -307,7 +314,9 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         }
     }
     bar.finish_and_clear();
-    let final_checkpoint = if is_main && (interrupted || step == total_steps) {
+    let final_checkpoint = if already_finished {
+        last_good.clone()
+    } else if is_main && (interrupted || step == total_steps) {
         let path = save(&*objective, &optimizer, &scaler, step, last_loss, samples_seen)?;
         if !interrupted {
             let name = path.file_name().expect("named").to_string_lossy().to_string();

@@ -215,7 +215,7 @@ pub fn comparisons(results: &[RunResult]) -> String {
     for (i, a) in rows.iter().enumerate() {
         for b in &rows[i + 1..] {
             let cell = |select: &dyn Fn(&RunResult) -> bool| match compare(results, a, b, select) {
-                Some(p) => format!("{}{}", format_paired(&p), if p.separates() { "" } else { ": within the noise" }),
+                Some(p) => format!("{}: {}", format_paired(&p), if p.separates() { "outside the noise" } else { "within the noise" }),
                 None => "no shared episodes".into(),
             };
             md.push_str(&format!("| {a} vs {b} | {} | {} |\n", cell(&unshifted), cell(&shifted)));
@@ -253,10 +253,13 @@ pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
     use plotters::prelude::*;
     let Some((_, first)) = table.first() else { return Ok(()) };
     let groups = first.len();
-    let root = BitMapBackend::new(path, (110 * groups as u32 + 260, 460)).into_drawing_area();
+    let legend_width = 150;
+    let root = BitMapBackend::new(path, (110 * groups as u32 + 110 + legend_width, 460)).into_drawing_area();
     root.fill(&WHITE)?;
+    // The legend gets its own strip on the right, so it never covers a bar.
+    let (plot, legend) = root.split_horizontally(110 * groups as u32 + 110);
     let labels: Vec<String> = first.iter().map(|c| c.0.clone()).collect();
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(&plot)
         .caption(title, ("sans-serif", 18))
         .margin(12)
         .x_label_area_size(36)
@@ -269,6 +272,7 @@ pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
         .y_max_light_lines(0)
         .light_line_style(WHITE)
         .bold_line_style(BLACK.mix(0.12))
+        .y_label_formatter(&|y| format!("{y:.0}"))
         .x_labels(groups * 2 + 1)
         .x_label_formatter(&|x| {
             let g = (x - 0.5).round();
@@ -284,15 +288,17 @@ pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
             let x0 = g as f64 + 0.1 + i as f64 * width;
             Rectangle::new([(x0, 0.0), (x0 + width * 0.92, 100.0 * c.rate())], colour.filled())
         });
-        chart.draw_series(bars)?.label(row.clone()).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled()));
+        chart.draw_series(bars)?;
         let errors = cols.iter().enumerate().filter(|(_, (_, c))| c.n > 0).map(|(g, (_, c))| {
             let x = g as f64 + 0.1 + (i as f64 + 0.46) * width;
             let (lo, hi) = c.interval();
             PathElement::new(vec![(x, 100.0 * lo), (x, 100.0 * hi)], BLACK.stroke_width(1))
         });
         chart.draw_series(errors)?;
+        let y = 50 + 22 * i as i32;
+        legend.draw(&Rectangle::new([(8, y - 6), (20, y + 6)], colour.filled()))?;
+        legend.draw(&Text::new(row.clone(), (26, y - 7), ("sans-serif", 13)))?;
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.85)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
     root.present()?;
     Ok(())
 }

@@ -54,7 +54,6 @@ eval_every = 10
 val_episodes = 1
 episodes = 1
 shift_episodes = 1
-horizon = 25
 image_size = 64
 shifts = ["none", "wood"]
 viewpoint_views = ["front"]

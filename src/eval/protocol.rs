@@ -303,10 +303,11 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
     let mut loss_sum = (0.0, 0usize);
     policy.fit(&inputs, &y, p.bc_steps, p.batch_size, p.lr, seed, |step, loss, policy| {
         loss_sum = (loss_sum.0 + loss, loss_sum.1 + 1);
-        if step % 50 == 0 {
-            log.scalars(step as u64, &BTreeMap::from([("bc/loss".to_owned(), loss)]))?;
-        }
-        if step % p.eval_every != 0 && step != p.bc_steps {
+        let evaluate = step % p.eval_every == 0 || step == p.bc_steps;
+        if !evaluate {
+            if step % 50 == 0 {
+                log.scalars(step as u64, &BTreeMap::from([("bc/loss".to_owned(), loss)]))?;
+            }
             return Ok(());
         }
         let val_action_error = held_out.as_ref().map(|(x, y)| policy.action_error(x, y)).unwrap_or(f64::NAN);
@@ -314,7 +315,8 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
         let val_successes = episodes.iter().filter(|e| e.success).count();
         let evaluation = Evaluation { step, train_loss: loss_sum.0 / loss_sum.1.max(1) as f64, val_action_error, val_successes, val_episodes: p.val_episodes };
         loss_sum = (0.0, 0);
-        log.scalars(step as u64, &BTreeMap::from([("val/action_error".to_owned(), val_action_error), ("val/success".to_owned(), val_successes as f64 / p.val_episodes as f64)]))?;
+        let values = [("bc/loss", loss), ("val/action_error", val_action_error), ("val/success", val_successes as f64 / p.val_episodes as f64)];
+        log.scalars(step as u64, &values.into_iter().map(|(k, v)| (k.to_owned(), v)).collect())?;
         let better = match &best {
             None => true,
             Some((_, error, ..)) => {

@@ -310,6 +310,14 @@ fn two_cell_seeds_diverge_and_an_evaluation_clone_does_not_move_a_cell_s_stream(
     let (a, b) = (losses(1, 5), losses(2, 5));
     assert!(a[5..].iter().zip(&b[5..]).all(|(x, y)| x != y), "seeds 1 and 2 share losses after the first evaluation: {a:?} {b:?}");
     assert_eq!(losses(1, 5), losses(1, 0), "cloning (and torch's global seed) changed a cell's minibatches");
+    // The initial policy is a function of its seed alone, whatever torch's global generator holds.
+    let weights = |global: i64| {
+        tch::manual_seed(global);
+        let p = Policy::new(12, 3);
+        let out = p.forward(&x, false);
+        Vec::<f32>::try_from(out.flatten(0, -1)).unwrap()
+    };
+    assert_eq!(weights(5), weights(6), "Policy::new drew from torch's global generator");
 }
 
 #[test]

@@ -170,7 +170,8 @@ impl Policy {
     fn zeros(input: i64) -> Self {
         let vs = nn::VarStore::new(Device::Cpu);
         let p = vs.root();
-        let norm = nn::batch_norm1d(&p / "norm", input, Default::default());
+        // PyTorch's BatchNorm1d starts at weight 1, bias 0 (tch's default draws the weight from torch's global generator).
+        let norm = nn::batch_norm1d(&p / "norm", input, nn::BatchNormConfig { ws_init: nn::Init::Const(1.0), ..Default::default() });
         let zero = nn::LinearConfig { ws_init: nn::Init::Const(0.0), bs_init: Some(nn::Init::Const(0.0)), bias: true };
         let layers = vec![nn::linear(&p / "fc1", input, 256, zero), nn::linear(&p / "fc2", 256, 256, zero), nn::linear(&p / "out", 256, 9, zero)];
         Self { input, vs, norm, layers }

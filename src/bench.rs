@@ -48,8 +48,8 @@ pub fn loader(manifest: &Path, objective: &str, batch_size: usize, workers: usiz
 
 /// Closed-loop env steps/s of the rollout pool at a protocol's settings:
 /// `episodes` unshifted episodes of a fresh (untrained) BC policy on `rep`,
-/// each the full horizon (an untrained policy does not succeed), on `workers` threads.
-pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: usize, horizon: usize, episodes: usize, workers: usize) -> Result<()> {
+/// each the full horizon (an untrained policy does not succeed), on `workers` threads of `lanes` lock-step environments.
+pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: usize, horizon: usize, episodes: usize, workers: usize, lanes: usize) -> Result<()> {
     use crate::eval::bc::Policy;
     use crate::eval::kitchen::View;
     use crate::eval::rollouts::{RolloutPool, Task};
@@ -63,11 +63,11 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
     let policy = Policy::new(width, 0);
     let tasks: Vec<Task> = (0..episodes as u64).map(|e| Task { shift: Shift::None, view: View::Left, seed: 90_000 + e }).collect();
     let (steps, secs) = std::thread::scope(|scope| -> Result<(usize, f64)> {
-        let pool = RolloutPool::start(scope, workers, image_size)?;
+        let pool = RolloutPool::start(scope, workers, lanes, image_size)?;
         let t = Instant::now();
         let done = pool.run(&rep, &policy, tasks, horizon)?;
         Ok((done.iter().map(|e| e.steps).sum(), t.elapsed().as_secs_f64()))
     })?;
-    println!("rollouts {name}: {episodes} episodes, {steps} env steps, {workers} workers, render {image_size} px: {:.1} env steps/s", steps as f64 / secs);
+    println!("rollouts {name}: {episodes} episodes, {steps} env steps, {workers} workers x {lanes} lanes, render {image_size} px: {:.1} env steps/s", steps as f64 / secs);
     Ok(())
 }

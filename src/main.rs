@@ -382,10 +382,19 @@ enum BenchCommand {
         image_size: usize,
         #[arg(long)]
         workers: Option<usize>,
+        /// Environments each worker steps in lock-step (one batched forward for all of them).
+        #[arg(long, default_value_t = egossl::eval::rollouts::DEFAULT_LANES)]
+        lanes: usize,
     },
 }
 
 fn main() -> Result<()> {
+    // Mesa llvmpipe rasterises on the calling thread: rollouts run one
+    // renderer per core, so extra rasteriser threads would only contend.
+    // Read once, when the first EGL display starts; set before any thread.
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        std::env::set_var("LP_NUM_THREADS", "0");
+    }
     let cli = Cli::parse();
     match cli.command {
         Command::Synth { out, videos, seconds, fps, width, height, seed } => {
@@ -434,7 +443,7 @@ fn main() -> Result<()> {
             print!("{}", r.to_toml());
             eprintln!("{}: ok", recipe.display());
         }
-        Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers } } => {
+        Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers, lanes } } => {
             use egossl::eval::bc::Representation;
             let (rep, name) = match (control, &source) {
                 (Some(c), _) => (Representation::Control(c), c.name().to_owned()),
@@ -445,7 +454,7 @@ fn main() -> Result<()> {
                 }
             };
             let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
-            egossl::bench::rollouts(rep, &name, image_size, egossl::eval::kitchen::HORIZON, episodes, workers)?;
+            egossl::bench::rollouts(rep, &name, image_size, egossl::eval::kitchen::HORIZON, episodes, workers, lanes)?;
         }
         Command::Bench { command: BenchCommand::Loader { manifest, objective, batch_size, workers, batches, size } } => {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
@@ -679,7 +688,7 @@ fn eval_command(sources: &[PathBuf], controls: &[String], p: &egossl::eval::prot
 }
 
 fn print_rollout_rate() {
-    let (steps, nanos) = (egossl::eval::bc::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed), egossl::eval::bc::ROLLOUT_NANOS.load(std::sync::atomic::Ordering::Relaxed));
+    let (steps, nanos) = (egossl::eval::rollouts::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed), egossl::eval::rollouts::ROLLOUT_NANOS.load(std::sync::atomic::Ordering::Relaxed));
     if steps > 0 {
         println!("closed-loop rollouts: {steps} env steps at {:.1} steps/s (render + encoder + policy + physics)", steps as f64 / (nanos as f64 * 1e-9));
     }

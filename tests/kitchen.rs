@@ -413,3 +413,74 @@ fn clustered_visual_meshes_keep_their_shape_with_far_fewer_triangles() {
     let (v, f) = cluster(&[[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]], CELLS);
     assert_eq!((v.len(), f), (9, vec![0, 1, 2]));
 }
+
+/// Every task's episode from one run of the pool (all tasks sharing lock-step
+/// forwards) and from runs of one task each (the task alone in its worker).
+fn lock_step_and_alone(rep: &egossl::eval::bc::Representation, policy: &Policy, tasks: &[egossl::eval::rollouts::Task], horizon: usize, image_size: usize) -> (Vec<egossl::eval::expert::Episode>, Vec<egossl::eval::expert::Episode>) {
+    use egossl::eval::rollouts::RolloutPool;
+    std::thread::scope(|scope| {
+        let shared = RolloutPool::start(scope, 2, 3, image_size).unwrap();
+        let together = shared.run(rep, policy, tasks.to_vec(), horizon).unwrap();
+        let single = RolloutPool::start(scope, 1, 3, image_size).unwrap();
+        let alone = tasks.iter().map(|t| single.run(rep, policy, vec![*t], horizon).unwrap().remove(0)).collect();
+        (together, alone)
+    })
+}
+
+fn assert_same_episodes(together: &[egossl::eval::expert::Episode], alone: &[egossl::eval::expert::Episode]) {
+    for (i, (a, b)) in together.iter().zip(alone).enumerate() {
+        assert_eq!((a.success, a.steps, a.success_step), (b.success, b.steps, b.success_step), "task {i}: lock-step {a:?} vs alone {b:?}");
+        assert_eq!(a.max_opening.to_bits(), b.max_opening.to_bits(), "task {i}: the door moved differently in lock-step ({} vs {})", a.max_opening, b.max_opening);
+    }
+}
+
+#[test]
+fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
+    use egossl::eval::bc::{training_rows, Control, Representation};
+    use egossl::eval::protocol::DemoSet;
+    use egossl::eval::rollouts::Task;
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = Kitchen::new(64).unwrap();
+    let demos = DemoSet::collect(&mut env, dir.path(), &[View::Left], HORIZON, 30, 0).unwrap();
+    let trained = |rep: &Representation| {
+        let (x, y) = training_rows(rep, &demos.train, View::Left);
+        let policy = Policy::new(x.size()[1], 0);
+        policy.fit(&Inputs::Frozen(x), &y, 3000, 32, 1e-3, 0, |_, _, _| Ok(())).unwrap();
+        policy
+    };
+    let distinct = |episodes: &[egossl::eval::expert::Episode]| episodes.iter().map(|e| (e.steps, e.max_opening.to_bits())).collect::<std::collections::BTreeSet<_>>().len();
+    // Briefly trained policies succeed at different steps, so lanes finish and take new tasks
+    // mid-run (2 workers x 3 lanes); with `pixels` the lanes render, and neighbouring lanes hold
+    // other shifts and views, which a lane's next task must not inherit.
+    let state = Representation::Control(Control::State);
+    let tasks: Vec<Task> = (0..10).map(|e| Task { shift: Shift::None, view: View::Left, seed: 30_000 + e }).collect();
+    let (together, alone) = lock_step_and_alone(&state, &trained(&state), &tasks, HORIZON, 64);
+    let ends: std::collections::BTreeSet<usize> = together.iter().map(|e| e.steps).collect();
+    assert!(ends.len() >= 3, "episodes ended at steps {ends:?}: too few distinct ends to exercise lanes refilling mid-run");
+    assert_same_episodes(&together, &alone);
+
+    let pixels = Representation::Control(Control::Pixels);
+    let scenes = [Shift::None, Shift::Darker, Shift::None, Shift::Tile, Shift::None, Shift::Brighter, Shift::None, Shift::Wood];
+    let mut tasks: Vec<Task> = scenes.iter().enumerate().map(|(e, &shift)| Task { shift, view: View::Left, seed: 31_000 + e as u64 }).collect();
+    tasks.insert(3, Task { shift: Shift::None, view: View::Right, seed: 31_100 });
+    let (together, alone) = lock_step_and_alone(&pixels, &trained(&pixels), &tasks, HORIZON, 64);
+    assert!(distinct(&together) >= 4, "{together:?}: episodes too alike for the test to see a mix-up");
+    assert_same_episodes(&together, &alone);
+}
+
+#[test]
+fn an_encoder_row_does_not_depend_on_its_batch_mates_at_a_fixed_batch_shape() {
+    // What lock-step rollouts rely on: padded to a fixed number of rows, a frame's embedding is
+    // the same whatever the other rows hold.
+    let model = egossl::config::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let encoder = egossl::export::Encoder::random(&model, tch::Device::Cpu, egossl::export::Pooling::Cls, 0).unwrap();
+    let frames: Vec<Tensor> = (0..3).map(|i| Tensor::from_slice(&(0..3 * 32 * 32).map(|p| (((p * 31 + i * 7) % 255) as f32 / 127.0) - 1.0).collect::<Vec<_>>()).view([3, 32, 32])).collect();
+    let mixed = encoder.embed(&Tensor::stack(&[&frames[0], &frames[1], &frames[2]], 0));
+    let padded = encoder.embed(&Tensor::stack(&[&frames[0], &frames[0], &frames[0]], 0));
+    let row = |t: &Tensor, i: i64| Vec::<f32>::try_from(t.get(i)).unwrap();
+    assert_ne!(row(&mixed, 0), row(&mixed, 1), "distinct frames embed alike: the comparison below would be empty");
+    assert_eq!(row(&mixed, 0), row(&padded, 0), "a frame's embedding changed with its batch-mates");
+    let policy = Policy::new(192, 2);
+    let (a, b) = (policy.forward(&mixed, false), policy.forward(&padded, false));
+    assert_eq!(row(&a, 0), row(&b, 0), "the policy's action for a row changed with its batch-mates");
+}

@@ -18,8 +18,8 @@ use tch::nn::{self, Module, ModuleT, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
 pub use super::expert::rows;
-use super::expert::{Demo, Episode};
-use super::kitchen::{Kitchen, View};
+use super::expert::Demo;
+use super::kitchen::View;
 use crate::export::Encoder;
 
 /// Frames with eval preprocessing at the encoder's size: [T, 3, S, S].
@@ -261,29 +261,4 @@ pub fn demo_rows(demos: &[Demo], view: View, frames: impl Fn(&[image::RgbImage],
 pub fn training_rows(rep: &Representation, demos: &[Demo], view: View) -> (Tensor, Tensor) {
     let (features, proprio, actions) = demo_rows(demos, view, |f, s| rep.features(f, s));
     (Tensor::cat(&[features, proprio], 1), actions)
-}
-
-/// Closed-loop env steps taken, and wall nanoseconds of the evaluations that took them (render + encoder + policy + physics, all workers), process-wide.
-pub static ROLLOUT_STEPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-pub static ROLLOUT_NANOS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-
-/// One closed-loop episode of the policy from placement `seed` (the scene's shift already applied).
-pub fn rollout(env: &mut Kitchen, rep: &Representation, policy: &Policy, view: View, seed: u64, horizon: usize) -> Result<Episode> {
-    let placement = env.placement(seed)?;
-    env.reset(&placement);
-    let mut max_opening = env.door_opening();
-    for _ in 0..horizon {
-        let frames = if rep.needs_frames() { vec![env.render(view)?] } else { Vec::new() };
-        let features = rep.features(&frames, &[env.task_state()]);
-        let x = Tensor::cat(&[features, rows(&[env.proprio()])], 1);
-        let action = tch::no_grad(|| policy.forward(&x, false));
-        let action: Vec<f32> = Vec::<f32>::try_from(action.flatten(0, -1))?;
-        env.step(&action.iter().map(|&a| a as f64).collect::<Vec<_>>());
-        max_opening = max_opening.max(env.door_opening());
-        if env.success() {
-            break;
-        }
-    }
-    ROLLOUT_STEPS.fetch_add(env.steps as u64, std::sync::atomic::Ordering::Relaxed);
-    Ok(Episode::of(env, max_opening))
 }

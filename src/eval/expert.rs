@@ -210,7 +210,7 @@ struct DemoMeta {
 }
 
 /// Names the environment's rules; demos of another version are recorded again.
-pub const ENV_VERSION: &str = "r3m-sdoor-v3/egossl-1";
+pub const ENV_VERSION: &str = "r3m-sdoor-v3/egossl-2";
 
 pub fn demo_dir(root: &Path, seed: u64) -> PathBuf {
     root.join(format!("demo_{seed:05}"))

@@ -60,6 +60,11 @@ pub const DESK_RANGE_M: f64 = 0.1;
 /// A desk placement is redrawn while the reset state has more contacts than this.
 pub const MAX_RESET_CONTACTS: i32 = 4;
 pub const HORIZON: usize = 50;
+/// Tessellation of rendered cylinders, capsules and spheres (MuJoCo's
+/// defaults are 28 and 16): the kitchen's 53 such geoms then cost about as
+/// many triangles as the re-meshed arm, and frames at 128 px look the same.
+const PRIMITIVE_SLICES: i32 = 16;
+const PRIMITIVE_STACKS: i32 = 8;
 /// The object joints of robohive's task (hinges and slides; the kettle is checked separately).
 const OBJECT_JOINTS: [&str; 9] = ["knob_Joint_1", "knob_Joint_2", "knob_Joint_3", "knob_Joint_4", "light_switch", "slide_cabinet", "left_hinge_cabinet", "right_hinge_cabinet", "microwave"];
 /// robohive's kettle joint ranges: 3 m on each translation axis, 2 pi on each rotation.
@@ -258,10 +263,16 @@ impl Kitchen {
         (lookat, self.model().ffi().stat.extent)
     }
 
-    /// No antialiasing, shadows or reflections: ~50x faster on llvmpipe.
+    /// No antialiasing, shadows or reflections (~50x faster on llvmpipe), and
+    /// coarser cylinders, capsules and spheres (docs/EVAL.md).
     fn make_cheap_to_render(model: &mut MjModel) {
         // SAFETY: plain numeric fields of the model, before any data or renderer exists.
-        unsafe { model.ffi_mut().vis.quality.offsamples = 0 };
+        unsafe {
+            let quality = &mut model.ffi_mut().vis.quality;
+            quality.offsamples = 0;
+            quality.numslices = PRIMITIVE_SLICES;
+            quality.numstacks = PRIMITIVE_STACKS;
+        }
         model.light_castshadow_mut().iter_mut().for_each(|c| *c = false);
         model.mat_reflectance_mut().iter_mut().for_each(|r| *r = 0.0);
     }

@@ -54,6 +54,15 @@ pub struct Protocol {
     pub finetune: bool,
     #[serde(default = "default_finetune_lr")]
     pub finetune_lr: f64,
+    /// Environments each rollout worker steps in lock-step: the rows of every
+    /// batched encoder + policy forward (docs/EVAL.md). Part of the protocol
+    /// because a different batch shape may round differently.
+    #[serde(default = "default_rollout_lanes")]
+    pub rollout_lanes: usize,
+}
+
+fn default_rollout_lanes() -> usize {
+    super::rollouts::DEFAULT_LANES
 }
 
 fn default_finetune_lr() -> f64 {
@@ -64,6 +73,7 @@ fn default_finetune_lr() -> f64 {
 const MAX_IMAGE_SIZE: usize = 1024;
 const MAX_HORIZON: usize = 10_000;
 const MAX_EPISODES: usize = 100_000;
+const MAX_LANES: usize = 256;
 
 impl Protocol {
     /// R3M's grid (REFERENCE.md) with the seed paper's shift evaluation:
@@ -90,6 +100,7 @@ impl Protocol {
             lr: 1e-3,
             finetune: false,
             finetune_lr: default_finetune_lr(),
+            rollout_lanes: default_rollout_lanes(),
         }
     }
 
@@ -120,6 +131,7 @@ impl Protocol {
         positive("shift_episodes", self.shift_episodes, MAX_EPISODES)?;
         positive("horizon", self.horizon, MAX_HORIZON)?;
         positive("image_size", self.image_size, MAX_IMAGE_SIZE)?;
+        positive("rollout_lanes", self.rollout_lanes, MAX_LANES)?;
         if self.val_demos > MAX_EPISODES {
             return Err(("val_demos".into(), format!("must be at most {MAX_EPISODES}")));
         }
@@ -370,7 +382,7 @@ pub fn run(reps: &[(String, Representation)], p: &Protocol, demo_root: &Path, ou
     std::fs::create_dir_all(out.join("cells"))?;
     let mut env = Kitchen::new(p.image_size)?;
     std::thread::scope(|scope| {
-        let pool = RolloutPool::start(scope, workers, p.image_size)?;
+        let pool = RolloutPool::start(scope, workers, p.rollout_lanes, p.image_size)?;
         grid(&pool, &mut env, reps, &p, demo_root, out, progress)
     })
 }

@@ -1,20 +1,36 @@
-//! Closed-loop evaluation spread over worker threads, each with its own
-//! environment (MjData + EGL renderer, created on that thread) and its own
-//! copy of the encoder and policy: Mesa's llvmpipe runs the vertex work of
-//! one context on the calling thread, so one renderer cannot use the
-//! machine; several can. Episodes are handed out one at a time and their
-//! results put back in episode order, so a result does not depend on which
-//! worker ran it.
+//! Closed-loop evaluation spread over worker threads. Each worker owns
+//! `lanes` environments (MjData + EGL renderer, created on that thread) and
+//! its own copy of the encoder and policy, and steps its environments in
+//! lock-step: every step renders each live lane, then runs one batched
+//! encoder + policy forward for all of them. Mesa's llvmpipe runs a
+//! context's work on the calling thread, so one renderer cannot use the
+//! machine; one worker per core can.
+//!
+//! The forward always has `lanes` rows: lanes without an episode are padded
+//! with a copy of a live row. Matrix kernels pick their algorithm by shape
+//! (a single row goes to gemv, several to gemm, which round differently), so
+//! a fixed shape is what makes an episode's actions independent of how many
+//! other episodes happen to share its step. Episodes are handed out one at a
+//! time as lanes free up and put back in task order, so a result depends on
+//! its task alone, not on the worker, lane or neighbours that ran it.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 
 use anyhow::{anyhow, Result};
+use tch::Tensor;
 
-use super::bc::{rollout, Policy, Representation};
+use super::bc::{rows, Policy, Representation};
 use super::expert::Episode;
 use super::kitchen::{Kitchen, View};
 use super::shifts::{self, Shift};
+
+/// Closed-loop env steps taken, and wall nanoseconds of the evaluations that took them (all workers), process-wide.
+pub static ROLLOUT_STEPS: AtomicU64 = AtomicU64::new(0);
+pub static ROLLOUT_NANOS: AtomicU64 = AtomicU64::new(0);
+
+/// Environments each worker steps in lock-step (the rows of every forward).
+pub const DEFAULT_LANES: usize = 4;
 
 /// One episode to run: the scene shift, the rendered view, the start.
 #[derive(Clone, Copy, Debug)]
@@ -34,7 +50,7 @@ struct Batch {
     results: mpsc::Sender<(usize, Result<Episode>)>,
 }
 
-/// Worker threads, each owning a Kitchen; lives inside a `std::thread::scope`.
+/// Worker threads, each owning its lanes' Kitchens; lives inside a `std::thread::scope`.
 pub struct RolloutPool {
     workers: Vec<mpsc::Sender<Batch>>,
 }
@@ -44,23 +60,42 @@ pub fn default_workers() -> usize {
     std::env::var("EGOSSL_ROLLOUT_WORKERS").ok().and_then(|v| v.parse().ok()).filter(|n| *n > 0).unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }
 
+/// One environment of a worker, with the episode it is running.
+struct Lane {
+    env: Kitchen,
+    baseline: shifts::Baseline,
+    /// The task index and the largest door opening so far, while an episode runs.
+    episode: Option<(usize, f64)>,
+}
+
 impl RolloutPool {
-    /// Starts `workers` threads in `scope`, each creating its Kitchen at `image_size`.
-    pub fn start<'scope>(scope: &'scope std::thread::Scope<'scope, '_>, workers: usize, image_size: usize) -> Result<Self> {
+    /// Starts `workers` threads in `scope`, each creating `lanes` Kitchens at `image_size`.
+    /// Each worker runs torch on its own thread only: the workers already fill the cores.
+    pub fn start<'scope>(scope: &'scope std::thread::Scope<'scope, '_>, workers: usize, lanes: usize, image_size: usize) -> Result<Self> {
         let mut senders = Vec::new();
+        let main_threads = tch::get_num_threads();
         let (ready_tx, ready_rx) = mpsc::channel::<Result<()>>();
         for _ in 0..workers.max(1) {
             let (tx, rx) = mpsc::channel::<Batch>();
             let ready = ready_tx.clone();
             scope.spawn(move || {
-                let mut env = match Kitchen::new(image_size) {
-                    Ok(env) => env,
+                tch::set_num_threads(1);
+                let lanes = (0..lanes.max(1))
+                    .map(|_| {
+                        let env = Kitchen::new(image_size)?;
+                        Ok(Lane { baseline: shifts::Baseline::of(&env), env, episode: None })
+                    })
+                    .collect::<Result<Vec<_>>>();
+                let mut lanes = match lanes {
+                    Ok(lanes) => lanes,
                     Err(e) => return ready.send(Err(e)).unwrap_or(()),
                 };
-                let baseline = shifts::Baseline::of(&env);
                 let _ = ready.send(Ok(()));
                 for batch in rx {
-                    work(&mut env, &baseline, batch);
+                    if let Err(e) = work(&mut lanes, &batch) {
+                        lanes.iter_mut().for_each(|l| l.episode = None);
+                        let _ = batch.results.send((usize::MAX, Err(e)));
+                    }
                 }
             });
             senders.push(tx);
@@ -69,6 +104,8 @@ impl RolloutPool {
         for _ in 0..senders.len() {
             ready_rx.recv().map_err(|_| anyhow!("a rollout worker died while starting"))??;
         }
+        // torch's thread count is also a process-wide setting: give the calling thread (BC training) its own back.
+        tch::set_num_threads(main_threads);
         Ok(Self { workers: senders })
     }
 
@@ -79,27 +116,76 @@ impl RolloutPool {
         let tasks = Arc::new(tasks);
         let next = Arc::new(AtomicUsize::new(0));
         let (tx, rx) = mpsc::channel();
-        for worker in self.workers.iter().take(n.max(1)) {
+        for worker in &self.workers {
             let batch = Batch { rep: rep.try_clone()?, policy: policy.try_clone()?, tasks: tasks.clone(), next: next.clone(), horizon, results: tx.clone() };
             worker.send(batch).map_err(|_| anyhow!("a rollout worker has stopped"))?;
         }
         drop(tx);
         let mut done: Vec<Option<Episode>> = vec![None; n];
         for (i, result) in rx {
-            done[i] = Some(result?);
+            let episode = result?;
+            done[i] = Some(episode);
         }
-        super::bc::ROLLOUT_NANOS.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        ROLLOUT_NANOS.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
         done.into_iter().map(|d| d.ok_or_else(|| anyhow!("a rollout worker stopped mid-batch"))).collect()
     }
 }
 
-fn work(env: &mut Kitchen, baseline: &shifts::Baseline, batch: Batch) {
+/// Starts the next task on `lane`, if any is left.
+fn start_episode(lane: &mut Lane, batch: &Batch) -> Result<()> {
+    let i = batch.next.fetch_add(1, Ordering::SeqCst);
+    let Some(task) = batch.tasks.get(i) else { return Ok(()) };
+    shifts::apply(&mut lane.env, &lane.baseline, task.shift)?;
+    let placement = lane.env.placement(task.seed)?;
+    lane.env.reset(&placement);
+    lane.episode = Some((i, lane.env.door_opening()));
+    Ok(())
+}
+
+/// Steps this worker's lanes in lock-step until no task is left.
+fn work(lanes: &mut [Lane], batch: &Batch) -> Result<()> {
     loop {
-        let i = batch.next.fetch_add(1, Ordering::SeqCst);
-        let Some(task) = batch.tasks.get(i) else { return };
-        let result = shifts::apply(env, baseline, task.shift).and_then(|_| rollout(env, &batch.rep, &batch.policy, task.view, task.seed, batch.horizon));
-        if batch.results.send((i, result)).is_err() {
-            return;
+        for lane in lanes.iter_mut().filter(|l| l.episode.is_none()) {
+            start_episode(lane, batch)?;
+        }
+        let live: Vec<usize> = (0..lanes.len()).filter(|&l| lanes[l].episode.is_some()).collect();
+        if live.is_empty() {
+            return Ok(());
+        }
+        let actions = act(lanes, &live, batch)?;
+        for (&l, action) in live.iter().zip(actions) {
+            let lane = &mut lanes[l];
+            lane.env.step(&action);
+            let (i, max_opening) = lane.episode.as_mut().expect("a live lane");
+            *max_opening = max_opening.max(lane.env.door_opening());
+            if lane.env.success() || lane.env.steps >= batch.horizon {
+                ROLLOUT_STEPS.fetch_add(lane.env.steps as u64, Ordering::Relaxed);
+                let episode = Episode::of(&lane.env, *max_opening);
+                if batch.results.send((*i, Ok(episode))).is_err() {
+                    return Ok(());
+                }
+                lane.episode = None;
+            }
         }
     }
+}
+
+/// The policy's action for each live lane, from one forward of `lanes.len()` rows (padded with the first live lane).
+fn act(lanes: &mut [Lane], live: &[usize], batch: &Batch) -> Result<Vec<Vec<f64>>> {
+    let padded: Vec<usize> = (0..lanes.len()).map(|r| live.get(r).copied().unwrap_or(live[0])).collect();
+    let mut frames = Vec::new();
+    if batch.rep.needs_frames() {
+        let mut rendered = std::collections::BTreeMap::new();
+        for &l in live {
+            let task = batch.tasks[lanes[l].episode.expect("a live lane").0];
+            rendered.insert(l, lanes[l].env.render(task.view)?);
+        }
+        frames = padded.iter().map(|l| rendered[l].clone()).collect();
+    }
+    let states: Vec<[f64; 4]> = padded.iter().map(|&l| lanes[l].env.task_state()).collect();
+    let proprio: Vec<[f64; 9]> = padded.iter().map(|&l| lanes[l].env.proprio()).collect();
+    let x = Tensor::cat(&[batch.rep.features(&frames, &states), rows(&proprio)], 1);
+    let actions = tch::no_grad(|| batch.policy.forward(&x, false)).to_kind(tch::Kind::Double);
+    let actions: Vec<Vec<f64>> = Vec::<Vec<f64>>::try_from(actions)?;
+    Ok(actions.into_iter().take(live.len()).collect())
 }

@@ -84,9 +84,12 @@ enum Command {
         /// Override a field: section.key=value (repeatable).
         #[arg(long = "set")]
         set: Vec<String>,
-        /// Continue from a checkpoint folder or a run folder (its latest checkpoint).
-        #[arg(long)]
+        /// Continue from a checkpoint folder or a run folder (its latest intact checkpoint).
+        #[arg(long, conflicts_with = "overwrite")]
         resume: Option<PathBuf>,
+        /// Start again in a run folder that already holds checkpoints: delete them and the log first.
+        #[arg(long)]
+        overwrite: bool,
     },
     /// MAE: a PNG grid of original / masked / reconstruction / reconstruction + visible for a few clips.
     MaeVisualize {
@@ -519,9 +522,9 @@ fn main() -> Result<()> {
             };
             probe(&run, &source, pooling, network)?
         }
-        Command::Train { recipe, set, resume } => {
+        Command::Train { recipe, set, resume, overwrite } => {
             let r = Recipe::load(&recipe, &set)?;
-            run_training(&r, resume)?;
+            run_training(&r, TrainOptions { resume, progress: true, stop_after: None, overwrite })?;
         }
     }
     Ok(())
@@ -554,7 +557,10 @@ fn demo(dir: &Path) -> Result<()> {
     if done {
         println!("[demo] final checkpoint present, skipping training (delete the run folder to retrain)");
     } else {
-        run_training(&recipe, None)?;
+        // A demo killed mid-training continues where it stopped.
+        let run = egossl::train::run_dir(&recipe);
+        let resume = egossl::train::checkpoint::resolve(&run).ok().map(|_| run);
+        run_training(&recipe, TrainOptions { resume, progress: true, ..Default::default() })?;
     }
     let run = egossl::train::run_dir(&recipe);
     println!("[demo] the learning check (docs/TRAINING.md): frozen teacher vs random init on the object renders");
@@ -615,8 +621,7 @@ fn probe(run: &Path, source: &ProbeSource, pooling: Pooling, network: Network) -
     Ok(())
 }
 
-fn run_training(recipe: &Recipe, resume: Option<PathBuf>) -> Result<egossl::train::TrainSummary> {
-    let opts = TrainOptions { resume, progress: true, stop_after: None };
+fn run_training(recipe: &Recipe, opts: TrainOptions) -> Result<egossl::train::TrainSummary> {
     let s = train(recipe, &opts)?;
     if s.rank != 0 {
         return Ok(s);

@@ -282,7 +282,7 @@ impl Study {
         }
         let resume = crate::train::checkpoint::resolve(&run).ok().map(|_| run.clone());
         println!("[study] {}: {} {} -> {}", enc.name, if resume.is_some() { "resuming" } else { "pretraining" }, recipe_path.display(), run.display());
-        let summary = crate::train::train(&recipe, &crate::train::TrainOptions { resume, progress: true, stop_after: None })?;
+        let summary = crate::train::train(&recipe, &crate::train::TrainOptions { resume, progress: true, ..Default::default() })?;
         if summary.interrupted {
             bail!("study interrupted while pretraining `{}` (step {}); run the study again to resume", enc.name, summary.steps);
         }

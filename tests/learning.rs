@@ -32,7 +32,7 @@ fn demo_dino_beats_random_init_on_object_colour() {
     let manifest = egossl::data::demo_dataset(dir.path()).expect("demo dataset");
     let overrides = [format!("data.manifest={}", manifest.display()), format!("run.output_dir={}", dir.path().join("runs").display()), "run.device=cpu".to_owned()];
     let recipe = Recipe::load(Path::new("recipes/demo_dino.toml"), &overrides).expect("demo recipe");
-    let summary = train(&recipe, &TrainOptions { resume: None, progress: false, stop_after: None }).expect("training");
+    let summary = train(&recipe, &TrainOptions { resume: None, progress: false, ..Default::default() }).expect("training");
     let ckpt = summary.final_checkpoint.expect("a final checkpoint");
 
     let trained = Encoder::from_checkpoint(&ckpt, &recipe, Device::Cpu, Network::Teacher, Pooling::Cls).unwrap();

@@ -309,7 +309,7 @@ fn mae_and_r3m_encoders_load_from_checkpoints_in_the_eval_path() {
             manifest.display()
         );
         let recipe = Recipe::parse(Path::new("t.toml"), &text, &[]).unwrap();
-        let summary = egossl::train::train(&recipe, &egossl::train::TrainOptions { resume: None, progress: false, stop_after: None }).unwrap();
+        let summary = egossl::train::train(&recipe, &egossl::train::TrainOptions { resume: None, progress: false, ..Default::default() }).unwrap();
         let ckpt = summary.final_checkpoint.unwrap();
         let trained = Encoder::from_checkpoint(&ckpt, &recipe, tch::Device::Cpu, Network::Teacher, Pooling::Cls).unwrap();
         let random = Encoder::random(&recipe.model, tch::Device::Cpu, Pooling::Cls, recipe.run.seed as i64).unwrap();

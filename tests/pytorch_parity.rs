@@ -178,7 +178,7 @@ fn fake_run(dir: &Path, objective_section: &str, model: &str) -> std::path::Path
     let run = dir.join("run");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(run.join("recipe.toml"), recipe.to_toml()).unwrap();
-    let meta = CheckpointMeta { step: 1, loss: 0.0, samples_seen: 0, objective: recipe.objective.kind.clone(), run_name: "run".into() };
+    let meta = CheckpointMeta { step: 1, loss: 0.0, samples_seen: 0, objective: recipe.objective.kind.clone(), run_name: "run".into(), files: Default::default() };
     checkpoint::save(&run.join("ckpt"), &meta, checkpoint::store_tensors(&objective.stores()), objective.state()).unwrap();
     run
 }

@@ -68,7 +68,7 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 }
 
 fn quiet() -> TrainOptions {
-    TrainOptions { resume: None, progress: false, stop_after: None }
+    TrainOptions { resume: None, progress: false, stop_after: None, overwrite: false }
 }
 
 fn losses(run: &Path) -> Vec<(u64, f64)> {
@@ -196,7 +196,7 @@ fn checkpoints_survive_a_kill_during_save_and_failed_saves() {
     assert_eq!(loaded.meta.step, 3);
     // A save that fails (here: its temporary path is blocked by a file) is an error and keeps the rest.
     std::fs::write(ckpt_root.join(".step-00000004.tmp"), b"blocker").unwrap();
-    let meta = checkpoint::CheckpointMeta { step: 4, loss: 1.0, samples_seen: 0, objective: "dino".into(), run_name: "crash".into() };
+    let meta = checkpoint::CheckpointMeta { step: 4, loss: 1.0, samples_seen: 0, objective: "dino".into(), run_name: "crash".into(), files: Default::default() };
     let err = checkpoint::save(&ckpt_root, &meta, loaded.weights.iter().map(|(k, t)| (k.clone(), t.shallow_clone())).collect(), Vec::new()).unwrap_err();
     assert!(format!("{err:#}").contains("earlier checkpoints are intact"), "{err:#}");
     assert_eq!(checkpoint::resolve(&s.run_dir).unwrap(), good);
@@ -345,4 +345,87 @@ fn a_bf16_run_trains_on_cpu_close_to_fp32() {
         assert!(b.is_finite() && (a - b).abs() / a.abs() < 0.05, "bf16 {b} vs fp32 {a}");
     }
     assert!(full.iter().zip(&half).any(|((_, a), (_, b))| a != b), "bf16 losses equal fp32's exactly: autocast did nothing");
+}
+
+/// Every weight of two checkpoints agrees (resume is exact to float rounding).
+fn assert_same_weights(a: &Path, b: &Path) {
+    let (wa, wb) = (checkpoint::load(a).unwrap().weights, checkpoint::load(b).unwrap().weights);
+    assert_eq!(wa.len(), wb.len());
+    for (k, t) in &wa {
+        let diff = (t - &wb[k]).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "{k}: {diff}");
+    }
+}
+
+fn egossl_train(recipe: &Path, args: &[&str], fault: Option<&str>) -> std::process::Output {
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_egossl"));
+    cmd.arg("train").arg(recipe).args(args);
+    if let Some(point) = fault {
+        cmd.env("EGOSSL_FAULT", point);
+    }
+    cmd.output().unwrap()
+}
+
+#[test]
+fn a_corrupt_latest_checkpoint_falls_back_to_the_previous_step_and_a_killed_replacement_recovers() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let out = dir.path().join("runs");
+    // Checkpoints at steps 3 and 6 (final).
+    let reference = train(&recipe(&manifest, &out, "reference", &["run.max_steps=6"]), &quiet()).unwrap();
+    let run = train(&recipe(&manifest, &out, "damaged", &["run.max_steps=6"]), &quiet()).unwrap().run_dir;
+    let (step3, step6) = (run.join("ckpt/step-00000003"), run.join("ckpt/step-00000006"));
+    let meta = checkpoint::verify(&step6).unwrap();
+    assert_eq!(meta.files.len(), 2, "every file's SHA-256 is recorded: {meta:?}");
+
+    // One flipped bit in the middle of the latest weights: caught on load, and resume falls back to step 3.
+    let weights = step6.join("weights.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x10;
+    std::fs::write(&weights, &bytes).unwrap();
+    let err = format!("{:#}", checkpoint::load(&step6).err().expect("a bit-flipped checkpoint loaded"));
+    assert!(err.contains("corrupt") && err.contains("weights.safetensors"), "{err}");
+    assert_eq!(checkpoint::resolve(&run).unwrap(), step3);
+
+    // Resuming retrains steps 4-6 and must replace the broken step-6 folder; a kill in the
+    // window where the old folder is moved aside and the new one not yet in place ...
+    let recipe_file = run.join("recipe.toml");
+    let killed = egossl_train(&recipe_file, &["--resume", run.to_str().unwrap()], Some("replace"));
+    assert!(!killed.status.success(), "the fault hook did not fire");
+    let stderr = String::from_utf8_lossy(&killed.stderr);
+    assert!(stderr.contains("latest.json") && stderr.contains("step-00000003"), "no warning naming the broken pointer: {stderr}");
+    assert!(!step6.exists(), "the kill was meant to land between the two renames");
+    // ... loses nothing: the next resume puts the complete new folder in place and finds the run finished.
+    let again = egossl_train(&recipe_file, &["--resume", run.to_str().unwrap()], None);
+    assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("restored it from"), "{}", String::from_utf8_lossy(&again.stderr));
+    assert_eq!(checkpoint::verify(&step6).unwrap().step, 6);
+    assert_same_weights(&step6, reference.final_checkpoint.as_ref().unwrap());
+
+    // A truncated latest checkpoint: the same fallback, and a resume that replaces it.
+    let bytes = std::fs::read(&weights).unwrap();
+    std::fs::write(&weights, &bytes[..bytes.len() / 3]).unwrap();
+    assert_eq!(checkpoint::resolve(&run).unwrap(), step3);
+    let resumed = train(&recipe(&manifest, &out, "damaged", &["run.max_steps=6"]), &TrainOptions { resume: Some(run.clone()), ..quiet() }).unwrap();
+    assert_eq!(resumed.steps, 6);
+    assert_same_weights(&step6, reference.final_checkpoint.as_ref().unwrap());
+    assert!(!run.join("ckpt/.step-00000006.old").exists() && !run.join("ckpt/.step-00000006.tmp").exists());
+}
+
+#[test]
+fn a_run_folder_with_checkpoints_needs_resume_or_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "taken", &["run.max_steps=3"]);
+    let first = train(&r, &quiet()).unwrap();
+    let log_before = std::fs::read_to_string(first.run_dir.join("log.jsonl")).unwrap();
+    let err = train(&r, &quiet()).unwrap_err().to_string();
+    assert!(err.contains("--resume") && err.contains("--overwrite"), "{err}");
+    assert_eq!(std::fs::read_to_string(first.run_dir.join("log.jsonl")).unwrap(), log_before, "the refused run touched the log");
+    let again = train(&r, &TrainOptions { overwrite: true, ..quiet() }).unwrap();
+    assert_eq!(again.steps, 3);
+    assert_eq!(read_log(&again.run_dir).unwrap().len(), 3, "the overwritten run's log holds one run");
 }

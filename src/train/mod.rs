@@ -50,6 +50,8 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Stop (as if interrupted) after this many steps in this process: for tests of resume.
     pub stop_after: Option<u64>,
+    /// Delete the run folder's checkpoints and log first (without it, a folder that holds checkpoints needs `resume`).
+    pub overwrite: bool,
 }
 
 #[derive(Debug)]
@@ -78,6 +80,26 @@ fn step_seed(seed: u64, step: u64) -> i64 {
 
 /// The fp16 loss scaler's state in a checkpoint.
 const AMP_SCALER: &str = "amp_loss_scaler";
+
+/// A run folder belongs to one run: starting a run (not resuming) where
+/// checkpoints already are is refused, unless `overwrite` deletes them and
+/// the log first.
+fn claim_run_folder(dir: &Path, ckpt_root: &Path, overwrite: bool) -> Result<()> {
+    let has_checkpoints = std::fs::read_dir(ckpt_root).is_ok_and(|mut entries| entries.next().is_some());
+    if !has_checkpoints {
+        return Ok(());
+    }
+    if !overwrite {
+        bail!("{} already holds a run's checkpoints: pass --resume {} to continue it, or --overwrite to delete them and start again", dir.display(), dir.display());
+    }
+    eprintln!("--overwrite: deleting {} and the run's log", ckpt_root.display());
+    std::fs::remove_dir_all(ckpt_root).with_context(|| format!("cannot delete {}", ckpt_root.display()))?;
+    for file in ["log.jsonl"] {
+        let _ = std::fs::remove_file(dir.join(file));
+    }
+    let _ = std::fs::remove_dir_all(dir.join("tb"));
+    Ok(())
+}
 
 pub fn run_dir(recipe: &Recipe) -> PathBuf {
     recipe.run.output_dir.join(&recipe.run.name)
@@ -108,11 +130,14 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     tch::manual_seed(recipe.run.seed as i64);
     let mut objective = objectives::build(recipe, device)?;
     let dir = run_dir(recipe);
+    let ckpt_root = dir.join("ckpt");
+    if is_main && opts.resume.is_none() {
+        claim_run_folder(&dir, &ckpt_root, opts.overwrite)?;
+    }
     if is_main {
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         crate::util::write_atomic(&dir.join("recipe.toml"), recipe.to_toml().as_bytes())?;
     }
-    let ckpt_root = dir.join("ckpt");
 
     let source = open_source(&recipe.data.format, &recipe.data.manifest, recipe.data.decode_threads)?;
     let loader_cfg = LoaderConfig {
@@ -158,6 +183,9 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     let mut last_good: Option<PathBuf> = None;
     let mut resumed_loss = f64::NAN;
     if let Some(resume) = &opts.resume {
+        if is_main {
+            checkpoint::recover(&resume.join("ckpt"))?;
+        }
         let ckpt = checkpoint::load(&checkpoint::resolve(resume)?)?;
         checkpoint::restore_stores(&objective.stores(), &ckpt.weights)?;
         optimizer.load_state(&ckpt.state)?;
@@ -204,6 +232,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
             samples_seen,
             objective: objective.name().to_owned(),
             run_name: recipe.run.name.clone(),
+            files: Default::default(),
         };
         let mut state = optimizer.state();
         state.extend(objective.state());
@@ -260,6 +289,12 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
             };
             objective.before_step(&ctx);
             let grad_norm = optimizer.grad_norm();
+            if scaler.is_none() && !grad_norm.is_finite() {
+                bail!(
+                    "non-finite gradients at step {step} (the loss, {loss}, was finite); last good checkpoint: {}",
+                    last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into())
+                );
+            }
             if recipe.optim.clip_grad > 0.0 {
                 optimizer.clip_per_tensor(recipe.optim.clip_grad);
             }

@@ -620,3 +620,25 @@ fn effective_rank_counts_the_directions_the_variance_uses() {
     let skewed = tch::Tensor::from_slice(&[2.0f32, 0., -2., 0., 0., 1., 0., -1.]).view([4, 2]);
     assert!((effective_rank(&skewed) - 1.6494).abs() < 1e-3, "{}", effective_rank(&skewed));
 }
+
+#[test]
+fn uids_that_would_leave_their_folders_are_skipped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = common::synth_raw(dir.path());
+    let mut narr: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(narr_path_in(dir.path())).unwrap()).unwrap();
+    narr["../../u"] = serde_json::json!({"narration_pass_1": {"narrations": [
+        {"timestamp_sec": 1.0, "narration_text": "#C C waves", "annotation_uid": "fine"}]}});
+    narr[&synth.video_uids[0]]["narration_pass_1"]["narrations"].as_array_mut().unwrap().push(
+        serde_json::json!({"timestamp_sec": 2.5, "narration_text": "#C C opens the drawer", "annotation_uid": "../../../../x"}));
+    std::fs::write(narr_path_in(dir.path()), narr.to_string()).unwrap();
+    let opts = common::prepare_opts(dir.path());
+    let summary = prepare(&opts).unwrap();
+    assert_eq!(summary.skipped.counts["unsafe video_uid (not [A-Za-z0-9_.-]+)"], 1, "{:?}", summary.skipped.counts);
+    assert_eq!(summary.skipped.counts["unsafe annotation_uid (not [A-Za-z0-9_.-]+)"], 1, "{:?}", summary.skipped.counts);
+    assert_eq!(summary.clips, synth.clean_narrations, "the other clips are still prepared");
+    // Nothing was written outside the output folder.
+    let outside: Vec<_> = walk(dir.path()).into_iter().filter(|p| p.extension().is_some_and(|e| e == "mp4") && !p.starts_with(&opts.out_dir) && !p.starts_with(dir.path().join("raw"))).collect();
+    assert!(outside.is_empty(), "{outside:?}");
+    let escaped = opts.out_dir.join("clips").join(&synth.video_uids[0]).join("../../../../x.mp4");
+    assert!(!escaped.exists(), "{} was written", escaped.display());
+}

@@ -153,6 +153,10 @@ fn prepare_video(
         bar.inc(narrations.len() as u64);
         (Vec::new(), std::mem::take(skips))
     };
+    // uids become paths: one that could leave its folder is skipped, never joined.
+    if !crate::util::is_safe_name(uid) {
+        return skip_all(&mut skips, "unsafe video_uid (not [A-Za-z0-9_.-]+)");
+    }
     let Some(meta) = meta else { return skip_all(&mut skips, "video not in ego4d.json") };
     let path = opts.raw_root.join(&opts.video_subdir).join(format!("{uid}.mp4"));
     if !path.is_file() {
@@ -177,6 +181,11 @@ fn prepare_video(
     let windows = clip_windows(&times, duration, opts.min_clip_sec, opts.max_clip_sec);
     let mut records = Vec::new();
     for (n, (start, end)) in kept.into_iter().zip(windows) {
+        if !crate::util::is_safe_name(&n.annotation_uid) {
+            skips.add("unsafe annotation_uid (not [A-Za-z0-9_.-]+)", format!("{uid}@{:.2}s: {:?}", n.time_sec, n.annotation_uid));
+            bar.inc(1);
+            continue;
+        }
         match prepare_clip(opts, &mut reader, n, start, end) {
             Ok((record, was_reused)) => {
                 if was_reused {

@@ -110,6 +110,30 @@ pub struct ModelConfig {
     pub drop_path: f64,
 }
 
+/// The largest input side a model description may ask for (beyond it a typo is likelier than a plan).
+pub const MAX_IMG_SIZE: i64 = 4096;
+
+impl ModelConfig {
+    /// Every range the model code relies on, for recipes, encoder `config.json` and imports alike: (field, message).
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        const ARCHS: [&str; 6] = ["vit_tiny", "vit_small", "vit_base", "resnet18", "resnet34", "resnet50"];
+        let fail = |field: &str, message: String| Err((field.to_owned(), message));
+        if !ARCHS.contains(&self.arch.as_str()) {
+            return fail("arch", format!("allowed: {}", ARCHS.join(", ")));
+        }
+        if ![8, 16].contains(&self.patch_size) {
+            return fail("patch_size", format!("allowed: 8, 16 (got {})", self.patch_size));
+        }
+        if !(self.img_size > 0 && self.img_size <= MAX_IMG_SIZE && self.img_size % self.patch_size == 0) {
+            return fail("img_size", format!("must be a positive multiple of patch_size, at most {MAX_IMG_SIZE} (got {})", self.img_size));
+        }
+        if !(0.0..1.0).contains(&self.drop_path) {
+            return fail("drop_path", format!("must be in [0, 1) (got {})", self.drop_path));
+        }
+        Ok(())
+    }
+}
+
 impl Default for ModelConfig {
     fn default() -> Self {
         Self {
@@ -429,15 +453,9 @@ impl Recipe {
         src.check(self.data.batch_size >= 1, "data.batch_size", "must be at least 1")?;
         src.check(self.data.workers >= 1, "data.workers", "must be at least 1")?;
         src.check(self.data.prefetch >= 1, "data.prefetch", "must be at least 1")?;
-        const ARCHS: [&str; 6] = ["vit_tiny", "vit_small", "vit_base", "resnet18", "resnet34", "resnet50"];
-        src.check(ARCHS.contains(&self.model.arch.as_str()), "model.arch", &format!("allowed: {}", ARCHS.join(", ")))?;
-        src.check([8, 16].contains(&self.model.patch_size), "model.patch_size", "allowed: 8, 16")?;
-        src.check(
-            self.model.img_size > 0 && self.model.img_size % self.model.patch_size == 0,
-            "model.img_size",
-            "must be a positive multiple of model.patch_size",
-        )?;
-        src.check((0.0..1.0).contains(&self.model.drop_path), "model.drop_path", "must be in [0, 1)")?;
+        if let Err((field, message)) = self.model.validate() {
+            return Err(src.error(&format!("model.{field}"), &message));
+        }
         src.check(["dino", "mae", "r3m"].contains(&self.objective.kind.as_str()), "objective.kind", "allowed: dino, mae, r3m")?;
         self.validate_optim(src)?;
         match self.objective.kind.as_str() {

@@ -14,7 +14,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use tch::nn::VarStore;
@@ -172,9 +172,15 @@ impl Encoder {
         if config.format != FORMAT {
             bail!("{}: format `{}`, expected `{FORMAT}`", dir.display(), config.format);
         }
+        if let Err((field, message)) = config.model.validate() {
+            bail!("{}: field `model.{field}`: {message}", dir.join(CONFIG).display());
+        }
         let weights = read_weights(&dir.join(WEIGHTS))?;
         let (vs, backbone) = Self::build(&config.model, device)?;
         checkpoint::copy_named(vs.variables(), &weights).with_context(|| dir.join(WEIGHTS).display().to_string())?;
+        if backbone.embed_dim() != config.embed_dim {
+            bail!("{}: field `embed_dim` says {}, but `model.arch` {} has {}", dir.join(CONFIG).display(), config.embed_dim, config.model.arch, backbone.embed_dim());
+        }
         if let Some(p) = pooling.filter(|p| *p != config.pooling) {
             config = EncoderConfig::new(&config.model, config.embed_dim, p, config.source)?;
         }
@@ -253,11 +259,34 @@ impl Encoder {
         out
     }
 
-    /// Writes the encoder folder (weights and config, each atomically).
+    /// Writes the encoder folder so that weights and config change together:
+    /// both go into a temporary sibling folder that then replaces `dir`.
+    /// An existing `dir` must be an encoder folder (only these two files).
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        write_safetensors(&dir.join(WEIGHTS), &self.state_dict(), HashMap::from([("format".to_owned(), "pt".to_owned())]))?;
-        crate::util::write_atomic(&dir.join(CONFIG), serde_json::to_string_pretty(&self.config)?.as_bytes())
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            let foreign: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n != WEIGHTS && n != CONFIG).collect();
+            if !foreign.is_empty() {
+                bail!("{} holds files that are not an encoder's ({}): write the encoder to a new or empty folder", dir.display(), foreign.join(", "));
+            }
+        }
+        let name = dir.file_name().context("the encoder folder has no name")?.to_string_lossy().to_string();
+        let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+        let tmp = parent.join(format!(".{name}.{}.tmp", std::process::id()));
+        let result = (|| -> Result<()> {
+            if tmp.exists() {
+                std::fs::remove_dir_all(&tmp)?;
+            }
+            std::fs::create_dir_all(&tmp)?;
+            write_safetensors(&tmp.join(WEIGHTS), &self.state_dict(), HashMap::from([("format".to_owned(), "pt".to_owned())]))?;
+            crate::util::write_atomic(&tmp.join(CONFIG), serde_json::to_string_pretty(&self.config)?.as_bytes())?;
+            crate::util::fsync_dir(&tmp)?;
+            crate::util::replace_dir(&tmp, dir, &parent.join(format!(".{name}.old")))
+        })();
+        if result.is_err() {
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        result.with_context(|| format!("cannot write the encoder folder {}", dir.display()))
     }
 }
 
@@ -375,8 +404,11 @@ pub fn infer_model(weights: &BTreeMap<String, Tensor>) -> Result<ModelConfig> {
             768 => "vit_base",
             d => bail!("ViT width {d} is none of tiny (192), small (384), base (768)"),
         };
-        let grid = ((pos.size()[1] - 1) as f64).sqrt().round() as i64;
-        return Ok(ModelConfig { arch: arch.into(), patch_size, img_size: grid * patch_size, drop_path: 0.0 });
+        let [_, tokens, _] = pos.size()[..] else { bail!("pos_embed has shape {:?}, expected [1, tokens, width]", pos.size()) };
+        let grid = ((tokens - 1).max(0) as f64).sqrt().round() as i64;
+        let model = ModelConfig { arch: arch.into(), patch_size, img_size: grid * patch_size, drop_path: 0.0 };
+        model.validate().map_err(|(field, message)| anyhow!("the inferred `{field}`: {message} (patch_embed.proj.weight {:?}, pos_embed {:?})", patch.size(), pos.size()))?;
+        return Ok(model);
     }
     if weights.contains_key("conv1.weight") {
         let blocks = |layer: usize| (0..).take_while(|i| weights.contains_key(&format!("layer{layer}.{i}.conv1.weight"))).count();

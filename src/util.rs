@@ -1,4 +1,4 @@
-//! Small shared helpers: crash-safe file writes, names that may become paths.
+//! Small shared helpers: crash-safe file and folder writes, names that may become paths.
 
 use std::io::Write;
 use std::path::Path;
@@ -34,6 +34,35 @@ pub fn fsync_file(path: &Path) -> Result<()> {
 pub fn fsync_dir(dir: &Path) -> Result<()> {
     std::fs::File::open(dir)?.sync_all()?;
     Ok(())
+}
+
+/// Puts the complete folder `tmp` at `dest` so that a crash leaves either
+/// folder whole: an existing `dest` is first moved to `aside` (deleted once
+/// the new folder is in place), never deleted before.
+pub fn replace_dir(tmp: &Path, dest: &Path, aside: &Path) -> Result<()> {
+    let parent = dest.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    if dest.exists() {
+        if aside.exists() {
+            std::fs::remove_dir_all(aside)?;
+        }
+        std::fs::rename(dest, aside)?;
+        fsync_dir(parent)?;
+        fault_point("replace");
+    }
+    std::fs::rename(tmp, dest)?;
+    fsync_dir(parent)?;
+    if aside.exists() {
+        std::fs::remove_dir_all(aside)?;
+    }
+    Ok(())
+}
+
+/// Crash-test hook: `EGOSSL_FAULT=<point>` aborts the process at that point (as SIGKILL would).
+pub fn fault_point(point: &str) {
+    if std::env::var("EGOSSL_FAULT").is_ok_and(|v| v == point) {
+        eprintln!("EGOSSL_FAULT={point}: aborting");
+        std::process::abort();
+    }
 }
 
 /// A name that may become one path component: `[A-Za-z0-9_.-]+`, not `.` or `..`.

@@ -347,3 +347,57 @@ fn centre_and_ema_follow_their_formulas() {
     assert!(!sv["head.last_layer.weight_g"].requires_grad());
     assert!(tv.values().all(|t| !t.requires_grad()));
 }
+
+#[test]
+fn bad_encoder_folders_and_state_dicts_are_errors_naming_the_field_not_panics() {
+    use egossl::export::{infer_model, Encoder, Pooling};
+    let dir = tempfile::tempdir().unwrap();
+    let model = ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let folder = dir.path().join("enc");
+    Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&folder).unwrap();
+    let config_path = folder.join("config.json");
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path).unwrap()).unwrap();
+    let edited = |edit: &dyn Fn(&mut serde_json::Value)| {
+        let mut c = config.clone();
+        edit(&mut c);
+        std::fs::write(&config_path, c.to_string()).unwrap();
+        format!("{:#}", Encoder::load(&folder, Device::Cpu, egossl::export::Network::Teacher, None).err().expect("a bad config.json loaded"))
+    };
+    let err = edited(&|c| c["model"]["patch_size"] = 0.into());
+    assert!(err.contains("config.json") && err.contains("model.patch_size"), "{err}");
+    let err = edited(&|c| c["model"]["img_size"] = 1_000_000.into());
+    assert!(err.contains("model.img_size"), "{err}");
+    let err = edited(&|c| c["embed_dim"] = 7.into());
+    assert!(err.contains("embed_dim") && err.contains("192"), "{err}");
+
+    // A ViT state dict with a 1-D position embedding, or a patch kernel of side 0.
+    let mut weights = std::collections::BTreeMap::new();
+    weights.insert("patch_embed.proj.weight".to_owned(), Tensor::zeros([192, 3, 16, 16], (Kind::Float, Device::Cpu)));
+    weights.insert("pos_embed".to_owned(), Tensor::zeros([17], (Kind::Float, Device::Cpu)));
+    let err = format!("{:#}", infer_model(&weights).unwrap_err());
+    assert!(err.contains("pos_embed"), "{err}");
+    weights.insert("pos_embed".to_owned(), Tensor::zeros([1, 17, 192], (Kind::Float, Device::Cpu)));
+    weights.insert("patch_embed.proj.weight".to_owned(), Tensor::zeros([192, 3, 0, 0], (Kind::Float, Device::Cpu)));
+    let err = format!("{:#}", infer_model(&weights).unwrap_err());
+    assert!(err.contains("patch_size"), "{err}");
+}
+
+#[test]
+fn an_encoder_is_not_written_over_a_folder_of_other_files() {
+    use egossl::export::{Encoder, Pooling};
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("notes.txt"), "mine").unwrap();
+    let model = ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let encoder = Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap();
+    let err = format!("{:#}", encoder.save(dir.path()).unwrap_err());
+    assert!(err.contains("notes.txt"), "{err}");
+    assert_eq!(std::fs::read_to_string(dir.path().join("notes.txt")).unwrap(), "mine");
+    // Saving over an encoder folder replaces both files together.
+    let folder = dir.path().join("enc");
+    encoder.save(&folder).unwrap();
+    Encoder::random(&model, Device::Cpu, Pooling::Mean, 1).unwrap().save(&folder).unwrap();
+    let names: std::collections::BTreeSet<String> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
+    assert_eq!(names, ["enc", "notes.txt"].map(String::from).into_iter().collect(), "temporary folders left behind");
+    let loaded = Encoder::load(&folder, Device::Cpu, egossl::export::Network::Teacher, None).unwrap();
+    assert_eq!(loaded.config.pooling, Pooling::Mean);
+}

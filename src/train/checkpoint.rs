@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::Tensor;
 
-use crate::util::{fsync_dir, fsync_file, write_atomic};
+use crate::util::{fsync_dir, fsync_file, replace_dir, write_atomic};
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct CheckpointMeta {
@@ -75,14 +75,6 @@ fn step_name(step: u64) -> String {
 /// The files of a checkpoint folder, each with its SHA-256.
 const FILES: [&str; 2] = ["weights.safetensors", "state.safetensors"];
 
-/// Crash-test hook: `EGOSSL_FAULT=<point>` aborts the process at that point of a save (as SIGKILL would).
-fn fault_point(point: &str) {
-    if std::env::var("EGOSSL_FAULT").is_ok_and(|v| v == point) {
-        eprintln!("EGOSSL_FAULT={point}: aborting");
-        std::process::abort();
-    }
-}
-
 /// Writes a checkpoint folder `ckpt_root/step-XXXXXXXX` atomically and
 /// points `latest.json` at it. A step whose folder is already complete is
 /// not written again. On any error the previous checkpoints are untouched
@@ -112,20 +104,8 @@ pub fn save(ckpt_root: &Path, meta: &CheckpointMeta, weights: Vec<(String, Tenso
         }
         write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
         fsync_dir(&tmp)?;
-        if dest.exists() {
-            // A broken folder of the same step: moved aside, deleted once the new one is in place.
-            if old.exists() {
-                std::fs::remove_dir_all(&old)?;
-            }
-            std::fs::rename(&dest, &old)?;
-            fsync_dir(ckpt_root)?;
-            fault_point("replace");
-        }
-        std::fs::rename(&tmp, &dest)?;
-        fsync_dir(ckpt_root)?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old)?;
-        }
+        // A broken folder of the same step is moved aside, deleted once the new one is in place.
+        replace_dir(&tmp, &dest, &old)?;
         set_pointer(ckpt_root, "latest", &name, meta.step)
     })();
     if let Err(e) = result {
@@ -297,8 +277,15 @@ pub fn copy_named(targets: impl IntoIterator<Item = (String, Tensor)>, weights: 
             }
         }
     });
-    if !problems.is_empty() {
-        bail!("{}", problems.join("; "));
+    if problems.is_empty() {
+        return Ok(());
     }
-    Ok(())
+    problems.sort();
+    const SHOWN: usize = 8;
+    let more = problems.len().saturating_sub(SHOWN);
+    problems.truncate(SHOWN);
+    if more > 0 {
+        problems.push(format!("and {more} more"));
+    }
+    bail!("{}", problems.join("; "))
 }

@@ -221,6 +221,22 @@ impl Encoder {
         self.backbone.vit().map(|v| v.cfg.heads)
     }
 
+    /// SHA-256 (hex) of every variable's name, shape and values: what
+    /// identifies the weights whatever folder or checkpoint they came from.
+    pub fn weights_sha256(&self) -> String {
+        use sha2::Digest;
+        let mut hasher = sha2::Sha256::new();
+        let mut vars: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, t) in vars {
+            hasher.update(name.as_bytes());
+            hasher.update(format!("{:?}", t.size()).as_bytes());
+            let values = Vec::<f32>::try_from(t.detach().to_device(Device::Cpu).to_kind(tch::Kind::Float).flatten(0, -1)).unwrap_or_default();
+            hasher.update(values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>());
+        }
+        hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
     pub fn device(&self) -> Device {
         self.vs.device()
     }

@@ -401,3 +401,22 @@ fn an_encoder_is_not_written_over_a_folder_of_other_files() {
     let loaded = Encoder::load(&folder, Device::Cpu, egossl::export::Network::Teacher, None).unwrap();
     assert_eq!(loaded.config.pooling, Pooling::Mean);
 }
+
+#[test]
+fn an_eval_cell_key_follows_the_weights_not_the_config() {
+    use egossl::eval::bc::Representation;
+    use egossl::export::{Encoder, Network, Pooling};
+    let dir = tempfile::tempdir().unwrap();
+    let model = ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&a).unwrap();
+    Encoder::random(&model, Device::Cpu, Pooling::Cls, 1).unwrap().save(&b).unwrap();
+    let key = |dir: &Path| Representation::Encoder(Encoder::load(dir, Device::Cpu, Network::Teacher, None).unwrap()).key();
+    let before = key(&a);
+    assert_eq!(before, key(&a), "the same folder gave two keys");
+    // Same config.json, other weights (an import or export replaced at the same path): a new key.
+    let config = std::fs::read(a.join("config.json")).unwrap();
+    std::fs::copy(b.join("model.safetensors"), a.join("model.safetensors")).unwrap();
+    assert_eq!(std::fs::read(a.join("config.json")).unwrap(), config);
+    assert_ne!(before, key(&a), "replacing the weights kept the eval cells' key");
+}

@@ -479,10 +479,13 @@ pub enum EmbedInput {
 
 /// `egossl embed`: one row per image or sampled frame into a safetensors
 /// file (`embeddings` [N, D]; video: `timestamps` [N]; metadata `names`
-/// (JSON list), `source`, `pooling`).
+/// (JSON list), `source`, `pooling`). Images are read and video frames
+/// decoded one batch at a time, so memory is bounded by the batch size
+/// whatever the input's length.
 pub fn embed(encoder: &Encoder, input: &EmbedInput, out: &Path, batch_size: usize, progress: bool) -> Result<usize> {
     let size = encoder.config.model.img_size as u32;
-    let (names, images, timestamps) = match input {
+    let batch_size = batch_size.max(1);
+    let (names, timestamps, mut read_batch): (Vec<String>, Option<Vec<f64>>, Box<dyn FnMut(std::ops::Range<usize>) -> Result<Vec<image::RgbImage>>>) = match input {
         EmbedInput::Images(dir) => {
             let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
                 .with_context(|| format!("cannot list {}", dir.display()))?
@@ -490,26 +493,31 @@ pub fn embed(encoder: &Encoder, input: &EmbedInput, out: &Path, batch_size: usiz
                 .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_lowercase().as_str())))
                 .collect();
             files.sort();
-            let images = files.iter().map(|f| Ok(image::open(f).with_context(|| format!("cannot read {}", f.display()))?.to_rgb8())).collect::<Result<Vec<_>>>()?;
-            let names: Vec<String> = files.iter().map(|f| f.file_name().unwrap_or_default().to_string_lossy().into_owned()).collect();
-            (names, images, None)
+            let names = files.iter().map(|f| f.file_name().unwrap_or_default().to_string_lossy().into_owned()).collect();
+            let read = move |range: std::ops::Range<usize>| files[range].iter().map(|f| Ok(image::open(f).with_context(|| format!("cannot read {}", f.display()))?.to_rgb8())).collect();
+            (names, None, Box::new(read))
         }
         EmbedInput::Video { file, fps } => {
+            if !(*fps > 0.0 && fps.is_finite()) {
+                bail!("--fps must be a positive number of frames per second (got {fps})");
+            }
             let mut reader = crate::data::video::VideoReader::open(file, 0)?;
             let duration = reader.info().duration_sec;
             let times: Vec<f64> = (0..).map(|i| i as f64 / fps).take_while(|t| *t < duration).collect();
-            let images = reader.frames_at(&times, crate::data::video::FrameSize::Native)?;
             let names = times.iter().map(|t| format!("{}@{t:.3}", file.display())).collect();
-            (names, images, Some(times))
+            let batch_times = times.clone();
+            let read = move |range: std::ops::Range<usize>| reader.frames_at(&batch_times[range], crate::data::video::FrameSize::Native);
+            (names, Some(times), Box::new(read))
         }
     };
-    if images.is_empty() {
+    if names.is_empty() {
         bail!("nothing to embed");
     }
-    let bar = if progress { indicatif::ProgressBar::new(images.len() as u64) } else { indicatif::ProgressBar::hidden() };
+    let bar = if progress { indicatif::ProgressBar::new(names.len() as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("embed {bar:30} {pos}/{len} images  {per_sec}  ETA {eta}").expect("template"));
     let mut rows = Vec::new();
-    for chunk in images.chunks(batch_size.max(1)) {
+    for start in (0..names.len()).step_by(batch_size) {
+        let chunk = read_batch(start..(start + batch_size).min(names.len()))?;
         let inputs: Vec<f32> = chunk.iter().flat_map(|img| crate::probe::eval_preprocess(img, size)).collect();
         let batch = Tensor::from_slice(&inputs).view([chunk.len() as i64, 3, size as i64, size as i64]).to_device(encoder.device());
         rows.push(encoder.embed(&batch).to(Device::Cpu));

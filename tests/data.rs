@@ -642,3 +642,18 @@ fn uids_that_would_leave_their_folders_are_skipped_and_counted() {
     let escaped = opts.out_dir.join("clips").join(&synth.video_uids[0]).join("../../../../x.mp4");
     assert!(!escaped.exists(), "{} was written", escaped.display());
 }
+
+#[test]
+fn manifest_records_with_no_frames_or_no_frame_rate_are_errors_naming_line_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    for (field, value) in [("frames", serde_json::json!(0)), ("fps", serde_json::json!(-1.0)), ("fps", serde_json::json!(0.0))] {
+        let mut lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        lines[1][field] = value.clone();
+        let bad = dir.path().join("bad.jsonl");
+        std::fs::write(&bad, lines.iter().map(|l| l.to_string() + "\n").collect::<String>()).unwrap();
+        let err = format!("{:#}", egossl::data::prepare::read_manifest(&bad).unwrap_err());
+        assert!(err.contains("bad.jsonl:2") && err.contains(&format!("field `{field}`")), "{field} = {value}: {err}");
+    }
+}

@@ -302,3 +302,28 @@ fn embed_writes_one_named_row_per_image() {
     assert!(max_abs_diff(&emb.get(0), &encoder.embed(&single).get(0)) < 1e-5);
     assert!(max_abs_diff(&emb.get(0), &emb.get(1)) > 1e-4, "different images gave the same row");
 }
+
+#[test]
+fn embed_streams_a_video_in_batches_and_rejects_a_non_positive_fps() {
+    use egossl::export::EmbedInput;
+    let _guard = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // A real MP4: one of synth's raw videos.
+    let synth = egossl::data::synth::synthesize(&dir.path().join("raw"), &egossl::data::synth::SynthConfig { videos: 1, seconds: 2.0, fps: 10, width: 96, height: 64, seed: 4 }).unwrap();
+    let video = synth.root.join("v2/full_scale").join(format!("{}.mp4", synth.video_uids[0]));
+    let model = egossl::config::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let encoder = Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 0).unwrap();
+    let out = dir.path().join("emb.safetensors");
+    let n = export::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps: 4.0 }, &out, 3, false).unwrap();
+    assert_eq!(n, 8, "2 s at 4 fps");
+    let tensors: BTreeMap<String, Tensor> = Tensor::read_safetensors(&out).unwrap().into_iter().collect();
+    assert_eq!(tensors["embeddings"].size(), [8, 192]);
+    // Row 5 (t = 1.25 s, in the second batch of 3) is that frame decoded and embedded alone.
+    let frame = egossl::data::video::VideoReader::open(&video, 0).unwrap().frames_at(&[1.25], egossl::data::video::FrameSize::Native).unwrap().remove(0);
+    let single = Tensor::from_slice(&egossl::probe::eval_preprocess(&frame, 32)).view([1, 3, 32, 32]);
+    assert!(max_abs_diff(&tensors["embeddings"].get(5), &encoder.embed(&single).get(0)) < 1e-5);
+    for fps in [-1.0, 0.0, f64::NAN] {
+        let err = format!("{:#}", export::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps }, &out, 3, false).unwrap_err());
+        assert!(err.contains("--fps"), "{err}");
+    }
+}

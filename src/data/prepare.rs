@@ -88,7 +88,17 @@ pub fn read_manifest(path: &Path) -> Result<Vec<ClipRecord>> {
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: malformed clip record", path.display(), i + 1)))
+        .map(|(i, l)| {
+            let at = || format!("{}:{}", path.display(), i + 1);
+            let record: ClipRecord = serde_json::from_str(l).with_context(|| format!("{}: malformed clip record", at()))?;
+            if record.frames == 0 {
+                bail!("{}: field `frames`: must be at least 1 (got 0)", at());
+            }
+            if !(record.fps > 0.0 && record.fps.is_finite()) {
+                bail!("{}: field `fps`: must be positive (got {})", at(), record.fps);
+            }
+            Ok(record)
+        })
         .collect()
 }
 

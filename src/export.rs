@@ -58,13 +58,11 @@ pub struct EncoderConfig {
     pub preprocess: String,
     /// Where the weights came from: run, checkpoint, step, objective, network; or the imported file.
     pub source: BTreeMap<String, Value>,
-    /// The Python that rebuilds the encoder.
-    pub load_in_pytorch: Vec<String>,
 }
 
 impl EncoderConfig {
     pub fn new(model: &ModelConfig, embed_dim: i64, pooling: Pooling, source: BTreeMap<String, Value>) -> Result<Self> {
-        let (library, model_name, model_kwargs, load) = if model.arch.starts_with("vit") {
+        let (library, model_name, model_kwargs) = if model.arch.starts_with("vit") {
             let (depth, heads) = (12, embed_dim / 64);
             let mut kwargs = json!({
                 "img_size": model.img_size, "patch_size": model.patch_size,
@@ -75,23 +73,12 @@ impl EncoderConfig {
                 kwargs["fc_norm"] = json!(false);
             }
             let size = model.arch.trim_start_matches("vit_");
-            let load = vec![
-                "import json, timm, safetensors.torch".to_owned(),
-                "cfg = json.load(open(\"config.json\"))".to_owned(),
-                "model = timm.create_model(cfg[\"model_name\"], pretrained=False, num_classes=0, **cfg[\"model_kwargs\"])".to_owned(),
-                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
-            ];
-            ("timm", format!("vit_{size}_patch16_224"), kwargs, load)
+            ("timm", format!("vit_{size}_patch16_224"), kwargs)
         } else {
             if pooling == Pooling::Mean {
                 bail!("a ResNet has one pooled embedding; --pooling mean is for ViTs");
             }
-            let load = vec![
-                "import torch, torchvision, safetensors.torch".to_owned(),
-                format!("model = torchvision.models.{}(weights=None); model.fc = torch.nn.Identity()", model.arch),
-                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
-            ];
-            ("torchvision", model.arch.clone(), json!({}), load)
+            ("torchvision", model.arch.clone(), json!({}))
         };
         let Value::Object(model_kwargs) = model_kwargs else { unreachable!("built as an object") };
         Ok(Self {
@@ -110,8 +97,27 @@ impl EncoderConfig {
                 model.img_size
             ),
             source,
-            load_in_pytorch: load,
         })
+    }
+
+    /// The PyTorch lines that rebuild this encoder from its folder's data
+    /// (docs/EXPORT.md). Printed for the user; never stored in the folder,
+    /// which holds no code.
+    pub fn pytorch_snippet(&self) -> Vec<String> {
+        if self.library == "timm" {
+            vec![
+                "import json, timm, safetensors.torch".to_owned(),
+                "cfg = json.load(open(\"config.json\"))".to_owned(),
+                "model = timm.create_model(cfg[\"model_name\"], pretrained=False, num_classes=0, **cfg[\"model_kwargs\"])".to_owned(),
+                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
+            ]
+        } else {
+            vec![
+                "import torch, torchvision, safetensors.torch".to_owned(),
+                format!("model = torchvision.models.{}(weights=None); model.fc = torch.nn.Identity()", self.model_name),
+                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
+            ]
+        }
     }
 }
 

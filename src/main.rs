@@ -497,7 +497,7 @@ fn main() -> Result<()> {
             anyhow::ensure!(format == "timm", "--format `{format}`: only `timm` (safetensors + config.json) is supported");
             let cfg = egossl::export::export(&run, &out, network, pooling)?;
             println!("wrote {} ({} `{}`, {:?} embedding of {} dims); load it in PyTorch with:", out.display(), cfg.library, cfg.model_name, cfg.pooling, cfg.embed_dim);
-            cfg.load_in_pytorch.iter().for_each(|l| println!("    {l}"));
+            cfg.pytorch_snippet().iter().for_each(|l| println!("    {l}"));
         }
         Command::Import { layout, file, out } => {
             let cfg = egossl::export::import(layout, &file, &out)?;

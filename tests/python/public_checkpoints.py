@@ -6,6 +6,7 @@ models give for a fixed image batch:
 - mae.pth: {"model": timm ViT-S/16 keys + decoder keys + mask_token};
 - r3m.pth: {"r3m": {"module.convnet.*" ResNet-50, "module.lang_rew.*"}}.
 """
+import argparse
 import sys
 
 import timm
@@ -29,6 +30,7 @@ torch.save({
     "student": {**{"module.backbone." + k: v + 1 for k, v in sd.items()}, **{"module.head." + k: v for k, v in head.items()}},
     "teacher": {**{"backbone." + k: v for k, v in sd.items()}, **{"head." + k: v for k, v in head.items()}},
     "epoch": 3,
+    "args": argparse.Namespace(arch="vit_small", patch_size=16),  # as DINO's training checkpoints store it
 }, f"{out}/dino.pth")
 
 mae = timm.create_model("vit_small_patch16_224", pretrained=False, num_classes=0, img_size=images.shape[-1]).eval()

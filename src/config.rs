@@ -452,7 +452,7 @@ impl Recipe {
         )?;
         src.check(self.data.batch_size >= 1, "data.batch_size", "must be at least 1")?;
         src.check(self.data.workers >= 1, "data.workers", "must be at least 1")?;
-        src.check(self.data.prefetch >= 1, "data.prefetch", "must be at least 1")?;
+        src.check((1..=MAX_PREFETCH).contains(&self.data.prefetch), "data.prefetch", &format!("must be between 1 and {MAX_PREFETCH} batches"))?;
         if let Err((field, message)) = self.model.validate() {
             return Err(src.error(&format!("model.{field}"), &message));
         }
@@ -518,8 +518,27 @@ impl Recipe {
         src.check(d.global_crops == 2, "dino.global_crops", "must be 2 (the teacher sees two global views)")?;
         src.check(unit_range(d.global_scale), "dino.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
         src.check(unit_range(d.local_scale), "dino.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
-        src.check(d.global_size > 0 && d.local_size > 0, "dino.global_size", "crop sizes must be > 0")
+        src.check(d.global_size > 0 && d.local_size > 0, "dino.global_size", "crop sizes must be > 0")?;
+        let vit = self.model.arch.starts_with("vit");
+        src.check(!vit || d.global_size as i64 >= self.model.patch_size, "dino.global_size", &format!("must be at least model.patch_size ({})", self.model.patch_size))?;
+        src.check(!vit || d.local_crops == 0 || d.local_size as i64 >= self.model.patch_size, "dino.local_size", &format!("must be at least model.patch_size ({}): a smaller crop has no patch", self.model.patch_size))
     }
+}
+
+/// Batches the loader may hold ready (each slot of its channel is allocated up front).
+pub const MAX_PREFETCH: usize = 1024;
+
+/// The device a run asks for, checked against what libtorch sees: asking for
+/// a GPU that is not there is an error here, not a panic inside tch.
+pub fn probe_device(spec: &str) -> anyhow::Result<tch::Device> {
+    let device = parse_device(spec).ok_or_else(|| anyhow::anyhow!("run.device `{spec}`: allowed: cpu, cuda, cuda:N, auto"))?;
+    if let tch::Device::Cuda(i) = device {
+        let visible = if tch::Cuda::is_available() { tch::Cuda::device_count() as usize } else { 0 };
+        if i >= visible {
+            anyhow::bail!("run.device = `{spec}`: CUDA device {i} requested, but libtorch sees {visible} CUDA device(s)");
+        }
+    }
+    Ok(device)
 }
 
 /// `cpu` | `cuda` | `cuda:N` | `auto` -> a tch device (None if malformed).

@@ -47,9 +47,12 @@ enum Command {
     },
     /// Cut the raw Ego4D layout into one short clip per kept narration.
     Prepare {
-        /// Folder with ego4d.json, narration.json and the videos.
+        /// The Ego4D download's folder: ego4d.json (ROOT, ROOT/v2), narration.json (ROOT, ROOT/v2/annotations, ROOT/v1/annotations) and the videos.
         #[arg(long)]
         raw: PathBuf,
+        /// The narration file, where it is somewhere else.
+        #[arg(long)]
+        narrations: Option<PathBuf>,
         /// Output folder (clips/, manifest.jsonl, prepare.json).
         #[arg(long)]
         out: PathBuf,
@@ -414,10 +417,11 @@ fn main() -> Result<()> {
             );
         }
         Command::Prepare {
-            raw, out, video_subdir, short_side, fps, min_clip_sec, max_clip_sec, keyframe_interval,
+            raw, narrations, out, video_subdir, short_side, fps, min_clip_sec, max_clip_sec, keyframe_interval,
             keep_unsure, drop_other, dedup_window_sec, workers,
         } => {
             let mut opts = PrepareOptions::new(&raw, &out);
+            opts.narrations = narrations;
             opts.video_subdir = video_subdir;
             opts.short_side = short_side;
             opts.fps = fps;

@@ -657,3 +657,23 @@ fn manifest_records_with_no_frames_or_no_frame_rate_are_errors_naming_line_and_f
         assert!(err.contains("bad.jsonl:2") && err.contains(&format!("field `{field}`")), "{field} = {value}: {err}");
     }
 }
+
+#[test]
+fn prepare_reads_the_layout_the_ego4d_download_writes() {
+    // The download tool: ROOT/ego4d.json, ROOT/v2/annotations/narration.json, ROOT/v2/full_scale/*.mp4.
+    let dir = tempfile::tempdir().unwrap();
+    let synth = common::synth_raw(dir.path());
+    let annotations = dir.path().join("raw/v2/annotations");
+    std::fs::create_dir_all(&annotations).unwrap();
+    std::fs::rename(narr_path_in(dir.path()), annotations.join("narration.json")).unwrap();
+    let summary = prepare(&common::prepare_opts(dir.path())).unwrap();
+    assert_eq!(summary.clips, synth.clean_narrations);
+    // Nowhere to be found: the error says where it looked; --narrations names the file.
+    let elsewhere = dir.path().join("my_narrations.json");
+    std::fs::rename(annotations.join("narration.json"), &elsewhere).unwrap();
+    let err = format!("{:#}", prepare(&common::prepare_opts(dir.path())).unwrap_err());
+    assert!(err.contains("v2/annotations/narration.json") && err.contains("raw/narration.json"), "{err}");
+    let mut opts = common::prepare_opts(dir.path());
+    opts.narrations = Some(elsewhere);
+    assert_eq!(prepare(&opts).unwrap().clips, synth.clean_narrations);
+}

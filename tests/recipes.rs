@@ -170,3 +170,22 @@ fn a_zero_checkpoint_interval_and_run_names_that_escape_are_rejected() {
     }
     assert!(parse(&text, &["run.name=\"dino_v1.2-a\""]).is_ok());
 }
+
+#[test]
+fn ranges_the_code_relies_on_are_checked_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "");
+    for (set, field) in [
+        (vec!["model.patch_size=16", "dino.local_size=8"], "dino.local_size"),
+        (vec!["model.patch_size=16", "dino.global_size=8"], "dino.global_size"),
+        (vec!["data.prefetch=1000000000000"], "data.prefetch"),
+        (vec!["model.img_size=1000000"], "model.img_size"),
+    ] {
+        let e = parse(&text, &set).expect_err(&format!("{set:?} was accepted"));
+        assert_eq!(e.field.as_deref(), Some(field), "{set:?}: {e}");
+    }
+    // A GPU that is not there is an error naming the field when the run starts, not a panic in tch.
+    let err = format!("{:#}", egossl::config::probe_device("cuda:99").unwrap_err());
+    assert!(err.contains("run.device") && err.contains("CUDA device 99"), "{err}");
+    assert_eq!(egossl::config::probe_device("cpu").unwrap(), tch::Device::Cpu);
+}

@@ -9,7 +9,7 @@
 //! passes often narrate the same moment) is dropped as a duplicate.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -154,8 +154,26 @@ pub struct Ego4dAnnotations {
 /// Reads `ego4d.json` and `narration.json` from `root` and applies `rules`.
 /// Narrations come out sorted by video uid, then time.
 pub fn load_annotations(root: &Path, rules: &NarrationRules) -> Result<Ego4dAnnotations> {
-    let videos = read_videos(&root.join("ego4d.json"))?;
-    let path = root.join("narration.json");
+    load_annotations_at(root, None, rules)
+}
+
+/// Where a file of the Ego4D download may be: the root (egossl's own layout,
+/// `synth`'s), then where the download tool puts it (`v2/annotations/`,
+/// `v1/annotations/`, `annotations/` for narrations; `v2/`, `v1/` for ego4d.json).
+fn find_in_layout(root: &Path, name: &str, folders: &[&str]) -> Result<PathBuf> {
+    let candidates: Vec<PathBuf> = folders.iter().map(|f| root.join(f).join(name)).collect();
+    candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
+        anyhow::anyhow!("no {name} under {} (looked at {})", root.display(), candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "))
+    })
+}
+
+/// `load_annotations` with an explicit narration file (`prepare --narrations`) instead of searching the layout.
+pub fn load_annotations_at(root: &Path, narrations: Option<&Path>, rules: &NarrationRules) -> Result<Ego4dAnnotations> {
+    let videos = read_videos(&find_in_layout(root, "ego4d.json", &["", "v2", "v1"])?)?;
+    let path = match narrations {
+        Some(file) => file.to_owned(),
+        None => find_in_layout(root, "narration.json", &["", "v2/annotations", "v1/annotations", "annotations"])?,
+    };
     let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let passes: BTreeMap<String, NarrationPasses> =
         serde_json::from_str(&text).with_context(|| format!("{}: not a valid narration file", path.display()))?;

@@ -17,7 +17,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::ego4d::{clip_windows, load_annotations, Ego4dVideo, Narration, NarrationRules, SkipReport};
+use super::ego4d::{clip_windows, load_annotations_at, Ego4dVideo, Narration, NarrationRules, SkipReport};
 use super::video::{FrameSize, VideoReader, VideoWriter};
 use crate::util::write_atomic;
 
@@ -35,6 +35,9 @@ pub struct PrepareOptions {
     /// Keyframe interval of the written clips, in frames.
     pub keyframe_interval: u32,
     pub rules: NarrationRules,
+    /// The narration file, when it is not where the layout puts it (ROOT/narration.json or ROOT/v2/annotations/narration.json).
+    #[serde(default)]
+    pub narrations: Option<PathBuf>,
 }
 
 impl PrepareOptions {
@@ -49,6 +52,7 @@ impl PrepareOptions {
             max_clip_sec: 4.0,
             keyframe_interval: 5,
             rules: NarrationRules::default(),
+            narrations: None,
         }
     }
 }
@@ -106,7 +110,7 @@ pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
     if opts.fps == 0 || opts.short_side < 16 || opts.min_clip_sec <= 0.0 || opts.max_clip_sec < opts.min_clip_sec {
         bail!("prepare: need fps > 0, short_side >= 16 and 0 < min_clip_sec <= max_clip_sec");
     }
-    let ann = load_annotations(&opts.raw_root, &opts.rules)?;
+    let ann = load_annotations_at(&opts.raw_root, opts.narrations.as_deref(), &opts.rules)?;
     std::fs::create_dir_all(opts.out_dir.join("clips"))?;
 
     let mut by_video: Vec<(String, Vec<Narration>)> = Vec::new();

@@ -25,7 +25,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::config::{parse_device, Recipe};
+use crate::config::Recipe;
 use crate::data::loader::{open_source, Loader, LoaderConfig};
 use crate::inspect::denormalise;
 use crate::objectives::{self, NoReduce, Objective, StepContext};
@@ -118,7 +118,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     };
     let (rank, world) = group.as_ref().map(|(g, _)| (g.rank, g.world_size)).unwrap_or((0, 1));
     let is_main = rank == 0;
-    let mut device = parse_device(&recipe.run.device).context("run.device")?;
+    let mut device = crate::config::probe_device(&recipe.run.device)?;
     if let (tch::Device::Cuda(_), Some((_, local_rank))) = (device, &group) {
         device = tch::Device::Cuda(*local_rank);
     }

@@ -429,3 +429,69 @@ fn a_run_folder_with_checkpoints_needs_resume_or_overwrite() {
     assert_eq!(again.steps, 3);
     assert_eq!(read_log(&again.run_dir).unwrap().len(), 3, "the overwritten run's log holds one run");
 }
+
+#[test]
+fn a_run_killed_at_ten_random_moments_and_resumed_each_time_ends_as_an_uninterrupted_one() {
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let out = dir.path().join("runs");
+    let extra = ["run.max_steps=24", "checkpoint.every_steps=3", "log.images_every_steps=0"];
+    let reference = {
+        let _serial = serial();
+        train(&recipe(&manifest, &out, "reference", &extra), &quiet()).unwrap()
+    };
+    let recipe_file = dir.path().join("killed.toml");
+    std::fs::write(&recipe_file, recipe(&manifest, &out, "killed", &extra).to_toml()).unwrap();
+    let run = out.join("killed");
+    let launch = |fault: Option<&str>| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_egossl"));
+        cmd.arg("train").arg(&recipe_file).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null());
+        // As a requeued job would: resume when there is an intact checkpoint, else start.
+        if checkpoint::resolve(&run).is_ok() {
+            cmd.arg("--resume").arg(&run);
+        }
+        if let Some(point) = fault {
+            cmd.env("EGOSSL_FAULT", point);
+        }
+        cmd.spawn().unwrap()
+    };
+    // Seven SIGKILLs at seeded random moments of training (steps, logging, saves), and
+    // three that land inside a save for sure: after a file is written, after the folder's rename,
+    // and once more after a file.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let faults = [None, Some("save-files"), None, None, Some("save-pointer"), None, None, Some("save-files"), None, None];
+    let mut resumed_from = Vec::new();
+    for fault in faults {
+        resumed_from.push(checkpoint::resolve(&run).ok().and_then(|c| checkpoint::verify(&c).ok()).map_or(0, |m| m.step));
+        let mut child = launch(fault);
+        if fault.is_none() {
+            // Once the process is training (its first new log line), a random moment within the next 1.5 s.
+            let logged = |run: &Path| read_log(run).map(|l| l.len()).unwrap_or(0);
+            let start = std::time::Instant::now();
+            while logged(&run) <= *resumed_from.last().unwrap() as usize && start.elapsed().as_secs() < 120 && child.try_wait().unwrap().is_none() {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(rng.gen_range(0..1500)));
+            let _ = child.kill(); // SIGKILL
+        }
+        let status = child.wait().unwrap();
+        assert!(fault.is_none() || !status.success(), "the {fault:?} fault point was never reached");
+        // No checkpoint on disk ever fails verification, whatever moment the kill hit.
+        for entry in std::fs::read_dir(run.join("ckpt")).into_iter().flatten().flatten() {
+            if entry.file_name().to_string_lossy().starts_with("step-") {
+                checkpoint::verify(&entry.path()).unwrap_or_else(|e| panic!("after a kill: {e:#}"));
+            }
+        }
+    }
+    // The kills landed across the run: later processes resumed from later checkpoints, not all from scratch.
+    assert!(resumed_from.iter().filter(|&&s| s > 0 && s < 24).count() >= 3, "resumed from steps {resumed_from:?}");
+    let last = launch(None).wait_with_output().unwrap();
+    assert!(last.status.success(), "the final resume failed");
+    assert_same_weights(&checkpoint::resolve(&run).unwrap(), reference.final_checkpoint.as_ref().unwrap());
+    let (a, b) = (losses(&reference.run_dir), losses(&run));
+    assert_eq!(a.iter().map(|l| l.0).collect::<Vec<_>>(), b.iter().map(|l| l.0).collect::<Vec<_>>(), "the killed run's log must hold each step once");
+    for ((step, la), (_, lb)) in a.iter().zip(&b) {
+        assert!((la - lb).abs() <= 1e-6 * la.abs().max(1.0), "step {step}: {la} vs {lb}");
+    }
+}

@@ -101,11 +101,13 @@ pub fn save(ckpt_root: &Path, meta: &CheckpointMeta, weights: Vec<(String, Tenso
             Tensor::write_safetensors(&to_cpu(tensors), &path)?;
             fsync_file(&path)?;
             meta.files.insert(file.to_string(), file_sha256(&path)?);
+            crate::util::fault_point("save-files");
         }
         write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
         fsync_dir(&tmp)?;
         // A broken folder of the same step is moved aside, deleted once the new one is in place.
         replace_dir(&tmp, &dest, &old)?;
+        crate::util::fault_point("save-pointer");
         set_pointer(ckpt_root, "latest", &name, meta.step)
     })();
     if let Err(e) = result {

@@ -28,6 +28,25 @@ impl RunLog {
         Ok(Self { tb, jsonl })
     }
 
+    /// A training run's log continuing from `step`: `log.jsonl` keeps only the
+    /// records up to `step` (none for a fresh start), so a resumed run's log
+    /// holds each step once, however often it was killed and replayed; a line
+    /// a kill cut short is dropped.
+    pub fn open_at_step(run_dir: &Path, step: u64) -> Result<Self> {
+        let path = run_dir.join("log.jsonl");
+        if let Ok(text) = std::fs::read_to_string(&path) {
+            let kept: String = text
+                .split_inclusive('\n')
+                .filter(|line| line.ends_with('\n'))
+                .filter(|line| serde_json::from_str::<serde_json::Value>(line).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step))
+                .collect();
+            if kept.len() != text.len() {
+                crate::util::write_atomic(&path, kept.as_bytes())?;
+            }
+        }
+        Self::open(run_dir)
+    }
+
     /// Every value as a TensorBoard scalar (`tag` = key) and one JSONL line.
     pub fn scalars(&mut self, step: u64, values: &BTreeMap<String, f64>) -> Result<()> {
         for (tag, v) in values {

@@ -85,7 +85,8 @@ const AMP_SCALER: &str = "amp_loss_scaler";
 /// checkpoints already are is refused, unless `overwrite` deletes them and
 /// the log first.
 fn claim_run_folder(dir: &Path, ckpt_root: &Path, overwrite: bool) -> Result<()> {
-    let has_checkpoints = std::fs::read_dir(ckpt_root).is_ok_and(|mut entries| entries.next().is_some());
+    // Step folders or pointers; a partial `.step-N.tmp` of a run killed before its first save is not a checkpoint.
+    let has_checkpoints = std::fs::read_dir(ckpt_root).is_ok_and(|entries| entries.flatten().any(|e| !e.file_name().to_string_lossy().starts_with('.')));
     if !has_checkpoints {
         return Ok(());
     }
@@ -207,7 +208,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
     }
 
     install_interrupt_handler();
-    let mut log = if is_main { Some(log::RunLog::open(&dir)?) } else { None };
+    let mut log = if is_main { Some(log::RunLog::open_at_step(&dir, step)?) } else { None };
     let bar = if opts.progress && is_main { ProgressBar::new(total_steps) } else { ProgressBar::hidden() };
     bar.set_style(
         ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"),

@@ -3,8 +3,8 @@
 //! the report tables.
 
 use egossl::eval::bc::{rows, Inputs, Policy};
-use egossl::eval::expert::run_expert;
-use egossl::eval::kitchen::{episode_success, Kitchen, Placement, View, HORIZON, SUCCESS_OPENING};
+use egossl::eval::expert::{run_expert, run_expert_perturbed, Perturbation};
+use egossl::eval::kitchen::{episode_success, Kitchen, Placement, View, DT, HORIZON, MAX_JOINT_VELOCITY, SUCCESS_OPENING};
 use egossl::eval::protocol::{EpisodeRecord, Evaluation, RunResult};
 use egossl::eval::report::{figure2, markdown_table, Count};
 use egossl::eval::shifts::{self, Baseline, Shift};
@@ -38,6 +38,49 @@ fn the_expert_succeeds_within_the_50_step_horizon_and_its_replay_fails_elsewhere
         env.step(act);
     }
     assert!(!env.success(), "replay succeeded at {:.3} m", env.door_opening());
+}
+
+/// The command `step` executed from joint positions `q`, read back from the position targets it set
+/// (q + command x 2 pi rad/s x DT, kitchen.rs); NaN where a target was clipped to its joint's range.
+fn executed_command(env: &Kitchen, q: &[f64; 9]) -> [f64; 9] {
+    let (ctrl, range) = (env.data.ctrl(), env.model().jnt_range());
+    std::array::from_fn(|i| if ctrl[i] <= range[i][0] || ctrl[i] >= range[i][1] { f64::NAN } else { (ctrl[i] - q[i]) / (MAX_JOINT_VELOCITY * DT) })
+}
+
+/// (executed, recorded) commands of each step but the last of an expert episode.
+fn executed_and_recorded(env: &mut Kitchen, placement: &Placement, perturbation: Option<Perturbation>) -> Vec<([f64; 9], [f64; 9])> {
+    let mut pairs = Vec::new();
+    let mut previous: Option<([f64; 9], [f64; 9])> = None;
+    run_expert_perturbed(env, placement, HORIZON, perturbation, |env, action| {
+        if let Some((q, label)) = previous {
+            pairs.push((executed_command(env, &q), label));
+        }
+        previous = Some((env.proprio(), *action));
+        Ok(())
+    })
+    .unwrap();
+    pairs
+}
+
+#[test]
+fn a_perturbed_demo_executes_noisy_arm_commands_and_records_the_clean_ones() {
+    let mut env = Kitchen::new(64).unwrap();
+    let placement = env.placement(3).unwrap();
+    let sigma = 0.1;
+    // Arm commands neither saturated nor clipped to a joint's range: executed - recorded is the noise.
+    let unclipped = |pairs: &[([f64; 9], [f64; 9])]| -> Vec<f64> {
+        pairs.iter().flat_map(|(e, r)| (0..7).filter(|&i| r[i].abs() < 0.7 && e[i].abs() < 0.999).map(|i| e[i] - r[i]).collect::<Vec<_>>()).collect()
+    };
+    let noisy = executed_and_recorded(&mut env, &placement, Some(Perturbation { sigma, seed: 11 }));
+    let arm = unclipped(&noisy);
+    assert!(arm.len() > 100, "only {} unclipped arm commands", arm.len());
+    let mean = arm.iter().sum::<f64>() / arm.len() as f64;
+    let sd = (arm.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / (arm.len() - 1) as f64).sqrt();
+    assert!(mean.abs() < 0.03 && (sd - sigma).abs() < 0.025, "executed - recorded: mean {mean:.4}, sd {sd:.4} (sigma {sigma})");
+    assert!(noisy.iter().all(|(e, r)| (7..9).all(|i| e[i].is_nan() || (e[i] - r[i]).abs() < 1e-9)), "the fingers are perturbed");
+    // Without a perturbation the executed command is the recorded one.
+    let clean = unclipped(&executed_and_recorded(&mut env, &placement, None));
+    assert!(clean.len() > 100 && clean.iter().all(|g| g.abs() < 1e-6), "largest gap {:?}", clean.iter().cloned().fold(0.0, f64::max));
 }
 
 #[test]
@@ -383,10 +426,8 @@ fn the_state_control_gets_near_the_calibration_ceiling_on_a_small_grid() {
     let k: usize = results.iter().map(|r| r.successes()).sum();
     let n: usize = results.iter().map(|r| r.episodes.len()).sum();
     assert_eq!(n, 50);
-    // 44/50 here with this seed; one-seed `state` BC has measured 78-98% across initialisations and
-    // BC budgets (docs/EVAL.md), so 90% is not asserted: the floor below is what any healthy run exceeds
-    // (`blind` reaches 20-58%).
-    assert!(k >= 40, "the state oracle reached only {k}/{n}: the probe's behaviour cloning is broken");
+    // The instrument check's ceiling: at least 90% with no shift (50/50 with this seed; 247/250 over seeds 0-4).
+    assert!(k >= 45, "the state oracle reached only {k}/{n}: the probe's behaviour cloning falls short of the ceiling");
 }
 
 #[test]

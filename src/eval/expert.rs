@@ -11,6 +11,10 @@
 //! only (position actuators sag ~2 cm in z). Over 100 randomised starts it
 //! succeeds 100 times within the 50-step horizon (median 38 steps).
 //!
+//! Demos are recorded with Gaussian noise (`DEMO_NOISE_SIGMA`) on the
+//! executed arm commands and the clean expert action as the label, so BC
+//! sees how the expert recovers from states off its own path.
+//!
 //! A demonstration holds, per step, the frame of each view, the 9 joint
 //! positions, the task state and the action; `save` writes one as
 //! `DIR/demo_{seed}/{front,left,right}/{step:03}.png` (lossless, one frame
@@ -162,14 +166,38 @@ impl Episode {
 
 /// Runs the expert for up to `horizon` steps (stopping at success), calling
 /// `record(env, action)` before each step.
-pub fn run_expert(env: &mut Kitchen, placement: &Placement, horizon: usize, mut record: impl FnMut(&mut Kitchen, &[f64; 9]) -> Result<()>) -> Result<Episode> {
+pub fn run_expert(env: &mut Kitchen, placement: &Placement, horizon: usize, record: impl FnMut(&mut Kitchen, &[f64; 9]) -> Result<()>) -> Result<Episode> {
+    run_expert_perturbed(env, placement, horizon, None, record)
+}
+
+/// Standard deviation of the noise on the arm's executed commands while demos
+/// are recorded (DART-style: the label stays the clean expert action). A
+/// noiseless scripted expert visits a thin tube of states, and BC drifts out
+/// of it; with this noise the `state` control went from 227/250 to 247/250
+/// (5 seeds, quick protocol), and 1 demo in 101 fails (0.2: 31 in 131).
+pub const DEMO_NOISE_SIGMA: f64 = 0.1;
+
+/// Gaussian noise added to the arm's executed commands while the clean expert action is what gets recorded.
+#[derive(Clone, Copy, Debug)]
+pub struct Perturbation {
+    pub sigma: f64,
+    pub seed: u64,
+}
+
+/// `run_expert`, executing each action plus `perturbation`'s noise on the 7 arm joints (clipped to [-1, 1]); `record` sees the clean action.
+pub fn run_expert_perturbed(env: &mut Kitchen, placement: &Placement, horizon: usize, perturbation: Option<Perturbation>, mut record: impl FnMut(&mut Kitchen, &[f64; 9]) -> Result<()>) -> Result<Episode> {
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
     env.reset(placement);
     let mut expert = Expert::new(env);
     let mut max_opening = env.door_opening();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(perturbation.map_or(0, |p| p.seed) ^ 0x6461_7274);
+    let normal = rand_distr::Normal::new(0.0, perturbation.map_or(0.0, |p| p.sigma))?;
     for _ in 0..horizon {
         let action = expert.act(env);
         record(env, &action)?;
-        env.step(&action);
+        let executed: [f64; 9] = std::array::from_fn(|k| if k < 7 && perturbation.is_some() { (action[k] + normal.sample(&mut rng)).clamp(-1.0, 1.0) } else { action[k] });
+        env.step(&executed);
         max_opening = max_opening.max(env.door_opening());
         if env.success() {
             break;
@@ -210,18 +238,19 @@ struct DemoMeta {
 }
 
 /// Names the environment's rules; demos of another version are recorded again.
-pub const ENV_VERSION: &str = "r3m-sdoor-v3/egossl-2";
+pub const ENV_VERSION: &str = "r3m-sdoor-v3/egossl-3";
 
 pub fn demo_dir(root: &Path, seed: u64) -> PathBuf {
     root.join(format!("demo_{seed:05}"))
 }
 
-/// Records the expert from placement `seed`, rendering `views`.
+/// Records the expert from placement `seed`, rendering `views`, with `DEMO_NOISE_SIGMA` on the executed arm commands (seeded by `seed`).
 pub fn record(env: &mut Kitchen, seed: u64, views: &[View], horizon: usize) -> Result<Demo> {
     let placement = env.placement(seed)?;
     let mut frames: Vec<(View, Vec<image::RgbImage>)> = views.iter().map(|v| (*v, Vec::new())).collect();
     let (mut proprio, mut states, mut actions) = (Vec::new(), Vec::new(), Vec::new());
-    let episode = run_expert(env, &placement, horizon, |env, action| {
+    let perturbation = Perturbation { sigma: DEMO_NOISE_SIGMA, seed };
+    let episode = run_expert_perturbed(env, &placement, horizon, Some(perturbation), |env, action| {
         for (view, list) in frames.iter_mut() {
             list.push(env.render(*view)?);
         }

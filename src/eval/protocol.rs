@@ -408,7 +408,7 @@ fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)]
         bar.set_message(cell.clone());
         let file = cell_file(out, &cell);
         // A cell is reused only for the same representation and protocol.
-        let key = serde_json::json!({"representation": rep.key(), "protocol": p});
+        let key = serde_json::json!({"representation": rep.key(), "protocol": p, "env": super::expert::ENV_VERSION});
         let saved: Option<Cell> = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str(&t).ok());
         let cell = match saved.filter(|c| c.key == key) {
             Some(c) => c,

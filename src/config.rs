@@ -11,6 +11,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::models::ModelConfig;
+use crate::objectives::ObjectiveConfig;
+
 /// A recipe problem: which file, where, which field, and what is allowed.
 #[derive(Debug, thiserror::Error)]
 pub struct RecipeError {
@@ -40,13 +43,8 @@ pub struct Recipe {
     pub data: DataConfig,
     #[serde(default)]
     pub model: ModelConfig,
+    /// `kind` and that objective's settings (objectives::ObjectiveConfig).
     pub objective: ObjectiveConfig,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub dino: Option<DinoConfig>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mae: Option<MaeConfig>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub r3m: Option<R3mConfig>,
     #[serde(default)]
     pub optim: OptimConfig,
     #[serde(default)]
@@ -93,169 +91,6 @@ pub struct DataConfig {
     /// FFmpeg codec threads per decoded clip.
     #[serde(default = "defaults::one")]
     pub decode_threads: usize,
-}
-
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct ModelConfig {
-    /// vit_tiny | vit_small | vit_base | resnet18 | resnet34 | resnet50
-    #[serde(default = "defaults::arch")]
-    pub arch: String,
-    #[serde(default = "defaults::patch_size")]
-    pub patch_size: i64,
-    /// Input size the position embeddings are trained at.
-    #[serde(default = "defaults::img_size")]
-    pub img_size: i64,
-    #[serde(default = "defaults::drop_path")]
-    pub drop_path: f64,
-}
-
-/// The largest input side a model description may ask for (beyond it a typo is likelier than a plan).
-pub const MAX_IMG_SIZE: i64 = 4096;
-
-impl ModelConfig {
-    /// Every range the model code relies on, for recipes, encoder `config.json` and imports alike: (field, message).
-    pub fn validate(&self) -> Result<(), (String, String)> {
-        const ARCHS: [&str; 6] = ["vit_tiny", "vit_small", "vit_base", "resnet18", "resnet34", "resnet50"];
-        let fail = |field: &str, message: String| Err((field.to_owned(), message));
-        if !ARCHS.contains(&self.arch.as_str()) {
-            return fail("arch", format!("allowed: {}", ARCHS.join(", ")));
-        }
-        if ![8, 16].contains(&self.patch_size) {
-            return fail("patch_size", format!("allowed: 8, 16 (got {})", self.patch_size));
-        }
-        if !(self.img_size > 0 && self.img_size <= MAX_IMG_SIZE && self.img_size % self.patch_size == 0) {
-            return fail("img_size", format!("must be a positive multiple of patch_size, at most {MAX_IMG_SIZE} (got {})", self.img_size));
-        }
-        if !(0.0..1.0).contains(&self.drop_path) {
-            return fail("drop_path", format!("must be in [0, 1) (got {})", self.drop_path));
-        }
-        Ok(())
-    }
-}
-
-impl Default for ModelConfig {
-    fn default() -> Self {
-        Self {
-            arch: defaults::arch(),
-            patch_size: defaults::patch_size(),
-            img_size: defaults::img_size(),
-            drop_path: defaults::drop_path(),
-        }
-    }
-}
-
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct ObjectiveConfig {
-    /// `dino`, `mae` or `r3m`.
-    pub kind: String,
-}
-
-/// DINO hyperparameters; defaults are the paper's (REFERENCE.md).
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct DinoConfig {
-    pub out_dim: i64,
-    pub hidden_dim: i64,
-    pub bottleneck_dim: i64,
-    pub norm_last_layer: bool,
-    pub teacher_temp: f64,
-    pub warmup_teacher_temp: f64,
-    pub warmup_teacher_temp_epochs: u32,
-    pub student_temp: f64,
-    pub center_momentum: f64,
-    pub momentum_teacher: f64,
-    pub freeze_last_layer_epochs: u32,
-    pub global_crops: usize,
-    pub local_crops: usize,
-    pub global_size: u32,
-    pub local_size: u32,
-    pub global_scale: [f32; 2],
-    pub local_scale: [f32; 2],
-    /// Weight of the KoLeo regulariser on the student's backbone embeddings
-    /// of the global crops (DINOv2's 0.1); 0, the DINO paper, switches it off.
-    pub koleo_weight: f64,
-}
-
-impl Default for DinoConfig {
-    fn default() -> Self {
-        Self {
-            out_dim: 65536,
-            hidden_dim: 2048,
-            bottleneck_dim: 256,
-            norm_last_layer: true,
-            teacher_temp: 0.04,
-            warmup_teacher_temp: 0.04,
-            warmup_teacher_temp_epochs: 0,
-            student_temp: 0.1,
-            center_momentum: 0.9,
-            momentum_teacher: 0.996,
-            freeze_last_layer_epochs: 1,
-            global_crops: 2,
-            local_crops: 8,
-            global_size: 224,
-            local_size: 96,
-            global_scale: [0.4, 1.0],
-            local_scale: [0.05, 0.4],
-            koleo_weight: 0.0,
-        }
-    }
-}
-
-/// MAE hyperparameters; defaults are the paper's (REFERENCE.md).
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct MaeConfig {
-    pub mask_ratio: f64,
-    pub decoder_dim: i64,
-    pub decoder_depth: i64,
-    pub decoder_heads: i64,
-    pub norm_pix_loss: bool,
-}
-
-impl Default for MaeConfig {
-    fn default() -> Self {
-        Self { mask_ratio: 0.75, decoder_dim: 512, decoder_depth: 8, decoder_heads: 16, norm_pix_loss: true }
-    }
-}
-
-/// R3M hyperparameters; defaults are the paper's (REFERENCE.md).
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct R3mConfig {
-    /// Weights of the four terms; 0 switches a term off (R3M's ablations).
-    pub tcn_weight: f64,
-    pub lang_weight: f64,
-    pub l1_weight: f64,
-    pub l2_weight: f64,
-    /// Negatives drawn from other clips of the batch, per term.
-    pub negatives: usize,
-    /// Frame-sampling window (R3M's alpha).
-    pub alpha: f32,
-    /// Hidden width of the language reward MLP.
-    pub lang_hidden: i64,
-    /// Folder with the sentence encoder's model.safetensors, tokenizer.json
-    /// and config.json (default: all-MiniLM-L6-v2 from the bootstrap's venv).
-    pub sentence_encoder: Option<PathBuf>,
-    /// Longest tokenised caption (sentence-transformers' max_seq_length).
-    pub max_tokens: usize,
-}
-
-impl Default for R3mConfig {
-    fn default() -> Self {
-        Self {
-            tcn_weight: 1.0,
-            lang_weight: 1.0,
-            l1_weight: 1e-5,
-            l2_weight: 1e-5,
-            negatives: 3,
-            alpha: 0.2,
-            lang_hidden: 1024,
-            sentence_encoder: None,
-            max_tokens: 256,
-        }
-    }
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -334,10 +169,6 @@ mod defaults {
     pub fn workers() -> usize { 2 }
     pub fn prefetch() -> usize { 4 }
     pub fn one() -> usize { 1 }
-    pub fn arch() -> String { "vit_small".into() }
-    pub fn patch_size() -> i64 { 16 }
-    pub fn img_size() -> i64 { 224 }
-    pub fn drop_path() -> f64 { 0.1 }
 }
 
 /// Where a recipe came from, kept for error messages.
@@ -376,8 +207,12 @@ impl Recipe {
     }
 
     /// A run's saved `recipe.toml`, to rebuild its model: its training data need not be here.
+    /// A run folder's `recipe.toml`; one written before objective settings
+    /// moved into `[objective]` is read in the old layout too.
     pub fn load_saved(path: &Path, overrides: &[String]) -> Result<Self, RecipeError> {
-        Self::parse_checked(path, &read_text(path, "recipe")?, overrides, false)
+        let text = read_text(path, "recipe")?;
+        let text = upgrade_objective_sections(&text).unwrap_or(text);
+        Self::parse_checked(path, &text, overrides, false)
     }
 
     pub fn parse(file: &Path, text: &str, overrides: &[String]) -> Result<Self, RecipeError> {
@@ -392,8 +227,16 @@ impl Recipe {
             field: None,
             message: e.message().to_owned(),
         };
+        if let Some((section, line)) = objective_sections(text) {
+            return Err(RecipeError {
+                file: file.to_owned(),
+                line: Some(line),
+                field: Some(section.clone()),
+                message: format!("objective settings go in [objective] beside `kind`: move the keys of [{section}] there"),
+            });
+        }
         // First pass: line-accurate errors for what the file itself says.
-        let _: Recipe = toml::from_str(text).map_err(toml_error)?;
+        let _: Recipe = toml::from_str(text).map_err(|e| objective_key_line(toml_error(e), text))?;
         let mut table: toml::Table = toml::from_str(text).map_err(toml_error)?;
         for assignment in overrides {
             apply_override(&mut table, assignment).map_err(|message| RecipeError {
@@ -413,21 +256,6 @@ impl Recipe {
     /// The recipe as TOML with every default written out.
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("recipes serialise")
-    }
-
-    /// The DINO section (defaults when the file has none).
-    pub fn dino(&self) -> DinoConfig {
-        self.dino.clone().unwrap_or_default()
-    }
-
-    /// The MAE section (defaults when the file has none).
-    pub fn mae(&self) -> MaeConfig {
-        self.mae.clone().unwrap_or_default()
-    }
-
-    /// The R3M section (defaults when the file has none).
-    pub fn r3m(&self) -> R3mConfig {
-        self.r3m.clone().unwrap_or_default()
     }
 
     fn validate(&self, src: &Source) -> Result<(), RecipeError> {
@@ -456,12 +284,9 @@ impl Recipe {
         if let Err((field, message)) = self.model.validate() {
             return Err(src.error(&format!("model.{field}"), &message));
         }
-        src.check(["dino", "mae", "r3m"].contains(&self.objective.kind.as_str()), "objective.kind", "allowed: dino, mae, r3m")?;
         self.validate_optim(src)?;
-        match self.objective.kind.as_str() {
-            "dino" => self.validate_dino(src)?,
-            "mae" => self.validate_mae(src)?,
-            _ => self.validate_r3m(src)?,
+        if let Err((field, message)) = self.objective.recipe().validate(&self.model, self.data.batch_size) {
+            return Err(src.error(&field, &message));
         }
         src.check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
         src.check(self.checkpoint.every_steps >= 1, "checkpoint.every_steps", "must be at least 1")?;
@@ -482,47 +307,6 @@ impl Recipe {
         src.check(["cosine", "constant"].contains(&o.schedule.as_str()), "optim.schedule", "allowed: cosine, constant")
     }
 
-    fn validate_mae(&self, src: &Source) -> Result<(), RecipeError> {
-        let m = self.mae();
-        src.check(self.model.arch.starts_with("vit"), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
-        let patches = (self.model.img_size / self.model.patch_size).pow(2);
-        let keep = (patches as f64 * (1.0 - m.mask_ratio)) as i64;
-        src.check(m.mask_ratio > 0.0 && m.mask_ratio < 1.0 && keep >= 1, "mae.mask_ratio", "must be in (0, 1) and keep at least one patch")?;
-        src.check(m.decoder_dim >= 4 && m.decoder_dim % 4 == 0, "mae.decoder_dim", "must be a positive multiple of 4")?;
-        src.check(m.decoder_heads >= 1 && m.decoder_dim % m.decoder_heads == 0, "mae.decoder_heads", "must divide mae.decoder_dim")?;
-        src.check(m.decoder_depth >= 1, "mae.decoder_depth", "must be at least 1")
-    }
-
-    fn validate_r3m(&self, src: &Source) -> Result<(), RecipeError> {
-        let r = self.r3m();
-        for (w, field) in [(r.tcn_weight, "r3m.tcn_weight"), (r.lang_weight, "r3m.lang_weight"), (r.l1_weight, "r3m.l1_weight"), (r.l2_weight, "r3m.l2_weight")] {
-            src.check(w >= 0.0 && w.is_finite(), field, "must be >= 0 (0 switches the term off)")?;
-        }
-        src.check(r.negatives >= 1, "r3m.negatives", "must be at least 1")?;
-        src.check(self.data.batch_size > r.negatives, "data.batch_size", "must exceed r3m.negatives (negatives come from other clips of the batch)")?;
-        src.check(r.alpha > 0.0 && r.alpha < 0.5, "r3m.alpha", "must be in (0, 0.5)")?;
-        src.check(r.lang_hidden >= 1, "r3m.lang_hidden", "must be at least 1")?;
-        src.check(r.max_tokens >= 3, "r3m.max_tokens", "must be at least 3 ([CLS] text [SEP])")
-    }
-
-    fn validate_dino(&self, src: &Source) -> Result<(), RecipeError> {
-        let d = self.dino();
-        let unit_range = |r: [f32; 2]| 0.0 < r[0] && r[0] <= r[1] && r[1] <= 1.0;
-        src.check(d.out_dim >= 2, "dino.out_dim", "must be at least 2")?;
-        src.check(d.teacher_temp > 0.0 && d.teacher_temp <= 0.07 + 1e-12, "dino.teacher_temp", "must be in (0, 0.07]; above 0.07 DINO is unstable")?;
-        src.check(d.warmup_teacher_temp > 0.0, "dino.warmup_teacher_temp", "must be > 0")?;
-        src.check(d.student_temp > 0.0, "dino.student_temp", "must be > 0")?;
-        src.check(d.koleo_weight >= 0.0, "dino.koleo_weight", "must be >= 0")?;
-        src.check((0.0..1.0).contains(&d.center_momentum), "dino.center_momentum", "must be in [0, 1)")?;
-        src.check((0.0..=1.0).contains(&d.momentum_teacher), "dino.momentum_teacher", "must be in [0, 1]")?;
-        src.check(d.global_crops == 2, "dino.global_crops", "must be 2 (the teacher sees two global views)")?;
-        src.check(unit_range(d.global_scale), "dino.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
-        src.check(unit_range(d.local_scale), "dino.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
-        src.check(d.global_size > 0 && d.local_size > 0, "dino.global_size", "crop sizes must be > 0")?;
-        let vit = self.model.arch.starts_with("vit");
-        src.check(!vit || d.global_size as i64 >= self.model.patch_size, "dino.global_size", &format!("must be at least model.patch_size ({})", self.model.patch_size))?;
-        src.check(!vit || d.local_crops == 0 || d.local_size as i64 >= self.model.patch_size, "dino.local_size", &format!("must be at least model.patch_size ({}): a smaller crop has no patch", self.model.patch_size))
-    }
 }
 
 /// Batches the loader may hold ready (each slot of its channel is allocated up front).
@@ -553,6 +337,41 @@ pub fn parse_device(spec: &str) -> Option<tch::Device> {
 
 /// Applies `section.key=value`; the value is TOML (`0.5`, `true`, `[1, 2]`)
 /// or, failing that, a bare string.
+/// The old layout's objective sections (`[dino]`, `[mae]`, `[r3m]` beside
+/// `[objective] kind = ...`): the first one's name and line.
+fn objective_sections(text: &str) -> Option<(String, usize)> {
+    let table: toml::Table = toml::from_str(text).ok()?;
+    let section = table.keys().find(|k| table[*k].is_table() && ObjectiveConfig::named(k).is_ok())?.clone();
+    let line = text.lines().position(|l| l.trim() == format!("[{section}]")).map_or(1, |i| i + 1);
+    Some((section, line))
+}
+
+/// The old layout rewritten: the section named by `objective.kind` merged
+/// into `[objective]` and the other objectives' sections (which were
+/// ignored) dropped. None when `text` is not in the old layout.
+fn upgrade_objective_sections(text: &str) -> Option<String> {
+    objective_sections(text)?;
+    let mut table: toml::Table = toml::from_str(text).ok()?;
+    let kind = table.get("objective")?.get("kind")?.as_str()?.to_owned();
+    let settings = table.get(&kind).and_then(|v| v.as_table()).cloned().unwrap_or_default();
+    table.retain(|k, _| ObjectiveConfig::named(k).is_err());
+    table.get_mut("objective")?.as_table_mut()?.extend(settings);
+    toml::to_string(&table).ok()
+}
+
+/// Errors inside `[objective]` come through its `kind` tag without a key's
+/// position; point them at the key they name when it is written there.
+fn objective_key_line(mut error: RecipeError, text: &str) -> RecipeError {
+    let named = error.message.split('`').nth(1).map(str::to_owned);
+    if let Some(line) = named.and_then(|key| find_key_line(text, &format!("objective.{key}"))) {
+        error.line = Some(line);
+    }
+    error
+}
+
+/// Applies `section.key=value`. Setting `objective.kind` to another objective
+/// starts that objective's settings from its defaults (the old kind's keys
+/// would not belong to it); later assignments then set them.
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), String> {
     let (path, raw) = assignment
         .split_once('=')
@@ -570,6 +389,10 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), Strin
             .or_insert_with(|| toml::Value::Table(Default::default()))
             .as_table_mut()
             .ok_or_else(|| format!("`{key}` is not a section"))?;
+    }
+    let switches_objective = path.trim() == "objective.kind" && node.get("kind") != Some(&value);
+    if switches_objective {
+        node.clear();
     }
     node.insert(last.to_owned(), value);
     Ok(())

@@ -20,10 +20,11 @@ use serde_json::{json, Value};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::config::{ModelConfig, Recipe};
+use crate::config::Recipe;
+use crate::models::ModelConfig;
 use crate::data::augment::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::Backbone;
-use crate::objectives;
+use crate::objectives::Network;
 use crate::train::checkpoint;
 
 pub const WEIGHTS: &str = "model.safetensors";
@@ -121,13 +122,6 @@ impl EncoderConfig {
     }
 }
 
-/// Which network of a DINO run to take (the DINO authors release the teacher).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Network {
-    Teacher,
-    Student,
-}
-
 /// A frozen encoder with its config, from any of the three sources.
 pub struct Encoder {
     pub backbone: Backbone,
@@ -153,8 +147,8 @@ impl Encoder {
     }
 
     pub fn from_checkpoint(ckpt: &Path, recipe: &Recipe, device: Device, network: Network, pooling: Pooling) -> Result<Self> {
-        let kind = recipe.objective.kind.as_str();
-        let prefix = objectives::encoder_prefix(kind, network == Network::Student)?;
+        let kind = recipe.objective.name();
+        let prefix = recipe.objective.recipe().encoder_prefix(network);
         let loaded = checkpoint::load(ckpt)?;
         let weights: BTreeMap<String, Tensor> =
             loaded.weights.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
@@ -166,7 +160,7 @@ impl Encoder {
             ("step".to_owned(), json!(loaded.meta.step)),
             ("weights_sha256".to_owned(), json!(checkpoint::weights_sha256(ckpt)?)),
             ("objective".to_owned(), json!(kind)),
-            ("network".to_owned(), json!(if kind == "dino" { format!("{network:?}").to_lowercase() } else { "encoder".into() })),
+            ("network".to_owned(), json!(if recipe.objective.has_two_networks() { format!("{network:?}").to_lowercase() } else { "encoder".into() })),
         ]);
         let config = EncoderConfig::new(&recipe.model, backbone.embed_dim(), pooling, source)?;
         Ok(Self { backbone, config, vs })

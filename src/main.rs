@@ -8,11 +8,12 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use egossl::config::Recipe;
-use egossl::export::{Encoder, Network, Pooling, PublicLayout};
+use egossl::export::{Encoder, Pooling, PublicLayout};
+use egossl::objectives::Network;
 use egossl::data::ego4d::NarrationRules;
 use egossl::data::loader::{format_of_manifest, open_source, ClipSource};
 use egossl::inspect::{contact_sheet, dataset_stats};
-use egossl::objectives::sample_spec;
+use egossl::objectives::ObjectiveConfig;
 use egossl::train::{train, TrainOptions};
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
 use egossl::data::synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS, PROBE_PER_SHAPE};
@@ -334,9 +335,9 @@ enum DataCommand {
     Inspect {
         /// manifest.jsonl (prepared clips) or manifest.csv (R3M frame folders).
         manifest: PathBuf,
-        /// Whose augmentations the contact sheet shows: dino, mae or r3m.
-        #[arg(long, default_value = "dino")]
-        objective: String,
+        /// Whose augmentations the contact sheet shows: dino, mae or r3m (their default settings).
+        #[arg(long, default_value = "dino", value_parser = ObjectiveConfig::named)]
+        objective: ObjectiveConfig,
         /// Contact sheet PNG to write.
         #[arg(long)]
         sheet: Option<PathBuf>,
@@ -363,8 +364,9 @@ enum BenchCommand {
     /// Loader throughput: augmented items/s for an objective's sample spec.
     Loader {
         manifest: PathBuf,
-        #[arg(long, default_value = "dino")]
-        objective: String,
+        /// dino, mae or r3m (their default settings).
+        #[arg(long, default_value = "dino", value_parser = ObjectiveConfig::named)]
+        objective: ObjectiveConfig,
         #[arg(long, default_value_t = 16)]
         batch_size: usize,
         #[arg(long, default_value_t = 2)]
@@ -456,7 +458,7 @@ fn main() -> Result<()> {
                 (Some(c), _) => (Representation::Control(c), c.name().to_owned()),
                 (None, Some(s)) => (Representation::Encoder(Encoder::load(s, tch::Device::Cpu, Network::Teacher, None)?), encoder_name(s)),
                 (None, None) => {
-                    let model = egossl::config::ModelConfig { arch: "vit_tiny".into(), img_size: 64, ..Default::default() };
+                    let model = egossl::models::ModelConfig { arch: "vit_tiny".into(), img_size: 64, ..Default::default() };
                     (Representation::Encoder(Encoder::random(&model, tch::Device::Cpu, egossl::export::Pooling::Cls, 0)?), "random vit_tiny/16 at 64 px".to_owned())
                 }
             };
@@ -538,12 +540,12 @@ fn open_manifest(manifest: &Path) -> Result<Arc<dyn ClipSource>> {
     open_source(format_of_manifest(manifest), manifest, 1)
 }
 
-fn inspect(manifest: &Path, objective: &str, sheet: Option<&Path>, items: usize, seed: u64) -> Result<()> {
+fn inspect(manifest: &Path, objective: &ObjectiveConfig, sheet: Option<&Path>, items: usize, seed: u64) -> Result<()> {
     let source = open_manifest(manifest)?;
     let stats = dataset_stats(&*source);
     println!("{}", serde_json::to_string_pretty(&stats)?);
     if let Some(sheet) = sheet {
-        let spec = sample_spec(objective, None)?;
+        let spec = objective.recipe().sample_spec(&egossl::models::ModelConfig::default());
         contact_sheet(source, &spec, items, seed, 96, sheet)?;
         println!("contact sheet: {}", sheet.display());
     }
@@ -554,7 +556,7 @@ fn demo(dir: &Path) -> Result<()> {
     let manifest = egossl::data::demo_dataset(dir)?;
     let objects = dir.join("raw").join(PROBE_OBJECTS);
     let sheet = dir.join("contact_sheet_dino.png");
-    inspect(&manifest, "dino", Some(&sheet), 6, 0)?;
+    inspect(&manifest, &ObjectiveConfig::named("dino")?, Some(&sheet), 6, 0)?;
     let recipe = Recipe::load(Path::new("recipes/demo_dino.toml"), &[format!("data.manifest={}", manifest.display())])?;
     println!("[demo] DINO pretraining: recipes/demo_dino.toml -> {}", egossl::train::run_dir(&recipe).display());
     let done = egossl::train::run_dir(&recipe).join("ckpt").join("final.json").is_file();
@@ -587,8 +589,10 @@ fn load_run(run: &Path, overrides: &[String]) -> Result<(PathBuf, Recipe, tch::D
 
 fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> {
     let (ckpt, recipe, device) = load_run(run, &[])?;
-    anyhow::ensure!(recipe.objective.kind == "mae", "{} is a `{}` run; mae-visualize needs an MAE run", run.display(), recipe.objective.kind);
-    let mae = egossl::objectives::mae::Mae::new(&recipe, device)?;
+    let ObjectiveConfig::Mae(cfg) = &recipe.objective else {
+        anyhow::bail!("{} is a `{}` run; mae-visualize needs an MAE run", run.display(), recipe.objective.name());
+    };
+    let mae = egossl::objectives::mae::Mae::new(cfg, &recipe.model, device)?;
     let loaded = egossl::train::checkpoint::load(&ckpt)?;
     egossl::train::checkpoint::restore_stores(&egossl::objectives::Objective::stores(&mae), &loaded.weights)?;
     let source = egossl::data::loader::open_source(&recipe.data.format, &recipe.data.manifest, 1)?;
@@ -614,7 +618,7 @@ fn probe(run: &Path, source: &ProbeSource, pooling: Pooling, network: Network) -
     };
     let trained = Encoder::from_checkpoint(&ckpt, &recipe, device, network, pooling)?;
     let random = Encoder::random(&recipe.model, device, pooling, recipe.run.seed as i64)?;
-    let net = if recipe.objective.kind == "dino" { format!(" ({network:?})").to_lowercase() } else { String::new() };
+    let net = if recipe.objective.has_two_networks() { format!(" ({network:?})").to_lowercase() } else { String::new() };
     let name = format!("trained {}{net}", ckpt.display());
     let rows = egossl::probe::compare((&name, &trained), &random, &probe_set, recipe.model.img_size as u32)?;
     let first = &rows[0].knn;
@@ -705,7 +709,7 @@ fn print_rollout_rate() {
 
 fn attention(source: &Path, image: Option<&Path>, view: egossl::eval::kitchen::View, shift: egossl::eval::shifts::Shift, seed: u64, threshold: Option<f64>, out: &Path) -> Result<()> {
     use egossl::eval::{attention as att, kitchen, shifts};
-    let encoder = egossl::export::Encoder::load(source, tch::Device::Cpu, egossl::export::Network::Teacher, None)?;
+    let encoder = egossl::export::Encoder::load(source, tch::Device::Cpu, egossl::objectives::Network::Teacher, None)?;
     let size = encoder.config.model.img_size as u32;
     let (frame, door) = match image {
         Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None),

@@ -27,7 +27,8 @@ use crate::eval::bc::{Control, Representation};
 use crate::eval::kitchen::View;
 use crate::eval::protocol::{self, Protocol};
 use crate::eval::{attention, report};
-use crate::export::{Encoder, Network, PublicLayout};
+use crate::export::{Encoder, PublicLayout};
+use crate::objectives::Network;
 
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]

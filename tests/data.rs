@@ -346,9 +346,9 @@ fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
 fn crop_scales_and_ratios_stay_in_range() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for (spec, (w, h)) in [
-        (CropSpec::dino_global1(224, [0.4, 1.0]), (456u32, 256u32)),
-        (CropSpec::dino_local(96, [0.05, 0.4]), (456, 256)),
-        (CropSpec::mae(224), (256, 256)),
+        (egossl::objectives::dino::global_crop_1(224, [0.4, 1.0]), (456u32, 256u32)),
+        (egossl::objectives::dino::local_crop(96, [0.05, 0.4]), (456, 256)),
+        (egossl::objectives::mae::crop(224), (256, 256)),
     ] {
         let mut flips = 0;
         for _ in 0..2000 {
@@ -438,7 +438,7 @@ fn rctraj_applies_one_crop_to_all_frames() {
     let dir = tempfile::tempdir().unwrap();
     let m = frame_folders(dir.path(), 4, 12, false);
     let source: Arc<dyn ClipSource> = Arc::new(FrameFolders::open(&m).unwrap());
-    let crop = CropSpec::r3m(32);
+    let crop = egossl::objectives::r3m::crop(32);
     let shared = SampleSpec { frames: FrameDraw::R3m { alpha: 0.2 }, crops: vec![crop.clone()], shared_crop: true, caption: true };
     let batch = loader(source.clone(), shared.clone(), 4, 2, 0, 1).epoch(0, 0).next().unwrap().unwrap();
     let v = &batch.views[0];
@@ -503,7 +503,7 @@ fn batches_are_identical_across_worker_counts_and_runs() {
     let dir = tempfile::tempdir().unwrap();
     let (manifest, _, _) = common::prepared(dir.path());
     let source: Arc<dyn ClipSource> = Arc::new(PreparedClips::open(&manifest, 1).unwrap());
-    let spec = egossl::objectives::dino::sample_spec(&egossl::config::DinoConfig {
+    let spec = egossl::objectives::dino::sample_spec(&egossl::objectives::dino::DinoConfig {
         global_size: 32, local_size: 16, local_crops: 2, ..Default::default()
     });
     let collect = |workers: usize| {
@@ -551,7 +551,7 @@ fn loader_output_matches_normalisation_statistics() {
     }
     std::fs::write(dir.path().join("manifest.csv"), "path,len,txt\ng,3,x\n").unwrap();
     let source: Arc<dyn ClipSource> = Arc::new(FrameFolders::open(&dir.path().join("manifest.csv")).unwrap());
-    let spec = SampleSpec { frames: FrameDraw::Single, crops: vec![CropSpec::mae(24)], shared_crop: false, caption: false };
+    let spec = SampleSpec { frames: FrameDraw::Single, crops: vec![egossl::objectives::mae::crop(24)], shared_crop: false, caption: false };
     let b = loader(source, spec, 1, 1, 0, 1).epoch(0, 0).next().unwrap().unwrap();
     let v = b.views[0].view([3, 24 * 24]);
     for c in 0..3 {

@@ -34,7 +34,6 @@ patch_size = 16
 drop_path = 0.0
 [objective]
 kind = "dino"
-[dino]
 out_dim = 64
 hidden_dim = 64
 bottleneck_dim = 32

@@ -12,7 +12,8 @@ use std::path::Path;
 
 use egossl::config::Recipe;
 use egossl::data::synth::PROBE_OBJECTS;
-use egossl::export::{Encoder, Network, Pooling};
+use egossl::export::{Encoder, Pooling};
+use egossl::objectives::Network;
 use egossl::probe::{compare, ProbeRow, ProbeSet};
 use egossl::train::{train, TrainOptions};
 use tch::Device;

@@ -4,7 +4,8 @@
 
 use std::path::Path;
 
-use egossl::config::{ModelConfig, Recipe};
+use egossl::config::Recipe;
+use egossl::models::ModelConfig;
 use egossl::models::{Backbone, VisionTransformer, VitConfig};
 use egossl::objectives::dino::{cosine, dino_loss, koleo_loss, teacher_temp, Dino};
 use egossl::objectives::{NoReduce, Objective};
@@ -264,7 +265,7 @@ fn schedules_hit_their_endpoints() {
     assert!((cosine(0.996, 1.0, 0, 1000) - 0.996).abs() < 1e-15);
     assert_eq!(cosine(0.996, 1.0, 1000, 1000), 1.0);
     assert!((cosine(0.996, 1.0, 500, 1000) - 0.998).abs() < 1e-12);
-    let cfg = egossl::config::DinoConfig { warmup_teacher_temp: 0.04, teacher_temp: 0.07, warmup_teacher_temp_epochs: 30, ..Default::default() };
+    let cfg = egossl::objectives::dino::DinoConfig { warmup_teacher_temp: 0.04, teacher_temp: 0.07, warmup_teacher_temp_epochs: 30, ..Default::default() };
     assert_eq!(teacher_temp(&cfg, 0), 0.04);
     assert!((teacher_temp(&cfg, 15) - 0.055).abs() < 1e-12);
     assert_eq!(teacher_temp(&cfg, 30), 0.07);
@@ -311,7 +312,7 @@ fn tiny_dino_recipe(dir: &Path) -> Recipe {
     let m = dir.join("manifest.jsonl");
     std::fs::write(&m, "").unwrap();
     let text = format!(
-        "[run]\nname='t'\nepochs=1\n[data]\nmanifest='{}'\nbatch_size=2\n[model]\narch='vit_tiny'\nimg_size=32\n[objective]\nkind='dino'\n[dino]\nout_dim=16\nhidden_dim=32\nbottleneck_dim=8\nglobal_size=32\nlocal_size=16\nlocal_crops=2\n",
+        "[run]\nname='t'\nepochs=1\n[data]\nmanifest='{}'\nbatch_size=2\n[model]\narch='vit_tiny'\nimg_size=32\n[objective]\nkind='dino'\nout_dim=16\nhidden_dim=32\nbottleneck_dim=8\nglobal_size=32\nlocal_size=16\nlocal_crops=2\n",
         m.display()
     );
     Recipe::parse(Path::new("t.toml"), &text, &[]).unwrap()
@@ -320,7 +321,9 @@ fn tiny_dino_recipe(dir: &Path) -> Recipe {
 #[test]
 fn centre_and_ema_follow_their_formulas() {
     let dir = tempfile::tempdir().unwrap();
-    let mut dino = Dino::new(&tiny_dino_recipe(dir.path()), Device::Cpu).unwrap();
+    let recipe = tiny_dino_recipe(dir.path());
+    let egossl::objectives::ObjectiveConfig::Dino(cfg) = &recipe.objective else { panic!("a DINO recipe") };
+    let mut dino = Dino::new(cfg, &recipe.model, Device::Cpu).unwrap();
     // Teacher starts as a copy of the student.
     let s = dino.stores();
     let (sv, tv) = (s[0].1.variables(), s[1].1.variables());
@@ -361,7 +364,7 @@ fn bad_encoder_folders_and_state_dicts_are_errors_naming_the_field_not_panics() 
         let mut c = config.clone();
         edit(&mut c);
         std::fs::write(&config_path, c.to_string()).unwrap();
-        format!("{:#}", Encoder::load(&folder, Device::Cpu, egossl::export::Network::Teacher, None).err().expect("a bad config.json loaded"))
+        format!("{:#}", Encoder::load(&folder, Device::Cpu, egossl::objectives::Network::Teacher, None).err().expect("a bad config.json loaded"))
     };
     let err = edited(&|c| c["model"]["patch_size"] = 0.into());
     assert!(err.contains("config.json") && err.contains("model.patch_size"), "{err}");
@@ -398,14 +401,15 @@ fn an_encoder_is_not_written_over_a_folder_of_other_files() {
     Encoder::random(&model, Device::Cpu, Pooling::Mean, 1).unwrap().save(&folder).unwrap();
     let names: std::collections::BTreeSet<String> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
     assert_eq!(names, ["enc", "notes.txt"].map(String::from).into_iter().collect(), "temporary folders left behind");
-    let loaded = Encoder::load(&folder, Device::Cpu, egossl::export::Network::Teacher, None).unwrap();
+    let loaded = Encoder::load(&folder, Device::Cpu, egossl::objectives::Network::Teacher, None).unwrap();
     assert_eq!(loaded.config.pooling, Pooling::Mean);
 }
 
 #[test]
 fn an_eval_cell_key_follows_the_weights_not_the_config() {
     use egossl::eval::bc::Representation;
-    use egossl::export::{Encoder, Network, Pooling};
+    use egossl::export::{Encoder, Pooling};
+    use egossl::objectives::Network;
     let dir = tempfile::tempdir().unwrap();
     let model = ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));

@@ -8,7 +8,8 @@ mod common;
 use std::path::Path;
 
 use egossl::config::Recipe;
-use egossl::export::{Encoder, Network, Pooling};
+use egossl::export::{Encoder, Pooling};
+use egossl::objectives::Network;
 use egossl::models::text::{locate, SentenceEncoder};
 use egossl::models::vit::sincos_2d;
 use egossl::objectives::mae::{gather_tokens, mae_loss, norm_pix_targets, patchify, random_masking, unpatchify};
@@ -302,7 +303,7 @@ fn sentence_embeddings_are_cached_per_distinct_caption() {
 fn mae_and_r3m_encoders_load_from_checkpoints_in_the_eval_path() {
     let dir = tempfile::tempdir().unwrap();
     let (manifest, _, _) = common::prepared(dir.path());
-    for (kind, arch, extra) in [("mae", "vit_tiny", "[mae]\ndecoder_dim = 32\ndecoder_depth = 1\ndecoder_heads = 2\n"), ("r3m", "resnet18", "[r3m]\nnegatives = 1\nlang_hidden = 8\nlang_weight = 0.0\n")] {
+    for (kind, arch, extra) in [("mae", "vit_tiny", "decoder_dim = 32\ndecoder_depth = 1\ndecoder_heads = 2\n"), ("r3m", "resnet18", "negatives = 1\nlang_hidden = 8\nlang_weight = 0.0\n")] {
         let text = format!(
             "[run]\nname = \"{kind}\"\ndevice = \"cpu\"\noutput_dir = \"{}\"\nepochs = 1\nmax_steps = 2\n[data]\nmanifest = \"{}\"\nbatch_size = 2\n[model]\narch = \"{arch}\"\nimg_size = 32\n[objective]\nkind = \"{kind}\"\n{extra}",
             dir.path().join("runs").display(),

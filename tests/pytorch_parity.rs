@@ -60,7 +60,6 @@ patch_size = 16
 drop_path = 0.0
 [objective]
 kind = "dino"
-[dino]
 out_dim = 96
 hidden_dim = 64
 bottleneck_dim = 32
@@ -86,8 +85,8 @@ fn dino_step_matches_pytorch() {
     let manifest = dir.path().join("manifest.jsonl");
     std::fs::write(&manifest, "").unwrap();
     let recipe = dino_recipe(&manifest);
-    let cfg = recipe.dino();
-    let mut dino = Dino::new(&recipe, tch::Device::Cpu).unwrap();
+    let egossl::objectives::ObjectiveConfig::Dino(cfg) = &recipe.objective else { panic!("a DINO recipe") };
+    let mut dino = Dino::new(cfg, &recipe.model, tch::Device::Cpu).unwrap();
     dino.center = Tensor::randn([1, cfg.out_dim], (Kind::Float, tch::Device::Cpu)) * 0.1;
     let n_crops = 2 + cfg.local_crops as i64;
     let views: Vec<Tensor> = (0..n_crops).map(|_| Tensor::randn([3, 1, 3, 32, 32], (Kind::Float, tch::Device::Cpu))).collect();
@@ -141,7 +140,8 @@ fn dino_step_matches_pytorch() {
 
 // ------------------------------------------------ export / import
 
-use egossl::export::{self, Encoder, Network, Pooling, PublicLayout};
+use egossl::export::{self, Encoder, Pooling, PublicLayout};
+use egossl::objectives::Network;
 use egossl::train::checkpoint::{self, CheckpointMeta};
 
 fn images(size: i64) -> Tensor {
@@ -162,7 +162,7 @@ fn fake_run(dir: &Path, objective_section: &str, model: &str) -> std::path::Path
     );
     let recipe = Recipe::parse(Path::new("run.toml"), &text, &[]).unwrap();
     tch::manual_seed(4);
-    let objective = egossl::objectives::build(&recipe, tch::Device::Cpu).unwrap();
+    let objective = recipe.objective.recipe().build(&recipe.model, tch::Device::Cpu).unwrap();
     tch::no_grad(|| {
         for (_, vs) in objective.stores() {
             for (name, mut t) in vs.variables() {
@@ -178,7 +178,7 @@ fn fake_run(dir: &Path, objective_section: &str, model: &str) -> std::path::Path
     let run = dir.join("run");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(run.join("recipe.toml"), recipe.to_toml()).unwrap();
-    let meta = CheckpointMeta { step: 1, loss: 0.0, samples_seen: 0, objective: recipe.objective.kind.clone(), run_name: "run".into(), files: Default::default() };
+    let meta = CheckpointMeta { step: 1, loss: 0.0, samples_seen: 0, objective: recipe.objective.name().into(), run_name: "run".into(), files: Default::default() };
     checkpoint::save(&run.join("ckpt"), &meta, checkpoint::store_tensors(&objective.stores()), objective.state()).unwrap();
     run
 }
@@ -198,7 +198,7 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
 fn exported_vit_gives_the_same_embeddings_in_timm() {
     let _guard = serial();
     let dir = tempfile::tempdir().unwrap();
-    let dino = "[objective]\nkind = \"dino\"\n[dino]\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 48\nlocal_size = 16\nlocal_crops = 0";
+    let dino = "[objective]\nkind = \"dino\"\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 48\nlocal_size = 16\nlocal_crops = 0";
     let run = fake_run(dir.path(), dino, "arch = \"vit_tiny\"\nimg_size = 48\npatch_size = 16");
     let x = images(48);
     let mut ours = BTreeMap::new();
@@ -222,7 +222,7 @@ fn exported_vit_gives_the_same_embeddings_in_timm() {
 fn exported_resnet_gives_the_same_embeddings_in_torchvision() {
     let _guard = serial();
     let dir = tempfile::tempdir().unwrap();
-    let r3m = "[objective]\nkind = \"r3m\"\n[r3m]\nlang_weight = 0.0\nnegatives = 1";
+    let r3m = "[objective]\nkind = \"r3m\"\nlang_weight = 0.0\nnegatives = 1";
     let run = fake_run(dir.path(), r3m, "arch = \"resnet18\"\nimg_size = 64");
     let folder = dir.path().join("export");
     let cfg = export::export(&run, &folder, Network::Teacher, Pooling::Cls).unwrap();
@@ -281,7 +281,7 @@ fn public_checkpoints_import_with_their_pytorch_embeddings() {
 fn embed_writes_one_named_row_per_image() {
     let _guard = serial();
     let dir = tempfile::tempdir().unwrap();
-    let dino = "[objective]\nkind = \"dino\"\n[dino]\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 32\nlocal_size = 16\nlocal_crops = 0";
+    let dino = "[objective]\nkind = \"dino\"\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 32\nlocal_size = 16\nlocal_crops = 0";
     let run = fake_run(dir.path(), dino, "arch = \"vit_tiny\"\nimg_size = 32\npatch_size = 16");
     let pics = dir.path().join("pics");
     std::fs::create_dir_all(&pics).unwrap();
@@ -311,7 +311,7 @@ fn embed_streams_a_video_in_batches_and_rejects_a_non_positive_fps() {
     // A real MP4: one of synth's raw videos.
     let synth = egossl::data::synth::synthesize(&dir.path().join("raw"), &egossl::data::synth::SynthConfig { videos: 1, seconds: 2.0, fps: 10, width: 96, height: 64, seed: 4 }).unwrap();
     let video = synth.root.join("v2/full_scale").join(format!("{}.mp4", synth.video_uids[0]));
-    let model = egossl::config::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let model = egossl::models::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
     let encoder = Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 0).unwrap();
     let out = dir.path().join("emb.safetensors");
     let n = export::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps: 4.0 }, &out, 3, false).unwrap();

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use egossl::config::{find_key_line, Recipe};
+use egossl::objectives::ObjectiveConfig;
 
 fn write_manifest(dir: &Path) -> PathBuf {
     let m = dir.join("manifest.jsonl");
@@ -27,8 +28,6 @@ img_size = 64
 
 [objective]
 kind = "dino"
-
-[dino]
 out_dim = 128
 {extra_dino}
 "#,
@@ -47,7 +46,7 @@ fn valid_recipe_gets_documented_defaults() {
     let r = parse(&recipe_text(&write_manifest(dir.path()), ""), &[]).unwrap();
     assert_eq!(r.run.device, "auto");
     assert_eq!(r.data.workers, 2);
-    let d = r.dino();
+    let ObjectiveConfig::Dino(d) = &r.objective else { panic!("a DINO recipe: {:?}", r.objective) };
     assert_eq!(d.out_dim, 128);
     assert_eq!(d.student_temp, 0.1);
     assert_eq!(d.local_crops, 8);
@@ -62,9 +61,9 @@ fn unknown_key_names_line_and_key() {
     let dir = tempfile::tempdir().unwrap();
     let text = recipe_text(&write_manifest(dir.path()), "teacher_tmp = 0.04");
     let e = parse(&text, &[]).unwrap_err();
-    assert_eq!(e.line, Some(18), "{e}");
+    assert_eq!(e.line, Some(16), "{e}");
     let msg = e.to_string();
-    assert!(msg.contains("r.toml:18") && msg.contains("teacher_tmp"), "{msg}");
+    assert!(msg.contains("r.toml:16") && msg.contains("teacher_tmp"), "{msg}");
     assert!(msg.contains("teacher_temp"), "should list what is allowed: {msg}");
 }
 
@@ -81,8 +80,8 @@ fn out_of_range_value_names_field_line_and_allowed() {
     let dir = tempfile::tempdir().unwrap();
     let text = recipe_text(&write_manifest(dir.path()), "teacher_temp = 0.1");
     let e = parse(&text, &[]).unwrap_err();
-    assert_eq!(e.field.as_deref(), Some("dino.teacher_temp"));
-    assert_eq!(e.line, Some(18));
+    assert_eq!(e.field.as_deref(), Some("objective.teacher_temp"));
+    assert_eq!(e.line, Some(16));
     assert!(e.to_string().contains("0.07"), "{e}");
 }
 
@@ -109,13 +108,13 @@ fn bad_device_and_arch_are_rejected() {
 fn overrides_change_fields_and_are_validated() {
     let dir = tempfile::tempdir().unwrap();
     let text = recipe_text(&write_manifest(dir.path()), "");
-    let r = parse(&text, &["dino.local_crops=2", "run.name=other", "optim.betas=[0.9, 0.95]", "run.device=cuda:1"]).unwrap();
-    assert_eq!(r.dino().local_crops, 2);
+    let r = parse(&text, &["objective.local_crops=2", "run.name=other", "optim.betas=[0.9, 0.95]", "run.device=cuda:1"]).unwrap();
+    assert!(matches!(&r.objective, ObjectiveConfig::Dino(d) if d.local_crops == 2), "{:?}", r.objective);
     assert_eq!(r.run.name, "other");
     assert_eq!(r.optim.betas, [0.9, 0.95]);
     assert_eq!(r.run.device, "cuda:1");
-    assert!(parse(&text, &["dino.local_crops=-1"]).is_err());
-    assert!(parse(&text, &["dino.nonsense=1"]).is_err());
+    assert!(parse(&text, &["objective.local_crops=-1"]).is_err());
+    assert!(parse(&text, &["objective.nonsense=1"]).is_err());
     let e = parse(&text, &["no_equals_sign"]).unwrap_err();
     assert!(e.to_string().contains("section.key=value"), "{e}");
 }
@@ -176,8 +175,8 @@ fn ranges_the_code_relies_on_are_checked_before_any_work() {
     let dir = tempfile::tempdir().unwrap();
     let text = recipe_text(&write_manifest(dir.path()), "");
     for (set, field) in [
-        (vec!["model.patch_size=16", "dino.local_size=8"], "dino.local_size"),
-        (vec!["model.patch_size=16", "dino.global_size=8"], "dino.global_size"),
+        (vec!["model.patch_size=16", "objective.local_size=8"], "objective.local_size"),
+        (vec!["model.patch_size=16", "objective.global_size=8"], "objective.global_size"),
         (vec!["data.prefetch=1000000000000"], "data.prefetch"),
         (vec!["model.img_size=1000000"], "model.img_size"),
     ] {
@@ -188,4 +187,45 @@ fn ranges_the_code_relies_on_are_checked_before_any_work() {
     let err = format!("{:#}", egossl::config::probe_device("cuda:99").unwrap_err());
     assert!(err.contains("run.device") && err.contains("CUDA device 99"), "{err}");
     assert_eq!(egossl::config::probe_device("cpu").unwrap(), tch::Device::Cpu);
+}
+
+#[test]
+fn another_objective_s_settings_are_an_error_naming_the_key_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    // `out_dim` is DINO's: under kind = "mae" it is not a setting of the objective.
+    let text = recipe_text(&write_manifest(dir.path()), "").replace("kind = \"dino\"", "kind = \"mae\"");
+    let e = parse(&text, &[]).unwrap_err();
+    assert_eq!(e.line, Some(15), "{e}");
+    assert!(e.message.contains("out_dim") && e.message.contains("mask_ratio"), "names the key and what MAE allows: {e}");
+    // An unknown kind lists the kinds.
+    let e = parse(&recipe_text(&write_manifest(dir.path()), "").replace("kind = \"dino\"", "kind = \"byol\""), &[]).unwrap_err();
+    assert!(e.message.contains("byol") && ["dino", "mae", "r3m"].iter().all(|k| e.message.contains(k)), "{e}");
+}
+
+#[test]
+fn the_old_layout_s_objective_section_is_named_in_a_recipe_and_upgraded_in_a_run_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = write_manifest(dir.path());
+    let old = recipe_text(&manifest, "teacher_temp = 0.03").replace("kind = \"dino\"\n", "kind = \"dino\"\n\n[dino]\n");
+    let e = parse(&old, &[]).unwrap_err();
+    assert_eq!((e.field.as_deref(), e.line), (Some("dino"), Some(16)), "{e}");
+    assert!(e.message.contains("[objective]"), "{e}");
+    // A finished run's recipe.toml from before the change still loads, with its settings.
+    let saved = dir.path().join("recipe.toml");
+    std::fs::write(&saved, old.replace("[data]", "[mae]\nmask_ratio = 0.5\n\n[data]")).unwrap();
+    let r = Recipe::load_saved(&saved, &[]).unwrap();
+    let ObjectiveConfig::Dino(d) = &r.objective else { panic!("{:?}", r.objective) };
+    assert_eq!((d.out_dim, d.teacher_temp, d.local_crops), (128, 0.03, 8));
+}
+
+#[test]
+fn setting_another_kind_starts_that_objective_from_its_defaults() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = recipe_text(&write_manifest(dir.path()), "local_crops = 4");
+    let r = parse(&text, &["objective.kind=mae", "objective.mask_ratio=0.6"]).unwrap();
+    let ObjectiveConfig::Mae(m) = &r.objective else { panic!("{:?}", r.objective) };
+    assert_eq!((m.mask_ratio, m.decoder_dim), (0.6, 512));
+    // The same kind keeps the file's settings.
+    let r = parse(&text, &["objective.kind=dino"]).unwrap();
+    assert!(matches!(&r.objective, ObjectiveConfig::Dino(d) if d.local_crops == 4 && d.out_dim == 128), "{:?}", r.objective);
 }

@@ -14,7 +14,7 @@ use egossl::study::Study;
 
 /// Recipe overrides that make the demo recipes a few steps at 32 px.
 const TINY: &str = r#""run.max_steps=3", "run.epochs=100", "data.batch_size=4", "data.workers=1", "model.img_size=32", "checkpoint.every_steps=2", "log.images_every_steps=0""#;
-const TINY_DINO: &str = r#""dino.global_size=32", "dino.local_size=16", "dino.local_crops=2", "dino.out_dim=64", "dino.hidden_dim=64", "dino.bottleneck_dim=32""#;
+const TINY_DINO: &str = r#""objective.global_size=32", "objective.local_size=16", "objective.local_crops=2", "objective.out_dim=64", "objective.hidden_dim=64", "objective.bottleneck_dim=32""#;
 
 fn study_file(dir: &Path, manifest: &Path) -> PathBuf {
     let text = format!(

@@ -31,8 +31,6 @@ patch_size = 16
 
 [objective]
 kind = "dino"
-
-[dino]
 out_dim = 64
 hidden_dim = 64
 bottleneck_dim = 32
@@ -126,13 +124,13 @@ fn resume_continues_exactly_like_an_uninterrupted_run() {
     assert_resume_is_exact(&[]);
 }
 
-const MAE: &[&str] = &["objective.kind=mae", "mae.decoder_dim=32", "mae.decoder_depth=1", "mae.decoder_heads=2", "optim.betas=[0.9, 0.95]"];
+const MAE: &[&str] = &["objective.kind=mae", "objective.decoder_dim=32", "objective.decoder_depth=1", "objective.decoder_heads=2", "optim.betas=[0.9, 0.95]"];
 const R3M: &[&str] = &[
     "objective.kind=r3m",
     "model.arch=resnet18",
     "data.batch_size=3",
-    "r3m.negatives=2",
-    "r3m.lang_hidden=16",
+    "objective.negatives=2",
+    "objective.lang_hidden=16",
     "optim.base_lr=1e-4",
     "optim.scale_lr_with_batch=false",
     "optim.schedule=constant",
@@ -145,7 +143,7 @@ fn dino_with_koleo_logs_the_term_and_adds_it_to_the_loss() {
     let dir = tempfile::tempdir().unwrap();
     let (manifest, _, _) = common::prepared(dir.path());
     let _serial = serial();
-    let r = recipe(&manifest, &dir.path().join("runs"), "koleo", &["dino.koleo_weight=0.5", "run.max_steps=2"]);
+    let r = recipe(&manifest, &dir.path().join("runs"), "koleo", &["objective.koleo_weight=0.5", "run.max_steps=2"]);
     let run = train(&r, &quiet()).unwrap().run_dir;
     let log = read_log(&run).unwrap();
     assert_eq!(log.len(), 2);

@@ -64,35 +64,6 @@ impl CropSpec {
             interpolation: Interpolation::Bicubic,
         }
     }
-
-    fn dino(size: u32, scale: [f32; 2], blur_p: f32, solarize_p: f32) -> Self {
-        Self { flip_p: 0.5, jitter_p: 0.8, gray_p: 0.2, blur_p, solarize_p, ..Self::plain(size, scale) }
-    }
-
-    /// DINO's first global crop: blur always.
-    pub fn dino_global1(size: u32, scale: [f32; 2]) -> Self {
-        Self::dino(size, scale, 1.0, 0.0)
-    }
-
-    /// DINO's second global crop: blur p 0.1, solarise p 0.2.
-    pub fn dino_global2(size: u32, scale: [f32; 2]) -> Self {
-        Self::dino(size, scale, 0.1, 0.2)
-    }
-
-    /// DINO's local crops: blur p 0.5.
-    pub fn dino_local(size: u32, scale: [f32; 2]) -> Self {
-        Self::dino(size, scale, 0.5, 0.0)
-    }
-
-    /// MAE: RandomResizedCrop(scale 0.2-1) + flip.
-    pub fn mae(size: u32) -> Self {
-        Self { flip_p: 0.5, ..Self::plain(size, [0.2, 1.0]) }
-    }
-
-    /// R3M rctraj: RandomResizedCrop(scale 0.2-1), shared across the item's frames.
-    pub fn r3m(size: u32) -> Self {
-        Self::plain(size, [0.2, 1.0])
-    }
 }
 
 /// A crop rectangle in source pixels, plus whether it is mirrored.

@@ -20,7 +20,7 @@ use tch::{Device, Kind, Tensor};
 use super::bc::preprocess_frames;
 use super::expert::run_expert;
 use super::kitchen::{Kitchen, View};
-use crate::config::ModelConfig;
+use crate::models::ModelConfig;
 use crate::export::{Encoder, Pooling};
 
 /// Placement seeds of the privileged training frames (disjoint from demos, validation and test).

@@ -76,7 +76,7 @@ const MAX_EPISODES: usize = 100_000;
 const MAX_LANES: usize = 256;
 
 impl Protocol {
-    /// R3M's grid (REFERENCE.md) with the seed paper's shift evaluation:
+    /// R3M's grid (docs/EVAL.md) with the seed paper's shift evaluation:
     /// 3 seeds x 5/10/25 demos x 3 views, 20000 BC steps evaluated every
     /// 1000 with 50 validation episodes, then 50 test episodes unshifted and
     /// 20 per shift at the chosen checkpoint; frames rendered at 256.

@@ -6,13 +6,71 @@
 use tch::nn::{self, ModuleT};
 use tch::Tensor;
 
-use crate::config::ModelConfig;
+use serde::{Deserialize, Serialize};
 
 pub mod heads;
 pub mod text;
 pub mod vit;
 
 pub use vit::{VisionTransformer, VitConfig, VitOutput};
+
+/// The architecture a recipe, an encoder folder or an import describes.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// vit_tiny | vit_small | vit_base | resnet18 | resnet34 | resnet50
+    #[serde(default = "model_defaults::arch")]
+    pub arch: String,
+    #[serde(default = "model_defaults::patch_size")]
+    pub patch_size: i64,
+    /// Input size the position embeddings are trained at.
+    #[serde(default = "model_defaults::img_size")]
+    pub img_size: i64,
+    #[serde(default = "model_defaults::drop_path")]
+    pub drop_path: f64,
+}
+
+/// The largest input side a model description may ask for (beyond it a typo is likelier than a plan).
+pub const MAX_IMG_SIZE: i64 = 4096;
+
+impl ModelConfig {
+    /// Every range the model code relies on, for recipes, encoder `config.json` and imports alike: (field, message).
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        const ARCHS: [&str; 6] = ["vit_tiny", "vit_small", "vit_base", "resnet18", "resnet34", "resnet50"];
+        let fail = |field: &str, message: String| Err((field.to_owned(), message));
+        if !ARCHS.contains(&self.arch.as_str()) {
+            return fail("arch", format!("allowed: {}", ARCHS.join(", ")));
+        }
+        if ![8, 16].contains(&self.patch_size) {
+            return fail("patch_size", format!("allowed: 8, 16 (got {})", self.patch_size));
+        }
+        if !(self.img_size > 0 && self.img_size <= MAX_IMG_SIZE && self.img_size % self.patch_size == 0) {
+            return fail("img_size", format!("must be a positive multiple of patch_size, at most {MAX_IMG_SIZE} (got {})", self.img_size));
+        }
+        if !(0.0..1.0).contains(&self.drop_path) {
+            return fail("drop_path", format!("must be in [0, 1) (got {})", self.drop_path));
+        }
+        Ok(())
+    }
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            arch: model_defaults::arch(),
+            patch_size: model_defaults::patch_size(),
+            img_size: model_defaults::img_size(),
+            drop_path: model_defaults::drop_path(),
+        }
+    }
+}
+
+mod model_defaults {
+    pub fn arch() -> String { "vit_small".into() }
+    pub fn patch_size() -> i64 { 16 }
+    pub fn img_size() -> i64 { 224 }
+    pub fn drop_path() -> f64 { 0.1 }
+}
 
 #[derive(Debug)]
 pub enum Backbone {

@@ -15,22 +15,131 @@ use anyhow::Result;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use super::{Losses, Objective, Reduce, StepContext};
-use crate::config::{DinoConfig, Recipe};
+use serde::{Deserialize, Serialize};
+
+use super::{require, Losses, Network, Objective, ObjectiveRecipe, Reduce, StepContext};
 use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::heads::DinoHead;
-use crate::models::Backbone;
+use crate::models::{Backbone, ModelConfig};
+
+/// DINO hyperparameters; defaults are the paper's (docs/OBJECTIVES.md).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DinoConfig {
+    pub out_dim: i64,
+    pub hidden_dim: i64,
+    pub bottleneck_dim: i64,
+    pub norm_last_layer: bool,
+    pub teacher_temp: f64,
+    pub warmup_teacher_temp: f64,
+    pub warmup_teacher_temp_epochs: u32,
+    pub student_temp: f64,
+    pub center_momentum: f64,
+    pub momentum_teacher: f64,
+    pub freeze_last_layer_epochs: u32,
+    pub global_crops: usize,
+    pub local_crops: usize,
+    pub global_size: u32,
+    pub local_size: u32,
+    pub global_scale: [f32; 2],
+    pub local_scale: [f32; 2],
+    /// Weight of the KoLeo regulariser on the student's backbone embeddings
+    /// of the global crops (DINOv2's 0.1); 0, the DINO paper, switches it off.
+    pub koleo_weight: f64,
+}
+
+impl Default for DinoConfig {
+    fn default() -> Self {
+        Self {
+            out_dim: 65536,
+            hidden_dim: 2048,
+            bottleneck_dim: 256,
+            norm_last_layer: true,
+            teacher_temp: 0.04,
+            warmup_teacher_temp: 0.04,
+            warmup_teacher_temp_epochs: 0,
+            student_temp: 0.1,
+            center_momentum: 0.9,
+            momentum_teacher: 0.996,
+            freeze_last_layer_epochs: 1,
+            global_crops: 2,
+            local_crops: 8,
+            global_size: 224,
+            local_size: 96,
+            global_scale: [0.4, 1.0],
+            local_scale: [0.05, 0.4],
+            koleo_weight: 0.0,
+        }
+    }
+}
+
+/// DINO's crops: colour jitter p 0.8, grayscale p 0.2, flip p 0.5, and the given blur and solarisation.
+fn crop(size: u32, scale: [f32; 2], blur_p: f32, solarize_p: f32) -> CropSpec {
+    CropSpec { flip_p: 0.5, jitter_p: 0.8, gray_p: 0.2, blur_p, solarize_p, ..CropSpec::plain(size, scale) }
+}
+
+/// DINO's first global crop: blur always.
+pub fn global_crop_1(size: u32, scale: [f32; 2]) -> CropSpec {
+    crop(size, scale, 1.0, 0.0)
+}
+
+/// DINO's second global crop: blur p 0.1, solarise p 0.2.
+pub fn global_crop_2(size: u32, scale: [f32; 2]) -> CropSpec {
+    crop(size, scale, 0.1, 0.2)
+}
+
+/// DINO's local crops: blur p 0.5.
+pub fn local_crop(size: u32, scale: [f32; 2]) -> CropSpec {
+    crop(size, scale, 0.5, 0.0)
+}
 
 /// Multi-crop: 2 global crops (blur p 1.0 / 0.1, solarise p 0 / 0.2) and
 /// `local_crops` local crops (blur p 0.5), one frame per item.
 pub fn sample_spec(cfg: &DinoConfig) -> SampleSpec {
-    let mut crops = vec![
-        CropSpec::dino_global1(cfg.global_size, cfg.global_scale),
-        CropSpec::dino_global2(cfg.global_size, cfg.global_scale),
-    ];
-    crops.extend((0..cfg.local_crops).map(|_| CropSpec::dino_local(cfg.local_size, cfg.local_scale)));
+    let mut crops = vec![global_crop_1(cfg.global_size, cfg.global_scale), global_crop_2(cfg.global_size, cfg.global_scale)];
+    crops.extend((0..cfg.local_crops).map(|_| local_crop(cfg.local_size, cfg.local_scale)));
     SampleSpec { frames: FrameDraw::Single, crops, shared_crop: false, caption: false }
+}
+
+impl ObjectiveRecipe for DinoConfig {
+    fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), (String, String)> {
+        let d = self;
+        let unit_range = |r: [f32; 2]| 0.0 < r[0] && r[0] <= r[1] && r[1] <= 1.0;
+        require(d.out_dim >= 2, "objective.out_dim", "must be at least 2")?;
+        require(d.teacher_temp > 0.0 && d.teacher_temp <= 0.07 + 1e-12, "objective.teacher_temp", "must be in (0, 0.07]; above 0.07 DINO is unstable")?;
+        require(d.warmup_teacher_temp > 0.0, "objective.warmup_teacher_temp", "must be > 0")?;
+        require(d.student_temp > 0.0, "objective.student_temp", "must be > 0")?;
+        require(d.koleo_weight >= 0.0, "objective.koleo_weight", "must be >= 0")?;
+        require((0.0..1.0).contains(&d.center_momentum), "objective.center_momentum", "must be in [0, 1)")?;
+        require((0.0..=1.0).contains(&d.momentum_teacher), "objective.momentum_teacher", "must be in [0, 1]")?;
+        require(d.global_crops == 2, "objective.global_crops", "must be 2 (the teacher sees two global views)")?;
+        require(unit_range(d.global_scale), "objective.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
+        require(unit_range(d.local_scale), "objective.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
+        require(d.global_size > 0 && d.local_size > 0, "objective.global_size", "crop sizes must be > 0")?;
+        let vit = model.arch.starts_with("vit");
+        require(!vit || d.global_size as i64 >= model.patch_size, "objective.global_size", format!("must be at least model.patch_size ({})", model.patch_size))?;
+        require(
+            !vit || d.local_crops == 0 || d.local_size as i64 >= model.patch_size,
+            "objective.local_size",
+            format!("must be at least model.patch_size ({}): a smaller crop has no patch", model.patch_size),
+        )
+    }
+
+    fn sample_spec(&self, _model: &ModelConfig) -> SampleSpec {
+        sample_spec(self)
+    }
+
+    fn encoder_prefix(&self, network: Network) -> &'static str {
+        match network {
+            Network::Teacher => "teacher.backbone.",
+            Network::Student => "student.backbone.",
+        }
+    }
+
+    fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>> {
+        Ok(Box::new(Dino::new(self, model, device)?))
+    }
 }
 
 /// The DINO loss for student outputs of `n_crops` crops and teacher outputs
@@ -97,7 +206,8 @@ pub fn teacher_temp(cfg: &DinoConfig, epoch: u64) -> f64 {
     cfg.warmup_teacher_temp + (cfg.teacher_temp - cfg.warmup_teacher_temp) * epoch as f64 / warm as f64
 }
 
-struct Network {
+/// One branch of DINO: a backbone with its head (the student or the teacher).
+struct Branch {
     backbone: Backbone,
     head: DinoHead,
 }
@@ -106,26 +216,26 @@ pub struct Dino {
     cfg: DinoConfig,
     student_vs: VarStore,
     teacher_vs: VarStore,
-    student: Network,
-    teacher: Network,
+    student: Branch,
+    teacher: Branch,
     pub center: Tensor,
     /// Teacher outputs of this step's micro-batches, for the centre update after the step.
     pending_teacher_out: Vec<Tensor>,
 }
 
 impl Dino {
-    pub fn new(recipe: &Recipe, device: Device) -> Result<Self> {
-        let cfg = recipe.dino();
-        let build = |vs: &VarStore, drop_path: f64| -> Result<Network> {
+    pub fn new(cfg: &DinoConfig, model: &ModelConfig, device: Device) -> Result<Self> {
+        let cfg = cfg.clone();
+        let build = |vs: &VarStore, drop_path: f64| -> Result<Branch> {
             let root = vs.root();
-            let mut model = recipe.model.clone();
+            let mut model = model.clone();
             model.drop_path = drop_path;
             let backbone = Backbone::new(&(&root / "backbone"), &model)?;
             let head = DinoHead::new(&(&root / "head"), backbone.embed_dim(), cfg.hidden_dim, cfg.bottleneck_dim, cfg.out_dim, cfg.norm_last_layer);
-            Ok(Network { backbone, head })
+            Ok(Branch { backbone, head })
         };
         let student_vs = VarStore::new(device);
-        let student = build(&student_vs, recipe.model.drop_path)?;
+        let student = build(&student_vs, model.drop_path)?;
         let mut teacher_vs = VarStore::new(device);
         let teacher = build(&teacher_vs, 0.0)?;
         teacher_vs.copy(&student_vs)?;
@@ -140,7 +250,7 @@ impl Dino {
 
     /// Backbone over crops grouped by resolution (one pass per crop size),
     /// then the head on all: (backbone embeddings, head outputs).
-    fn forward(net: &Network, crops: &[Tensor], train: bool) -> (Tensor, Tensor) {
+    fn forward(net: &Branch, crops: &[Tensor], train: bool) -> (Tensor, Tensor) {
         let mut outputs = Vec::new();
         let mut start = 0;
         while start < crops.len() {
@@ -185,10 +295,6 @@ impl Dino {
 impl Objective for Dino {
     fn name(&self) -> &'static str {
         "dino"
-    }
-
-    fn sample_spec(&self) -> SampleSpec {
-        sample_spec(&self.cfg)
     }
 
     fn trainable(&self) -> &VarStore {
@@ -261,13 +367,5 @@ impl Objective for Dino {
         let c = state.get("dino.center").ok_or_else(|| anyhow::anyhow!("checkpoint has no dino.center"))?;
         self.center = c.to_device(self.student_vs.device());
         Ok(())
-    }
-
-    fn encoder(&self) -> &Backbone {
-        &self.teacher.backbone
-    }
-
-    fn encoder_prefix(&self) -> &'static str {
-        super::encoder_prefix("dino", false).expect("known objective")
     }
 }

@@ -21,16 +21,65 @@ use anyhow::{bail, Result};
 use tch::nn::{self, Module, VarStore};
 use tch::{Device, Kind, Tensor};
 
-use super::{Losses, Objective, StepContext};
-use crate::config::{MaeConfig, Recipe};
+use serde::{Deserialize, Serialize};
+
+use super::{require, Losses, Network, Objective, ObjectiveRecipe, StepContext};
 use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::vit::{layer_norm, sincos_2d, Block};
-use crate::models::{Backbone, VisionTransformer};
+use crate::models::{Backbone, ModelConfig, VisionTransformer};
 
-/// One RandomResizedCrop (scale 0.2-1, bicubic) + flip per item.
+/// MAE hyperparameters; defaults are the paper's (docs/OBJECTIVES.md).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MaeConfig {
+    pub mask_ratio: f64,
+    pub decoder_dim: i64,
+    pub decoder_depth: i64,
+    pub decoder_heads: i64,
+    pub norm_pix_loss: bool,
+}
+
+impl Default for MaeConfig {
+    fn default() -> Self {
+        Self { mask_ratio: 0.75, decoder_dim: 512, decoder_depth: 8, decoder_heads: 16, norm_pix_loss: true }
+    }
+}
+
+/// MAE's augmentation: RandomResizedCrop(scale 0.2-1, bicubic) + flip.
+pub fn crop(size: u32) -> CropSpec {
+    CropSpec { flip_p: 0.5, ..CropSpec::plain(size, [0.2, 1.0]) }
+}
+
+/// One crop per item.
 pub fn sample_spec(size: u32) -> SampleSpec {
-    SampleSpec { frames: FrameDraw::Single, crops: vec![CropSpec::mae(size)], shared_crop: false, caption: false }
+    SampleSpec { frames: FrameDraw::Single, crops: vec![crop(size)], shared_crop: false, caption: false }
+}
+
+impl ObjectiveRecipe for MaeConfig {
+    fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), (String, String)> {
+        let m = self;
+        require(model.arch.starts_with("vit"), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
+        let patches = (model.img_size / model.patch_size).pow(2);
+        let keep = (patches as f64 * (1.0 - m.mask_ratio)) as i64;
+        require(m.mask_ratio > 0.0 && m.mask_ratio < 1.0 && keep >= 1, "objective.mask_ratio", "must be in (0, 1) and keep at least one patch")?;
+        require(m.decoder_dim >= 4 && m.decoder_dim % 4 == 0, "objective.decoder_dim", "must be a positive multiple of 4")?;
+        require(m.decoder_heads >= 1 && m.decoder_dim % m.decoder_heads == 0, "objective.decoder_heads", "must divide objective.decoder_dim")?;
+        require(m.decoder_depth >= 1, "objective.decoder_depth", "must be at least 1")
+    }
+
+    fn sample_spec(&self, model: &ModelConfig) -> SampleSpec {
+        sample_spec(model.img_size as u32)
+    }
+
+    /// The encoder, whichever network is asked for (MAE has one).
+    fn encoder_prefix(&self, _network: Network) -> &'static str {
+        "mae.encoder."
+    }
+
+    fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>> {
+        Ok(Box::new(Mae::new(self, model, device)?))
+    }
 }
 
 /// [B, 3, H, W] -> [B, (H/p)(W/p), p*p*3]: patches row-major over the grid
@@ -148,12 +197,12 @@ pub struct Mae {
 }
 
 impl Mae {
-    pub fn new(recipe: &Recipe, device: Device) -> Result<Self> {
-        let cfg = recipe.mae();
+    pub fn new(cfg: &MaeConfig, model: &ModelConfig, device: Device) -> Result<Self> {
+        let cfg = cfg.clone();
         let vs = VarStore::new(device);
         let root = vs.root();
-        let mut encoder = Backbone::new(&(&root / "encoder"), &recipe.model)?;
-        let Backbone::Vit(vit) = &mut encoder else { bail!("MAE needs a ViT backbone, got {}", recipe.model.arch) };
+        let mut encoder = Backbone::new(&(&root / "encoder"), model)?;
+        let Backbone::Vit(vit) = &mut encoder else { bail!("MAE needs a ViT backbone, got {}", model.arch) };
         vit.use_fixed_sincos_position_embedding();
         let (dim, grid, patch) = (vit.cfg.embed_dim, vit.cfg.grid(), vit.cfg.patch_size);
         let decoder = Decoder::new(&(&root / "decoder"), &cfg, dim, grid, patch);
@@ -224,10 +273,6 @@ impl Objective for Mae {
         "mae"
     }
 
-    fn sample_spec(&self) -> SampleSpec {
-        sample_spec(self.vit().cfg.img_size as u32)
-    }
-
     fn trainable(&self) -> &VarStore {
         &self.vs
     }
@@ -245,14 +290,6 @@ impl Objective for Mae {
         let loss = mae_loss(&out.pred, &out.target, &out.mask);
         let terms = BTreeMap::from([("mae".to_owned(), loss.double_value(&[]))]);
         Ok(Losses { total: loss, terms })
-    }
-
-    fn encoder(&self) -> &Backbone {
-        &self.encoder
-    }
-
-    fn encoder_prefix(&self) -> &'static str {
-        super::encoder_prefix("mae", false).expect("known objective")
     }
 }
 

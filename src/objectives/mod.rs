@@ -4,23 +4,27 @@
 //! and logging; an objective owns its networks (in its VarStores), declares
 //! what a batch must contain (`SampleSpec`), computes named loss terms for a
 //! batch at a step, and gets hooks around the optimiser step (DINO's EMA
-//! teacher and centre). It saves and restores its own extra state and hands
-//! out its encoder for eval and export. A new method is one new file here
-//! plus one arm in `build`.
+//! teacher and centre). It saves and restores its own extra state.
+//!
+//! A new method is one new file here (its `Objective`, and its config as an
+//! `ObjectiveRecipe`: defaults, validation, augmentation presets, sample
+//! spec, encoder prefix, constructor) plus one `ObjectiveConfig` arm.
 
 use std::collections::BTreeMap;
 
 use anyhow::Result;
+use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use crate::config::Recipe;
+use crate::models::ModelConfig;
 use crate::data::loader::{Batch, SampleSpec};
-use crate::models::Backbone;
 
 pub mod dino;
 pub mod mae;
 pub mod r3m;
+#[cfg(test)]
+pub mod toy;
 
 /// Where training is, for schedules inside an objective.
 #[derive(Clone, Copy, Debug)]
@@ -66,8 +70,6 @@ impl Reduce for NoReduce {
 
 pub trait Objective {
     fn name(&self) -> &'static str;
-    /// What the loader must produce for this objective.
-    fn sample_spec(&self) -> SampleSpec;
     /// The parameters the optimiser trains.
     fn trainable(&self) -> &VarStore;
     /// Every store to checkpoint, by prefix (e.g. "student", "teacher").
@@ -91,43 +93,84 @@ pub trait Objective {
     fn load_state(&mut self, _state: &BTreeMap<String, Tensor>) -> Result<()> {
         Ok(())
     }
-    /// The encoder eval and export use (DINO: the teacher backbone).
-    fn encoder(&self) -> &Backbone;
-    /// Parameter-name prefix of the encoder's variables in `stores()`
-    /// (e.g. "teacher.backbone.").
-    fn encoder_prefix(&self) -> &'static str;
 }
 
-/// Where each objective keeps its encoder in a checkpoint's weights (DINO:
-/// the teacher's backbone unless `student`).
-pub fn encoder_prefix(kind: &str, student: bool) -> Result<&'static str> {
-    Ok(match (kind, student) {
-        ("dino", false) => "teacher.backbone.",
-        ("dino", true) => "student.backbone.",
-        ("mae", _) => "mae.encoder.",
-        ("r3m", _) => "r3m.encoder.",
-        (other, _) => anyhow::bail!("unknown objective `{other}` (allowed: dino, mae, r3m)"),
-    })
+/// Which network of a run holds the encoder to take: DINO trains a student
+/// and a teacher (the DINO authors release the teacher); the other
+/// objectives have one encoder, which either name selects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Network {
+    Teacher,
+    Student,
 }
 
-/// Builds the objective a recipe names, on `device`.
-pub fn build(recipe: &Recipe, device: Device) -> Result<Box<dyn Objective>> {
-    match recipe.objective.kind.as_str() {
-        "dino" => Ok(Box::new(dino::Dino::new(recipe, device)?)),
-        "mae" => Ok(Box::new(mae::Mae::new(recipe, device)?)),
-        "r3m" => Ok(Box::new(r3m::R3m::new(recipe, device)?)),
-        other => anyhow::bail!("unknown objective `{other}` (allowed: dino, mae, r3m)"),
+/// What an objective's `[objective]` section provides. Each objective's file
+/// implements it on its config, beside the `Objective` it builds.
+pub trait ObjectiveRecipe {
+    /// Range checks on the section, given the model and the batch size: (field path, e.g. `objective.alpha`, message).
+    fn validate(&self, model: &ModelConfig, batch_size: usize) -> Result<(), (String, String)>;
+    /// What the loader must produce, at the model's input size.
+    fn sample_spec(&self, model: &ModelConfig) -> SampleSpec;
+    /// Where `network`'s encoder sits in a checkpoint's weights (e.g. "teacher.backbone.").
+    fn encoder_prefix(&self, network: Network) -> &'static str;
+    /// The objective and its networks for `model`, on `device`.
+    fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>>;
+}
+
+/// A recipe's `[objective]`: `kind` names the objective and the other keys
+/// are that objective's settings, so settings of another objective are an
+/// error naming the key. Adding an objective is its file plus an arm here
+/// and in the two matches below.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum ObjectiveConfig {
+    Dino(dino::DinoConfig),
+    Mae(mae::MaeConfig),
+    R3m(r3m::R3mConfig),
+    #[cfg(test)]
+    Toy(toy::ToyConfig),
+}
+
+impl ObjectiveConfig {
+    /// The objective's part of the recipe.
+    pub fn recipe(&self) -> &dyn ObjectiveRecipe {
+        match self {
+            ObjectiveConfig::Dino(c) => c,
+            ObjectiveConfig::Mae(c) => c,
+            ObjectiveConfig::R3m(c) => c,
+            #[cfg(test)]
+            ObjectiveConfig::Toy(c) => c,
+        }
+    }
+
+    /// The `kind` it is written with.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ObjectiveConfig::Dino(_) => "dino",
+            ObjectiveConfig::Mae(_) => "mae",
+            ObjectiveConfig::R3m(_) => "r3m",
+            #[cfg(test)]
+            ObjectiveConfig::Toy(_) => "toy",
+        }
+    }
+
+    /// Whether the teacher and the student are different networks (DINO), so which one was taken is worth saying.
+    pub fn has_two_networks(&self) -> bool {
+        self.recipe().encoder_prefix(Network::Teacher) != self.recipe().encoder_prefix(Network::Student)
+    }
+
+    /// The objective `kind` with every setting at its default; the error lists the kinds.
+    pub fn named(kind: &str) -> Result<Self> {
+        let table = toml::Table::from_iter([("kind".to_owned(), toml::Value::String(kind.to_owned()))]);
+        toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("objective `{kind}`: {}", e.message()))
     }
 }
 
-/// The sample spec of an objective by name, sized from a recipe when given
-/// (used by `data inspect` and the loader benchmark without building networks).
-pub fn sample_spec(kind: &str, recipe: Option<&Recipe>) -> Result<SampleSpec> {
-    let size = recipe.map(|r| r.model.img_size as u32).unwrap_or(224);
-    Ok(match kind {
-        "dino" => dino::sample_spec(&recipe.map(|r| r.dino()).unwrap_or_default()),
-        "mae" => mae::sample_spec(size),
-        "r3m" => r3m::sample_spec(&recipe.map(|r| r.r3m()).unwrap_or_default(), size),
-        other => anyhow::bail!("unknown objective `{other}` (allowed: dino, mae, r3m)"),
-    })
+/// Ok when `ok`, else (field, message): what `ObjectiveRecipe::validate` returns.
+pub fn require(ok: bool, field: &str, message: impl Into<String>) -> Result<(), (String, String)> {
+    if ok {
+        Ok(())
+    } else {
+        Err((field.to_owned(), message.into()))
+    }
 }

@@ -24,23 +24,95 @@
 //! batch is larger than `negatives`.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use anyhow::Result;
 use tch::nn::{self, Module, VarStore};
 use tch::{Device, Kind, Tensor};
 
-use super::{Losses, Objective, StepContext};
-use crate::config::{R3mConfig, Recipe};
+use serde::{Deserialize, Serialize};
+
+use super::{require, Losses, Network, Objective, ObjectiveRecipe, StepContext};
 use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::text::{self, SentenceEncoder};
-use crate::models::Backbone;
+use crate::models::{Backbone, ModelConfig};
 
 const EPS: f64 = 1e-8;
 
+/// R3M hyperparameters; defaults are the paper's (docs/OBJECTIVES.md).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct R3mConfig {
+    /// Weights of the four terms; 0 switches a term off (R3M's ablations).
+    pub tcn_weight: f64,
+    pub lang_weight: f64,
+    pub l1_weight: f64,
+    pub l2_weight: f64,
+    /// Negatives drawn from other clips of the batch, per term.
+    pub negatives: usize,
+    /// Frame-sampling window (R3M's alpha).
+    pub alpha: f32,
+    /// Hidden width of the language reward MLP.
+    pub lang_hidden: i64,
+    /// Folder with the sentence encoder's model.safetensors, tokenizer.json
+    /// and config.json (default: all-MiniLM-L6-v2 from the bootstrap's venv).
+    pub sentence_encoder: Option<PathBuf>,
+    /// Longest tokenised caption (sentence-transformers' max_seq_length).
+    pub max_tokens: usize,
+}
+
+impl Default for R3mConfig {
+    fn default() -> Self {
+        Self {
+            tcn_weight: 1.0,
+            lang_weight: 1.0,
+            l1_weight: 1e-5,
+            l2_weight: 1e-5,
+            negatives: 3,
+            alpha: 0.2,
+            lang_hidden: 1024,
+            sentence_encoder: None,
+            max_tokens: 256,
+        }
+    }
+}
+
+/// R3M's rctraj augmentation: RandomResizedCrop(scale 0.2-1), shared across the item's frames.
+pub fn crop(size: u32) -> CropSpec {
+    CropSpec::plain(size, [0.2, 1.0])
+}
+
 /// Five frames per item (R3M's draw), one shared crop, the caption.
 pub fn sample_spec(cfg: &R3mConfig, size: u32) -> SampleSpec {
-    SampleSpec { frames: FrameDraw::R3m { alpha: cfg.alpha }, crops: vec![CropSpec::r3m(size)], shared_crop: true, caption: true }
+    SampleSpec { frames: FrameDraw::R3m { alpha: cfg.alpha }, crops: vec![crop(size)], shared_crop: true, caption: true }
+}
+
+impl ObjectiveRecipe for R3mConfig {
+    fn validate(&self, _model: &ModelConfig, batch_size: usize) -> Result<(), (String, String)> {
+        let r = self;
+        for (w, field) in [(r.tcn_weight, "objective.tcn_weight"), (r.lang_weight, "objective.lang_weight"), (r.l1_weight, "objective.l1_weight"), (r.l2_weight, "objective.l2_weight")] {
+            require(w >= 0.0 && w.is_finite(), field, "must be >= 0 (0 switches the term off)")?;
+        }
+        require(r.negatives >= 1, "objective.negatives", "must be at least 1")?;
+        require(batch_size > r.negatives, "data.batch_size", "must exceed objective.negatives (negatives come from other clips of the batch)")?;
+        require(r.alpha > 0.0 && r.alpha < 0.5, "objective.alpha", "must be in (0, 0.5)")?;
+        require(r.lang_hidden >= 1, "objective.lang_hidden", "must be at least 1")?;
+        require(r.max_tokens >= 3, "objective.max_tokens", "must be at least 3 ([CLS] text [SEP])")
+    }
+
+    fn sample_spec(&self, model: &ModelConfig) -> SampleSpec {
+        sample_spec(self, model.img_size as u32)
+    }
+
+    /// The encoder, whichever network is asked for (R3M has one).
+    fn encoder_prefix(&self, _network: Network) -> &'static str {
+        "r3m.encoder."
+    }
+
+    fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>> {
+        Ok(Box::new(R3m::new(self, model, device)?))
+    }
 }
 
 /// S(a, b) = -||a - b||_2 per row: [B, D] x [B, D] -> [B].
@@ -130,16 +202,14 @@ pub struct R3m {
     encoder: Backbone,
     reward: RewardModel,
     sentences: Option<SentenceEncoder>,
-    /// Crop size the loader makes (model.img_size).
-    size: u32,
 }
 
 impl R3m {
-    pub fn new(recipe: &Recipe, device: Device) -> Result<Self> {
-        let cfg = recipe.r3m();
+    pub fn new(cfg: &R3mConfig, model: &ModelConfig, device: Device) -> Result<Self> {
+        let cfg = cfg.clone();
         let vs = VarStore::new(device);
         let root = vs.root();
-        let encoder = Backbone::new(&(&root / "encoder"), &recipe.model)?;
+        let encoder = Backbone::new(&(&root / "encoder"), model)?;
         let sentences = if cfg.lang_weight > 0.0 {
             Some(SentenceEncoder::load(&text::locate(cfg.sentence_encoder.as_deref())?, cfg.max_tokens, device)?)
         } else {
@@ -147,7 +217,7 @@ impl R3m {
         };
         let lang_dim = sentences.as_ref().map(|s| s.dim()).unwrap_or(384);
         let reward = RewardModel::new(&(&root / "lang_reward"), 2 * encoder.embed_dim() + lang_dim, cfg.lang_hidden);
-        Ok(Self { cfg, vs, encoder, reward, sentences, size: recipe.model.img_size as u32 })
+        Ok(Self { cfg, vs, encoder, reward, sentences })
     }
 
     /// Embeddings [B, 5, D] of a batch's five frames.
@@ -161,10 +231,6 @@ impl R3m {
 impl Objective for R3m {
     fn name(&self) -> &'static str {
         "r3m"
-    }
-
-    fn sample_spec(&self) -> SampleSpec {
-        sample_spec(&self.cfg, self.size)
     }
 
     fn trainable(&self) -> &VarStore {
@@ -203,13 +269,5 @@ impl Objective for R3m {
     fn scalars(&self, _ctx: &StepContext) -> BTreeMap<String, f64> {
         let cached = self.sentences.as_ref().map(|s| s.cached()).unwrap_or(0);
         BTreeMap::from([("sentences_cached".to_owned(), cached as f64)])
-    }
-
-    fn encoder(&self) -> &Backbone {
-        &self.encoder
-    }
-
-    fn encoder_prefix(&self) -> &'static str {
-        super::encoder_prefix("r3m", false).expect("known objective")
     }
 }

@@ -129,7 +129,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         None => &NoReduce,
     };
     tch::manual_seed(recipe.run.seed as i64);
-    let mut objective = objectives::build(recipe, device)?;
+    let mut objective = recipe.objective.recipe().build(&recipe.model, device)?;
     let dir = run_dir(recipe);
     let ckpt_root = dir.join("ckpt");
     if is_main && opts.resume.is_none() {
@@ -150,7 +150,7 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
         world_size: world,
         drop_last: true,
     };
-    let loader = Loader::new(source, objective.sample_spec(), loader_cfg)?;
+    let loader = Loader::new(source, recipe.objective.recipe().sample_spec(&recipe.model), loader_cfg)?;
     let accum = recipe.optim.accum_steps;
     let steps_per_epoch = (loader.batches_per_epoch() / accum) as u64;
     if steps_per_epoch == 0 {

@@ -1,4 +1,5 @@
-//! Small shared helpers: crash-safe file and folder writes, names that may become paths.
+//! Small shared helpers: crash-safe file and folder writes, names that may
+//! become paths, and the cosine schedule every schedule uses.
 
 use std::io::Write;
 use std::path::Path;
@@ -68,4 +69,16 @@ pub fn fault_point(point: &str) {
 /// A name that may become one path component: `[A-Za-z0-9_.-]+`, not `.` or `..`.
 pub fn is_safe_name(name: &str) -> bool {
     !name.is_empty() && name != "." && name != ".." && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+}
+
+/// The one cosine schedule (learning rate, weight decay, DINO's teacher
+/// momentum): `start` at t = 0, `end` at t = len - 1 (the last step) and
+/// after; `end` when len <= 1. DINO's and MAE's reference code divide by len
+/// instead, so their values stop one step short of `end`.
+pub fn cosine(start: f64, end: f64, t: u64, len: u64) -> f64 {
+    if len <= 1 {
+        return end;
+    }
+    let x = t.min(len - 1) as f64 / (len - 1) as f64;
+    end + (start - end) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
 }

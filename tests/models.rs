@@ -7,8 +7,10 @@ use std::path::Path;
 use egossl::config::Recipe;
 use egossl::models::ModelConfig;
 use egossl::models::{Backbone, VisionTransformer, VitConfig};
-use egossl::objectives::dino::{cosine, dino_loss, koleo_loss, teacher_temp, Dino};
-use egossl::objectives::{NoReduce, Objective};
+use egossl::objectives::dino::{dino_loss, koleo_loss, teacher_temp, Dino};
+
+use egossl::util::cosine;
+use egossl::objectives::{NoReduce, Objective, StepContext};
 use egossl::train::optim::{decays, AdamW};
 use egossl::train::schedule::Schedules;
 use tch::nn::VarStore;
@@ -262,9 +264,18 @@ fn schedules_hit_their_endpoints() {
     assert!((s.lr_at(55) - (1e-6 + (1e-3 - 1e-6) * 0.5 * (1.0 + (std::f64::consts::PI * 45.0 / 89.0).cos()))).abs() < 1e-15);
     assert!((s.weight_decay_at(0) - 0.04).abs() < 1e-15);
     assert!((s.weight_decay_at(99) - 0.4).abs() < 1e-15);
+    // The one cosine: start at t = 0, end at the last step t = len - 1; a third of the way,
+    // 1 - 0.004 x (1 + cos(pi / 3)) / 2 = 0.997.
     assert!((cosine(0.996, 1.0, 0, 1000) - 0.996).abs() < 1e-15);
-    assert_eq!(cosine(0.996, 1.0, 1000, 1000), 1.0);
-    assert!((cosine(0.996, 1.0, 500, 1000) - 0.998).abs() < 1e-12);
+    assert!((cosine(0.996, 1.0, 333, 1000) - 0.997).abs() < 1e-12);
+    assert_eq!((cosine(0.996, 1.0, 999, 1000), cosine(0.996, 1.0, 5000, 1000), cosine(0.5, 1.0, 0, 1)), (1.0, 1.0, 1.0));
+    // DINO's teacher momentum follows it too: 1 at the last step, as lr and weight decay reach theirs.
+    let dir = tempfile::tempdir().unwrap();
+    let recipe = tiny_dino_recipe(dir.path());
+    let egossl::objectives::ObjectiveConfig::Dino(dcfg) = &recipe.objective else { panic!("a DINO recipe") };
+    let dino = Dino::new(dcfg, &recipe.model, Device::Cpu).unwrap();
+    let momentum = |step| dino.scalars(&StepContext { step, total_steps: 100, steps_per_epoch: 10 })["momentum"];
+    assert_eq!((momentum(0), momentum(99)), (0.996, 1.0));
     let cfg = egossl::objectives::dino::DinoConfig { warmup_teacher_temp: 0.04, teacher_temp: 0.07, warmup_teacher_temp_epochs: 30, ..Default::default() };
     assert_eq!(teacher_temp(&cfg, 0), 0.04);
     assert!((teacher_temp(&cfg, 15) - 0.055).abs() < 1e-12);

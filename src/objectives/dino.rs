@@ -188,15 +188,6 @@ pub fn teacher_entropies(teacher: &Tensor, center: &Tensor, teacher_temp: f64) -
     (per_sample, of_mean)
 }
 
-/// Cosine schedule from `start` to `end` over `total` steps, at `step`.
-pub fn cosine(start: f64, end: f64, step: u64, total: u64) -> f64 {
-    if total == 0 {
-        return end;
-    }
-    let t = (step.min(total) as f64) / total as f64;
-    end + (start - end) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
-}
-
 /// Teacher temperature at an epoch: linear warm-up, then constant.
 pub fn teacher_temp(cfg: &DinoConfig, epoch: u64) -> f64 {
     let warm = cfg.warmup_teacher_temp_epochs as u64;
@@ -245,7 +236,7 @@ impl Dino {
     }
 
     fn momentum(&self, ctx: &StepContext) -> f64 {
-        cosine(self.cfg.momentum_teacher, 1.0, ctx.step, ctx.total_steps)
+        crate::util::cosine(self.cfg.momentum_teacher, 1.0, ctx.step, ctx.total_steps)
     }
 
     /// Backbone over crops grouped by resolution (one pass per crop size),

@@ -1,8 +1,10 @@
 //! Per-iteration schedules (DINO / MAE style): linear warm-up then cosine
 //! for the learning rate; cosine for weight decay. Both reach their end
-//! values exactly at the last step.
+//! values exactly at the last step (`util::cosine`).
 
 use serde::{Deserialize, Serialize};
+
+use crate::util::cosine;
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Schedules {
@@ -17,15 +19,6 @@ pub struct Schedules {
     pub constant: bool,
 }
 
-/// Cosine from `start` (t = 0) to `end` (t = len - 1).
-pub fn cosine_at(start: f64, end: f64, t: u64, len: u64) -> f64 {
-    if len <= 1 {
-        return end;
-    }
-    let x = t.min(len - 1) as f64 / (len - 1) as f64;
-    end + (start - end) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
-}
-
 impl Schedules {
     /// Learning rate at step: 0 -> lr linearly over the warm-up (lr reached
     /// at the first step after it), then cosine to min_lr at the last step.
@@ -36,13 +29,13 @@ impl Schedules {
         if self.constant {
             return self.lr;
         }
-        cosine_at(self.lr, self.min_lr, step - self.warmup_steps, self.total_steps.saturating_sub(self.warmup_steps))
+        cosine(self.lr, self.min_lr, step - self.warmup_steps, self.total_steps.saturating_sub(self.warmup_steps))
     }
 
     pub fn weight_decay_at(&self, step: u64) -> f64 {
         if self.constant {
             return self.weight_decay;
         }
-        cosine_at(self.weight_decay, self.weight_decay_end, step, self.total_steps)
+        cosine(self.weight_decay, self.weight_decay_end, step, self.total_steps)
     }
 }

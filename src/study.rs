@@ -273,8 +273,9 @@ impl Study {
     fn pretrain_one(&self, enc: &EncoderSpec, recipe_path: &Path) -> Result<()> {
         let recipe = self.recipe(enc, recipe_path)?;
         let run = crate::train::run_dir(&recipe);
-        let saved = std::fs::read_to_string(run.join("recipe.toml")).ok();
-        if saved.as_deref().is_some_and(|s| s != recipe.to_toml()) {
+        // Compared as recipes, not as text: a run saved in an older layout is the same recipe.
+        let saved = run.join("recipe.toml").is_file().then(|| Recipe::load_saved(&run.join("recipe.toml"), &[]));
+        if saved.is_some_and(|s| s.map_or(true, |s| s != recipe)) {
             bail!("study encoder `{}`: {} was trained with another recipe than {} now resolves to; delete that run folder (or rename the encoder) to retrain", enc.name, run.display(), recipe_path.display());
         }
         if run.join("ckpt").join("final.json").is_file() {

@@ -71,3 +71,30 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
     println!("rollouts {name}: {episodes} episodes, {steps} env steps, {workers} workers x {lanes} lanes, render {image_size} px: {:.1} env steps/s", steps as f64 / secs);
     Ok(())
 }
+
+/// `egossl kitchen render`: the three views as PNG files, and the render rate.
+pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::shifts::Shift) -> Result<()> {
+    use crate::eval::kitchen::{Kitchen, Placement, View};
+    let mut env = Kitchen::new(size)?;
+    let placement = match seed {
+        Some(seed) => env.placement(seed)?,
+        None => Placement::nominal(),
+    };
+    env.reset(&placement);
+    let baseline = crate::eval::shifts::Baseline::of(&env);
+    crate::eval::shifts::apply(&mut env, &baseline, shift)?;
+    let t = std::time::Instant::now();
+    let mut frames = 0;
+    for view in View::ALL {
+        let img = env.render(view)?;
+        let path = std::path::PathBuf::from(format!("{}_{}.png", out.display(), view.name()));
+        img.save(&path)?;
+        println!("wrote {}", path.display());
+    }
+    while t.elapsed().as_secs_f64() < 3.0 {
+        env.render(View::Front)?;
+        frames += 1;
+    }
+    println!("render: {:.1} fps at {size}x{size}", (frames + 3) as f64 / t.elapsed().as_secs_f64());
+    Ok(())
+}

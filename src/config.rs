@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::data::loader::DataFormat;
 use crate::models::ModelConfig;
 use crate::objectives::ObjectiveConfig;
 
@@ -64,7 +65,7 @@ pub struct RunConfig {
     pub device: String,
     /// `fp32`, `fp16` (autocast + loss scaling, CUDA only) or `bf16` (autocast on CPU or CUDA); train/amp.rs.
     #[serde(default = "defaults::precision")]
-    pub precision: String,
+    pub precision: Precision,
     #[serde(default = "defaults::output_dir")]
     pub output_dir: PathBuf,
     pub epochs: u32,
@@ -78,7 +79,7 @@ pub struct RunConfig {
 pub struct DataConfig {
     /// `clips` (a `prepare` manifest.jsonl) or `r3m_frames` (manifest.csv + JPEG folders).
     #[serde(default = "defaults::data_format")]
-    pub format: String,
+    pub format: DataFormat,
     /// The manifest file.
     pub manifest: PathBuf,
     /// Items per optimiser step per process.
@@ -91,6 +92,26 @@ pub struct DataConfig {
     /// FFmpeg codec threads per decoded clip.
     #[serde(default = "defaults::one")]
     pub decode_threads: usize,
+}
+
+/// `run.precision`: fp32, or autocast in bf16 (CPU or CUDA) or fp16 with
+/// loss scaling (CUDA; fp32 on CPU); train/amp.rs implements them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    Fp32,
+    Fp16,
+    Bf16,
+}
+
+/// `optim.schedule`: what lr and weight decay do after the warm-up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    /// Cosine to `min_lr` / `weight_decay_end` at the last step (DINO, MAE).
+    Cosine,
+    /// Held (R3M).
+    Constant,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -112,7 +133,7 @@ pub struct OptimConfig {
     /// Multiply base_lr by total batch / 256 (DINO, MAE); R3M uses its lr as is.
     pub scale_lr_with_batch: bool,
     /// `cosine` (after warm-up, to min_lr) or `constant` (R3M).
-    pub schedule: String,
+    pub schedule: Schedule,
 }
 
 impl Default for OptimConfig {
@@ -128,7 +149,7 @@ impl Default for OptimConfig {
             clip_grad_global: 0.0,
             accum_steps: 1,
             scale_lr_with_batch: true,
-            schedule: "cosine".into(),
+            schedule: Schedule::Cosine,
         }
     }
 }
@@ -163,9 +184,9 @@ impl Default for LogConfig {
 mod defaults {
     use std::path::PathBuf;
     pub fn device() -> String { "auto".into() }
-    pub fn precision() -> String { "fp32".into() }
+    pub fn precision() -> super::Precision { super::Precision::Fp32 }
     pub fn output_dir() -> PathBuf { "checkpoints".into() }
-    pub fn data_format() -> String { "clips".into() }
+    pub fn data_format() -> crate::data::loader::DataFormat { crate::data::loader::DataFormat::Clips }
     pub fn workers() -> usize { 2 }
     pub fn prefetch() -> usize { 4 }
     pub fn one() -> usize { 1 }
@@ -246,8 +267,11 @@ impl Recipe {
                 message,
             })?;
         }
-        let recipe: Recipe = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| {
-            RecipeError { file: file.to_owned(), line: None, field: None, message: format!("after --set: {}", e.message()) }
+        let recipe: Recipe = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| RecipeError {
+            file: file.to_owned(),
+            line: None,
+            field: first_bad_override(text, overrides),
+            message: format!("after --set: {}", e.message()),
         })?;
         recipe.validate(&src)?;
         Ok(recipe)
@@ -266,13 +290,7 @@ impl Recipe {
             "must be a plain folder name: letters, digits, `_`, `-`, `.`, and not `.` or `..`",
         )?;
         src.check(parse_device(&self.run.device).is_some(), "run.device", "allowed: cpu, cuda, cuda:N, auto")?;
-        src.check(["fp32", "fp16", "bf16"].contains(&self.run.precision.as_str()), "run.precision", "allowed: fp32, fp16, bf16")?;
         src.check(self.run.epochs >= 1, "run.epochs", "must be at least 1")?;
-        src.check(
-            ["clips", "r3m_frames"].contains(&self.data.format.as_str()),
-            "data.format",
-            "allowed: clips, r3m_frames",
-        )?;
         src.check(
             !src.check_data || self.data.manifest.is_file(),
             "data.manifest",
@@ -304,7 +322,7 @@ impl Recipe {
         src.check(o.clip_grad >= 0.0, "optim.clip_grad", "must be >= 0 (0 disables)")?;
         src.check(o.clip_grad_global >= 0.0, "optim.clip_grad_global", "must be >= 0 (0 disables)")?;
         src.check(o.accum_steps >= 1, "optim.accum_steps", "must be at least 1")?;
-        src.check(["cosine", "constant"].contains(&o.schedule.as_str()), "optim.schedule", "allowed: cosine, constant")
+        Ok(())
     }
 
 }
@@ -367,6 +385,19 @@ fn objective_key_line(mut error: RecipeError, text: &str) -> RecipeError {
         error.line = Some(line);
     }
     error
+}
+
+/// The key of the first override after which the recipe no longer
+/// deserialises (the one a type or variant error comes from).
+fn first_bad_override(text: &str, overrides: &[String]) -> Option<String> {
+    let mut table: toml::Table = toml::from_str(text).ok()?;
+    for assignment in overrides {
+        apply_override(&mut table, assignment).ok()?;
+        if toml::Value::Table(table.clone()).try_into::<Recipe>().is_err() {
+            return assignment.split_once('=').map(|(key, _)| key.trim().to_owned());
+        }
+    }
+    None
 }
 
 /// Applies `section.key=value`. Setting `objective.kind` to another objective

@@ -8,7 +8,7 @@ use std::path::Path;
 use anyhow::Result;
 use image::{imageops, Rgb, RgbImage};
 
-use crate::data::augment::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::data::augment::denormalise;
 use crate::data::loader::{ClipSource, Loader, LoaderConfig, SampleSpec};
 
 #[derive(Debug, serde::Serialize)]
@@ -60,15 +60,6 @@ pub fn dataset_stats(source: &dyn ClipSource) -> DatasetStats {
     }
 }
 
-/// Undo the ImageNet normalisation of one CHW crop into an RGB image.
-pub fn denormalise(chw: &[f32], size: u32) -> RgbImage {
-    let plane = (size * size) as usize;
-    RgbImage::from_fn(size, size, |x, y| {
-        let i = (y * size + x) as usize;
-        Rgb(std::array::from_fn(|c| ((chw[c * plane + i] * IMAGENET_STD[c] + IMAGENET_MEAN[c]).clamp(0.0, 1.0) * 255.0) as u8))
-    })
-}
-
 /// A grid: one row per item, one cell per (view, frame), cells `cell` px.
 pub fn contact_sheet(source: std::sync::Arc<dyn ClipSource>, spec: &SampleSpec, items: usize, seed: u64, cell: u32, out: &Path) -> Result<()> {
     let loader = Loader::new(
@@ -102,14 +93,8 @@ pub fn contact_sheet(source: std::sync::Arc<dyn ClipSource>, spec: &SampleSpec, 
 /// masked, reconstruction, reconstruction + visible patches.
 pub fn mae_grid(mae: &crate::objectives::mae::Mae, source: &dyn ClipSource, items: usize, size: u32, cell: u32, seed: i64, out: &Path) -> Result<()> {
     let n = items.min(source.len());
-    let mut inputs = Vec::new();
-    for clip in 0..n {
-        let frame = source.frames(clip) / 2;
-        let img = source.read(clip, &[frame])?.remove(0);
-        inputs.extend(crate::probe::eval_preprocess(&img, size));
-    }
-    let device = mae.trainable_device();
-    let images = tch::Tensor::from_slice(&inputs).view([n as i64, 3, size as i64, size as i64]).to_device(device);
+    let frames = (0..n).map(|clip| Ok(source.read(clip, &[source.frames(clip) / 2])?.remove(0))).collect::<Result<Vec<_>>>()?;
+    let images = crate::encoder::preprocess::batch(&frames, size).to_device(mae.trainable_device());
     let panels = crate::objectives::mae::reconstruction_panels(mae, &images, seed);
     let mut sheet = RgbImage::from_pixel(4 * cell + 5 * 2, n as u32 * (cell + 2) + 2, Rgb([255, 255, 255]));
     for (row, panel) in panels.iter().enumerate() {
@@ -120,5 +105,33 @@ pub fn mae_grid(mae: &crate::objectives::mae::Mae, source: &dyn ClipSource, item
         }
     }
     sheet.save(out)?;
+    Ok(())
+}
+
+/// `egossl data inspect`: counts and caption statistics as JSON, and a contact sheet of `objective`'s augmented crops.
+pub fn data_report(manifest: &Path, objective: &crate::objectives::ObjectiveConfig, sheet: Option<&Path>, items: usize, seed: u64) -> Result<()> {
+    let source = crate::data::loader::open_source(crate::data::loader::format_of_manifest(manifest), manifest, 1)?;
+    let stats = dataset_stats(&*source);
+    println!("{}", serde_json::to_string_pretty(&stats)?);
+    if let Some(sheet) = sheet {
+        let spec = objective.recipe().sample_spec(&crate::models::ModelConfig::default());
+        contact_sheet(source, &spec, items, seed, 96, sheet)?;
+        println!("contact sheet: {}", sheet.display());
+    }
+    Ok(())
+}
+
+/// `egossl mae-visualize`: the reconstruction grid of an MAE run.
+pub fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> {
+    let (ckpt, recipe, device) = crate::train::checkpoint::run_on_device(run, &[])?;
+    let crate::objectives::ObjectiveConfig::Mae(cfg) = &recipe.objective else {
+        anyhow::bail!("{} is a `{}` run; mae-visualize needs an MAE run", run.display(), recipe.objective.name());
+    };
+    let mae = crate::objectives::mae::Mae::new(cfg, &recipe.model, device)?;
+    let loaded = crate::train::checkpoint::load(&ckpt)?;
+    crate::train::checkpoint::restore_stores(&crate::objectives::Objective::stores(&mae), &loaded.weights)?;
+    let source = crate::data::loader::open_source(recipe.data.format, &recipe.data.manifest, 1)?;
+    mae_grid(&mae, &*source, items, recipe.model.img_size as u32, 128, seed, out)?;
+    println!("wrote {} ({} rows: original | masked | reconstruction | reconstruction + visible)", out.display(), items.min(source.len()));
     Ok(())
 }

@@ -3,8 +3,9 @@
 pub mod bench;
 pub mod config;
 pub mod data;
+pub mod demo;
 pub mod eval;
-pub mod export;
+pub mod encoder;
 pub mod inspect;
 pub mod models;
 pub mod objectives;

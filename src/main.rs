@@ -1,23 +1,21 @@
 //! The `egossl` command line: one subcommand per verb, each a thin call
 //! into the library.
 
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use egossl::config::Recipe;
-use egossl::export::{Encoder, Pooling, PublicLayout};
+use egossl::encoder::import::PublicLayout;
+use egossl::encoder::{Encoder, Pooling};
 use egossl::objectives::Network;
 use egossl::data::ego4d::NarrationRules;
-use egossl::data::loader::{format_of_manifest, open_source, ClipSource};
-use egossl::inspect::{contact_sheet, dataset_stats};
 use egossl::objectives::ObjectiveConfig;
-use egossl::train::{train, TrainOptions};
+use egossl::train::TrainOptions;
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
 use egossl::data::synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS, PROBE_PER_SHAPE};
-use egossl::probe::ProbeSet;
+use egossl::probe::{ProbeLabel, ProbeSource};
 
 #[derive(Parser)]
 #[command(name = "egossl", version, about = "Self-supervised pretraining on egocentric video, evaluated on FrankaKitchen")]
@@ -122,8 +120,8 @@ enum Command {
         #[arg(long)]
         manifest: Option<PathBuf>,
         /// What to predict: shape or colour of the (narrated) object; on renders also pattern or table (texture), on clips verb or video.
-        #[arg(long, default_value = "shape")]
-        label: String,
+        #[arg(long, value_enum, default_value_t = ProbeLabel::Shape)]
+        label: ProbeLabel,
         /// ViT embedding: the CLS token (cls) or the mean of the patch tokens (mean).
         #[arg(long, value_enum, default_value_t = Pooling::Cls)]
         pooling: Pooling,
@@ -139,8 +137,8 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Only `timm` (ViT: timm's VisionTransformer; ResNet: torchvision).
-        #[arg(long, default_value = "timm")]
-        format: String,
+        #[arg(long, value_enum, default_value_t = ExportFormat::Timm)]
+        format: ExportFormat,
         /// DINO: which network (the DINO authors release the teacher).
         #[arg(long, value_enum, default_value_t = Network::Teacher)]
         network: Network,
@@ -201,11 +199,11 @@ enum Command {
         sources: Vec<PathBuf>,
         /// The probe's controls to evaluate beside them: state, blind, pixels, privileged
         /// (privileged trains its encoder into OUT/privileged first when it is not there).
-        #[arg(long, num_args = 1..)]
-        controls: Vec<String>,
+        #[arg(long, num_args = 1.., value_enum)]
+        controls: Vec<egossl::eval::bc::ControlName>,
         /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 50 test episodes + 20 per shift) or r3m (the full grid).
-        #[arg(long, default_value = "quick")]
-        protocol: String,
+        #[arg(long, default_value = "quick", value_parser = egossl::eval::protocol::Protocol::by_name)]
+        protocol: egossl::eval::protocol::Protocol,
         /// Results folder (results.json, report.md, figure2.png, cells/).
         #[arg(long, default_value = "eval")]
         out: PathBuf,
@@ -329,6 +327,12 @@ enum KitchenCommand {
     },
 }
 
+/// What `export` writes: model.safetensors with timm's (ViT) or torchvision's (ResNet) names + config.json.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum ExportFormat {
+    Timm,
+}
+
 #[derive(Subcommand)]
 enum DataCommand {
     /// Counts, caption stats and a contact sheet PNG of augmented crops.
@@ -445,7 +449,7 @@ fn main() -> Result<()> {
             println!("skipped for their video ({}):\n{}", summary.skipped.total(), indent(&summary.skipped.summary()));
         }
         Command::Data { command: DataCommand::Inspect { manifest, objective, sheet, items, seed } } => {
-            inspect(&manifest, &objective, sheet.as_deref(), items, seed)?;
+            egossl::inspect::data_report(&manifest, &objective, sheet.as_deref(), items, seed)?;
         }
         Command::Recipe { command: RecipeCommand::Check { recipe, set } } => {
             let r = Recipe::load(&recipe, &set)?;
@@ -456,10 +460,10 @@ fn main() -> Result<()> {
             use egossl::eval::bc::Representation;
             let (rep, name) = match (control, &source) {
                 (Some(c), _) => (Representation::Control(c), c.name().to_owned()),
-                (None, Some(s)) => (Representation::Encoder(Encoder::load(s, tch::Device::Cpu, Network::Teacher, None)?), encoder_name(s)),
+                (None, Some(s)) => (Representation::Encoder(Encoder::load(s, tch::Device::Cpu, Network::Teacher, None)?), egossl::eval::encoder_name(s)),
                 (None, None) => {
-                    let model = egossl::models::ModelConfig { arch: "vit_tiny".into(), img_size: 64, ..Default::default() };
-                    (Representation::Encoder(Encoder::random(&model, tch::Device::Cpu, egossl::export::Pooling::Cls, 0)?), "random vit_tiny/16 at 64 px".to_owned())
+                    let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 64, ..Default::default() };
+                    (Representation::Encoder(Encoder::random(&model, tch::Device::Cpu, egossl::encoder::Pooling::Cls, 0)?), "random vit_tiny/16 at 64 px".to_owned())
                 }
             };
             let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
@@ -468,15 +472,15 @@ fn main() -> Result<()> {
         Command::Bench { command: BenchCommand::Loader { manifest, objective, batch_size, workers, batches, size } } => {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
         }
-        Command::Demo { dir } => demo(&dir)?,
+        Command::Demo { dir } => egossl::demo::run(&dir)?,
         Command::Study { study, only } => {
             let t = std::time::Instant::now();
             egossl::study::Study::load(&study)?.run(only)?;
-            print_rollout_rate();
+            egossl::eval::rollouts::print_rate();
             println!("[study] took {:.0} s", t.elapsed().as_secs_f64());
         }
         Command::Eval { sources, controls, protocol, out, demos, random_baseline, bc_steps, episodes, shift_episodes, val_episodes, shifts, seeds, demo_counts, views, viewpoint_views, eval_every, head_masking, finetune, finetune_lr } => {
-            let mut p = egossl::eval::protocol::Protocol::by_name(&protocol)?;
+            let mut p = protocol;
             p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
             p.eval_every = eval_every.unwrap_or(p.eval_every).min(p.bc_steps).max(1);
             p.seeds = seeds.unwrap_or(p.seeds);
@@ -491,300 +495,64 @@ fn main() -> Result<()> {
             if let Some(s) = shifts {
                 p.shifts = s;
             }
-            eval_command(&sources, &controls, &p, &out, &demos, random_baseline, head_masking)?;
+            egossl::eval::command(&sources, &controls, &p, &out, &demos, random_baseline, head_masking)?;
         }
-        Command::Attention { source, image, view, shift, seed, threshold, out } => attention(&source, image.as_deref(), view, shift, seed, threshold, &out)?,
-        Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => kitchen_render(&out, seed, size, shift)?,
-        Command::Kitchen { command: KitchenCommand::Expert { episodes, horizon } } => kitchen_expert(episodes, horizon)?,
+        Command::Attention { source, image, view, shift, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), view, shift, seed, threshold, &out)?,
+        Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => egossl::bench::render(&out, seed, size, shift)?,
+        Command::Kitchen { command: KitchenCommand::Expert { episodes, horizon } } => egossl::eval::expert::statistics(episodes, horizon)?,
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
         }
         Command::Export { run, out, format, network, pooling } => {
-            anyhow::ensure!(format == "timm", "--format `{format}`: only `timm` (safetensors + config.json) is supported");
-            let cfg = egossl::export::export(&run, &out, network, pooling)?;
+            let ExportFormat::Timm = format;
+            let cfg = egossl::encoder::export(&run, &out, network, pooling)?;
             println!("wrote {} ({} `{}`, {:?} embedding of {} dims); load it in PyTorch with:", out.display(), cfg.library, cfg.model_name, cfg.pooling, cfg.embed_dim);
             cfg.pytorch_snippet().iter().for_each(|l| println!("    {l}"));
         }
         Command::Import { layout, file, out } => {
-            let cfg = egossl::export::import(layout, &file, &out)?;
+            let cfg = egossl::encoder::import::import(layout, &file, &out)?;
             println!("wrote {} ({}, {} dims) from {}", out.display(), cfg.model.arch, cfg.embed_dim, file.display());
         }
         Command::Embed { source, images, video, fps, out, pooling, network, batch_size, device } => {
             let device = egossl::config::parse_device(&device).with_context(|| format!("--device `{device}`"))?;
-            let encoder = egossl::export::Encoder::load(&source, device, network, pooling)?;
+            let encoder = egossl::encoder::Encoder::load(&source, device, network, pooling)?;
             let input = match (images, video) {
-                (Some(dir), _) => egossl::export::EmbedInput::Images(dir),
-                (None, Some(file)) => egossl::export::EmbedInput::Video { file, fps },
+                (Some(dir), _) => egossl::encoder::embed::EmbedInput::Images(dir),
+                (None, Some(file)) => egossl::encoder::embed::EmbedInput::Video { file, fps },
                 (None, None) => anyhow::bail!("give --images DIR or --video FILE"),
             };
-            let n = egossl::export::embed(&encoder, &input, &out, batch_size, true)?;
+            let n = egossl::encoder::embed::embed(&encoder, &input, &out, batch_size, true)?;
             println!("wrote {n} embeddings of {} dims to {}", encoder.config.embed_dim, out.display());
         }
-        Command::MaeVisualize { run, out, items, seed } => mae_visualize(&run, &out, items, seed)?,
+        Command::MaeVisualize { run, out, items, seed } => egossl::inspect::mae_visualize(&run, &out, items, seed)?,
         Command::Probe { run, manifest, label, objects, zoom, pooling, network } => {
             let source = match objects {
                 Some(dir) => ProbeSource::Objects { dir, zoom, label },
                 None => ProbeSource::Clips { manifest, label },
             };
-            probe(&run, &source, pooling, network)?
+            egossl::probe::probe_run(&run, &source, pooling, network)?
         }
         Command::Train { recipe, set, resume, overwrite } => {
             let r = Recipe::load(&recipe, &set)?;
-            run_training(&r, TrainOptions { resume, progress: true, stop_after: None, overwrite })?;
+            egossl::train::train_and_report(&r, TrainOptions { resume, progress: true, stop_after: None, overwrite })?;
         }
     }
     Ok(())
 }
 
-fn open_manifest(manifest: &Path) -> Result<Arc<dyn ClipSource>> {
-    open_source(format_of_manifest(manifest), manifest, 1)
-}
 
-fn inspect(manifest: &Path, objective: &ObjectiveConfig, sheet: Option<&Path>, items: usize, seed: u64) -> Result<()> {
-    let source = open_manifest(manifest)?;
-    let stats = dataset_stats(&*source);
-    println!("{}", serde_json::to_string_pretty(&stats)?);
-    if let Some(sheet) = sheet {
-        let spec = objective.recipe().sample_spec(&egossl::models::ModelConfig::default());
-        contact_sheet(source, &spec, items, seed, 96, sheet)?;
-        println!("contact sheet: {}", sheet.display());
-    }
-    Ok(())
-}
 
-fn demo(dir: &Path) -> Result<()> {
-    let manifest = egossl::data::demo_dataset(dir)?;
-    let objects = dir.join("raw").join(PROBE_OBJECTS);
-    let sheet = dir.join("contact_sheet_dino.png");
-    inspect(&manifest, &ObjectiveConfig::named("dino")?, Some(&sheet), 6, 0)?;
-    let recipe = Recipe::load(Path::new("recipes/demo_dino.toml"), &[format!("data.manifest={}", manifest.display())])?;
-    println!("[demo] DINO pretraining: recipes/demo_dino.toml -> {}", egossl::train::run_dir(&recipe).display());
-    let done = egossl::train::run_dir(&recipe).join("ckpt").join("final.json").is_file();
-    if done {
-        println!("[demo] final checkpoint present, skipping training (delete the run folder to retrain)");
-    } else {
-        // A demo killed mid-training continues where it stopped.
-        let run = egossl::train::run_dir(&recipe);
-        let resume = egossl::train::checkpoint::resolve(&run).ok().map(|_| run);
-        run_training(&recipe, TrainOptions { resume, progress: true, ..Default::default() })?;
-    }
-    let run = egossl::train::run_dir(&recipe);
-    println!("[demo] the learning check (docs/TRAINING.md): frozen teacher vs random init on the object renders");
-    for label in ["colour", "table", "shape"] {
-        probe(&run, &ProbeSource::Objects { dir: objects.clone(), zoom: 1.0, label: label.into() }, Pooling::Cls, Network::Teacher)?;
-    }
-    println!("[demo] FrankaKitchen sliding door, quick protocol (docs/EVAL.md): the demo encoder vs random init, with the state / blind / privileged controls");
-    let controls = ["state", "blind", "privileged"].map(String::from);
-    eval_command(&[run], &controls, &egossl::eval::protocol::Protocol::quick(), &dir.join("eval"), &dir.join("kitchen_demos"), true, false)?;
-    Ok(())
-}
 
-/// A run or checkpoint folder -> (the checkpoint, the run's recipe with
-/// `overrides`, the device it names).
-fn load_run(run: &Path, overrides: &[String]) -> Result<(PathBuf, Recipe, tch::Device)> {
-    let (ckpt, recipe) = egossl::train::checkpoint::run_of(run, overrides)?;
-    let device = egossl::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
-    Ok((ckpt, recipe, device))
-}
 
-fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<()> {
-    let (ckpt, recipe, device) = load_run(run, &[])?;
-    let ObjectiveConfig::Mae(cfg) = &recipe.objective else {
-        anyhow::bail!("{} is a `{}` run; mae-visualize needs an MAE run", run.display(), recipe.objective.name());
-    };
-    let mae = egossl::objectives::mae::Mae::new(cfg, &recipe.model, device)?;
-    let loaded = egossl::train::checkpoint::load(&ckpt)?;
-    egossl::train::checkpoint::restore_stores(&egossl::objectives::Objective::stores(&mae), &loaded.weights)?;
-    let source = egossl::data::loader::open_source(&recipe.data.format, &recipe.data.manifest, 1)?;
-    egossl::inspect::mae_grid(&mae, &*source, items, recipe.model.img_size as u32, 128, seed, out)?;
-    println!("wrote {} ({} rows: original | masked | reconstruction | reconstruction + visible)", out.display(), items.min(source.len()));
-    Ok(())
-}
 
-enum ProbeSource {
-    Objects { dir: PathBuf, zoom: f32, label: String },
-    Clips { manifest: Option<PathBuf>, label: String },
-}
 
-fn probe(run: &Path, source: &ProbeSource, pooling: Pooling, network: Network) -> Result<()> {
-    let mut set = Vec::new();
-    if let ProbeSource::Clips { manifest: Some(m), .. } = source {
-        set.push(format!("data.manifest={}", m.display()));
-    }
-    let (ckpt, recipe, device) = load_run(run, &set)?;
-    let probe_set = match source {
-        ProbeSource::Objects { dir, zoom, label } => ProbeSet::from_object_renders(dir, *zoom, label)?,
-        ProbeSource::Clips { label, .. } => ProbeSet::from_clips(&recipe.data.manifest, label)?,
-    };
-    let trained = Encoder::from_checkpoint(&ckpt, &recipe, device, network, pooling)?;
-    let random = Encoder::random(&recipe.model, device, pooling, recipe.run.seed as i64)?;
-    let net = if recipe.objective.has_two_networks() { format!(" ({network:?})").to_lowercase() } else { String::new() };
-    let name = format!("trained {}{net}", ckpt.display());
-    let rows = egossl::probe::compare((&name, &trained), &random, &probe_set, recipe.model.img_size as u32)?;
-    let first = &rows[0].knn;
-    println!("probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%): 5-NN | linear | effective rank", probe_set.description, first.train_items, first.test_items, 100.0 * first.chance);
-    for r in &rows {
-        println!("  {}: {:.1}% | {:.1}% | {:.1}", r.name, 100.0 * r.knn.accuracy, 100.0 * r.linear.accuracy, r.effective_rank);
-    }
-    Ok(())
-}
 
-fn run_training(recipe: &Recipe, opts: TrainOptions) -> Result<egossl::train::TrainSummary> {
-    let s = train(recipe, &opts)?;
-    if s.rank != 0 {
-        return Ok(s);
-    }
-    let state = if s.interrupted { "interrupted" } else { "finished" };
-    println!("training {state} at step {} ({:.1} samples/s, loader wait {:.0}% of wall time)", s.steps, s.samples_per_sec, 100.0 * s.loader_wait_fraction);
-    if s.skipped_clips > 0 {
-        println!("skipped {} clips that failed to decode, e.g.:\n{}", s.skipped_clips, indent(&s.skipped_examples.join("\n")));
-    }
-    if let Some(c) = &s.final_checkpoint {
-        println!("checkpoint: {}", c.display());
-    }
-    println!("logs: {}/log.jsonl; TensorBoard: tensorboard --logdir {}", s.run_dir.display(), s.run_dir.join("tb").display());
-    Ok(s)
-}
 
-fn encoder_name(path: &Path) -> String {
-    let name: String = path.components().rev().take(3).map(|c| c.as_os_str().to_string_lossy().into_owned()).filter(|c| c != "ckpt" && !c.starts_with("step-")).take(1).collect();
-    name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
-}
 
-/// The one eval path of `eval` and `demo`: encoders from `sources`, their
-/// head-masked variants, a random-init copy of the first, and the controls;
-/// then the grid, results.json and the report.
-fn eval_command(sources: &[PathBuf], controls: &[String], p: &egossl::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
-    use egossl::eval::bc::{Control, Representation};
-    use egossl::eval::{attention, kitchen::View, protocol, report};
-    let p = p.clone().validated()?;
-    if sources.is_empty() && controls.is_empty() {
-        anyhow::bail!("give encoders to evaluate, or --controls");
-    }
-    let device = egossl::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
-    let mut reps: Vec<(String, Representation)> = Vec::new();
-    for s in sources {
-        reps.push((encoder_name(s), Representation::Encoder(Encoder::load(s, device, Network::Teacher, None)?)));
-    }
-    if head_masking {
-        for s in sources {
-            let variants = attention::head_masking_variants(&encoder_name(s), || Encoder::load(s, device, Network::Teacher, None), p.image_size, View::Left)?;
-            reps.extend(variants.into_iter().map(|(n, e)| (n, Representation::Encoder(e))));
-        }
-    }
-    if random_baseline {
-        if let Some(first) = sources.first() {
-            let random = Encoder::random_like(&Encoder::load(first, device, Network::Teacher, None)?, 0)?;
-            reps.push((format!("{}_random_init", encoder_name(first)), Representation::Encoder(random)));
-        }
-    }
-    for c in controls {
-        if c == "privileged" {
-            let dir = out.join("privileged");
-            if !dir.join(egossl::export::CONFIG).is_file() {
-                egossl::eval::privileged::train(&dir, &p.views, p.image_size, p.horizon, &Default::default())?;
-            }
-            reps.push((c.clone(), Representation::Encoder(Encoder::load(&dir, device, Network::Teacher, None)?)));
-        } else {
-            let control = <Control as clap::ValueEnum>::from_str(c, false).map_err(|_| anyhow::anyhow!("unknown control `{c}` (state, blind, pixels, privileged)"))?;
-            reps.push((c.clone(), Representation::Control(control)));
-        }
-    }
-    let t = std::time::Instant::now();
-    let results = protocol::run(&reps, &p, &demos.join(format!("size{}", p.image_size)), out, egossl::eval::rollouts::default_workers(), true)?;
-    report::save_results(&out.join("results.json"), &p, &results)?;
-    let md = report::write(out, "Sliding door eval", &p, &results)?;
-    println!("{md}");
-    print_rollout_rate();
-    println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());
-    Ok(())
-}
 
-fn print_rollout_rate() {
-    let (steps, nanos) = (egossl::eval::rollouts::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed), egossl::eval::rollouts::ROLLOUT_NANOS.load(std::sync::atomic::Ordering::Relaxed));
-    if steps > 0 {
-        println!("closed-loop rollouts: {steps} env steps at {:.1} steps/s (render + encoder + policy + physics)", steps as f64 / (nanos as f64 * 1e-9));
-    }
-}
 
-fn attention(source: &Path, image: Option<&Path>, view: egossl::eval::kitchen::View, shift: egossl::eval::shifts::Shift, seed: u64, threshold: Option<f64>, out: &Path) -> Result<()> {
-    use egossl::eval::{attention as att, kitchen, shifts};
-    let encoder = egossl::export::Encoder::load(source, tch::Device::Cpu, egossl::objectives::Network::Teacher, None)?;
-    let size = encoder.config.model.img_size as u32;
-    let (frame, door) = match image {
-        Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None),
-        None => {
-            let mut env = kitchen::Kitchen::new(224)?;
-            let placement = env.placement(seed)?;
-            env.reset(&placement);
-            let baseline = shifts::Baseline::of(&env);
-            shifts::apply(&mut env, &baseline, shift)?;
-            let mask = att::door_mask(&mut env, view)?;
-            (env.render(view)?, Some(att::mask_to_input(&mask, 224, size)))
-        }
-    };
-    let maps = att::cls_attention(&encoder, &frame)?;
-    att::heatmap_grid(&frame, &maps, threshold).save(out)?;
-    println!("wrote {} (frame, then heads 0..{})", out.display(), maps.size()[0] - 1);
-    if let Some(mask) = door {
-        let ranked = att::rank_by_mass(&maps, &mask);
-        let door_share = mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
-        println!("heads by attention mass on the door ({:.1}% of the pixels):", 100.0 * door_share);
-        ranked.iter().for_each(|(h, m)| println!("  head {h}: {:.1}%", 100.0 * m));
-    }
-    Ok(())
-}
 
-fn kitchen_render(out: &Path, seed: Option<u64>, size: usize, shift: egossl::eval::shifts::Shift) -> Result<()> {
-    use egossl::eval::kitchen::{Kitchen, Placement, View};
-    let mut env = Kitchen::new(size)?;
-    let placement = match seed {
-        Some(seed) => env.placement(seed)?,
-        None => Placement::nominal(),
-    };
-    env.reset(&placement);
-    let baseline = egossl::eval::shifts::Baseline::of(&env);
-    egossl::eval::shifts::apply(&mut env, &baseline, shift)?;
-    let t = std::time::Instant::now();
-    let mut frames = 0;
-    for view in View::ALL {
-        let img = env.render(view)?;
-        let path = PathBuf::from(format!("{}_{}.png", out.display(), view.name()));
-        img.save(&path)?;
-        println!("wrote {}", path.display());
-    }
-    while t.elapsed().as_secs_f64() < 3.0 {
-        env.render(View::Front)?;
-        frames += 1;
-    }
-    println!("render: {:.1} fps at {size}x{size}", (frames + 3) as f64 / t.elapsed().as_secs_f64());
-    Ok(())
-}
 
-fn kitchen_expert(episodes: u64, horizon: usize) -> Result<()> {
-    use egossl::eval::expert::run_expert;
-    use egossl::eval::kitchen::Kitchen;
-    let mut env = Kitchen::new(64)?;
-    let bar = indicatif::ProgressBar::new(episodes);
-    let (mut wins, mut steps, mut win_steps) = (0, 0, Vec::new());
-    let t = std::time::Instant::now();
-    let mut failures = Vec::new();
-    for seed in 0..episodes {
-        let placement = env.placement(seed)?;
-        let ep = run_expert(&mut env, &placement, horizon, |_, _| Ok(()))?;
-        steps += ep.steps;
-        if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: door {:.3} m", ep.max_opening)) }
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    println!("expert: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
-    win_steps.sort();
-    if let (Some(lo), Some(hi)) = (win_steps.first(), win_steps.last()) {
-        println!("steps to success: median {}, range {lo}..{hi} (horizon {horizon})", win_steps[win_steps.len() / 2]);
-    }
-    failures.iter().take(10).for_each(|f| println!("  failed {f}"));
-    Ok(())
-}
 
 fn indent(text: &str) -> String {
     text.lines().map(|l| format!("  {l}")).collect::<Vec<_>>().join("\n")

@@ -15,17 +15,15 @@
 //! many directions they use.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use image::imageops::{self, FilterType};
 use tch::{Device, Tensor};
 
-use crate::data::augment::normalise_into;
 use crate::data::prepare::{read_manifest, ClipRecord};
 use crate::data::synth::caption_object;
 use crate::data::video::{FrameSize, VideoReader};
-use crate::export::Encoder;
+use crate::encoder::Encoder;
 
 #[derive(Debug, serde::Serialize)]
 pub struct ProbeResult {
@@ -35,37 +33,44 @@ pub struct ProbeResult {
     pub test_items: usize,
 }
 
-/// Resize so the short side is size * 256 / 224, centre-crop size (the R3M
-/// eval protocol at any size), normalise: [3, size, size] floats.
-pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
-    let crop = eval_crop(img, size);
-    let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
-    let mut out = Vec::with_capacity(pixels.len());
-    normalise_into(&pixels, &mut out);
-    out
+/// What a probe predicts. Clips carry `shape`, `colour`, `verb` and
+/// `video`; the object renders carry `shape`, `colour`, `pattern`, `table`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProbeLabel {
+    Shape,
+    Colour,
+    Pattern,
+    Table,
+    Verb,
+    Video,
 }
 
-/// The geometric part of eval preprocessing: resize the short side to
-/// size * 256 / 224, centre-crop size x size.
-pub fn eval_crop(img: &image::RgbImage, size: u32) -> image::RgbImage {
-    let short = (size as f32 * 256.0 / 224.0).round() as u32;
-    let (w, h) = img.dimensions();
-    let scale = short as f32 / w.min(h) as f32;
-    let (rw, rh) = (((w as f32 * scale).round() as u32).max(size), ((h as f32 * scale).round() as u32).max(size));
-    let resized = imageops::resize(img, rw, rh, FilterType::CatmullRom);
-    imageops::crop_imm(&resized, (rw - size) / 2, (rh - size) / 2, size, size).to_image()
+impl ProbeLabel {
+    /// As the CLI and the renders' `labels.csv` write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            ProbeLabel::Shape => "shape",
+            ProbeLabel::Colour => "colour",
+            ProbeLabel::Pattern => "pattern",
+            ProbeLabel::Table => "table",
+            ProbeLabel::Verb => "verb",
+            ProbeLabel::Video => "video",
+        }
+    }
 }
 
 /// The label a clip's caption gives: `shape` / `colour` of the narrated
-/// object, or the action `verb` (first word).
-pub fn label(r: &ClipRecord, property: &str) -> Option<String> {
+/// object, the action `verb` (first word), or the `video`; None when the
+/// caption names no object, or for a label only the renders have.
+pub fn label(r: &ClipRecord, property: ProbeLabel) -> Option<String> {
     let object = caption_object(&r.caption)?;
     let mut words = object.split_whitespace();
     match property {
-        "colour" => words.next().map(str::to_owned),
-        "verb" => r.caption.split_whitespace().next().map(str::to_owned),
-        "video" => Some(r.video_uid.clone()),
-        _ => words.nth(1).map(str::to_owned),
+        ProbeLabel::Colour => words.next().map(str::to_owned),
+        ProbeLabel::Shape => words.nth(1).map(str::to_owned),
+        ProbeLabel::Verb => r.caption.split_whitespace().next().map(str::to_owned),
+        ProbeLabel::Video => Some(r.video_uid.clone()),
+        ProbeLabel::Pattern | ProbeLabel::Table => None,
     }
 }
 
@@ -82,7 +87,10 @@ impl ProbeSet {
     /// One frame per clip (the narrated moment), labelled by `property` of
     /// the narration; every third video is held out (for `video`, every
     /// third clip).
-    pub fn from_clips(manifest: &Path, property: &str) -> Result<Self> {
+    pub fn from_clips(manifest: &Path, property: ProbeLabel) -> Result<Self> {
+        if matches!(property, ProbeLabel::Pattern | ProbeLabel::Table) {
+            bail!("`{}` is a label of the object renders (--objects), not of clips (clips: shape, colour, verb, video)", property.name());
+        }
         let records = read_manifest(manifest)?;
         let root = manifest.parent().unwrap_or(Path::new("."));
         let labelled: Vec<(&ClipRecord, String)> = records.iter().filter_map(|r| label(r, property).map(|l| (r, l))).collect();
@@ -98,7 +106,7 @@ impl ProbeSet {
             let t = (r.narration_sec - r.start_sec).clamp(0.0, (r.frames.max(1) - 1) as f64 / r.fps);
             set.images.push(reader.frames_at(&[t], FrameSize::Native)?.remove(0));
             set.labels.push(l);
-            let held_out = if property == "video" { set.images.len() % 3 == 0 } else { videos.iter().position(|v| *v == r.video_uid).is_some_and(|i| i % 3 == 2) };
+            let held_out = if property == ProbeLabel::Video { set.images.len() % 3 == 0 } else { videos.iter().position(|v| *v == r.video_uid).is_some_and(|i| i % 3 == 2) };
             set.is_test.push(held_out);
         }
         Ok(set)
@@ -129,11 +137,11 @@ impl ProbeSet {
     }
 }
 
-fn clip_label_description(property: &str) -> String {
+fn clip_label_description(property: ProbeLabel) -> String {
     match property {
-        "video" => "video identity, clips (every third clip held out)".into(),
-        "verb" => "narrated verb, clips".into(),
-        _ => format!("narrated object {property}, clips"),
+        ProbeLabel::Video => "video identity, clips (every third clip held out)".into(),
+        ProbeLabel::Verb => "narrated verb, clips".into(),
+        other => format!("narrated object {}, clips", other.name()),
     }
 }
 
@@ -146,21 +154,17 @@ fn zoom_centre(img: &image::RgbImage, zoom: f32) -> image::RgbImage {
     image::imageops::crop_imm(img, (img.width() - w) / 2, (img.height() - h) / 2, w, h).to_image()
 }
 
-/// Frozen embeddings (eval preprocessing at `size`, the encoder's pooling),
+/// Frozen embeddings (eval preprocessing at the encoder's size, its pooling),
 /// L2-normalised: [N, D].
-pub fn embed_images(encoder: &Encoder, images: &[image::RgbImage], size: u32) -> Tensor {
-    let inputs: Vec<f32> = images.iter().flat_map(|img| eval_preprocess(img, size)).collect();
-    let batch = Tensor::from_slice(&inputs).view([images.len() as i64, 3, size as i64, size as i64]);
-    let chunks: Vec<Tensor> = batch.split(64, 0).iter().map(|b| encoder.embed(&b.to_device(encoder.device())).to(Device::Cpu)).collect();
-    let emb = Tensor::cat(&chunks, 0);
+pub fn unit_embeddings(encoder: &Encoder, images: &[image::RgbImage]) -> Tensor {
+    let emb = encoder.embed_images(images);
     &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12)
 }
 
 /// The low-level baseline: each image as its normalised pixels at `size`
 /// x `size` (eval crop), L2-normalised. What any useful encoder should beat.
 pub fn pixel_embeddings(images: &[image::RgbImage], size: u32) -> Tensor {
-    let rows: Vec<f32> = images.iter().flat_map(|img| eval_preprocess(img, size)).collect();
-    let emb = Tensor::from_slice(&rows).view([images.len() as i64, -1]);
+    let emb = crate::encoder::preprocess::batch(images, size).view([images.len() as i64, -1]);
     &emb / emb.norm_scalaropt_dim(2, [1i64].as_slice(), true).clamp_min(1e-12)
 }
 
@@ -237,10 +241,10 @@ pub struct ProbeRow {
 
 /// The learning check on `set`: the trained encoder, the same architecture
 /// at random init and raw pixels (16 x 16), in that order.
-pub fn compare(trained: (&str, &Encoder), random: &Encoder, set: &ProbeSet, size: u32) -> Result<Vec<ProbeRow>> {
+pub fn compare(trained: (&str, &Encoder), random: &Encoder, set: &ProbeSet) -> Result<Vec<ProbeRow>> {
     let embedded = [
-        (trained.0.to_owned(), embed_images(trained.1, &set.images, size)),
-        ("random init".to_owned(), embed_images(random, &set.images, size)),
+        (trained.0.to_owned(), unit_embeddings(trained.1, &set.images)),
+        ("random init".to_owned(), unit_embeddings(random, &set.images)),
         ("raw pixels (16 x 16)".to_owned(), pixel_embeddings(&set.images, 16)),
     ];
     let mut rows = Vec::new();
@@ -273,4 +277,34 @@ impl ProbeSet {
         let chance = *counts.values().max().unwrap_or(&0) as f64 / test.len() as f64;
         ProbeResult { accuracy: correct as f64 / test.len() as f64, chance, train_items: train.len(), test_items: test.len() }
     }
+}
+
+/// What `egossl probe` embeds: the object renders in a folder, or one frame per clip.
+pub enum ProbeSource {
+    Objects { dir: PathBuf, zoom: f32, label: ProbeLabel },
+    Clips { manifest: Option<PathBuf>, label: ProbeLabel },
+}
+
+/// `egossl probe`: the learning check of a run on `source`, printed as a table.
+pub fn probe_run(run: &Path, source: &ProbeSource, pooling: crate::encoder::Pooling, network: crate::objectives::Network) -> Result<()> {
+    let mut set = Vec::new();
+    if let ProbeSource::Clips { manifest: Some(m), .. } = source {
+        set.push(format!("data.manifest={}", m.display()));
+    }
+    let (ckpt, recipe, device) = crate::train::checkpoint::run_on_device(run, &set)?;
+    let probe_set = match source {
+        ProbeSource::Objects { dir, zoom, label } => ProbeSet::from_object_renders(dir, *zoom, label.name())?,
+        ProbeSource::Clips { label, .. } => ProbeSet::from_clips(&recipe.data.manifest, *label)?,
+    };
+    let trained = crate::encoder::Encoder::from_checkpoint(&ckpt, &recipe, device, network, pooling)?;
+    let random = crate::encoder::Encoder::random(&recipe.model, device, pooling, recipe.run.seed as i64)?;
+    let net = if recipe.objective.has_two_networks() { format!(" ({network:?})").to_lowercase() } else { String::new() };
+    let name = format!("trained {}{net}", ckpt.display());
+    let rows = compare((&name, &trained), &random, &probe_set)?;
+    let first = &rows[0].knn;
+    println!("probe ({}, {pooling:?} pooling, {} train / {} test, chance {:.1}%): 5-NN | linear | effective rank", probe_set.description, first.train_items, first.test_items, 100.0 * first.chance);
+    for r in &rows {
+        println!("  {}: {:.1}% | {:.1}% | {:.1}", r.name, 100.0 * r.knn.accuracy, 100.0 * r.linear.accuracy, r.effective_rank);
+    }
+    Ok(())
 }

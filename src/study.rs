@@ -23,11 +23,12 @@ use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
 use crate::config::{find_line_in_table_array, line_of_offset, Recipe, RecipeError};
-use crate::eval::bc::{Control, Representation};
+use crate::eval::bc::{ControlName, Representation};
 use crate::eval::kitchen::View;
 use crate::eval::protocol::{self, Protocol};
 use crate::eval::{attention, report};
-use crate::export::{Encoder, PublicLayout};
+use crate::encoder::import::PublicLayout;
+use crate::encoder::Encoder;
 use crate::objectives::Network;
 
 #[derive(Clone, Debug, Deserialize)]
@@ -124,14 +125,7 @@ enum Kind<'a> {
     Path(&'a Path),
     Import(PublicLayout, &'a Path),
     RandomLike(&'a str),
-    Control(ControlKind),
-}
-
-/// A control row: a fixed representation, or the privileged encoder the study trains.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum ControlKind {
-    Fixed(Control),
-    Privileged,
+    Control(ControlName),
 }
 
 impl EncoderSpec {
@@ -141,10 +135,7 @@ impl EncoderSpec {
             return Err("give exactly one of `recipe`, `path`, `import` (with `file`), `random_like` or `control`".into());
         }
         if let Some(c) = &self.control {
-            let kind = match c.as_str() {
-                "privileged" => ControlKind::Privileged,
-                other => ControlKind::Fixed(<Control as clap::ValueEnum>::from_str(other, false).map_err(|_| format!("unknown control `{other}` (state, blind, pixels, privileged)"))?),
-            };
+            let kind = <ControlName as clap::ValueEnum>::from_str(c, false).map_err(|_| format!("unknown control `{c}` (state, blind, pixels, privileged)"))?;
             if &self.name != c {
                 return Err(format!("a control's row is named after it: name = \"{c}\""));
             }
@@ -247,7 +238,7 @@ impl Study {
             match enc.kind().map_err(anyhow::Error::msg)? {
                 Kind::Recipe(path) => self.pretrain_one(enc, path)?,
                 Kind::Import(layout, file) => self.import_one(enc, layout, file)?,
-                Kind::Control(ControlKind::Privileged) => self.train_privileged()?,
+                Kind::Control(ControlName::Privileged) => crate::eval::privileged::train_if_missing(&self.privileged_dir(), &self.protocol)?,
                 Kind::Path(_) | Kind::RandomLike(_) | Kind::Control(_) => {}
             }
         }
@@ -258,27 +249,16 @@ impl Study {
         self.dir.join("encoders").join("privileged")
     }
 
-    /// The privileged control's encoder, trained once on renders of the protocol's views.
-    fn train_privileged(&self) -> Result<()> {
-        let dir = self.privileged_dir();
-        if dir.join(crate::export::CONFIG).is_file() {
-            println!("[study] privileged: encoder present at {}, not retraining", dir.display());
-            return Ok(());
-        }
-        let p = &self.protocol;
-        crate::eval::privileged::train(&dir, &p.views, p.image_size, p.horizon, &Default::default())?;
-        Ok(())
-    }
-
     fn pretrain_one(&self, enc: &EncoderSpec, recipe_path: &Path) -> Result<()> {
         let recipe = self.recipe(enc, recipe_path)?;
-        let run = crate::train::run_dir(&recipe);
+        let dir = crate::train::RunDir::of(&recipe);
+        let run = dir.path().to_owned();
         // Compared as recipes, not as text: a run saved in an older layout is the same recipe.
-        let saved = run.join("recipe.toml").is_file().then(|| Recipe::load_saved(&run.join("recipe.toml"), &[]));
+        let saved = dir.recipe().is_file().then(|| Recipe::load_saved(&dir.recipe(), &[]));
         if saved.is_some_and(|s| s.map_or(true, |s| s != recipe)) {
             bail!("study encoder `{}`: {} was trained with another recipe than {} now resolves to; delete that run folder (or rename the encoder) to retrain", enc.name, run.display(), recipe_path.display());
         }
-        if run.join("ckpt").join("final.json").is_file() {
+        if dir.is_finished() {
             println!("[study] {}: final checkpoint present, not retraining", enc.name);
             return Ok(());
         }
@@ -296,14 +276,14 @@ impl Study {
 
     fn import_one(&self, enc: &EncoderSpec, layout: PublicLayout, file: &Path) -> Result<()> {
         let out = self.dir.join("encoders").join(&enc.name);
-        if out.join(crate::export::CONFIG).is_file() {
+        if out.join(crate::encoder::CONFIG).is_file() {
             return Ok(());
         }
         if !file.is_file() && enc.optional {
             println!("[study] {}: {} not found, skipping this optional encoder", enc.name, file.display());
             return Ok(());
         }
-        let cfg = crate::export::import(layout, file, &out)?;
+        let cfg = crate::encoder::import::import(layout, file, &out)?;
         println!("[study] {}: imported {} ({}) -> {}", enc.name, file.display(), cfg.model.arch, out.display());
         Ok(())
     }
@@ -314,14 +294,14 @@ impl Study {
             Kind::Recipe(_) => {
                 // Not through the recipe: an eval-only job need not have the training data.
                 let run = self.runs_dir().join(&enc.name);
-                if !run.join("ckpt").join("final.json").is_file() {
+                if !crate::train::RunDir::new(&run).is_finished() {
                     bail!("study encoder `{}`: pretraining has not finished ({} has no final checkpoint); run `egossl study {} --only pretrain`", enc.name, run.display(), self.file.display());
                 }
                 run
             }
             Kind::Import(_, file) => {
                 let dir = self.dir.join("encoders").join(&enc.name);
-                if !dir.join(crate::export::CONFIG).is_file() {
+                if !dir.join(crate::encoder::CONFIG).is_file() {
                     if enc.optional && !file.is_file() {
                         return Ok(None);
                     }
@@ -334,14 +314,14 @@ impl Study {
                 return Ok(None);
             }
             Kind::Path(path) => path.to_owned(),
-            Kind::Control(ControlKind::Privileged) => {
+            Kind::Control(ControlName::Privileged) => {
                 let dir = self.privileged_dir();
-                if !dir.join(crate::export::CONFIG).is_file() {
+                if !dir.join(crate::encoder::CONFIG).is_file() {
                     bail!("study control `privileged`: not trained yet; run `egossl study {} --only pretrain`", self.file.display());
                 }
                 dir
             }
-            Kind::RandomLike(_) | Kind::Control(ControlKind::Fixed(_)) => return Ok(None),
+            Kind::RandomLike(_) | Kind::Control(_) => return Ok(None),
         };
         Ok(Some(path))
     }
@@ -362,7 +342,7 @@ impl Study {
                 loaded.push((enc.name.clone(), Representation::Encoder(Encoder::random_like(&Encoder::load(&path, device, Network::Teacher, None)?, 0)?)));
                 continue;
             }
-            if let Ok(Kind::Control(ControlKind::Fixed(c))) = enc.kind() {
+            if let Some(c) = enc.kind().ok().and_then(|k| if let Kind::Control(c) = k { c.fixed() } else { None }) {
                 loaded.push((enc.name.clone(), Representation::Control(c)));
                 continue;
             }

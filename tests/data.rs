@@ -581,6 +581,9 @@ fn object_probe_renders_carry_every_label_and_an_unknown_label_is_named() {
     assert_eq!(shapes.images[0].dimensions(), (16, 16), "zoom 2 keeps the central half");
     let err = ProbeSet::from_object_renders(dir.path(), 1.0, "material").err().unwrap().to_string();
     assert!(err.contains("no label 'material'") && err.contains("shape, colour, pattern, table"), "{err}");
+    // A renders-only label asked of clips is an error, not a silent probe of shape.
+    let err = ProbeSet::from_clips(&dir.path().join("manifest.jsonl"), egossl::probe::ProbeLabel::Pattern).err().unwrap().to_string();
+    assert!(err.contains("`pattern`") && err.contains("--objects"), "{err}");
 }
 
 /// Two classes that differ only along a low-variance axis, next to a

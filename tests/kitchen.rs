@@ -187,8 +187,8 @@ fn bc_overfits_a_handful_of_frames() {
 
 #[test]
 fn bc_fine_tuning_trains_a_copy_of_the_encoder_with_the_policy() {
-    use egossl::export::{Encoder, Pooling};
-    let model = egossl::models::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    use egossl::encoder::{Encoder, Pooling};
+    let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let encoder = Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 0).unwrap();
     let weights = |e: &Encoder| e.state_dict().into_iter().map(|(k, v)| (k, v.copy())).collect::<Vec<_>>();
     let before = weights(&encoder);
@@ -513,8 +513,8 @@ fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
 fn an_encoder_row_does_not_depend_on_its_batch_mates_at_a_fixed_batch_shape() {
     // What lock-step rollouts rely on: padded to a fixed number of rows, a frame's embedding is
     // the same whatever the other rows hold.
-    let model = egossl::models::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
-    let encoder = egossl::export::Encoder::random(&model, tch::Device::Cpu, egossl::export::Pooling::Cls, 0).unwrap();
+    let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
+    let encoder = egossl::encoder::Encoder::random(&model, tch::Device::Cpu, egossl::encoder::Pooling::Cls, 0).unwrap();
     let frames: Vec<Tensor> = (0..3).map(|i| Tensor::from_slice(&(0..3 * 32 * 32).map(|p| (((p * 31 + i * 7) % 255) as f32 / 127.0) - 1.0).collect::<Vec<_>>()).view([3, 32, 32])).collect();
     let mixed = encoder.embed(&Tensor::stack(&[&frames[0], &frames[1], &frames[2]], 0));
     let padded = encoder.embed(&Tensor::stack(&[&frames[0], &frames[0], &frames[0]], 0));

@@ -12,15 +12,15 @@ use std::path::Path;
 
 use egossl::config::Recipe;
 use egossl::data::synth::PROBE_OBJECTS;
-use egossl::export::{Encoder, Pooling};
+use egossl::encoder::{Encoder, Pooling};
 use egossl::objectives::Network;
 use egossl::probe::{compare, ProbeRow, ProbeSet};
 use egossl::train::{train, TrainOptions};
 use tch::Device;
 
-fn probe(trained: &Encoder, random: &Encoder, objects: &Path, label: &str, size: u32) -> Vec<ProbeRow> {
+fn probe(trained: &Encoder, random: &Encoder, objects: &Path, label: &str) -> Vec<ProbeRow> {
     let set = ProbeSet::from_object_renders(objects, 1.0, label).expect("probe set");
-    let rows = compare(("trained", trained), random, &set, size).expect("probe");
+    let rows = compare(("trained", trained), random, &set).expect("probe");
     for r in &rows {
         println!("{label}: {}: 5-NN {:.1}% linear {:.1}% rank {:.1}", r.name, 100.0 * r.knn.accuracy, 100.0 * r.linear.accuracy, r.effective_rank);
     }
@@ -39,8 +39,7 @@ fn demo_dino_beats_random_init_on_object_colour() {
     let trained = Encoder::from_checkpoint(&ckpt, &recipe, Device::Cpu, Network::Teacher, Pooling::Cls).unwrap();
     let random = Encoder::random(&recipe.model, Device::Cpu, Pooling::Cls, recipe.run.seed as i64).unwrap();
     let objects = dir.path().join("raw").join(PROBE_OBJECTS);
-    let size = recipe.model.img_size as u32;
-    let rows = probe(&trained, &random, &objects, "colour", size);
+    let rows = probe(&trained, &random, &objects, "colour");
     let (t, r) = (&rows[0], &rows[1]);
     assert_eq!(t.knn.test_items, 333, "the probe set is 1000 renders, a third held out");
     assert!(t.knn.accuracy >= r.knn.accuracy + 0.25, "5-NN: trained {:.3} vs random init {:.3}", t.knn.accuracy, r.knn.accuracy);

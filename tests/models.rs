@@ -56,12 +56,12 @@ fn timm_vit_keys(d: i64, depth: i64, patch: i64, grid: i64) -> Vec<(String, Vec<
 #[test]
 fn vit_small_has_timm_names_shapes_and_parameter_count() {
     let vs = VarStore::new(Device::Cpu);
-    let _vit = VisionTransformer::new(&vs.root(), VitConfig::small(16, 224));
+    let _vit = VisionTransformer::new(&vs.root(), egossl::models::Arch::VitSmall.vit_config(16, 224).unwrap());
     assert_eq!(shapes(&vs), timm_vit_keys(384, 12, 16, 14));
     let count: i64 = vs.variables().values().map(|t| t.numel() as i64).sum();
     assert_eq!(count, 21_665_664, "timm: vit_small_patch16_224 without head");
     let vs = VarStore::new(Device::Cpu);
-    let _vit = VisionTransformer::new(&vs.root(), VitConfig::base(8, 224));
+    let _vit = VisionTransformer::new(&vs.root(), egossl::models::Arch::VitBase.vit_config(8, 224).unwrap());
     assert_eq!(shapes(&vs), timm_vit_keys(768, 12, 8, 28));
 }
 
@@ -106,7 +106,7 @@ fn torchvision_resnet_keys(blocks: [i64; 4], bottleneck: bool) -> Vec<(String, V
 }
 
 fn model(arch: &str) -> ModelConfig {
-    ModelConfig { arch: arch.into(), patch_size: 16, img_size: 224, drop_path: 0.0 }
+    ModelConfig { arch: serde_json::from_value(serde_json::json!(arch)).unwrap(), patch_size: 16, img_size: 224, drop_path: 0.0 }
 }
 
 #[test]
@@ -313,10 +313,14 @@ fn per_tensor_clipping_clips_each_tensor_on_its_own() {
     let b = vs.root().var("b", &[2], tch::nn::Init::Const(0.0));
     ((&a * Tensor::from_slice(&[6.0f32, 8.0])).sum(Kind::Float) + (&b * Tensor::from_slice(&[0.6f32, 0.8])).sum(Kind::Float)).backward();
     let opt = AdamW::new(&vs, [0.9, 0.999]);
-    assert!((opt.grad_norm() - (100.0f64 + 1.0).sqrt()).abs() < 1e-5);
-    opt.clip_per_tensor(3.0);
+    // The returned norm is taken before clipping: sqrt(6^2 + 8^2 + 0.6^2 + 0.8^2) = sqrt(101).
+    assert!((opt.clip_gradients(3.0, 0.0) - (100.0f64 + 1.0).sqrt()).abs() < 1e-5);
     assert!((a.grad().norm().double_value(&[]) - 3.0).abs() < 1e-4);
     assert!((b.grad().norm().double_value(&[]) - 1.0).abs() < 1e-6, "a small gradient is left alone");
+    // Global clipping after it: norms 3 and 1 -> sqrt(10), scaled together to 2.
+    assert!((opt.clip_gradients(0.0, 2.0) - 10.0f64.sqrt()).abs() < 1e-4);
+    let (na, nb) = (a.grad().norm().double_value(&[]), b.grad().norm().double_value(&[]));
+    assert!(((na * na + nb * nb).sqrt() - 2.0).abs() < 1e-4 && (na / nb - 3.0).abs() < 1e-3, "{na} {nb}");
 }
 
 fn tiny_dino_recipe(dir: &Path) -> Recipe {
@@ -364,9 +368,10 @@ fn centre_and_ema_follow_their_formulas() {
 
 #[test]
 fn bad_encoder_folders_and_state_dicts_are_errors_naming_the_field_not_panics() {
-    use egossl::export::{infer_model, Encoder, Pooling};
+    use egossl::encoder::import::infer_model;
+    use egossl::encoder::{Encoder, Pooling};
     let dir = tempfile::tempdir().unwrap();
-    let model = ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let folder = dir.path().join("enc");
     Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&folder).unwrap();
     let config_path = folder.join("config.json");
@@ -398,10 +403,10 @@ fn bad_encoder_folders_and_state_dicts_are_errors_naming_the_field_not_panics() 
 
 #[test]
 fn an_encoder_is_not_written_over_a_folder_of_other_files() {
-    use egossl::export::{Encoder, Pooling};
+    use egossl::encoder::{Encoder, Pooling};
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("notes.txt"), "mine").unwrap();
-    let model = ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let encoder = Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap();
     let err = format!("{:#}", encoder.save(dir.path()).unwrap_err());
     assert!(err.contains("notes.txt"), "{err}");
@@ -419,10 +424,10 @@ fn an_encoder_is_not_written_over_a_folder_of_other_files() {
 #[test]
 fn an_eval_cell_key_follows_the_weights_not_the_config() {
     use egossl::eval::bc::Representation;
-    use egossl::export::{Encoder, Pooling};
+    use egossl::encoder::{Encoder, Pooling};
     use egossl::objectives::Network;
     let dir = tempfile::tempdir().unwrap();
-    let model = ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&a).unwrap();
     Encoder::random(&model, Device::Cpu, Pooling::Cls, 1).unwrap().save(&b).unwrap();
@@ -434,4 +439,22 @@ fn an_eval_cell_key_follows_the_weights_not_the_config() {
     std::fs::copy(b.join("model.safetensors"), a.join("model.safetensors")).unwrap();
     assert_eq!(std::fs::read(a.join("config.json")).unwrap(), config);
     assert_ne!(before, key(&a), "replacing the weights kept the eval cells' key");
+}
+
+#[test]
+fn exported_vit_configs_name_the_timm_model_registered_for_their_width_and_patch() {
+    use egossl::encoder::{EncoderConfig, Pooling};
+    use egossl::models::Arch;
+    let config = |arch, patch_size, embed_dim| {
+        let model = ModelConfig { arch, patch_size, img_size: 224, drop_path: 0.0 };
+        EncoderConfig::new(&model, embed_dim, Pooling::Cls, Default::default()).unwrap()
+    };
+    // timm registers vit_small_patch8_224 and vit_base_patch8_224 (DINO's), but no ViT-Tiny/8.
+    let small8 = config(Arch::VitSmall, 8, 384);
+    assert_eq!(small8.model_name, "vit_small_patch8_224");
+    assert_eq!((&small8.model_kwargs["patch_size"], &small8.model_kwargs["depth"], &small8.model_kwargs["num_heads"]), (&serde_json::json!(8), &serde_json::json!(12), &serde_json::json!(6)));
+    assert_eq!(config(Arch::VitBase, 16, 768).model_name, "vit_base_patch16_224");
+    let tiny8 = config(Arch::VitTiny, 8, 192);
+    assert_eq!((tiny8.model_name.as_str(), &tiny8.model_kwargs["patch_size"], &tiny8.model_kwargs["num_heads"]), ("vit_tiny_patch16_224", &serde_json::json!(8), &serde_json::json!(3)));
+    assert_eq!(config(Arch::Resnet50, 16, 2048).model_name, "resnet50");
 }

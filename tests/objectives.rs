@@ -8,7 +8,7 @@ mod common;
 use std::path::Path;
 
 use egossl::config::Recipe;
-use egossl::export::{Encoder, Pooling};
+use egossl::encoder::{Encoder, Pooling};
 use egossl::objectives::Network;
 use egossl::models::text::{locate, SentenceEncoder};
 use egossl::models::vit::sincos_2d;

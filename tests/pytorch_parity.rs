@@ -104,7 +104,7 @@ fn dino_step_matches_pytorch() {
     let loss = dino.loss(&batch, &ctx).unwrap().total;
     loss.backward();
     let grads: BTreeMap<String, Tensor> = optimizer.params.iter().map(|p| (p.name.clone(), p.tensor.grad().copy())).collect();
-    optimizer.clip_per_tensor(clip);
+    optimizer.clip_gradients(clip, 0.0);
     optimizer.step(lr, wd);
     dino.after_step(&ctx, &NoReduce).unwrap();
 
@@ -140,7 +140,8 @@ fn dino_step_matches_pytorch() {
 
 // ------------------------------------------------ export / import
 
-use egossl::export::{self, Encoder, Pooling, PublicLayout};
+use egossl::encoder::import::{self, PublicLayout};
+use egossl::encoder::{self, embed, weights, Encoder, Pooling};
 use egossl::objectives::Network;
 use egossl::train::checkpoint::{self, CheckpointMeta};
 
@@ -204,7 +205,7 @@ fn exported_vit_gives_the_same_embeddings_in_timm() {
     let mut ours = BTreeMap::new();
     for (network, pooling, name) in [(Network::Teacher, Pooling::Cls, "teacher"), (Network::Student, Pooling::Cls, "student"), (Network::Teacher, Pooling::Mean, "mean")] {
         let folder = dir.path().join(name);
-        let cfg = export::export(&run, &folder, network, pooling).unwrap();
+        let cfg = encoder::export(&run, &folder, network, pooling).unwrap();
         assert_eq!((cfg.library.as_str(), cfg.embed_dim), ("timm", 192));
         let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
         let from_run = Encoder::load(&run, tch::Device::Cpu, network, Some(pooling)).unwrap().embed(&x);
@@ -225,7 +226,7 @@ fn exported_resnet_gives_the_same_embeddings_in_torchvision() {
     let r3m = "[objective]\nkind = \"r3m\"\nlang_weight = 0.0\nnegatives = 1";
     let run = fake_run(dir.path(), r3m, "arch = \"resnet18\"\nimg_size = 64");
     let folder = dir.path().join("export");
-    let cfg = export::export(&run, &folder, Network::Teacher, Pooling::Cls).unwrap();
+    let cfg = encoder::export(&run, &folder, Network::Teacher, Pooling::Cls).unwrap();
     assert_eq!((cfg.library.as_str(), cfg.model_name.as_str(), cfg.embed_dim), ("torchvision", "resnet18", 512));
     let x = images(64);
     let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
@@ -259,21 +260,21 @@ fn public_checkpoints_import_with_their_pytorch_embeddings() {
         let file = dir.path().join(format!("{name}.safetensors"));
         convert_pth(&dir.path().join(format!("{name}.pth")), &file);
         let folder = dir.path().join(format!("{name}_encoder"));
-        let cfg = export::import(layout, &file, &folder).unwrap();
-        assert_eq!((cfg.model.arch.as_str(), cfg.model.img_size), (arch, if arch == "resnet50" { 224 } else { 64 }));
+        let cfg = import::import(layout, &file, &folder).unwrap();
+        assert_eq!((cfg.model.arch.name(), cfg.model.img_size), (arch, if arch == "resnet50" { 224 } else { 64 }));
         let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
         let d = max_abs_diff(&rust, &reference[name]);
         assert!(d <= 1e-4, "{name}: max abs diff to PyTorch {d:.2e}");
     }
     // The wrong layout names what is missing; a stray key is named as unexpected.
-    let err = format!("{:#}", export::import(PublicLayout::R3m, &dir.path().join("mae.safetensors"), &dir.path().join("x")).unwrap_err());
+    let err = format!("{:#}", import::import(PublicLayout::R3m, &dir.path().join("mae.safetensors"), &dir.path().join("x")).unwrap_err());
     assert!(err.contains("neither a ViT") || err.contains("missing"), "{err}");
-    let mut weights = export::read_weights(&dir.path().join("mae.safetensors")).unwrap();
+    let mut weights = weights::read_weights(&dir.path().join("mae.safetensors")).unwrap();
     weights.remove("model.blocks.3.mlp.fc2.bias");
     weights.insert("model.blocks.0.attn.extra".into(), Tensor::zeros([2], (Kind::Float, tch::Device::Cpu)));
     let broken = dir.path().join("broken.safetensors");
     Tensor::write_safetensors(&weights.into_iter().collect::<Vec<_>>(), &broken).unwrap();
-    let err = format!("{:#}", export::import(PublicLayout::Mae, &broken, &dir.path().join("y")).unwrap_err());
+    let err = format!("{:#}", import::import(PublicLayout::Mae, &broken, &dir.path().join("y")).unwrap_err());
     assert!(err.contains("missing `blocks.3.mlp.fc2.bias`") && err.contains("unexpected: `blocks.0.attn.extra`"), "{err}");
 }
 
@@ -291,39 +292,39 @@ fn embed_writes_one_named_row_per_image() {
     std::fs::write(pics.join("notes.txt"), "not an image").unwrap();
     let encoder = Encoder::load(&run, tch::Device::Cpu, Network::Teacher, None).unwrap();
     let out = dir.path().join("emb.safetensors");
-    assert_eq!(export::embed(&encoder, &export::EmbedInput::Images(pics.clone()), &out, 2, false).unwrap(), 3);
+    assert_eq!(embed::embed(&encoder, &embed::EmbedInput::Images(pics.clone()), &out, 2, false).unwrap(), 3);
     let emb = Tensor::read_safetensors(&out).unwrap().remove(0).1;
     assert_eq!(emb.size(), [3, 192]);
-    let names: Vec<String> = serde_json::from_str(&export::read_safetensors_metadata(&out).unwrap()["names"]).unwrap();
+    let names: Vec<String> = serde_json::from_str(&weights::read_safetensors_metadata(&out).unwrap()["names"]).unwrap();
     assert_eq!(names, ["a.png", "b.png", "c.jpg"]);
     // Row 0 is a.png, embedded alone through eval preprocessing.
     let a = image::open(pics.join("a.png")).unwrap().to_rgb8();
-    let single = Tensor::from_slice(&egossl::probe::eval_preprocess(&a, 32)).view([1, 3, 32, 32]);
+    let single = Tensor::from_slice(&egossl::encoder::preprocess::eval_preprocess(&a, 32)).view([1, 3, 32, 32]);
     assert!(max_abs_diff(&emb.get(0), &encoder.embed(&single).get(0)) < 1e-5);
     assert!(max_abs_diff(&emb.get(0), &emb.get(1)) > 1e-4, "different images gave the same row");
 }
 
 #[test]
 fn embed_streams_a_video_in_batches_and_rejects_a_non_positive_fps() {
-    use egossl::export::EmbedInput;
+    use egossl::encoder::embed::EmbedInput;
     let _guard = serial();
     let dir = tempfile::tempdir().unwrap();
     // A real MP4: one of synth's raw videos.
     let synth = egossl::data::synth::synthesize(&dir.path().join("raw"), &egossl::data::synth::SynthConfig { videos: 1, seconds: 2.0, fps: 10, width: 96, height: 64, seed: 4 }).unwrap();
     let video = synth.root.join("v2/full_scale").join(format!("{}.mp4", synth.video_uids[0]));
-    let model = egossl::models::ModelConfig { arch: "vit_tiny".into(), img_size: 32, ..Default::default() };
+    let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let encoder = Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 0).unwrap();
     let out = dir.path().join("emb.safetensors");
-    let n = export::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps: 4.0 }, &out, 3, false).unwrap();
+    let n = embed::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps: 4.0 }, &out, 3, false).unwrap();
     assert_eq!(n, 8, "2 s at 4 fps");
     let tensors: BTreeMap<String, Tensor> = Tensor::read_safetensors(&out).unwrap().into_iter().collect();
     assert_eq!(tensors["embeddings"].size(), [8, 192]);
     // Row 5 (t = 1.25 s, in the second batch of 3) is that frame decoded and embedded alone.
     let frame = egossl::data::video::VideoReader::open(&video, 0).unwrap().frames_at(&[1.25], egossl::data::video::FrameSize::Native).unwrap().remove(0);
-    let single = Tensor::from_slice(&egossl::probe::eval_preprocess(&frame, 32)).view([1, 3, 32, 32]);
+    let single = Tensor::from_slice(&egossl::encoder::preprocess::eval_preprocess(&frame, 32)).view([1, 3, 32, 32]);
     assert!(max_abs_diff(&tensors["embeddings"].get(5), &encoder.embed(&single).get(0)) < 1e-5);
     for fps in [-1.0, 0.0, f64::NAN] {
-        let err = format!("{:#}", export::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps }, &out, 3, false).unwrap_err());
+        let err = format!("{:#}", embed::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps }, &out, 3, false).unwrap_err());
         assert!(err.contains("--fps"), "{err}");
     }
 }

@@ -289,7 +289,8 @@ fn sigterm_writes_a_checkpoint_and_exits_cleanly() {
 
 #[test]
 fn bf16_autocast_casts_matmuls_on_cpu_nests_and_restores() {
-    use egossl::train::amp::{autocast, Precision};
+    use egossl::config::Precision;
+    use egossl::train::amp::autocast;
     use tch::{Device, Kind, Tensor};
     let _serial = serial();
     let a = Tensor::randn([8, 8], (Kind::Float, Device::Cpu));
@@ -326,7 +327,7 @@ fn the_loss_scaler_follows_grad_scaler_rules() {
     assert_eq!((s.scale, s.good_steps), (8.0, 0), "halves on overflow");
     assert!(!s.unscale(&[Tensor::from_slice(&[f32::NAN])]));
     let mut restored = LossScaler::default();
-    restored.restore(&s.state());
+    egossl::train::Stateful::load_state(&mut restored, &egossl::train::Stateful::state(&s).into_iter().collect()).unwrap();
     assert_eq!(restored, LossScaler { growth_interval: 2000, ..s });
 }
 

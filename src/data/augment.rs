@@ -159,6 +159,15 @@ fn luma(p: &[f32]) -> f32 {
     0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2]
 }
 
+/// Undo the ImageNet normalisation of one CHW crop into an RGB image.
+pub fn denormalise(chw: &[f32], size: u32) -> RgbImage {
+    let plane = (size * size) as usize;
+    RgbImage::from_fn(size, size, |x, y| {
+        let i = (y * size + x) as usize;
+        image::Rgb(std::array::from_fn(|c| ((chw[c * plane + i] * IMAGENET_STD[c] + IMAGENET_MEAN[c]).clamp(0.0, 1.0) * 255.0) as u8))
+    })
+}
+
 pub fn grayscale(pixels: &mut [f32]) {
     for p in pixels.chunks_exact_mut(3) {
         let g = luma(p);

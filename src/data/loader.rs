@@ -181,18 +181,27 @@ impl ClipSource for FrameFolders {
     }
 }
 
-/// The data format a manifest's extension implies: `.csv` is an R3M
-/// frame-folder manifest, anything else a `prepare` manifest.jsonl.
-pub fn format_of_manifest(manifest: &Path) -> &'static str {
-    if manifest.extension().is_some_and(|e| e == "csv") { "r3m_frames" } else { "clips" }
+/// The data layouts a recipe's `data.format` names.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DataFormat {
+    /// `prepare`'s manifest.jsonl and its clip files.
+    Clips,
+    /// An R3M frame-folder manifest.csv and its JPEG folders.
+    R3mFrames,
 }
 
-/// Opens a data source by recipe format name.
-pub fn open_source(format: &str, manifest: &Path, decode_threads: usize) -> Result<Arc<dyn ClipSource>> {
+/// The data format a manifest's extension implies: `.csv` is an R3M
+/// frame-folder manifest, anything else a `prepare` manifest.jsonl.
+pub fn format_of_manifest(manifest: &Path) -> DataFormat {
+    if manifest.extension().is_some_and(|e| e == "csv") { DataFormat::R3mFrames } else { DataFormat::Clips }
+}
+
+/// Opens a data source of `format`.
+pub fn open_source(format: DataFormat, manifest: &Path, decode_threads: usize) -> Result<Arc<dyn ClipSource>> {
     Ok(match format {
-        "clips" => Arc::new(PreparedClips::open(manifest, decode_threads)?),
-        "r3m_frames" => Arc::new(FrameFolders::open(manifest)?),
-        other => bail!("unknown data format `{other}` (allowed: clips, r3m_frames)"),
+        DataFormat::Clips => Arc::new(PreparedClips::open(manifest, decode_threads)?),
+        DataFormat::R3mFrames => Arc::new(FrameFolders::open(manifest)?),
     })
 }
 

@@ -308,10 +308,6 @@ impl VideoWriter {
         self.drain()
     }
 
-    pub fn frames_written(&self) -> u64 {
-        self.next_pts as u64
-    }
-
     /// Flushes the encoder and writes the container trailer.
     pub fn finish(mut self) -> Result<()> {
         self.encoder.send_eof()?;

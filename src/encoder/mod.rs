@@ -12,13 +12,13 @@
 //!   `embed`, `probe` and eval treat imported and self-trained encoders alike.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use tch::nn::VarStore;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 use crate::config::Recipe;
 use crate::models::ModelConfig;
@@ -27,8 +27,17 @@ use crate::models::Backbone;
 use crate::objectives::Network;
 use crate::train::checkpoint;
 
+pub mod embed;
+pub mod import;
+pub mod preprocess;
+pub mod weights;
+
+use weights::{read_weights, write_safetensors};
+
 pub const WEIGHTS: &str = "model.safetensors";
 pub const CONFIG: &str = "config.json";
+/// Frames per encoder forward when embedding many (bounds memory).
+pub const EMBED_CHUNK: usize = 64;
 const FORMAT: &str = "egossl-encoder/1";
 
 /// Which vector an image becomes.
@@ -63,23 +72,22 @@ pub struct EncoderConfig {
 
 impl EncoderConfig {
     pub fn new(model: &ModelConfig, embed_dim: i64, pooling: Pooling, source: BTreeMap<String, Value>) -> Result<Self> {
-        let (library, model_name, model_kwargs) = if model.arch.starts_with("vit") {
-            let (depth, heads) = (12, embed_dim / 64);
+        let facts = model.arch.facts();
+        let (library, model_name, model_kwargs) = if model.arch.is_vit() {
             let mut kwargs = json!({
                 "img_size": model.img_size, "patch_size": model.patch_size,
-                "embed_dim": embed_dim, "depth": depth, "num_heads": heads,
+                "embed_dim": facts.width, "depth": facts.depth, "num_heads": facts.heads,
             });
             if pooling == Pooling::Mean {
                 kwargs["global_pool"] = json!("avg");
                 kwargs["fc_norm"] = json!(false);
             }
-            let size = model.arch.trim_start_matches("vit_");
-            ("timm", format!("vit_{size}_patch16_224"), kwargs)
+            ("timm", model.arch.timm_name(model.patch_size), kwargs)
         } else {
             if pooling == Pooling::Mean {
                 bail!("a ResNet has one pooled embedding; --pooling mean is for ViTs");
             }
-            ("torchvision", model.arch.clone(), json!({}))
+            ("torchvision", model.arch.name().to_owned(), json!({}))
         };
         let Value::Object(model_kwargs) = model_kwargs else { unreachable!("built as an object") };
         Ok(Self {
@@ -153,7 +161,7 @@ impl Encoder {
         let weights: BTreeMap<String, Tensor> =
             loaded.weights.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
         let (vs, backbone) = Self::build(&recipe.model, device)?;
-        checkpoint::copy_named(vs.variables(), &weights).with_context(|| format!("{}: encoder `{prefix}`", ckpt.display()))?;
+        crate::models::copy_named(vs.variables(), &weights).with_context(|| format!("{}: encoder `{prefix}`", ckpt.display()))?;
         let source = BTreeMap::from([
             ("run".to_owned(), json!(recipe.run.name)),
             ("checkpoint".to_owned(), json!(ckpt.display().to_string())),
@@ -177,7 +185,7 @@ impl Encoder {
         }
         let weights = read_weights(&dir.join(WEIGHTS))?;
         let (vs, backbone) = Self::build(&config.model, device)?;
-        checkpoint::copy_named(vs.variables(), &weights).with_context(|| dir.join(WEIGHTS).display().to_string())?;
+        crate::models::copy_named(vs.variables(), &weights).with_context(|| dir.join(WEIGHTS).display().to_string())?;
         if backbone.embed_dim() != config.embed_dim {
             bail!("{}: field `embed_dim` says {}, but `model.arch` {} has {}", dir.join(CONFIG).display(), config.embed_dim, config.model.arch, backbone.embed_dim());
         }
@@ -239,6 +247,14 @@ impl Encoder {
 
     pub fn device(&self) -> Device {
         self.vs.device()
+    }
+
+    /// Embeddings [N, D] on the CPU of frames, with eval preprocessing at
+    /// the encoder's size, `EMBED_CHUNK` frames per forward.
+    pub fn embed_images(&self, images: &[image::RgbImage]) -> Tensor {
+        let size = self.config.model.img_size as u32;
+        let rows: Vec<Tensor> = images.chunks(EMBED_CHUNK).map(|chunk| self.embed(&preprocess::batch(chunk, size).to_device(self.device())).to(Device::Cpu)).collect();
+        Tensor::cat(&rows, 0)
     }
 
     /// [B, 3, S, S] normalised images -> [B, D] embeddings, in eval mode.
@@ -306,57 +322,6 @@ impl Encoder {
     }
 }
 
-/// Reads a safetensors file into a name -> tensor map.
-pub fn read_weights(path: &Path) -> Result<BTreeMap<String, Tensor>> {
-    Ok(Tensor::read_safetensors(path).with_context(|| format!("cannot read {}", path.display()))?.into_iter().collect())
-}
-
-/// Raw bytes and dtype of one tensor, for the safetensors writer.
-struct Bytes {
-    dtype: safetensors::Dtype,
-    shape: Vec<usize>,
-    data: Vec<u8>,
-}
-
-impl safetensors::View for &Bytes {
-    fn dtype(&self) -> safetensors::Dtype {
-        self.dtype
-    }
-    fn shape(&self) -> &[usize] {
-        &self.shape
-    }
-    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
-        (&self.data[..]).into()
-    }
-    fn data_len(&self) -> usize {
-        self.data.len()
-    }
-}
-
-fn to_bytes(t: &Tensor) -> Result<Bytes> {
-    let t = t.to(Device::Cpu).contiguous();
-    let shape = t.size().iter().map(|&d| d as usize).collect();
-    let (dtype, data) = match t.kind() {
-        Kind::Int64 => (safetensors::Dtype::I64, Vec::<i64>::try_from(t.flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect()),
-        _ => (safetensors::Dtype::F32, Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1))?.iter().flat_map(|v| v.to_le_bytes()).collect()),
-    };
-    Ok(Bytes { dtype, shape, data })
-}
-
-/// Writes tensors (f32, or i64 for integer buffers) with string metadata, atomically.
-pub fn write_safetensors(path: &Path, tensors: &[(String, Tensor)], metadata: HashMap<String, String>) -> Result<()> {
-    let bytes: Vec<(String, Bytes)> = tensors.iter().map(|(k, t)| Ok((k.clone(), to_bytes(t)?))).collect::<Result<_>>()?;
-    let data = safetensors::serialize(bytes.iter().map(|(k, b)| (k.as_str(), b)), &Some(metadata))?;
-    crate::util::write_atomic(path, &data)
-}
-
-/// Reads the metadata of a safetensors file.
-pub fn read_safetensors_metadata(path: &Path) -> Result<HashMap<String, String>> {
-    let buffer = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&buffer)?;
-    Ok(meta.metadata().clone().unwrap_or_default())
-}
-
 /// `egossl export`: a run's encoder as an encoder folder.
 pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling) -> Result<EncoderConfig> {
     let encoder = Encoder::load(source, Device::Cpu, network, Some(pooling))?;
@@ -364,175 +329,3 @@ pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling) -> 
     Ok(encoder.config)
 }
 
-/// The public checkpoint layouts `import` understands.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum PublicLayout {
-    /// DINO: a plain backbone state dict, or a training checkpoint's `teacher` (keys `backbone.*`, head dropped).
-    Dino,
-    /// MAE / MVP: `model` holds timm names; decoder and mask token dropped.
-    Mae,
-    /// R3M: `r3m` holds `module.convnet.*` (a torchvision ResNet); language parts dropped.
-    R3m,
-}
-
-/// Selects the encoder's tensors of a flattened public checkpoint and names them as timm / torchvision do.
-pub fn public_encoder_tensors(layout: PublicLayout, all: BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
-    let subtree = |all: BTreeMap<String, Tensor>, root: &str| -> BTreeMap<String, Tensor> {
-        let root = format!("{root}.");
-        if !all.keys().any(|k| k.starts_with(&root)) {
-            return all;
-        }
-        all.into_iter().filter_map(|(k, v)| k.strip_prefix(&root).map(|s| (s.to_owned(), v))).collect()
-    };
-    let strip = |k: &str, prefixes: &[&str]| -> String {
-        let mut k = k;
-        while let Some(rest) = prefixes.iter().find_map(|p| k.strip_prefix(p)) {
-            k = rest;
-        }
-        k.to_owned()
-    };
-    match layout {
-        PublicLayout::Dino => subtree(all, "teacher")
-            .into_iter()
-            .map(|(k, v)| (strip(&k, &["module.", "backbone."]), v))
-            .filter(|(k, _)| !k.starts_with("head."))
-            .collect(),
-        PublicLayout::Mae => subtree(all, "model")
-            .into_iter()
-            .map(|(k, v)| (strip(&k, &["module."]), v))
-            .filter(|(k, _)| !k.starts_with("decoder") && k != "mask_token")
-            .collect(),
-        PublicLayout::R3m => all
-            .into_iter()
-            .filter_map(|(k, v)| k.split_once("convnet.").map(|(_, rest)| (rest.to_owned(), v)))
-            .filter(|(k, _)| !k.starts_with("fc."))
-            .collect(),
-    }
-}
-
-/// The architecture a timm ViT or torchvision ResNet state dict describes.
-pub fn infer_model(weights: &BTreeMap<String, Tensor>) -> Result<ModelConfig> {
-    if let (Some(patch), Some(pos)) = (weights.get("patch_embed.proj.weight"), weights.get("pos_embed")) {
-        let [dim, _, patch_size, _] = patch.size()[..] else { bail!("patch_embed.proj.weight is not 4-D") };
-        let arch = match dim {
-            192 => "vit_tiny",
-            384 => "vit_small",
-            768 => "vit_base",
-            d => bail!("ViT width {d} is none of tiny (192), small (384), base (768)"),
-        };
-        let [_, tokens, _] = pos.size()[..] else { bail!("pos_embed has shape {:?}, expected [1, tokens, width]", pos.size()) };
-        let grid = ((tokens - 1).max(0) as f64).sqrt().round() as i64;
-        let model = ModelConfig { arch: arch.into(), patch_size, img_size: grid * patch_size, drop_path: 0.0 };
-        model.validate().map_err(|(field, message)| anyhow!("the inferred `{field}`: {message} (patch_embed.proj.weight {:?}, pos_embed {:?})", patch.size(), pos.size()))?;
-        return Ok(model);
-    }
-    if weights.contains_key("conv1.weight") {
-        let blocks = |layer: usize| (0..).take_while(|i| weights.contains_key(&format!("layer{layer}.{i}.conv1.weight"))).count();
-        let bottleneck = weights.contains_key("layer1.0.conv3.weight");
-        let arch = match (blocks(3), bottleneck) {
-            (2, false) => "resnet18",
-            (6, false) => "resnet34",
-            (6, true) => "resnet50",
-            (n, b) => bail!("a ResNet with {n} blocks in layer3 (bottleneck: {b}) is none of 18, 34, 50"),
-        };
-        return Ok(ModelConfig { arch: arch.into(), patch_size: 16, img_size: 224, drop_path: 0.0 });
-    }
-    bail!("neither a ViT (patch_embed.proj.weight, pos_embed) nor a ResNet (conv1.weight) state dict")
-}
-
-/// `egossl import`: a public checkpoint (converted to safetensors) as an encoder folder.
-/// Every key and shape is checked; missing and unexpected keys are named.
-pub fn import(layout: PublicLayout, file: &Path, out: &Path) -> Result<EncoderConfig> {
-    let weights = public_encoder_tensors(layout, read_weights(file)?);
-    let model = infer_model(&weights).with_context(|| format!("{}: cannot tell the architecture", file.display()))?;
-    let (vs, backbone) = Encoder::build(&model, Device::Cpu)?;
-    let expected = vs.variables();
-    let unexpected: Vec<&String> = weights.keys().filter(|k| !expected.contains_key(*k) && !k.ends_with(".num_batches_tracked")).collect();
-    let copied = checkpoint::copy_named(expected, &weights);
-    match (copied, unexpected.is_empty()) {
-        (Ok(()), true) => {}
-        (copied, _) => {
-            let mut problems: Vec<String> = copied.err().map(|e| e.to_string()).into_iter().collect();
-            if !unexpected.is_empty() {
-                problems.push(format!("unexpected: {}", unexpected.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", ")));
-            }
-            bail!("{} as a {layout:?} checkpoint for {}: {}", file.display(), model.arch, problems.join("; "));
-        }
-    }
-    let source = BTreeMap::from([
-        ("imported".to_owned(), json!(file.display().to_string())),
-        ("layout".to_owned(), json!(format!("{layout:?}").to_lowercase())),
-    ]);
-    let config = EncoderConfig::new(&model, backbone.embed_dim(), Pooling::Cls, source)?;
-    let encoder = Encoder { backbone, config, vs };
-    encoder.save(out)?;
-    Ok(encoder.config)
-}
-
-/// What `embed` reads.
-pub enum EmbedInput {
-    /// Every .png / .jpg / .jpeg in a folder, by name.
-    Images(PathBuf),
-    /// Frames of a video sampled at `fps`.
-    Video { file: PathBuf, fps: f64 },
-}
-
-/// `egossl embed`: one row per image or sampled frame into a safetensors
-/// file (`embeddings` [N, D]; video: `timestamps` [N]; metadata `names`
-/// (JSON list), `source`, `pooling`). Images are read and video frames
-/// decoded one batch at a time, so memory is bounded by the batch size
-/// whatever the input's length.
-pub fn embed(encoder: &Encoder, input: &EmbedInput, out: &Path, batch_size: usize, progress: bool) -> Result<usize> {
-    let size = encoder.config.model.img_size as u32;
-    let batch_size = batch_size.max(1);
-    let (names, timestamps, mut read_batch): (Vec<String>, Option<Vec<f64>>, Box<dyn FnMut(std::ops::Range<usize>) -> Result<Vec<image::RgbImage>>>) = match input {
-        EmbedInput::Images(dir) => {
-            let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-                .with_context(|| format!("cannot list {}", dir.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_lowercase().as_str())))
-                .collect();
-            files.sort();
-            let names = files.iter().map(|f| f.file_name().unwrap_or_default().to_string_lossy().into_owned()).collect();
-            let read = move |range: std::ops::Range<usize>| files[range].iter().map(|f| Ok(image::open(f).with_context(|| format!("cannot read {}", f.display()))?.to_rgb8())).collect();
-            (names, None, Box::new(read))
-        }
-        EmbedInput::Video { file, fps } => {
-            if !(*fps > 0.0 && fps.is_finite()) {
-                bail!("--fps must be a positive number of frames per second (got {fps})");
-            }
-            let mut reader = crate::data::video::VideoReader::open(file, 0)?;
-            let duration = reader.info().duration_sec;
-            let times: Vec<f64> = (0..).map(|i| i as f64 / fps).take_while(|t| *t < duration).collect();
-            let names = times.iter().map(|t| format!("{}@{t:.3}", file.display())).collect();
-            let batch_times = times.clone();
-            let read = move |range: std::ops::Range<usize>| reader.frames_at(&batch_times[range], crate::data::video::FrameSize::Native);
-            (names, Some(times), Box::new(read))
-        }
-    };
-    if names.is_empty() {
-        bail!("nothing to embed");
-    }
-    let bar = if progress { indicatif::ProgressBar::new(names.len() as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("embed {bar:30} {pos}/{len} images  {per_sec}  ETA {eta}").expect("template"));
-    let mut rows = Vec::new();
-    for start in (0..names.len()).step_by(batch_size) {
-        let chunk = read_batch(start..(start + batch_size).min(names.len()))?;
-        let inputs: Vec<f32> = chunk.iter().flat_map(|img| crate::probe::eval_preprocess(img, size)).collect();
-        let batch = Tensor::from_slice(&inputs).view([chunk.len() as i64, 3, size as i64, size as i64]).to_device(encoder.device());
-        rows.push(encoder.embed(&batch).to(Device::Cpu));
-        bar.inc(chunk.len() as u64);
-    }
-    bar.finish_and_clear();
-    let mut tensors = vec![("embeddings".to_owned(), Tensor::cat(&rows, 0))];
-    if let Some(t) = timestamps {
-        tensors.push(("timestamps".to_owned(), Tensor::from_slice(&t).to_kind(Kind::Float)));
-    }
-    let metadata = HashMap::from([
-        ("names".to_owned(), serde_json::to_string(&names)?),
-        ("pooling".to_owned(), format!("{:?}", encoder.config.pooling).to_lowercase()),
-        ("source".to_owned(), serde_json::to_string(&encoder.config.source)?),
-    ]);
-    write_safetensors(out, &tensors, metadata)?;
-    Ok(names.len())
-}

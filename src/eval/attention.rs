@@ -5,17 +5,17 @@
 //! door, whose pixels are found by painting the door geom in the renderer
 //! (what the seed paper picked by eye).
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 
 use super::kitchen::{Kitchen, View};
-use crate::export::Encoder;
+use crate::encoder::Encoder;
 
 /// CLS attention per head over the frame, upsampled: [heads, S, S], each head summing to 1.
 pub fn cls_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tensor> {
     let Some(vit) = encoder.backbone.vit() else { bail!("attention maps need a ViT encoder") };
     let size = encoder.config.model.img_size;
-    let input = Tensor::from_slice(&crate::probe::eval_preprocess(frame, size as u32)).view([1, 3, size, size]).to_device(encoder.device());
+    let input = crate::encoder::preprocess::batch(std::slice::from_ref(frame), size as u32).to_device(encoder.device());
     let out = tch::no_grad(|| vit.forward_full(&input, false, true));
     let attn = out.last_attention.expect("asked for attention").to(Device::Cpu); // [1, H, 1+N, 1+N]
     let heads = attn.size()[1];
@@ -41,7 +41,7 @@ pub fn mask_to_input(mask: &[bool], frame_size: u32, size: u32) -> Vec<bool> {
         let v = if mask[(y * frame_size + x) as usize] { 255 } else { 0 };
         image::Rgb([v, v, v])
     });
-    crate::probe::eval_crop(&img, size).pixels().map(|p| p[0] > 127).collect()
+    crate::encoder::preprocess::eval_crop(&img, size).pixels().map(|p| p[0] > 127).collect()
 }
 
 /// Fraction of each head's attention on the pixels where `mask` (S x S booleans) is true.
@@ -70,7 +70,7 @@ pub fn door_mask(env: &mut Kitchen, view: View) -> Result<Vec<bool>> {
 /// A PNG row: the frame, then one tile per head (frame darkened, attention in red).
 pub fn heatmap_grid(frame: &image::RgbImage, maps: &Tensor, threshold: Option<f64>) -> image::RgbImage {
     let (h, s) = (maps.size()[0], maps.size()[1] as u32);
-    let base = crate::probe::eval_crop(frame, s);
+    let base = crate::encoder::preprocess::eval_crop(frame, s);
     let shown = match threshold {
         Some(mass) => maps * top_mass_mask(maps, mass),
         None => maps.shallow_clone(),
@@ -129,4 +129,33 @@ pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, ima
         variants.push((format!("{name}{label}{keep}"), masked));
     }
     Ok(variants)
+}
+
+/// `egossl attention`: per-head CLS attention over a frame (a file, or a kitchen render), and the heads ranked by their mass on the door.
+pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, view: View, shift: super::shifts::Shift, seed: u64, threshold: Option<f64>, out: &std::path::Path) -> Result<()> {
+    use super::{kitchen, shifts};
+    let encoder = crate::encoder::Encoder::load(source, tch::Device::Cpu, crate::objectives::Network::Teacher, None)?;
+    let size = encoder.config.model.img_size as u32;
+    let (frame, door) = match image {
+        Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None),
+        None => {
+            let mut env = kitchen::Kitchen::new(224)?;
+            let placement = env.placement(seed)?;
+            env.reset(&placement);
+            let baseline = shifts::Baseline::of(&env);
+            shifts::apply(&mut env, &baseline, shift)?;
+            let mask = door_mask(&mut env, view)?;
+            (env.render(view)?, Some(mask_to_input(&mask, 224, size)))
+        }
+    };
+    let maps = cls_attention(&encoder, &frame)?;
+    heatmap_grid(&frame, &maps, threshold).save(out)?;
+    println!("wrote {} (frame, then heads 0..{})", out.display(), maps.size()[0] - 1);
+    if let Some(mask) = door {
+        let ranked = rank_by_mass(&maps, &mask);
+        let door_share = mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
+        println!("heads by attention mass on the door ({:.1}% of the pixels):", 100.0 * door_share);
+        ranked.iter().for_each(|(h, m)| println!("  head {h}: {:.1}%", 100.0 * m));
+    }
+    Ok(())
 }

@@ -20,20 +20,7 @@ use tch::{Device, Kind, Tensor};
 pub use super::expert::rows;
 use super::expert::Demo;
 use super::kitchen::View;
-use crate::export::Encoder;
-
-/// Frames with eval preprocessing at the encoder's size: [T, 3, S, S].
-pub fn preprocess_frames(encoder: &Encoder, frames: &[image::RgbImage]) -> Tensor {
-    let size = encoder.config.model.img_size as u32;
-    let inputs: Vec<f32> = frames.iter().flat_map(|f| crate::probe::eval_preprocess(f, size)).collect();
-    Tensor::from_slice(&inputs).view([frames.len() as i64, 3, size as i64, size as i64])
-}
-
-/// Embeddings [T, D] of frames with eval preprocessing at the encoder's size.
-pub fn embed_frames(encoder: &Encoder, frames: &[image::RgbImage]) -> Tensor {
-    let rows: Vec<Tensor> = frames.chunks(64).map(|chunk| encoder.embed(&preprocess_frames(encoder, chunk).to_device(encoder.device())).to(Device::Cpu)).collect();
-    Tensor::cat(&rows, 0)
-}
+use crate::encoder::Encoder;
 
 /// Side of the `pixels` control's downsampled frame.
 pub const PIXELS_SIDE: u32 = 16;
@@ -56,6 +43,35 @@ impl Control {
             Control::State => "state",
             Control::Blind => "blind",
             Control::Pixels => "pixels",
+        }
+    }
+}
+
+/// A control as `eval --controls` and a study row name it: a fixed
+/// representation, or the `privileged` encoder egossl trains first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ControlName {
+    State,
+    Blind,
+    Pixels,
+    Privileged,
+}
+
+impl ControlName {
+    pub fn name(self) -> &'static str {
+        match self {
+            ControlName::Privileged => "privileged",
+            fixed => fixed.fixed().map_or("", Control::name),
+        }
+    }
+
+    /// The fixed representation it names; None for `privileged`, which is an encoder.
+    pub fn fixed(self) -> Option<Control> {
+        match self {
+            ControlName::State => Some(Control::State),
+            ControlName::Blind => Some(Control::Blind),
+            ControlName::Pixels => Some(Control::Pixels),
+            ControlName::Privileged => None,
         }
     }
 }
@@ -97,7 +113,7 @@ impl Representation {
     /// Features [N, D] of N steps: their frames (empty when `needs_frames` is false) and task states.
     pub fn features(&self, frames: &[image::RgbImage], states: &[[f64; 4]]) -> Tensor {
         match self {
-            Representation::Encoder(e) => embed_frames(e, frames),
+            Representation::Encoder(e) => e.embed_images(frames),
             Representation::Control(Control::State) => {
                 let flat: Vec<f32> = states.iter().flat_map(|s| s.iter().map(|&v| v as f32)).collect();
                 Tensor::from_slice(&flat).view([states.len() as i64, 4])

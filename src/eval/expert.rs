@@ -336,3 +336,27 @@ impl Demo {
         Ok(demo)
     }
 }
+
+/// `egossl kitchen expert`: the scripted expert over seeded starts: successes, steps to success, speed.
+pub fn statistics(episodes: u64, horizon: usize) -> Result<()> {
+    let mut env = Kitchen::new(64)?;
+    let bar = indicatif::ProgressBar::new(episodes);
+    let (mut wins, mut steps, mut win_steps) = (0, 0, Vec::new());
+    let t = std::time::Instant::now();
+    let mut failures = Vec::new();
+    for seed in 0..episodes {
+        let placement = env.placement(seed)?;
+        let ep = run_expert(&mut env, &placement, horizon, |_, _| Ok(()))?;
+        steps += ep.steps;
+        if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: door {:.3} m", ep.max_opening)) }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    println!("expert: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
+    win_steps.sort();
+    if let (Some(lo), Some(hi)) = (win_steps.first(), win_steps.last()) {
+        println!("steps to success: median {}, range {lo}..{hi} (horizon {horizon})", win_steps[win_steps.len() / 2]);
+    }
+    failures.iter().take(10).for_each(|f| println!("  failed {f}"));
+    Ok(())
+}

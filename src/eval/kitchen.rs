@@ -47,6 +47,10 @@ pub const SOLVED_STEPS_NEEDED: usize = 5;
 pub const FRAME_SKIP: usize = 40;
 /// Control period: 40 substeps of the XML's 2 ms.
 pub const DT: f64 = 0.08;
+
+/// The checker material the `tile` shift puts on the sliding door panel (added to the scene at load).
+pub const TILE_MATERIAL: &str = "egossl_tile";
+
 /// robohive's `vel_range` for every Franka actuator: (-2 pi, 2 pi) rad/s.
 pub const MAX_JOINT_VELOCITY: f64 = 2.0 * std::f64::consts::PI;
 /// Joint index of `slide_cabinet` in qpos.
@@ -419,14 +423,14 @@ fn load_scene(xml: &Path) -> Result<MjModel> {
     let meshdir = xml.parent().unwrap_or(Path::new(".")).join("../franka_assets/meshes");
     super::meshes::simplify_visual_meshes(&mut spec, &meshdir)?;
     spec.add_texture()
-        .with_name(super::shifts::TILE_MATERIAL)
+        .with_name(TILE_MATERIAL)
         .with_type(MjtTexture::mjTEXTURE_CUBE)
         .with_builtin(MjtBuiltin::mjBUILTIN_CHECKER)
         .with_rgb1([0.93, 0.92, 0.88])
         .with_rgb2([0.45, 0.5, 0.55])
         .with_width(64)
         .with_height(64);
-    let material = spec.add_material().with_name(super::shifts::TILE_MATERIAL).with_texrepeat([3.0, 3.0]);
-    material.set_texture(MjtTextureRoleBase::mjTEXROLE_RGB, super::shifts::TILE_MATERIAL);
+    let material = spec.add_material().with_name(TILE_MATERIAL).with_texrepeat([3.0, 3.0]);
+    material.set_texture(MjtTextureRoleBase::mjTEXROLE_RGB, TILE_MATERIAL);
     spec.compile().map_err(|e| anyhow!("{}: {e}", xml.display()))
 }

@@ -17,11 +17,10 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use super::bc::preprocess_frames;
 use super::expert::run_expert;
 use super::kitchen::{Kitchen, View};
-use crate::models::ModelConfig;
-use crate::export::{Encoder, Pooling};
+use crate::models::{Arch, ModelConfig};
+use crate::encoder::{Encoder, Pooling};
 
 /// Placement seeds of the privileged training frames (disjoint from demos, validation and test).
 pub const SEED_BASE: u64 = 50_000;
@@ -32,13 +31,13 @@ pub struct Settings {
     pub steps: usize,
     pub batch: i64,
     pub lr: f64,
-    pub arch: String,
+    pub arch: Arch,
     pub img_size: i64,
 }
 
 impl Default for Settings {
     fn default() -> Self {
-        Self { episodes: 200, steps: 1000, batch: 32, lr: 1e-3, arch: "resnet18".into(), img_size: 64 }
+        Self { episodes: 200, steps: 1000, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64 }
     }
 }
 
@@ -60,14 +59,24 @@ fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> R
     Ok((frames, labels))
 }
 
+/// The privileged encoder for protocol `p` in `dir`, trained there first (default settings) when it is not.
+pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol) -> Result<()> {
+    if dir.join(crate::encoder::CONFIG).is_file() {
+        println!("[privileged] encoder present at {}, not retraining", dir.display());
+        return Ok(());
+    }
+    train(dir, &p.views, p.image_size, p.horizon, &Default::default())?;
+    Ok(())
+}
+
 /// Trains the privileged encoder on renders at `image_size` from `views` and writes it to `out`; returns the final validation MSE (standardised units).
 pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &Settings) -> Result<f64> {
     let mut env = Kitchen::new(image_size)?;
     println!("[privileged] rendering {} expert episodes from views {:?}", s.episodes, views.iter().map(|v| v.name()).collect::<Vec<_>>());
     let (frames, labels) = dataset(&mut env, views, horizon, s)?;
-    let model = ModelConfig { arch: s.arch.clone(), img_size: s.img_size, ..ModelConfig::default() };
+    let model = ModelConfig { arch: s.arch, img_size: s.img_size, ..ModelConfig::default() };
     let encoder = Encoder::random(&model, Device::Cpu, Pooling::Cls, 0)?;
-    let images = preprocess_frames(&encoder, &frames);
+    let images = crate::encoder::preprocess::batch(&frames, encoder.config.model.img_size as u32);
     let y = super::bc::rows(&labels);
     let (mean, std) = (y.mean_dim([0i64].as_slice(), true, Kind::Float), y.std_dim([0i64].as_slice(), true, true) + 1e-6);
     let y = (y - &mean) / &std;

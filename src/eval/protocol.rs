@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 
-use super::bc::{demo_rows, preprocess_frames, training_rows, Inputs, Policy, Representation};
+use super::bc::{demo_rows, training_rows, Inputs, Policy, Representation};
 use super::expert::{Demo, Episode};
 use super::kitchen::{Kitchen, View, HORIZON};
 use super::rollouts::{RolloutPool, Task};
@@ -298,7 +298,7 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
         (true, Representation::Encoder(encoder)) => {
             tuned = Representation::Encoder(encoder.try_clone()?);
             let e = tuned.encoder().expect("an encoder");
-            let (images, proprio, y) = demo_rows(train, view, |f, _| preprocess_frames(e, f));
+            let (images, proprio, y) = demo_rows(train, view, |f, _| crate::encoder::preprocess::batch(f, e.config.model.img_size as u32));
             (Inputs::Finetune { encoder: e, images, proprio, lr: p.finetune_lr }, y, &tuned)
         }
         _ => {

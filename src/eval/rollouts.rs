@@ -189,3 +189,11 @@ fn act(lanes: &mut [Lane], live: &[usize], batch: &Batch) -> Result<Vec<Vec<f64>
     let actions: Vec<Vec<f64>> = Vec::<Vec<f64>>::try_from(actions)?;
     Ok(actions.into_iter().take(live.len()).collect())
 }
+
+/// Prints the closed-loop env steps/s of every rollout so far in this process.
+pub fn print_rate() {
+    let (steps, nanos) = (ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed), ROLLOUT_NANOS.load(std::sync::atomic::Ordering::Relaxed));
+    if steps > 0 {
+        println!("closed-loop rollouts: {steps} env steps at {:.1} steps/s (render + encoder + policy + physics)", steps as f64 / (nanos as f64 * 1e-9));
+    }
+}

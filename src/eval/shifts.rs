@@ -51,13 +51,11 @@ impl Shift {
         match self {
             Shift::Wood => Some("M_hinge_wood"),
             Shift::Metal => Some("M_slide_metal"),
-            Shift::Tile => Some(TILE_MATERIAL),
+            Shift::Tile => Some(super::kitchen::TILE_MATERIAL),
             _ => None,
         }
     }
 }
-
-pub const TILE_MATERIAL: &str = "egossl_tile";
 
 fn unit(v: [f64; 3]) -> [f64; 3] {
     let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();

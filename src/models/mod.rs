@@ -14,13 +14,104 @@ pub mod vit;
 
 pub use vit::{VisionTransformer, VitConfig, VitOutput};
 
+/// The architectures egossl builds. Every fact about one (family, width,
+/// depth, heads, its names in timm and torchvision) is in `facts`, which
+/// recipes, the models, export and import all read.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Deserialize, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Arch {
+    VitTiny,
+    VitSmall,
+    VitBase,
+    Resnet18,
+    Resnet34,
+    Resnet50,
+}
+
+/// How an architecture is built.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Family {
+    Vit,
+    /// torchvision's ResNet: blocks in `layer3`, and whether they are bottlenecks (identify a state dict).
+    ResNet { layer3_blocks: usize, bottleneck: bool },
+}
+
+/// One architecture's facts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ArchFacts {
+    /// As recipes and `config.json` write it.
+    pub name: &'static str,
+    pub family: Family,
+    /// The embedding's size.
+    pub width: i64,
+    /// Transformer blocks, or ResNet depth.
+    pub depth: i64,
+    /// Attention heads (ViT; 0 for a ResNet).
+    pub heads: i64,
+}
+
+impl Arch {
+    pub const ALL: [Arch; 6] = [Arch::VitTiny, Arch::VitSmall, Arch::VitBase, Arch::Resnet18, Arch::Resnet34, Arch::Resnet50];
+
+    pub fn facts(self) -> ArchFacts {
+        let vit = |name, width, heads| ArchFacts { name, family: Family::Vit, width, depth: 12, heads };
+        let resnet = |name, width, depth, layer3_blocks, bottleneck| ArchFacts { name, family: Family::ResNet { layer3_blocks, bottleneck }, width, depth, heads: 0 };
+        match self {
+            Arch::VitTiny => vit("vit_tiny", 192, 3),
+            Arch::VitSmall => vit("vit_small", 384, 6),
+            Arch::VitBase => vit("vit_base", 768, 12),
+            Arch::Resnet18 => resnet("resnet18", 512, 18, 2, false),
+            Arch::Resnet34 => resnet("resnet34", 512, 34, 6, false),
+            Arch::Resnet50 => resnet("resnet50", 2048, 50, 6, true),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        self.facts().name
+    }
+
+    pub fn is_vit(self) -> bool {
+        self.facts().family == Family::Vit
+    }
+
+    /// The architecture whose facts satisfy `matches` (import reads a state dict's shapes this way).
+    pub fn find(matches: impl Fn(&ArchFacts) -> bool) -> Option<Arch> {
+        Arch::ALL.into_iter().find(|a| matches(&a.facts()))
+    }
+
+    /// The names of every architecture, for messages.
+    pub fn names() -> String {
+        Arch::ALL.map(|a| a.name()).join(", ")
+    }
+
+    /// The ViT's configuration at `patch_size` and `img_size` (no drop-path); None for a ResNet.
+    pub fn vit_config(self, patch_size: i64, img_size: i64) -> Option<VitConfig> {
+        let f = self.facts();
+        (f.family == Family::Vit).then_some(VitConfig { embed_dim: f.width, depth: f.depth, heads: f.heads, patch_size, img_size, mlp_ratio: 4, drop_path: 0.0 })
+    }
+
+    /// timm's registered model name for this ViT at `patch_size` (its
+    /// `model_kwargs` set the sizes; timm registers no ViT-Tiny/8, so the
+    /// tiny name is always patch 16).
+    pub fn timm_name(self, patch_size: i64) -> String {
+        let size = self.name().trim_start_matches("vit_");
+        let patch = if self == Arch::VitTiny { 16 } else { patch_size };
+        format!("vit_{size}_patch{patch}_224")
+    }
+}
+
+impl std::fmt::Display for Arch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The architecture a recipe, an encoder folder or an import describes.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
-    /// vit_tiny | vit_small | vit_base | resnet18 | resnet34 | resnet50
     #[serde(default = "model_defaults::arch")]
-    pub arch: String,
+    pub arch: Arch,
     #[serde(default = "model_defaults::patch_size")]
     pub patch_size: i64,
     /// Input size the position embeddings are trained at.
@@ -36,11 +127,7 @@ pub const MAX_IMG_SIZE: i64 = 4096;
 impl ModelConfig {
     /// Every range the model code relies on, for recipes, encoder `config.json` and imports alike: (field, message).
     pub fn validate(&self) -> Result<(), (String, String)> {
-        const ARCHS: [&str; 6] = ["vit_tiny", "vit_small", "vit_base", "resnet18", "resnet34", "resnet50"];
         let fail = |field: &str, message: String| Err((field.to_owned(), message));
-        if !ARCHS.contains(&self.arch.as_str()) {
-            return fail("arch", format!("allowed: {}", ARCHS.join(", ")));
-        }
         if ![8, 16].contains(&self.patch_size) {
             return fail("patch_size", format!("allowed: 8, 16 (got {})", self.patch_size));
         }
@@ -66,7 +153,7 @@ impl Default for ModelConfig {
 }
 
 mod model_defaults {
-    pub fn arch() -> String { "vit_small".into() }
+    pub fn arch() -> super::Arch { super::Arch::VitSmall }
     pub fn patch_size() -> i64 { 16 }
     pub fn img_size() -> i64 { 224 }
     pub fn drop_path() -> f64 { 0.1 }
@@ -80,18 +167,15 @@ pub enum Backbone {
 
 impl Backbone {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> anyhow::Result<Self> {
-        let vit = |mut c: VitConfig| {
-            c.drop_path = cfg.drop_path;
-            Backbone::Vit(VisionTransformer::new(p, c))
-        };
-        Ok(match cfg.arch.as_str() {
-            "vit_tiny" => vit(VitConfig::tiny(cfg.patch_size, cfg.img_size)),
-            "vit_small" => vit(VitConfig::small(cfg.patch_size, cfg.img_size)),
-            "vit_base" => vit(VitConfig::base(cfg.patch_size, cfg.img_size)),
-            "resnet18" => Backbone::ResNet { net: Box::new(tch::vision::resnet::resnet18_no_final_layer(p)), dim: 512, depth: 18 },
-            "resnet34" => Backbone::ResNet { net: Box::new(tch::vision::resnet::resnet34_no_final_layer(p)), dim: 512, depth: 34 },
-            "resnet50" => Backbone::ResNet { net: Box::new(tch::vision::resnet::resnet50_no_final_layer(p)), dim: 2048, depth: 50 },
-            other => anyhow::bail!("unknown model.arch `{other}`"),
+        let resnet = |net: Box<dyn ModuleT>| Backbone::ResNet { net, dim: cfg.arch.facts().width, depth: cfg.arch.facts().depth };
+        Ok(match cfg.arch {
+            Arch::VitTiny | Arch::VitSmall | Arch::VitBase => {
+                let vit = cfg.arch.vit_config(cfg.patch_size, cfg.img_size).expect("a ViT");
+                Backbone::Vit(VisionTransformer::new(p, VitConfig { drop_path: cfg.drop_path, ..vit }))
+            }
+            Arch::Resnet18 => resnet(Box::new(tch::vision::resnet::resnet18_no_final_layer(p))),
+            Arch::Resnet34 => resnet(Box::new(tch::vision::resnet::resnet34_no_final_layer(p))),
+            Arch::Resnet50 => resnet(Box::new(tch::vision::resnet::resnet50_no_final_layer(p))),
         })
     }
 
@@ -127,4 +211,31 @@ impl Backbone {
             Backbone::ResNet { .. } => None,
         }
     }
+}
+
+/// Copies `weights[name]` into each target variable (converting the dtype),
+/// failing with every missing key and shape mismatch by name. Keys of
+/// `weights` that no target asks for are ignored.
+pub fn copy_named(targets: impl IntoIterator<Item = (String, Tensor)>, weights: &std::collections::BTreeMap<String, Tensor>) -> anyhow::Result<()> {
+    let mut problems = Vec::new();
+    tch::no_grad(|| {
+        for (name, mut t) in targets {
+            match weights.get(&name) {
+                None => problems.push(format!("missing `{name}`")),
+                Some(src) if src.size() != t.size() => problems.push(format!("`{name}`: source shape {:?}, model shape {:?}", src.size(), t.size())),
+                Some(src) => t.copy_(&src.to_kind(t.kind())),
+            }
+        }
+    });
+    if problems.is_empty() {
+        return Ok(());
+    }
+    problems.sort();
+    const SHOWN: usize = 8;
+    let more = problems.len().saturating_sub(SHOWN);
+    problems.truncate(SHOWN);
+    if more > 0 {
+        problems.push(format!("and {more} more"));
+    }
+    anyhow::bail!("{}", problems.join("; "))
 }

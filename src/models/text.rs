@@ -201,5 +201,5 @@ impl SentenceEncoder {
 fn load_exact(vs: &mut VarStore, file: &Path) -> Result<()> {
     let named = Tensor::read_safetensors(file).with_context(|| format!("cannot read {}", file.display()))?;
     let weights: std::collections::BTreeMap<String, Tensor> = named.into_iter().collect();
-    crate::train::checkpoint::copy_named(vs.variables(), &weights).with_context(|| format!("{} does not fit the sentence encoder", file.display()))
+    crate::models::copy_named(vs.variables(), &weights).with_context(|| format!("{} does not fit the sentence encoder", file.display()))
 }

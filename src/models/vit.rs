@@ -27,27 +27,8 @@ pub struct VitConfig {
 }
 
 impl VitConfig {
-    pub fn tiny(patch_size: i64, img_size: i64) -> Self {
-        Self { embed_dim: 192, depth: 12, heads: 3, patch_size, img_size, mlp_ratio: 4, drop_path: 0.0 }
-    }
-    pub fn small(patch_size: i64, img_size: i64) -> Self {
-        Self { embed_dim: 384, heads: 6, ..Self::tiny(patch_size, img_size) }
-    }
-    pub fn base(patch_size: i64, img_size: i64) -> Self {
-        Self { embed_dim: 768, heads: 12, ..Self::tiny(patch_size, img_size) }
-    }
     pub fn grid(&self) -> i64 {
         self.img_size / self.patch_size
-    }
-    /// timm's model name for this configuration (for export).
-    pub fn timm_name(&self) -> String {
-        let size = match self.embed_dim {
-            192 => "tiny",
-            384 => "small",
-            768 => "base",
-            _ => "custom",
-        };
-        format!("vit_{size}_patch{}_{}", self.patch_size, self.img_size)
     }
 }
 
@@ -95,7 +76,8 @@ pub fn layer_norm(p: nn::Path, dim: i64) -> nn::LayerNorm {
     nn::layer_norm(p, vec![dim], nn::LayerNormConfig { eps: 1e-6, ..Default::default() })
 }
 
-/// Linear layers start as timm does: truncated normal std 0.02, zero bias.
+/// Linear layers start as timm does: normal std 0.02, zero bias (timm's
+/// `trunc_normal_` cuts at +-2, i.e. 100 standard deviations: the same draw in practice).
 fn linear(p: nn::Path, i: i64, o: i64) -> nn::Linear {
     let cfg = nn::LinearConfig {
         ws_init: nn::Init::Randn { mean: 0.0, stdev: 0.02 },

@@ -117,7 +117,7 @@ impl ObjectiveRecipe for DinoConfig {
         require(unit_range(d.global_scale), "objective.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
         require(unit_range(d.local_scale), "objective.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
         require(d.global_size > 0 && d.local_size > 0, "objective.global_size", "crop sizes must be > 0")?;
-        let vit = model.arch.starts_with("vit");
+        let vit = model.arch.is_vit();
         require(!vit || d.global_size as i64 >= model.patch_size, "objective.global_size", format!("must be at least model.patch_size ({})", model.patch_size))?;
         require(
             !vit || d.local_crops == 0 || d.local_size as i64 >= model.patch_size,
@@ -266,10 +266,6 @@ impl Dino {
                 }
             }
         });
-    }
-
-    pub fn student_head(&self) -> &DinoHead {
-        &self.student.head
     }
 
     /// c <- m c + (1 - m) * mean over the batch (and ranks) of teacher outputs.

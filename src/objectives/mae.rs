@@ -59,7 +59,7 @@ pub fn sample_spec(size: u32) -> SampleSpec {
 impl ObjectiveRecipe for MaeConfig {
     fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), (String, String)> {
         let m = self;
-        require(model.arch.starts_with("vit"), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
+        require(model.arch.is_vit(), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
         let patches = (model.img_size / model.patch_size).pow(2);
         let keep = (patches as f64 * (1.0 - m.mask_ratio)) as i64;
         require(m.mask_ratio > 0.0 && m.mask_ratio < 1.0 && keep >= 1, "objective.mask_ratio", "must be in (0, 1) and keep at least one patch")?;

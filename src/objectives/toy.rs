@@ -85,7 +85,7 @@ mod tests {
     use std::path::Path;
 
     use crate::config::Recipe;
-    use crate::export::Encoder;
+    use crate::encoder::Encoder;
     use crate::objectives::{Network, ObjectiveConfig};
     use crate::train::{checkpoint, read_log, train, TrainOptions};
 

@@ -13,28 +13,14 @@
 
 use tch::{Device, Kind, Tensor};
 
+use crate::config::Precision;
+
 extern "C" {
     fn egossl_autocast_enter(device: i32, dtype: i32) -> i32;
     fn egossl_autocast_exit(device: i32, previous: i32);
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Precision {
-    Fp32,
-    Fp16,
-    Bf16,
-}
-
 impl Precision {
-    pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "fp32" => Some(Self::Fp32),
-            "fp16" => Some(Self::Fp16),
-            "bf16" => Some(Self::Bf16),
-            _ => None,
-        }
-    }
-
     /// Whether autocast changes anything on `device`.
     pub fn autocasts_on(self, device: Device) -> bool {
         match self {
@@ -115,16 +101,23 @@ impl LossScaler {
         }
     }
 
-    /// Checkpoint state: [scale, good steps].
-    pub fn state(&self) -> Tensor {
-        Tensor::from_slice(&[self.scale, self.good_steps as f64]).to_kind(Kind::Double)
+}
+
+/// The loss scaler's state in a checkpoint: [scale, good steps].
+const AMP_SCALER: &str = "amp_loss_scaler";
+
+impl super::Stateful for LossScaler {
+    fn state(&self) -> Vec<(String, Tensor)> {
+        vec![(AMP_SCALER.to_owned(), Tensor::from_slice(&[self.scale, self.good_steps as f64]).to_kind(Kind::Double))]
     }
 
-    pub fn restore(&mut self, state: &Tensor) {
-        let v = Vec::<f64>::try_from(state.to_kind(Kind::Double)).unwrap_or_default();
+    /// A checkpoint from an fp32 run has no scaler state: the scaler starts fresh.
+    fn load_state(&mut self, state: &std::collections::BTreeMap<String, Tensor>) -> anyhow::Result<()> {
+        let v = state.get(AMP_SCALER).map(|t| Vec::<f64>::try_from(t.to_kind(Kind::Double))).transpose()?.unwrap_or_default();
         if let [scale, good] = v[..] {
             self.scale = scale;
             self.good_steps = good as u64;
         }
+        Ok(())
     }
 }

@@ -5,7 +5,7 @@
 //! folder. A folder that must be replaced (it fails verification) is moved
 //! aside first and deleted only after the new one is in place; `recover`
 //! puts back whichever complete folder a kill left in between. Pointer
-//! files (`latest.json`, `best.json`, `final.json`) are written atomically
+//! files (`latest.json`, `final.json`) are written atomically
 //! and name the folder they point at; keep-last-k prunes only after a save
 //! succeeded and never deletes a pointed-at folder. Loading verifies every
 //! recorded hash; `resolve` falls back from a missing or corrupt latest
@@ -165,7 +165,7 @@ pub fn set_pointer(ckpt_root: &Path, pointer: &str, dir: &str, step: u64) -> Res
     write_atomic(&ckpt_root.join(format!("{pointer}.json")), serde_json::to_string(&p)?.as_bytes())
 }
 
-/// The folder a pointer names (`latest`, `best`, `final`), if it exists.
+/// The folder a pointer names (`latest`, `final`), if it exists.
 pub fn pointed(ckpt_root: &Path, pointer: &str) -> Option<PathBuf> {
     let text = std::fs::read_to_string(ckpt_root.join(format!("{pointer}.json"))).ok()?;
     let p: Pointer = serde_json::from_str(&text).ok()?;
@@ -176,7 +176,7 @@ pub fn pointed(ckpt_root: &Path, pointer: &str) -> Option<PathBuf> {
 /// Deletes step folders beyond the newest `keep`, sparing pointed-at ones,
 /// and leftover temporary folders.
 pub fn prune(ckpt_root: &Path, keep: usize) -> Result<()> {
-    let protected: Vec<PathBuf> = ["latest", "best", "final"].iter().filter_map(|p| pointed(ckpt_root, p)).collect();
+    let protected: Vec<PathBuf> = ["latest", "final"].iter().filter_map(|p| pointed(ckpt_root, p)).collect();
     let entries: Vec<PathBuf> = std::fs::read_dir(ckpt_root)?.flatten().map(|e| e.path()).collect();
     let named = |p: &PathBuf, f: &dyn Fn(&str) -> bool| p.file_name().is_some_and(|n| f(&n.to_string_lossy()));
     // Left by a save that was killed (`recover` has already put back any folder they were needed for).
@@ -201,7 +201,7 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     if path.join("meta.json").is_file() {
         return Ok(path.to_owned());
     }
-    for root in [path.join("ckpt"), path.to_owned()] {
+    for root in [super::RunDir::new(path).checkpoints(), path.to_owned()] {
         if let Some(dir) = newest_intact(&root) {
             return Ok(dir);
         }
@@ -231,7 +231,7 @@ fn newest_intact(root: &Path) -> Option<PathBuf> {
 pub fn run_of(path: &Path, overrides: &[String]) -> Result<(PathBuf, crate::config::Recipe)> {
     let ckpt = resolve(path)?;
     let run_dir = ckpt.parent().and_then(|p| p.parent()).unwrap_or(path);
-    let recipe = crate::config::Recipe::load_saved(&run_dir.join("recipe.toml"), overrides)?;
+    let recipe = crate::config::Recipe::load_saved(&super::RunDir::new(run_dir).recipe(), overrides)?;
     Ok((ckpt, recipe))
 }
 
@@ -262,32 +262,13 @@ pub fn load(dir: &Path) -> Result<Loaded> {
 /// Copies checkpoint weights into the stores; every variable must be
 /// present with the same shape.
 pub fn restore_stores(stores: &[(&str, &VarStore)], weights: &BTreeMap<String, Tensor>) -> Result<()> {
-    copy_named(store_tensors(stores), weights).context("checkpoint does not fit the model")
+    crate::models::copy_named(store_tensors(stores), weights).context("checkpoint does not fit the model")
 }
 
-/// Copies `weights[name]` into each target variable (converting the dtype),
-/// failing with every missing key and shape mismatch by name. Keys of
-/// `weights` that no target asks for are ignored.
-pub fn copy_named(targets: impl IntoIterator<Item = (String, Tensor)>, weights: &BTreeMap<String, Tensor>) -> Result<()> {
-    let mut problems = Vec::new();
-    tch::no_grad(|| {
-        for (name, mut t) in targets {
-            match weights.get(&name) {
-                None => problems.push(format!("missing `{name}`")),
-                Some(src) if src.size() != t.size() => problems.push(format!("`{name}`: source shape {:?}, model shape {:?}", src.size(), t.size())),
-                Some(src) => t.copy_(&src.to_kind(t.kind())),
-            }
-        }
-    });
-    if problems.is_empty() {
-        return Ok(());
-    }
-    problems.sort();
-    const SHOWN: usize = 8;
-    let more = problems.len().saturating_sub(SHOWN);
-    problems.truncate(SHOWN);
-    if more > 0 {
-        problems.push(format!("and {more} more"));
-    }
-    bail!("{}", problems.join("; "))
+/// A run or checkpoint folder -> (the checkpoint, the run's recipe with
+/// `overrides`, the device it names).
+pub fn run_on_device(run: &Path, overrides: &[String]) -> Result<(PathBuf, crate::config::Recipe, tch::Device)> {
+    let (ckpt, recipe) = run_of(run, overrides)?;
+    let device = crate::config::parse_device(&recipe.run.device).unwrap_or(tch::Device::Cpu);
+    Ok((ckpt, recipe, device))
 }

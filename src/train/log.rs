@@ -23,8 +23,9 @@ struct Record<'a> {
 impl RunLog {
     /// Opens `run_dir/tb/` (a new event file) and appends to `run_dir/log.jsonl`.
     pub fn open(run_dir: &Path) -> Result<Self> {
-        let tb = tboard::EventWriter::create(run_dir.join("tb")).map_err(|e| anyhow!("cannot create TensorBoard log: {e}"))?;
-        let jsonl = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("log.jsonl"))?;
+        let dir = super::RunDir::new(run_dir);
+        let tb = tboard::EventWriter::create(dir.tensorboard()).map_err(|e| anyhow!("cannot create TensorBoard log: {e}"))?;
+        let jsonl = std::fs::OpenOptions::new().create(true).append(true).open(dir.log())?;
         Ok(Self { tb, jsonl })
     }
 
@@ -33,7 +34,7 @@ impl RunLog {
     /// holds each step once, however often it was killed and replayed; a line
     /// a kill cut short is dropped.
     pub fn open_at_step(run_dir: &Path, step: u64) -> Result<Self> {
-        let path = run_dir.join("log.jsonl");
+        let path = super::RunDir::new(run_dir).log();
         if let Ok(text) = std::fs::read_to_string(&path) {
             let kept: String = text
                 .split_inclusive('\n')

@@ -8,12 +8,16 @@
 //! gradients; clip; AdamW step; the objective's after-step hook (EMA,
 //! centre). Non-finite losses stop the run naming the step, the terms and
 //! the last good checkpoint. SIGINT/SIGTERM save a checkpoint and return.
+//! `Trainer` holds the parts; the optimiser, the loss scaler and the
+//! objective are `Stateful`, so a checkpoint saves and restores them by
+//! iterating over them; `RunDir` names the run folder's files.
 
 pub mod amp;
 pub mod checkpoint;
 pub mod dist;
 pub mod log;
 pub mod optim;
+pub mod run_dir;
 pub mod schedule;
 
 use std::collections::BTreeMap;
@@ -27,9 +31,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::config::Recipe;
 use crate::data::loader::{open_source, Loader, LoaderConfig};
-use crate::inspect::denormalise;
+use crate::data::augment::denormalise;
 use crate::objectives::{self, NoReduce, Objective, StepContext};
 use checkpoint::CheckpointMeta;
+pub use run_dir::RunDir;
 use optim::AdamW;
 use schedule::Schedules;
 
@@ -78,32 +83,52 @@ fn step_seed(seed: u64, step: u64) -> i64 {
     ((z ^ (z >> 31)) >> 1) as i64
 }
 
-/// The fp16 loss scaler's state in a checkpoint.
-const AMP_SCALER: &str = "amp_loss_scaler";
+/// A part of training whose state a checkpoint carries beside the weights
+/// (the optimiser's moments, the loss scaler, an objective's extra state):
+/// named tensors out, the same names back in. Saving and resuming iterate
+/// over the parts instead of naming each.
+pub trait Stateful {
+    fn state(&self) -> Vec<(String, tch::Tensor)>;
+    fn load_state(&mut self, state: &BTreeMap<String, tch::Tensor>) -> Result<()>;
+}
+
+impl Stateful for Box<dyn Objective> {
+    fn state(&self) -> Vec<(String, tch::Tensor)> {
+        Objective::state(&**self)
+    }
+    fn load_state(&mut self, state: &BTreeMap<String, tch::Tensor>) -> Result<()> {
+        Objective::load_state(&mut **self, state)
+    }
+}
+
+/// An absent part (no loss scaler in fp32) has no state.
+impl<T: Stateful> Stateful for Option<T> {
+    fn state(&self) -> Vec<(String, tch::Tensor)> {
+        self.as_ref().map(Stateful::state).unwrap_or_default()
+    }
+    fn load_state(&mut self, state: &BTreeMap<String, tch::Tensor>) -> Result<()> {
+        self.as_mut().map_or(Ok(()), |part| part.load_state(state))
+    }
+}
 
 /// A run folder belongs to one run: starting a run (not resuming) where
 /// checkpoints already are is refused, unless `overwrite` deletes them and
 /// the log first.
-fn claim_run_folder(dir: &Path, ckpt_root: &Path, overwrite: bool) -> Result<()> {
+fn claim_run_folder(dir: &RunDir, overwrite: bool) -> Result<()> {
+    let ckpt_root = &dir.checkpoints();
     // Step folders or pointers; a partial `.step-N.tmp` of a run killed before its first save is not a checkpoint.
     let has_checkpoints = std::fs::read_dir(ckpt_root).is_ok_and(|entries| entries.flatten().any(|e| !e.file_name().to_string_lossy().starts_with('.')));
     if !has_checkpoints {
         return Ok(());
     }
     if !overwrite {
-        bail!("{} already holds a run's checkpoints: pass --resume {} to continue it, or --overwrite to delete them and start again", dir.display(), dir.display());
+        bail!("{} already holds a run's checkpoints: pass --resume {} to continue it, or --overwrite to delete them and start again", dir.path().display(), dir.path().display());
     }
     eprintln!("--overwrite: deleting {} and the run's log", ckpt_root.display());
     std::fs::remove_dir_all(ckpt_root).with_context(|| format!("cannot delete {}", ckpt_root.display()))?;
-    for file in ["log.jsonl"] {
-        let _ = std::fs::remove_file(dir.join(file));
-    }
-    let _ = std::fs::remove_dir_all(dir.join("tb"));
+    let _ = std::fs::remove_file(dir.log());
+    let _ = std::fs::remove_dir_all(dir.tensorboard());
     Ok(())
-}
-
-pub fn run_dir(recipe: &Recipe) -> PathBuf {
-    recipe.run.output_dir.join(&recipe.run.name)
 }
 
 /// Collective timeout for multi-process runs (EGOSSL_DIST_TIMEOUT_SEC, default 300 s).
@@ -112,269 +137,355 @@ fn dist_timeout() -> std::time::Duration {
     std::time::Duration::from_secs(secs)
 }
 
+/// Trains `recipe` (docs/TRAINING.md): `Trainer::new`, then `Trainer::run`.
 pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
-    let group = match dist::DistEnv::from_env()? {
-        Some(env) => Some(dist::ProcessGroup::init(&env, dist_timeout()).map(|g| (g, env.local_rank))?),
-        None => None,
-    };
-    let (rank, world) = group.as_ref().map(|(g, _)| (g.rank, g.world_size)).unwrap_or((0, 1));
-    let is_main = rank == 0;
-    let mut device = crate::config::probe_device(&recipe.run.device)?;
-    if let (tch::Device::Cuda(_), Some((_, local_rank))) = (device, &group) {
-        device = tch::Device::Cuda(*local_rank);
-    }
-    let group = group.map(|(g, _)| g);
-    let reduce: &dyn objectives::Reduce = match &group {
-        Some(g) => g,
-        None => &NoReduce,
-    };
-    tch::manual_seed(recipe.run.seed as i64);
-    let mut objective = recipe.objective.recipe().build(&recipe.model, device)?;
-    let dir = run_dir(recipe);
-    let ckpt_root = dir.join("ckpt");
-    if is_main && opts.resume.is_none() {
-        claim_run_folder(&dir, &ckpt_root, opts.overwrite)?;
-    }
-    if is_main {
-        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        crate::util::write_atomic(&dir.join("recipe.toml"), recipe.to_toml().as_bytes())?;
+    Trainer::new(recipe, opts)?.run()
+}
+
+/// One run's training. `new` does the setup (process group, device,
+/// networks, run folder, loader, schedules), the resume and the broadcast
+/// from rank 0; `step`, `log` and `checkpoint` are one optimiser step's
+/// parts; `run` loops over them until the last step or a stop.
+pub struct Trainer<'a> {
+    recipe: &'a Recipe,
+    opts: &'a TrainOptions,
+    dir: RunDir,
+    rank: usize,
+    world: usize,
+    device: tch::Device,
+    group: Option<dist::ProcessGroup>,
+    objective: Box<dyn Objective>,
+    optimizer: AdamW,
+    scaler: Option<amp::LossScaler>,
+    loader: Loader,
+    schedules: Schedules,
+    steps_per_epoch: u64,
+    total_steps: u64,
+    /// Items per optimiser step over all ranks.
+    total_batch: usize,
+    /// Optimiser steps done.
+    step: u64,
+    samples_seen: u64,
+    last_good: Option<PathBuf>,
+    last_loss: f64,
+    log: Option<log::RunLog>,
+}
+
+/// What one optimiser step did.
+struct StepOutcome {
+    loss: f64,
+    terms: BTreeMap<String, f64>,
+    grad_norm: f64,
+    lr: f64,
+    weight_decay: f64,
+    seconds: f64,
+    /// The step's first micro-batch, for the image log.
+    first_batch: Option<crate::data::loader::Batch>,
+}
+
+/// Where this process's share of the run started, for rates.
+struct Timing {
+    started: Instant,
+    loader_wait: std::time::Duration,
+    step: u64,
+}
+
+impl<'a> Trainer<'a> {
+    pub fn new(recipe: &'a Recipe, opts: &'a TrainOptions) -> Result<Self> {
+        let group = match dist::DistEnv::from_env()? {
+            Some(env) => Some(dist::ProcessGroup::init(&env, dist_timeout()).map(|g| (g, env.local_rank))?),
+            None => None,
+        };
+        let (rank, world) = group.as_ref().map(|(g, _)| (g.rank, g.world_size)).unwrap_or((0, 1));
+        let mut device = crate::config::probe_device(&recipe.run.device)?;
+        if let (tch::Device::Cuda(_), Some((_, local_rank))) = (device, &group) {
+            device = tch::Device::Cuda(*local_rank);
+        }
+        let group = group.map(|(g, _)| g);
+        tch::manual_seed(recipe.run.seed as i64);
+        let objective = recipe.objective.recipe().build(&recipe.model, device)?;
+        let dir = RunDir::of(recipe);
+        if rank == 0 {
+            if opts.resume.is_none() {
+                claim_run_folder(&dir, opts.overwrite)?;
+            }
+            std::fs::create_dir_all(dir.path()).with_context(|| format!("cannot create {}", dir.path().display()))?;
+            crate::util::write_atomic(&dir.recipe(), recipe.to_toml().as_bytes())?;
+        }
+        let source = open_source(recipe.data.format, &recipe.data.manifest, recipe.data.decode_threads)?;
+        let loader_cfg = LoaderConfig {
+            batch_size: recipe.data.batch_size,
+            workers: recipe.data.workers,
+            prefetch: recipe.data.prefetch,
+            seed: recipe.run.seed,
+            rank,
+            world_size: world,
+            drop_last: true,
+        };
+        let loader = Loader::new(source, recipe.objective.recipe().sample_spec(&recipe.model), loader_cfg)?;
+        let accum = recipe.optim.accum_steps;
+        let steps_per_epoch = (loader.batches_per_epoch() / accum) as u64;
+        if steps_per_epoch == 0 {
+            bail!("{} clips give no full optimiser step at batch_size {} x accum_steps {}", loader.source().len(), recipe.data.batch_size, accum);
+        }
+        let mut total_steps = steps_per_epoch * recipe.run.epochs as u64;
+        if recipe.run.max_steps > 0 {
+            total_steps = total_steps.min(recipe.run.max_steps);
+        }
+        let total_batch = recipe.data.batch_size * accum * world;
+        let schedules = Schedules {
+            lr: if recipe.optim.scale_lr_with_batch { recipe.optim.base_lr * total_batch as f64 / 256.0 } else { recipe.optim.base_lr },
+            min_lr: recipe.optim.min_lr,
+            warmup_steps: (recipe.optim.warmup_epochs * steps_per_epoch as f64).round() as u64,
+            total_steps,
+            weight_decay: recipe.optim.weight_decay,
+            weight_decay_end: recipe.optim.weight_decay_end,
+            constant: recipe.optim.schedule == crate::config::Schedule::Constant,
+        };
+        let optimizer = AdamW::new(objective.trainable(), recipe.optim.betas);
+        let scaler = recipe.run.precision.scales_loss_on(device).then(amp::LossScaler::default);
+        let mut trainer = Self {
+            recipe,
+            opts,
+            dir,
+            rank,
+            world,
+            device,
+            group,
+            objective,
+            optimizer,
+            scaler,
+            loader,
+            schedules,
+            steps_per_epoch,
+            total_steps,
+            total_batch,
+            step: 0,
+            samples_seen: 0,
+            last_good: None,
+            last_loss: f64::NAN,
+            log: None,
+        };
+        if let Some(resume) = &opts.resume {
+            trainer.resume(resume)?;
+        }
+        if let Some(g) = &trainer.group {
+            // Every rank starts from rank 0's weights and objective state.
+            let mut shared: Vec<tch::Tensor> = checkpoint::store_tensors(&trainer.objective.stores()).into_iter().map(|(_, t)| t).collect();
+            shared.extend(Stateful::state(&trainer.objective).into_iter().map(|(_, t)| t));
+            g.broadcast(&shared, 0)?;
+        }
+        if trainer.is_main() {
+            trainer.log = Some(log::RunLog::open_at_step(trainer.dir.path(), trainer.step)?);
+        }
+        Ok(trainer)
     }
 
-    let source = open_source(&recipe.data.format, &recipe.data.manifest, recipe.data.decode_threads)?;
-    let loader_cfg = LoaderConfig {
-        batch_size: recipe.data.batch_size,
-        workers: recipe.data.workers,
-        prefetch: recipe.data.prefetch,
-        seed: recipe.run.seed,
-        rank,
-        world_size: world,
-        drop_last: true,
-    };
-    let loader = Loader::new(source, recipe.objective.recipe().sample_spec(&recipe.model), loader_cfg)?;
-    let accum = recipe.optim.accum_steps;
-    let steps_per_epoch = (loader.batches_per_epoch() / accum) as u64;
-    if steps_per_epoch == 0 {
-        bail!(
-            "{} clips give no full optimiser step at batch_size {} x accum_steps {}",
-            loader.source().len(),
-            recipe.data.batch_size,
-            accum
-        );
+    fn is_main(&self) -> bool {
+        self.rank == 0
     }
-    let mut total_steps = steps_per_epoch * recipe.run.epochs as u64;
-    if recipe.run.max_steps > 0 {
-        total_steps = total_steps.min(recipe.run.max_steps);
-    }
-    let total_batch = recipe.data.batch_size * accum * world;
-    let schedules = Schedules {
-        lr: if recipe.optim.scale_lr_with_batch { recipe.optim.base_lr * total_batch as f64 / 256.0 } else { recipe.optim.base_lr },
-        min_lr: recipe.optim.min_lr,
-        warmup_steps: (recipe.optim.warmup_epochs * steps_per_epoch as f64).round() as u64,
-        total_steps,
-        weight_decay: recipe.optim.weight_decay,
-        weight_decay_end: recipe.optim.weight_decay_end,
-        constant: recipe.optim.schedule == "constant",
-    };
-    let mut optimizer = AdamW::new(objective.trainable(), recipe.optim.betas);
-    let precision = amp::Precision::parse(&recipe.run.precision).context("run.precision")?;
-    let mut scaler = precision.scales_loss_on(device).then(amp::LossScaler::default);
 
-    let mut step = 0u64;
-    let mut samples_seen = 0u64;
-    let mut last_good: Option<PathBuf> = None;
-    let mut resumed_loss = f64::NAN;
-    if let Some(resume) = &opts.resume {
-        if is_main {
-            checkpoint::recover(&resume.join("ckpt"))?;
+    /// Weights, every `Stateful` part and the counters from the checkpoint of `resume` (a run or checkpoint folder).
+    fn resume(&mut self, resume: &Path) -> Result<()> {
+        if self.is_main() {
+            checkpoint::recover(&RunDir::new(resume).checkpoints())?;
         }
         let ckpt = checkpoint::load(&checkpoint::resolve(resume)?)?;
-        checkpoint::restore_stores(&objective.stores(), &ckpt.weights)?;
-        optimizer.load_state(&ckpt.state)?;
-        objective.load_state(&ckpt.state)?;
-        if let (Some(s), Some(t)) = (scaler.as_mut(), ckpt.state.get(AMP_SCALER)) {
-            s.restore(t);
+        checkpoint::restore_stores(&self.objective.stores(), &ckpt.weights)?;
+        let parts: [&mut dyn Stateful; 3] = [&mut self.optimizer, &mut self.objective, &mut self.scaler];
+        for part in parts {
+            part.load_state(&ckpt.state)?;
         }
-        step = ckpt.meta.step;
-        samples_seen = ckpt.meta.samples_seen;
-        resumed_loss = ckpt.meta.loss;
-        eprintln!("resumed from {} at step {step}", ckpt.dir.display());
-        last_good = Some(ckpt.dir);
-    }
-    if let Some(g) = &group {
-        // Every rank starts from rank 0's weights and objective state.
-        let mut shared: Vec<tch::Tensor> = checkpoint::store_tensors(&objective.stores()).into_iter().map(|(_, t)| t).collect();
-        shared.extend(objective.state().into_iter().map(|(_, t)| t));
-        g.broadcast(&shared, 0)?;
+        self.step = ckpt.meta.step;
+        self.samples_seen = ckpt.meta.samples_seen;
+        self.last_loss = ckpt.meta.loss;
+        eprintln!("resumed from {} at step {}", ckpt.dir.display(), self.step);
+        self.last_good = Some(ckpt.dir);
+        Ok(())
     }
 
-    install_interrupt_handler();
-    let mut log = if is_main { Some(log::RunLog::open_at_step(&dir, step)?) } else { None };
-    let bar = if opts.progress && is_main { ProgressBar::new(total_steps) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"),
-    );
-    bar.set_position(step);
-
-    let mut losses = Vec::new();
-    let started = Instant::now();
-    let wait_at_start = loader.stats.wait();
-    let steps_at_start = step;
-    // A resumed run that had already finished trains nothing and keeps its final checkpoint as it is.
-    let already_finished = opts.resume.is_some() && step >= total_steps;
-    if already_finished && is_main {
-        eprintln!("the run already finished at step {step} of {total_steps}: nothing to train, the final checkpoint is kept as it is");
+    fn last_good_name(&self) -> String {
+        self.last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into())
     }
-    let mut last_loss = resumed_loss;
-    let mut interrupted = false;
-    let save = |objective: &dyn Objective, optimizer: &AdamW, scaler: &Option<amp::LossScaler>, step: u64, loss: f64, samples_seen: u64| -> Result<PathBuf> {
+
+    /// One optimiser step on `accum_steps` micro-batches from `batches`.
+    fn step(&mut self, batches: &mut crate::data::loader::EpochIter) -> Result<StepOutcome> {
+        let recipe = self.recipe;
+        let (step, accum) = (self.step, recipe.optim.accum_steps);
+        let ctx = StepContext { step, total_steps: self.total_steps, steps_per_epoch: self.steps_per_epoch };
+        tch::manual_seed(step_seed(recipe.run.seed, step));
+        let (lr, weight_decay) = (self.schedules.lr_at(step), self.schedules.weight_decay_at(step));
+        let started = Instant::now();
+        self.optimizer.zero_grad();
+        let mut terms: BTreeMap<String, f64> = BTreeMap::new();
+        let mut loss = 0.0;
+        let mut first_batch = None;
+        for _ in 0..accum {
+            let batch = batches.next().context("loader ended early")??;
+            self.samples_seen += (batch.clip_index.len() * self.world) as u64;
+            let l = amp::autocast(recipe.run.precision, self.device, || self.objective.loss(&batch, &ctx))?;
+            let total = l.total.double_value(&[]);
+            if !l.terms.values().all(|v| v.is_finite()) || !total.is_finite() {
+                bail!("non-finite loss at step {step}: {:?}; last good checkpoint: {}", l.terms, self.last_good_name());
+            }
+            let loss_scale = self.scaler.as_ref().map_or(1.0, |s| s.scale);
+            (l.total * (loss_scale / accum as f64)).backward();
+            loss += total / accum as f64;
+            for (k, v) in l.terms {
+                *terms.entry(k).or_default() += v / accum as f64;
+            }
+            first_batch.get_or_insert(batch);
+        }
+        if let Some(g) = &self.group {
+            let grads: Vec<tch::Tensor> = self.optimizer.params.iter().map(|p| p.tensor.grad()).filter(|g| g.defined()).collect();
+            g.average_gradients(&grads, GRADIENT_BUCKET_BYTES)?;
+            let mean_loss = tch::Tensor::from_slice(&[loss as f32]);
+            g.all_reduce_sum(std::slice::from_ref(&mean_loss))?;
+            loss = mean_loss.double_value(&[0]) / self.world as f64;
+        }
+        // fp16: unscale; a step with overflowed gradients is skipped (the schedules still advance).
+        let finite = match &self.scaler {
+            Some(s) => s.unscale(&self.optimizer.params.iter().map(|p| p.tensor.grad()).collect::<Vec<_>>()),
+            None => true,
+        };
+        self.objective.before_step(&ctx);
+        let grad_norm = self.optimizer.clip_gradients(recipe.optim.clip_grad, recipe.optim.clip_grad_global);
+        if self.scaler.is_none() && !grad_norm.is_finite() {
+            bail!("non-finite gradients at step {step} (the loss, {loss}, was finite); last good checkpoint: {}", self.last_good_name());
+        }
+        if finite {
+            self.optimizer.step(lr, weight_decay);
+        }
+        if let Some(s) = self.scaler.as_mut() {
+            s.update(finite);
+        }
+        // The cross-rank reduction objectives use (none in a single process).
+        let reduce: &dyn objectives::Reduce = match &self.group {
+            Some(g) => g,
+            None => &NoReduce,
+        };
+        self.objective.after_step(&ctx, reduce)?;
+        if let Some(g) = &self.group {
+            g.broadcast(&batch_norm_buffers(&*self.objective), 0)?;
+        }
+        self.step += 1;
+        self.last_loss = loss;
+        Ok(StepOutcome { loss, terms, grad_norm, lr, weight_decay, seconds: started.elapsed().as_secs_f64(), first_batch })
+    }
+
+    /// The step's scalars (every `log.every_steps` and at the last step) and crops (every `log.images_every_steps`), on rank 0.
+    fn log(&mut self, outcome: &StepOutcome, timing: &Timing) -> Result<()> {
+        let (step, recipe) = (self.step, self.recipe);
+        let Some(log) = self.log.as_mut() else { return Ok(()) };
+        if step % recipe.log.every_steps == 0 || step == self.total_steps {
+            let elapsed = timing.started.elapsed().as_secs_f64().max(1e-9);
+            let mut values = outcome.terms.clone();
+            values.insert("loss".into(), outcome.loss);
+            values.insert("lr".into(), outcome.lr);
+            values.insert("weight_decay".into(), outcome.weight_decay);
+            values.insert("grad_norm".into(), outcome.grad_norm);
+            values.insert("step_seconds".into(), outcome.seconds);
+            values.insert("samples_per_sec".into(), ((step - timing.step) as usize * self.total_batch) as f64 / elapsed);
+            values.insert("loader_wait_fraction".into(), (self.loader.stats.wait() - timing.loader_wait).as_secs_f64() / elapsed);
+            let ctx = StepContext { step: step - 1, total_steps: self.total_steps, steps_per_epoch: self.steps_per_epoch };
+            values.extend(self.objective.scalars(&ctx));
+            log.scalars(step, &values)?;
+        }
+        if recipe.log.images_every_steps > 0 && (step == 1 || step % recipe.log.images_every_steps == 0) {
+            if let Some(batch) = &outcome.first_batch {
+                log_crops(log, step, batch)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Saves the weights and every `Stateful` part at the current step, keeping the newest `checkpoint.keep_last`.
+    fn checkpoint(&self) -> Result<PathBuf> {
         let meta = CheckpointMeta {
-            step,
-            loss,
-            samples_seen,
-            objective: objective.name().to_owned(),
-            run_name: recipe.run.name.clone(),
+            step: self.step,
+            loss: self.last_loss,
+            samples_seen: self.samples_seen,
+            objective: self.objective.name().to_owned(),
+            run_name: self.recipe.run.name.clone(),
             files: Default::default(),
         };
-        let mut state = optimizer.state();
-        state.extend(objective.state());
-        state.extend(scaler.as_ref().map(|s| (AMP_SCALER.to_owned(), s.state())));
-        let path = checkpoint::save(&ckpt_root, &meta, checkpoint::store_tensors(&objective.stores()), state)?;
-        checkpoint::prune(&ckpt_root, recipe.checkpoint.keep_last)?;
+        let parts: [&dyn Stateful; 3] = [&self.optimizer, &self.objective, &self.scaler];
+        let state = parts.iter().flat_map(|part| part.state()).collect();
+        let root = self.dir.checkpoints();
+        let path = checkpoint::save(&root, &meta, checkpoint::store_tensors(&self.objective.stores()), state)?;
+        checkpoint::prune(&root, self.recipe.checkpoint.keep_last)?;
         Ok(path)
-    };
+    }
 
-    'epochs: while step < total_steps {
-        let epoch = step / steps_per_epoch;
-        let start_micro = ((step % steps_per_epoch) as usize) * accum;
-        let mut batches = loader.epoch(epoch, start_micro);
-        while step < total_steps && step / steps_per_epoch == epoch {
-            let ctx = StepContext { step, total_steps, steps_per_epoch };
-            tch::manual_seed(step_seed(recipe.run.seed, step));
-            let (lr, wd) = (schedules.lr_at(step), schedules.weight_decay_at(step));
-            let step_start = Instant::now();
-            optimizer.zero_grad();
-            let mut terms: BTreeMap<String, f64> = BTreeMap::new();
-            let mut loss = 0.0;
-            let mut first_batch = None;
-            for _ in 0..accum {
-                let batch = batches.next().context("loader ended early")??;
-                samples_seen += (batch.clip_index.len() * world) as u64;
-                let l = amp::autocast(precision, device, || objective.loss(&batch, &ctx))?;
-                let total = l.total.double_value(&[]);
-                if !l.terms.values().all(|v| v.is_finite()) || !total.is_finite() {
-                    bail!(
-                        "non-finite loss at step {step}: {:?}; last good checkpoint: {}",
-                        l.terms,
-                        last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into())
-                    );
-                }
-                let loss_scale = scaler.as_ref().map_or(1.0, |s| s.scale);
-                (l.total * (loss_scale / accum as f64)).backward();
-                loss += total / accum as f64;
-                for (k, v) in l.terms {
-                    *terms.entry(k).or_default() += v / accum as f64;
-                }
-                first_batch.get_or_insert(batch);
-            }
-            if let Some(g) = &group {
-                let grads: Vec<tch::Tensor> = optimizer.params.iter().map(|p| p.tensor.grad()).filter(|g| g.defined()).collect();
-                g.average_gradients(&grads, GRADIENT_BUCKET_BYTES)?;
-                let mean_loss = tch::Tensor::from_slice(&[loss as f32]);
-                g.all_reduce_sum(std::slice::from_ref(&mean_loss))?;
-                loss = mean_loss.double_value(&[0]) / world as f64;
-            }
-            // fp16: unscale; a step with overflowed gradients is skipped (the schedules still advance).
-            let finite = match &scaler {
-                Some(s) => s.unscale(&optimizer.params.iter().map(|p| p.tensor.grad()).collect::<Vec<_>>()),
-                None => true,
-            };
-            objective.before_step(&ctx);
-            let grad_norm = optimizer.grad_norm();
-            if scaler.is_none() && !grad_norm.is_finite() {
-                bail!(
-                    "non-finite gradients at step {step} (the loss, {loss}, was finite); last good checkpoint: {}",
-                    last_good.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into())
-                );
-            }
-            if recipe.optim.clip_grad > 0.0 {
-                optimizer.clip_per_tensor(recipe.optim.clip_grad);
-            }
-            if recipe.optim.clip_grad_global > 0.0 {
-                optimizer.clip_global(recipe.optim.clip_grad_global);
-            }
-            if finite {
-                optimizer.step(lr, wd);
-            }
-            if let Some(s) = scaler.as_mut() {
-                s.update(finite);
-            }
-            objective.after_step(&ctx, reduce)?;
-            if let Some(g) = &group {
-                g.broadcast(&batch_norm_buffers(&*objective), 0)?;
-            }
-            step += 1;
-            last_loss = loss;
-            losses.push((step, loss));
-            bar.set_position(step);
-            bar.set_message(format!("loss {loss:.4}"));
-
-            if let (Some(log), true) = (log.as_mut(), step % recipe.log.every_steps == 0 || step == total_steps) {
-                let elapsed = started.elapsed().as_secs_f64().max(1e-9);
-                let mut values = terms.clone();
-                values.insert("loss".into(), loss);
-                values.insert("lr".into(), lr);
-                values.insert("weight_decay".into(), wd);
-                values.insert("grad_norm".into(), grad_norm);
-                values.insert("step_seconds".into(), step_start.elapsed().as_secs_f64());
-                values.insert("samples_per_sec".into(), ((step - steps_at_start) as usize * total_batch) as f64 / elapsed);
-                values.insert("loader_wait_fraction".into(), (loader.stats.wait() - wait_at_start).as_secs_f64() / elapsed);
-                values.extend(objective.scalars(&ctx));
-                log.scalars(step, &values)?;
-            }
-            if recipe.log.images_every_steps > 0 && (step == 1 || step % recipe.log.images_every_steps == 0) {
-                if let (Some(log), Some(batch)) = (log.as_mut(), &first_batch) {
-                    log_crops(log, step, batch)?;
-                }
-            }
-            if is_main && step % recipe.checkpoint.every_steps == 0 && step < total_steps {
-                last_good = Some(save(&*objective, &optimizer, &scaler, step, loss, samples_seen)?);
-            }
-            let mut stop = INTERRUPTED.load(Ordering::SeqCst) || opts.stop_after.is_some_and(|n| step - steps_at_start >= n);
-            if let Some(g) = &group {
-                stop = g.any(stop)?;
-            }
-            if stop {
-                interrupted = true;
-                break 'epochs;
-            }
+    /// SIGINT/SIGTERM, or `stop_after` steps in this process; agreed across ranks.
+    fn stop_requested(&self, steps_at_start: u64) -> Result<bool> {
+        let stop = INTERRUPTED.load(Ordering::SeqCst) || self.opts.stop_after.is_some_and(|n| self.step - steps_at_start >= n);
+        match &self.group {
+            Some(g) => g.any(stop),
+            None => Ok(stop),
         }
     }
-    bar.finish_and_clear();
-    let final_checkpoint = if already_finished {
-        last_good.clone()
-    } else if is_main && (interrupted || step == total_steps) {
-        let path = save(&*objective, &optimizer, &scaler, step, last_loss, samples_seen)?;
-        if !interrupted {
-            let name = path.file_name().expect("named").to_string_lossy().to_string();
-            checkpoint::set_pointer(&ckpt_root, "final", &name, step)?;
+
+    /// Steps until the last one or a stop, then the final (or interrupted) checkpoint.
+    pub fn run(mut self) -> Result<TrainSummary> {
+        install_interrupt_handler();
+        let bar = if self.opts.progress && self.is_main() { ProgressBar::new(self.total_steps) } else { ProgressBar::hidden() };
+        bar.set_style(ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"));
+        bar.set_position(self.step);
+        let timing = Timing { started: Instant::now(), loader_wait: self.loader.stats.wait(), step: self.step };
+        // A resumed run that had already finished trains nothing and keeps its final checkpoint as it is.
+        let already_finished = self.opts.resume.is_some() && self.step >= self.total_steps;
+        if already_finished && self.is_main() {
+            eprintln!("the run already finished at step {} of {}: nothing to train, the final checkpoint is kept as it is", self.step, self.total_steps);
         }
-        Some(path)
-    } else {
-        None
-    };
-    let elapsed = started.elapsed().as_secs_f64().max(1e-9);
-    Ok(TrainSummary {
-        run_dir: dir,
-        rank,
-        steps: step,
-        final_checkpoint,
-        interrupted,
-        losses,
-        samples_per_sec: ((step - steps_at_start) as usize * total_batch) as f64 / elapsed,
-        loader_wait_fraction: (loader.stats.wait() - wait_at_start).as_secs_f64() / elapsed,
-        skipped_clips: loader.stats.skipped.load(Ordering::Relaxed),
-        skipped_examples: loader.stats.skipped_names.lock().map(|n| n.iter().take(5).cloned().collect()).unwrap_or_default(),
-    })
+        let (mut losses, mut interrupted) = (Vec::new(), false);
+        'epochs: while self.step < self.total_steps {
+            let epoch = self.step / self.steps_per_epoch;
+            let start_micro = ((self.step % self.steps_per_epoch) as usize) * self.recipe.optim.accum_steps;
+            let mut batches = self.loader.epoch(epoch, start_micro);
+            while self.step < self.total_steps && self.step / self.steps_per_epoch == epoch {
+                let outcome = self.step(&mut batches)?;
+                losses.push((self.step, outcome.loss));
+                bar.set_position(self.step);
+                bar.set_message(format!("loss {:.4}", outcome.loss));
+                self.log(&outcome, &timing)?;
+                if self.is_main() && self.step % self.recipe.checkpoint.every_steps == 0 && self.step < self.total_steps {
+                    self.last_good = Some(self.checkpoint()?);
+                }
+                if self.stop_requested(timing.step)? {
+                    interrupted = true;
+                    break 'epochs;
+                }
+            }
+        }
+        bar.finish_and_clear();
+        let final_checkpoint = if already_finished {
+            self.last_good.clone()
+        } else if self.is_main() && (interrupted || self.step == self.total_steps) {
+            let path = self.checkpoint()?;
+            if !interrupted {
+                let name = path.file_name().expect("named").to_string_lossy().to_string();
+                checkpoint::set_pointer(&self.dir.checkpoints(), "final", &name, self.step)?;
+            }
+            Some(path)
+        } else {
+            None
+        };
+        let elapsed = timing.started.elapsed().as_secs_f64().max(1e-9);
+        let stats = &self.loader.stats;
+        Ok(TrainSummary {
+            run_dir: self.dir.path().to_owned(),
+            rank: self.rank,
+            steps: self.step,
+            final_checkpoint,
+            interrupted,
+            losses,
+            samples_per_sec: ((self.step - timing.step) as usize * self.total_batch) as f64 / elapsed,
+            loader_wait_fraction: (stats.wait() - timing.loader_wait).as_secs_f64() / elapsed,
+            skipped_clips: stats.skipped.load(Ordering::Relaxed),
+            skipped_examples: stats.skipped_names.lock().map(|n| n.iter().take(5).cloned().collect()).unwrap_or_default(),
+        })
+    }
 }
 
 /// Gradients are all-reduced in buckets of about this size (as DDP's 25 MB).
@@ -412,7 +523,7 @@ fn log_crops(log: &mut log::RunLog, step: u64, batch: &crate::data::loader::Batc
 
 /// Reads a run's JSONL log: (step, values) per line.
 pub fn read_log(run_dir: &Path) -> Result<Vec<(u64, BTreeMap<String, f64>)>> {
-    let text = std::fs::read_to_string(run_dir.join("log.jsonl"))?;
+    let text = std::fs::read_to_string(RunDir::new(run_dir).log())?;
     text.lines()
         .map(|l| {
             let mut m: BTreeMap<String, f64> = serde_json::from_str(l)?;
@@ -420,4 +531,23 @@ pub fn read_log(run_dir: &Path) -> Result<Vec<(u64, BTreeMap<String, f64>)>> {
             Ok((step, m))
         })
         .collect()
+}
+
+/// `egossl train`: trains and prints what the run did and where its files are.
+pub fn train_and_report(recipe: &Recipe, opts: TrainOptions) -> Result<TrainSummary> {
+    let s = train(recipe, &opts)?;
+    if s.rank != 0 {
+        return Ok(s);
+    }
+    let state = if s.interrupted { "interrupted" } else { "finished" };
+    println!("training {state} at step {} ({:.1} samples/s, loader wait {:.0}% of wall time)", s.steps, s.samples_per_sec, 100.0 * s.loader_wait_fraction);
+    if s.skipped_clips > 0 {
+        println!("skipped {} clips that failed to decode, e.g.:\n{}", s.skipped_clips, s.skipped_examples.iter().map(|l| format!("  {l}")).collect::<Vec<_>>().join("\n"));
+    }
+    if let Some(c) = &s.final_checkpoint {
+        println!("checkpoint: {}", c.display());
+    }
+    let dir = RunDir::new(&s.run_dir);
+    println!("logs: {}; TensorBoard: tensorboard --logdir {}", dir.log().display(), dir.tensorboard().display());
+    Ok(s)
 }

@@ -84,40 +84,41 @@ impl AdamW {
         self.params.iter().map(|p| (p, p.tensor.grad())).filter(|(_, g)| g.defined())
     }
 
-    /// Global L2 norm of all gradients.
-    pub fn grad_norm(&self) -> f64 {
-        let sq: f64 = self.grads().map(|(_, g)| g.square().sum(Kind::Double).double_value(&[])).sum();
-        sq.sqrt()
-    }
-
-    /// DINO's clipping: each tensor's gradient scaled to norm <= max on its own.
-    pub fn clip_per_tensor(&self, max: f64) {
+    /// The global L2 norm of all gradients before clipping, then DINO's
+    /// per-tensor clipping (each gradient scaled to norm <= `per_tensor` on
+    /// its own; 0: off) and global clipping (all scaled together to norm <=
+    /// `global`, measured after the per-tensor clip; 0: off). Every norm and
+    /// coefficient stays on the device: one host read per step (the returned
+    /// norm), not one per parameter tensor.
+    pub fn clip_gradients(&self, per_tensor: f64, global: f64) -> f64 {
+        let grads: Vec<Tensor> = self.grads().map(|(_, g)| g).collect();
+        if grads.is_empty() {
+            return 0.0;
+        }
+        let squares = |gs: &[Tensor]| Tensor::stack(&gs.iter().map(|g| g.square().sum(Kind::Double)).collect::<Vec<_>>(), 0);
+        let total = squares(&grads).sum(Kind::Double).sqrt();
         tch::no_grad(|| {
-            for (_, mut g) in self.grads() {
-                let norm = g.norm().double_value(&[]);
-                let coef = max / (norm + 1e-6);
-                if coef < 1.0 {
-                    let _ = g.g_mul_scalar_(coef);
+            if per_tensor > 0.0 {
+                let norms = Tensor::stack(&grads.iter().map(|g| g.norm().to_kind(Kind::Double)).collect::<Vec<_>>(), 0);
+                let coef = (per_tensor / (norms + 1e-6)).clamp_max(1.0);
+                for (i, g) in grads.iter().enumerate() {
+                    let _ = g.shallow_clone().g_mul_(&coef.get(i as i64));
+                }
+            }
+            if global > 0.0 {
+                let coef = (global / (squares(&grads).sum(Kind::Double).sqrt() + 1e-6)).clamp_max(1.0);
+                for g in &grads {
+                    let _ = g.shallow_clone().g_mul_(&coef);
                 }
             }
         });
+        total.double_value(&[])
     }
+}
 
-    /// All gradients scaled together so their global norm is <= max.
-    pub fn clip_global(&self, max: f64) {
-        let norm = self.grad_norm();
-        let coef = max / (norm + 1e-6);
-        if coef < 1.0 {
-            tch::no_grad(|| {
-                for (_, mut g) in self.grads() {
-                    let _ = g.g_mul_scalar_(coef);
-                }
-            });
-        }
-    }
-
+impl super::Stateful for AdamW {
     /// Moments and step count, for checkpoints.
-    pub fn state(&self) -> Vec<(String, Tensor)> {
+    fn state(&self) -> Vec<(String, Tensor)> {
         let mut out = vec![("adamw.steps".to_owned(), Tensor::from(self.steps))];
         for p in &self.params {
             out.push((format!("adamw.m.{}", p.name), p.m.shallow_clone()));
@@ -126,7 +127,7 @@ impl AdamW {
         out
     }
 
-    pub fn load_state(&mut self, state: &BTreeMap<String, Tensor>) -> Result<()> {
+    fn load_state(&mut self, state: &BTreeMap<String, Tensor>) -> Result<()> {
         let get = |k: &str| state.get(k).ok_or_else(|| anyhow!("checkpoint lacks optimiser state `{k}`"));
         self.steps = get("adamw.steps")?.int64_value(&[]);
         tch::no_grad(|| -> Result<()> {

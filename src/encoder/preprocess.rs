@@ -1,0 +1,35 @@
+//! Eval preprocessing, the one path from frames to an encoder's input:
+//! resize the short side to size x 256 / 224, centre-crop size x size,
+//! ImageNet-normalise (R3M's eval transform at any size).
+
+use image::imageops::{self, FilterType};
+use tch::Tensor;
+
+use crate::data::augment::normalise_into;
+
+/// Resize so the short side is size * 256 / 224, centre-crop size (the R3M
+/// eval protocol at any size), normalise: [3, size, size] floats.
+pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
+    let crop = eval_crop(img, size);
+    let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
+    let mut out = Vec::with_capacity(pixels.len());
+    normalise_into(&pixels, &mut out);
+    out
+}
+
+/// The geometric part of eval preprocessing: resize the short side to
+/// size * 256 / 224, centre-crop size x size.
+pub fn eval_crop(img: &image::RgbImage, size: u32) -> image::RgbImage {
+    let short = (size as f32 * 256.0 / 224.0).round() as u32;
+    let (w, h) = img.dimensions();
+    let scale = short as f32 / w.min(h) as f32;
+    let (rw, rh) = (((w as f32 * scale).round() as u32).max(size), ((h as f32 * scale).round() as u32).max(size));
+    let resized = imageops::resize(img, rw, rh, FilterType::CatmullRom);
+    imageops::crop_imm(&resized, (rw - size) / 2, (rh - size) / 2, size, size).to_image()
+}
+
+/// Frames preprocessed at `size`: [N, 3, size, size] floats on the CPU.
+pub fn batch(images: &[image::RgbImage], size: u32) -> Tensor {
+    let inputs: Vec<f32> = images.iter().flat_map(|img| eval_preprocess(img, size)).collect();
+    Tensor::from_slice(&inputs).view([images.len() as i64, 3, size as i64, size as i64])
+}

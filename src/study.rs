@@ -342,7 +342,11 @@ impl Study {
                 loaded.push((enc.name.clone(), Representation::Encoder(Encoder::random_like(&Encoder::load(&path, device, Network::Teacher, None)?, 0)?)));
                 continue;
             }
-            if let Some(c) = enc.kind().ok().and_then(|k| if let Kind::Control(c) = k { c.fixed() } else { None }) {
+            let fixed_control = match enc.kind() {
+                Ok(Kind::Control(c)) => c.fixed(),
+                _ => None,
+            };
+            if let Some(c) = fixed_control {
                 loaded.push((enc.name.clone(), Representation::Control(c)));
                 continue;
             }

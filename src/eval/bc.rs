@@ -60,8 +60,10 @@ pub enum ControlName {
 impl ControlName {
     pub fn name(self) -> &'static str {
         match self {
+            ControlName::State => "state",
+            ControlName::Blind => "blind",
+            ControlName::Pixels => "pixels",
             ControlName::Privileged => "privileged",
-            fixed => fixed.fixed().map_or("", Control::name),
         }
     }
 

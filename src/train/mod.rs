@@ -173,6 +173,8 @@ pub struct Trainer<'a> {
 
 /// What one optimiser step did.
 struct StepOutcome {
+    /// Where training was during the step.
+    ctx: StepContext,
     loss: f64,
     terms: BTreeMap<String, f64>,
     grad_norm: f64,
@@ -370,7 +372,7 @@ impl<'a> Trainer<'a> {
         }
         self.step += 1;
         self.last_loss = loss;
-        Ok(StepOutcome { loss, terms, grad_norm, lr, weight_decay, seconds: started.elapsed().as_secs_f64(), first_batch })
+        Ok(StepOutcome { ctx, loss, terms, grad_norm, lr, weight_decay, seconds: started.elapsed().as_secs_f64(), first_batch })
     }
 
     /// The step's scalars (every `log.every_steps` and at the last step) and crops (every `log.images_every_steps`), on rank 0.
@@ -387,8 +389,7 @@ impl<'a> Trainer<'a> {
             values.insert("step_seconds".into(), outcome.seconds);
             values.insert("samples_per_sec".into(), ((step - timing.step) as usize * self.total_batch) as f64 / elapsed);
             values.insert("loader_wait_fraction".into(), (self.loader.stats.wait() - timing.loader_wait).as_secs_f64() / elapsed);
-            let ctx = StepContext { step: step - 1, total_steps: self.total_steps, steps_per_epoch: self.steps_per_epoch };
-            values.extend(self.objective.scalars(&ctx));
+            values.extend(self.objective.scalars(&outcome.ctx));
             log.scalars(step, &values)?;
         }
         if recipe.log.images_every_steps > 0 && (step == 1 || step % recipe.log.images_every_steps == 0) {

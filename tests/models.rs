@@ -314,11 +314,11 @@ fn per_tensor_clipping_clips_each_tensor_on_its_own() {
     ((&a * Tensor::from_slice(&[6.0f32, 8.0])).sum(Kind::Float) + (&b * Tensor::from_slice(&[0.6f32, 0.8])).sum(Kind::Float)).backward();
     let opt = AdamW::new(&vs, [0.9, 0.999]);
     // The returned norm is taken before clipping: sqrt(6^2 + 8^2 + 0.6^2 + 0.8^2) = sqrt(101).
-    assert!((opt.clip_gradients(3.0, 0.0) - (100.0f64 + 1.0).sqrt()).abs() < 1e-5);
+    assert!((opt.clip_gradients(3.0, 0.0).double_value(&[]) - (100.0f64 + 1.0).sqrt()).abs() < 1e-5);
     assert!((a.grad().norm().double_value(&[]) - 3.0).abs() < 1e-4);
     assert!((b.grad().norm().double_value(&[]) - 1.0).abs() < 1e-6, "a small gradient is left alone");
     // Global clipping after it: norms 3 and 1 -> sqrt(10), scaled together to 2.
-    assert!((opt.clip_gradients(0.0, 2.0) - 10.0f64.sqrt()).abs() < 1e-4);
+    assert!((opt.clip_gradients(0.0, 2.0).double_value(&[]) - 10.0f64.sqrt()).abs() < 1e-4);
     let (na, nb) = (a.grad().norm().double_value(&[]), b.grad().norm().double_value(&[]));
     assert!(((na * na + nb * nb).sqrt() - 2.0).abs() < 1e-4 && (na / nb - 3.0).abs() < 1e-3, "{na} {nb}");
 }

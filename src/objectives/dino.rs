@@ -17,7 +17,7 @@ use tch::{Device, Kind, Tensor};
 
 use serde::{Deserialize, Serialize};
 
-use super::{require, Losses, Network, Objective, ObjectiveRecipe, Reduce, StepContext};
+use super::{require, term, Losses, Network, Objective, ObjectiveRecipe, Reduce, StepContext};
 use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::heads::DinoHead;
@@ -180,11 +180,11 @@ pub fn koleo_loss(x: &Tensor) -> Tensor {
 /// teacher's sharpened distributions, and the entropy of their batch mean.
 /// Uniform collapse: both near ln K. One-dimension collapse: both near 0.
 /// Healthy: the first well below the second.
-pub fn teacher_entropies(teacher: &Tensor, center: &Tensor, teacher_temp: f64) -> (f64, f64) {
+pub fn teacher_entropies(teacher: &Tensor, center: &Tensor, teacher_temp: f64) -> (Tensor, Tensor) {
     let q = ((teacher - center) / teacher_temp).softmax(-1, Kind::Float);
     let entropy = |p: &Tensor| -(p * p.clamp_min(1e-12).log()).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
-    let per_sample = entropy(&q).mean(Kind::Float).double_value(&[]);
-    let of_mean = entropy(&q.mean_dim([0i64].as_slice(), false, Kind::Float)).double_value(&[]);
+    let per_sample = entropy(&q).mean(Kind::Float);
+    let of_mean = entropy(&q.mean_dim([0i64].as_slice(), false, Kind::Float));
     (per_sample, of_mean)
 }
 
@@ -303,16 +303,16 @@ impl Objective for Dino {
         let (entropy, mean_entropy) = teacher_entropies(&teacher_out, &self.center, tau_t);
         self.pending_teacher_out.push(teacher_out);
         let mut terms = BTreeMap::new();
-        terms.insert("dino".to_owned(), loss.double_value(&[]));
+        terms.insert("dino".to_owned(), term(&loss));
         if self.cfg.koleo_weight > 0.0 {
             // DINOv2: on the student's backbone embeddings, per global crop.
             let per_crop: Vec<Tensor> = student_emb.narrow(0, 0, 2 * crops[0].size()[0]).chunk(2, 0).iter().map(koleo_loss).collect();
             let koleo = Tensor::stack(&per_crop, 0).mean(Kind::Float);
-            terms.insert("koleo".to_owned(), koleo.double_value(&[]));
+            terms.insert("koleo".to_owned(), term(&koleo));
             loss = loss + koleo * self.cfg.koleo_weight;
         }
-        terms.insert("teacher_entropy".to_owned(), entropy);
-        terms.insert("teacher_mean_entropy".to_owned(), mean_entropy);
+        terms.insert("teacher_entropy".to_owned(), term(&entropy));
+        terms.insert("teacher_mean_entropy".to_owned(), term(&mean_entropy));
         Ok(Losses { total: loss, terms })
     }
 

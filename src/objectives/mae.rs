@@ -23,7 +23,7 @@ use tch::{Device, Kind, Tensor};
 
 use serde::{Deserialize, Serialize};
 
-use super::{require, Losses, Network, Objective, ObjectiveRecipe, StepContext};
+use super::{require, term, Losses, Network, Objective, ObjectiveRecipe, StepContext};
 use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::vit::{layer_norm, sincos_2d, Block};
@@ -288,7 +288,7 @@ impl Objective for Mae {
         let noise = Tensor::rand([b, grid * grid], (Kind::Float, device));
         let out = self.forward(&images, &noise, true);
         let loss = mae_loss(&out.pred, &out.target, &out.mask);
-        let terms = BTreeMap::from([("mae".to_owned(), loss.double_value(&[]))]);
+        let terms = BTreeMap::from([("mae".to_owned(), term(&loss))]);
         Ok(Losses { total: loss, terms })
     }
 }

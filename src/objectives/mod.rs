@@ -42,10 +42,17 @@ impl StepContext {
 }
 
 /// A batch's losses: the scalar to minimise, and every term by name
-/// (unweighted loss terms and monitors such as entropies; logged, not summed).
+/// (unweighted loss terms and monitors such as entropies; logged, not
+/// summed). Terms stay on the device as 0-d tensors: the trainer reads them
+/// with the loss and the gradient norm in one host transfer per step.
 pub struct Losses {
     pub total: Tensor,
-    pub terms: BTreeMap<String, f64>,
+    pub terms: BTreeMap<String, Tensor>,
+}
+
+/// A loss term as `Losses` holds it: detached, 0-d, f32.
+pub fn term(t: &Tensor) -> Tensor {
+    t.detach().to_kind(tch::Kind::Float).reshape([] as [i64; 0])
 }
 
 /// Cross-rank reduction an objective may need (DINO's centre). The trainer

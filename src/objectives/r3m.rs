@@ -32,7 +32,7 @@ use tch::{Device, Kind, Tensor};
 
 use serde::{Deserialize, Serialize};
 
-use super::{require, Losses, Network, Objective, ObjectiveRecipe, StepContext};
+use super::{require, term, Losses, Network, Objective, ObjectiveRecipe, StepContext};
 use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::text::{self, SentenceEncoder};
@@ -249,19 +249,19 @@ impl Objective for R3m {
         let mut total = Tensor::zeros([], (Kind::Float, device));
         if c.tcn_weight > 0.0 {
             let tcn = tcn_loss(&z, c.negatives);
-            terms.insert("tcn".to_owned(), tcn.double_value(&[]));
+            terms.insert("tcn".to_owned(), term(&tcn));
             total += tcn * c.tcn_weight;
         }
         if let Some(encoder) = self.sentences.as_mut() {
             let l = encoder.embed(&batch.captions)?.to_device(device);
             let valid: Vec<f32> = batch.captions.iter().map(|s| (!s.trim().is_empty()) as u8 as f32).collect();
             let lang = language_loss(&self.reward, &z, &l, &Tensor::from_slice(&valid).to_device(device), c.negatives);
-            terms.insert("lang".to_owned(), lang.double_value(&[]));
+            terms.insert("lang".to_owned(), term(&lang));
             total += lang * c.lang_weight;
         }
         let (l1, l2) = sparsity(&z);
-        terms.insert("l1".to_owned(), l1.double_value(&[]));
-        terms.insert("l2".to_owned(), l2.double_value(&[]));
+        terms.insert("l1".to_owned(), term(&l1));
+        terms.insert("l2".to_owned(), term(&l2));
         total += l1 * c.l1_weight + l2 * c.l2_weight;
         Ok(Losses { total, terms })
     }

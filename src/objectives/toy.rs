@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, VarStore};
 use tch::{Device, Kind};
 
-use super::{require, Losses, Network, Objective, ObjectiveRecipe, StepContext};
+use super::{require, term, Losses, Network, Objective, ObjectiveRecipe, StepContext};
 use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::{Backbone, ModelConfig};
@@ -76,7 +76,7 @@ impl Objective for Toy {
         let colour = images.mean_dim([2i64, 3].as_slice(), false, Kind::Float);
         let predicted = self.head.forward(&self.encoder.forward(&images, true));
         let loss = (predicted - colour).square().mean(Kind::Float);
-        Ok(Losses { terms: BTreeMap::from([("colour".to_owned(), loss.double_value(&[]))]), total: loss })
+        Ok(Losses { terms: BTreeMap::from([("colour".to_owned(), term(&loss))]), total: loss })
     }
 }
 

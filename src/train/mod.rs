@@ -30,7 +30,7 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::config::Recipe;
-use crate::data::loader::{open_source, Loader, LoaderConfig};
+use crate::data::loader::{open_source, Batch, Loader, LoaderConfig};
 use crate::data::augment::denormalise;
 use crate::objectives::{self, NoReduce, Objective, StepContext};
 use checkpoint::CheckpointMeta;
@@ -152,11 +152,8 @@ pub struct Trainer<'a> {
     dir: RunDir,
     rank: usize,
     world: usize,
-    device: tch::Device,
     group: Option<dist::ProcessGroup>,
-    objective: Box<dyn Objective>,
-    optimizer: AdamW,
-    scaler: Option<amp::LossScaler>,
+    parts: StepParts,
     loader: Loader,
     schedules: Schedules,
     steps_per_epoch: u64,
@@ -172,7 +169,7 @@ pub struct Trainer<'a> {
 }
 
 /// What one optimiser step did.
-struct StepOutcome {
+pub struct StepOutcome {
     /// Where training was during the step.
     ctx: StepContext,
     loss: f64,
@@ -183,6 +180,8 @@ struct StepOutcome {
     seconds: f64,
     /// The step's first micro-batch, for the image log.
     first_batch: Option<crate::data::loader::Batch>,
+    /// Items in this process's micro-batches.
+    items: usize,
 }
 
 /// Where this process's share of the run started, for rates.
@@ -205,7 +204,7 @@ impl<'a> Trainer<'a> {
         }
         let group = group.map(|(g, _)| g);
         tch::manual_seed(recipe.run.seed as i64);
-        let objective = recipe.objective.recipe().build(&recipe.model, device)?;
+        let parts = StepParts::new(recipe, device)?;
         let dir = RunDir::of(recipe);
         if rank == 0 {
             if opts.resume.is_none() {
@@ -244,19 +243,14 @@ impl<'a> Trainer<'a> {
             weight_decay_end: recipe.optim.weight_decay_end,
             constant: recipe.optim.schedule == crate::config::Schedule::Constant,
         };
-        let optimizer = AdamW::new(objective.trainable(), recipe.optim.betas);
-        let scaler = recipe.run.precision.scales_loss_on(device).then(amp::LossScaler::default);
         let mut trainer = Self {
             recipe,
             opts,
             dir,
             rank,
             world,
-            device,
             group,
-            objective,
-            optimizer,
-            scaler,
+            parts,
             loader,
             schedules,
             steps_per_epoch,
@@ -273,8 +267,8 @@ impl<'a> Trainer<'a> {
         }
         if let Some(g) = &trainer.group {
             // Every rank starts from rank 0's weights and objective state.
-            let mut shared: Vec<tch::Tensor> = checkpoint::store_tensors(&trainer.objective.stores()).into_iter().map(|(_, t)| t).collect();
-            shared.extend(Stateful::state(&trainer.objective).into_iter().map(|(_, t)| t));
+            let mut shared: Vec<tch::Tensor> = checkpoint::store_tensors(&trainer.parts.objective.stores()).into_iter().map(|(_, t)| t).collect();
+            shared.extend(Stateful::state(&trainer.parts.objective).into_iter().map(|(_, t)| t));
             g.broadcast(&shared, 0)?;
         }
         if trainer.is_main() {
@@ -293,8 +287,9 @@ impl<'a> Trainer<'a> {
             checkpoint::recover(&RunDir::new(resume).checkpoints())?;
         }
         let ckpt = checkpoint::load(&checkpoint::resolve(resume)?)?;
-        checkpoint::restore_stores(&self.objective.stores(), &ckpt.weights)?;
-        let parts: [&mut dyn Stateful; 3] = [&mut self.optimizer, &mut self.objective, &mut self.scaler];
+        let p = &mut self.parts;
+        checkpoint::restore_stores(&p.objective.stores(), &ckpt.weights)?;
+        let parts: [&mut dyn Stateful; 3] = [&mut p.optimizer, &mut p.objective, &mut p.scaler];
         for part in parts {
             part.load_state(&ckpt.state)?;
         }
@@ -312,67 +307,18 @@ impl<'a> Trainer<'a> {
 
     /// One optimiser step on `accum_steps` micro-batches from `batches`.
     fn step(&mut self, batches: &mut crate::data::loader::EpochIter) -> Result<StepOutcome> {
-        let recipe = self.recipe;
-        let (step, accum) = (self.step, recipe.optim.accum_steps);
+        let step = self.step;
         let ctx = StepContext { step, total_steps: self.total_steps, steps_per_epoch: self.steps_per_epoch };
-        tch::manual_seed(step_seed(recipe.run.seed, step));
+        tch::manual_seed(step_seed(self.recipe.run.seed, step));
         let (lr, weight_decay) = (self.schedules.lr_at(step), self.schedules.weight_decay_at(step));
-        let started = Instant::now();
-        self.optimizer.zero_grad();
-        let mut terms: BTreeMap<String, f64> = BTreeMap::new();
-        let mut loss = 0.0;
-        let mut first_batch = None;
-        for _ in 0..accum {
-            let batch = batches.next().context("loader ended early")??;
-            self.samples_seen += (batch.clip_index.len() * self.world) as u64;
-            let l = amp::autocast(recipe.run.precision, self.device, || self.objective.loss(&batch, &ctx))?;
-            let total = l.total.double_value(&[]);
-            if !l.terms.values().all(|v| v.is_finite()) || !total.is_finite() {
-                bail!("non-finite loss at step {step}: {:?}; last good checkpoint: {}", l.terms, self.last_good_name());
-            }
-            let loss_scale = self.scaler.as_ref().map_or(1.0, |s| s.scale);
-            (l.total * (loss_scale / accum as f64)).backward();
-            loss += total / accum as f64;
-            for (k, v) in l.terms {
-                *terms.entry(k).or_default() += v / accum as f64;
-            }
-            first_batch.get_or_insert(batch);
-        }
-        if let Some(g) = &self.group {
-            let grads: Vec<tch::Tensor> = self.optimizer.params.iter().map(|p| p.tensor.grad()).filter(|g| g.defined()).collect();
-            g.average_gradients(&grads, GRADIENT_BUCKET_BYTES)?;
-            let mean_loss = tch::Tensor::from_slice(&[loss as f32]);
-            g.all_reduce_sum(std::slice::from_ref(&mean_loss))?;
-            loss = mean_loss.double_value(&[0]) / self.world as f64;
-        }
-        // fp16: unscale; a step with overflowed gradients is skipped (the schedules still advance).
-        let finite = match &self.scaler {
-            Some(s) => s.unscale(&self.optimizer.params.iter().map(|p| p.tensor.grad()).collect::<Vec<_>>()),
-            None => true,
-        };
-        self.objective.before_step(&ctx);
-        let grad_norm = self.optimizer.clip_gradients(recipe.optim.clip_grad, recipe.optim.clip_grad_global);
-        if self.scaler.is_none() && !grad_norm.is_finite() {
-            bail!("non-finite gradients at step {step} (the loss, {loss}, was finite); last good checkpoint: {}", self.last_good_name());
-        }
-        if finite {
-            self.optimizer.step(lr, weight_decay);
-        }
-        if let Some(s) = self.scaler.as_mut() {
-            s.update(finite);
-        }
-        // The cross-rank reduction objectives use (none in a single process).
-        let reduce: &dyn objectives::Reduce = match &self.group {
-            Some(g) => g,
-            None => &NoReduce,
-        };
-        self.objective.after_step(&ctx, reduce)?;
-        if let Some(g) = &self.group {
-            g.broadcast(&batch_norm_buffers(&*self.objective), 0)?;
-        }
+        let outcome = self
+            .parts
+            .step(batches, ctx, lr, weight_decay, self.group.as_ref())
+            .map_err(|e| anyhow::anyhow!("{e:#}; last good checkpoint: {}", self.last_good_name()))?;
+        self.samples_seen += (outcome.items * self.world) as u64;
         self.step += 1;
-        self.last_loss = loss;
-        Ok(StepOutcome { ctx, loss, terms, grad_norm, lr, weight_decay, seconds: started.elapsed().as_secs_f64(), first_batch })
+        self.last_loss = outcome.loss;
+        Ok(outcome)
     }
 
     /// The step's scalars (every `log.every_steps` and at the last step) and crops (every `log.images_every_steps`), on rank 0.
@@ -389,7 +335,7 @@ impl<'a> Trainer<'a> {
             values.insert("step_seconds".into(), outcome.seconds);
             values.insert("samples_per_sec".into(), ((step - timing.step) as usize * self.total_batch) as f64 / elapsed);
             values.insert("loader_wait_fraction".into(), (self.loader.stats.wait() - timing.loader_wait).as_secs_f64() / elapsed);
-            values.extend(self.objective.scalars(&outcome.ctx));
+            values.extend(self.parts.objective.scalars(&outcome.ctx));
             log.scalars(step, &values)?;
         }
         if recipe.log.images_every_steps > 0 && (step == 1 || step % recipe.log.images_every_steps == 0) {
@@ -406,14 +352,15 @@ impl<'a> Trainer<'a> {
             step: self.step,
             loss: self.last_loss,
             samples_seen: self.samples_seen,
-            objective: self.objective.name().to_owned(),
+            objective: self.parts.objective.name().to_owned(),
             run_name: self.recipe.run.name.clone(),
             files: Default::default(),
         };
-        let parts: [&dyn Stateful; 3] = [&self.optimizer, &self.objective, &self.scaler];
+        let p = &self.parts;
+        let parts: [&dyn Stateful; 3] = [&p.optimizer, &p.objective, &p.scaler];
         let state = parts.iter().flat_map(|part| part.state()).collect();
         let root = self.dir.checkpoints();
-        let path = checkpoint::save(&root, &meta, checkpoint::store_tensors(&self.objective.stores()), state)?;
+        let path = checkpoint::save(&root, &meta, checkpoint::store_tensors(&p.objective.stores()), state)?;
         checkpoint::prune(&root, self.recipe.checkpoint.keep_last)?;
         Ok(path)
     }
@@ -487,6 +434,121 @@ impl<'a> Trainer<'a> {
             skipped_examples: stats.skipped_names.lock().map(|n| n.iter().take(5).cloned().collect()).unwrap_or_default(),
         })
     }
+}
+
+/// The parts one optimiser step touches, without the run around it (folder,
+/// loader, schedules, log, checkpoints): `Trainer` steps them on the
+/// loader's batches, `egossl bench step` on synthetic ones.
+pub struct StepParts {
+    pub objective: Box<dyn Objective>,
+    pub optimizer: AdamW,
+    pub scaler: Option<amp::LossScaler>,
+    pub device: tch::Device,
+    precision: crate::config::Precision,
+    accum_steps: usize,
+    /// (per-tensor, global) clipping thresholds; 0 is off.
+    clip: (f64, f64),
+}
+
+impl StepParts {
+    /// The recipe's objective, its networks, AdamW and (fp16 on CUDA) the loss scaler, on `device`.
+    pub fn new(recipe: &Recipe, device: tch::Device) -> Result<Self> {
+        let objective = recipe.objective.recipe().build(&recipe.model, device)?;
+        let optimizer = AdamW::new(objective.trainable(), recipe.optim.betas);
+        Ok(Self {
+            objective,
+            optimizer,
+            scaler: recipe.run.precision.scales_loss_on(device).then(amp::LossScaler::default),
+            device,
+            precision: recipe.run.precision,
+            accum_steps: recipe.optim.accum_steps,
+            clip: (recipe.optim.clip_grad, recipe.optim.clip_grad_global),
+        })
+    }
+
+    /// One optimiser step at `ctx` on `accum_steps` micro-batches from `batches`:
+    /// losses and backward, the gradient average over `group`, fp16 unscaling,
+    /// the objective's hooks, clipping, AdamW. The loss, its terms and the
+    /// gradient norm come to the host together, once, before the optimiser
+    /// moves anything: a non-finite loss or gradient stops the step there.
+    pub fn step(&mut self, batches: &mut dyn Iterator<Item = Result<Batch>>, ctx: StepContext, lr: f64, weight_decay: f64, group: Option<&dist::ProcessGroup>) -> Result<StepOutcome> {
+        let started = Instant::now();
+        let accum = self.accum_steps as f64;
+        self.optimizer.zero_grad();
+        let (mut loss, mut terms) = (None::<tch::Tensor>, BTreeMap::<String, tch::Tensor>::new());
+        let (mut first_batch, mut items) = (None, 0);
+        for _ in 0..self.accum_steps {
+            let batch = batches.next().context("loader ended early")??;
+            items += batch.clip_index.len();
+            let l = amp::autocast(self.precision, self.device, || self.objective.loss(&batch, &ctx))?;
+            let loss_scale = self.scaler.as_ref().map_or(1.0, |s| s.scale);
+            let mean_part = l.total.detach().to_kind(tch::Kind::Float) / accum;
+            (l.total * (loss_scale / accum)).backward();
+            loss = Some(loss.map_or_else(|| mean_part.shallow_clone(), |sum| sum + &mean_part));
+            for (k, v) in l.terms {
+                let part = v / accum;
+                let sum = terms.remove(&k).map_or_else(|| part.shallow_clone(), |sum| sum + &part);
+                terms.insert(k, sum);
+            }
+            first_batch.get_or_insert(batch);
+        }
+        if let Some(g) = group {
+            let grads: Vec<tch::Tensor> = self.optimizer.params.iter().map(|p| p.tensor.grad()).filter(|g| g.defined()).collect();
+            g.average_gradients(&grads, GRADIENT_BUCKET_BYTES)?;
+        }
+        // fp16: unscale; a step with overflowed gradients is skipped (the schedules still advance).
+        let finite = match &self.scaler {
+            Some(s) => s.unscale(&self.optimizer.params.iter().map(|p| p.tensor.grad()).collect::<Vec<_>>()),
+            None => true,
+        };
+        self.objective.before_step(&ctx);
+        let grad_norm = self.optimizer.clip_gradients(self.clip.0, self.clip.1);
+        let (mut loss, terms, grad_norm) = read_step_scalars(&loss.context("accum_steps is at least 1")?, terms, &grad_norm);
+        let step = ctx.step;
+        if !terms.values().all(|v| v.is_finite()) || !loss.is_finite() {
+            bail!("non-finite loss at step {step}: {terms:?}");
+        }
+        if self.scaler.is_none() && !grad_norm.is_finite() {
+            bail!("non-finite gradients at step {step} (the loss, {loss}, was finite)");
+        }
+        if let Some(g) = group {
+            let mean_loss = tch::Tensor::from_slice(&[loss as f32]);
+            g.all_reduce_sum(std::slice::from_ref(&mean_loss))?;
+            loss = mean_loss.double_value(&[0]) / g.world_size as f64;
+        }
+        if finite {
+            self.optimizer.step(lr, weight_decay);
+        }
+        if let Some(s) = self.scaler.as_mut() {
+            s.update(finite);
+        }
+        // The cross-rank reduction objectives use (none in a single process).
+        let reduce: &dyn objectives::Reduce = match group {
+            Some(g) => g,
+            None => &NoReduce,
+        };
+        self.objective.after_step(&ctx, reduce)?;
+        if let Some(g) = group {
+            g.broadcast(&batch_norm_buffers(&*self.objective), 0)?;
+        }
+        Ok(StepOutcome { ctx, loss, terms, grad_norm, lr, weight_decay, seconds: started.elapsed().as_secs_f64(), first_batch, items })
+    }
+}
+
+/// Host reads of tensor values made by `read_step_scalars`, the training
+/// step's one transfer (tests check that a step makes exactly one).
+pub static HOST_READS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// The step's loss, terms and gradient norm in one device-to-host transfer.
+fn read_step_scalars(loss: &tch::Tensor, terms: BTreeMap<String, tch::Tensor>, grad_norm: &tch::Tensor) -> (f64, BTreeMap<String, f64>, f64) {
+    let device = loss.device();
+    let mut parts: Vec<tch::Tensor> = vec![loss.to_kind(tch::Kind::Double).reshape([1])];
+    parts.extend(terms.values().map(|t| t.to_kind(tch::Kind::Double).reshape([1])));
+    parts.push(grad_norm.to_device(device).to_kind(tch::Kind::Double).reshape([1]));
+    HOST_READS.fetch_add(1, Ordering::Relaxed);
+    let values = Vec::<f64>::try_from(tch::Tensor::cat(&parts, 0).to_device(tch::Device::Cpu)).expect("f64 values");
+    let named = terms.into_keys().zip(values[1..values.len() - 1].iter().copied()).collect();
+    (values[0], named, values[values.len() - 1])
 }
 
 /// Gradients are all-reduced in buckets of about this size (as DDP's 25 MB).

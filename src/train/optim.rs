@@ -88,12 +88,12 @@ impl AdamW {
     /// per-tensor clipping (each gradient scaled to norm <= `per_tensor` on
     /// its own; 0: off) and global clipping (all scaled together to norm <=
     /// `global`, measured after the per-tensor clip; 0: off). Every norm and
-    /// coefficient stays on the device: one host read per step (the returned
-    /// norm), not one per parameter tensor.
-    pub fn clip_gradients(&self, per_tensor: f64, global: f64) -> f64 {
+    /// coefficient stays on the device, the returned norm (0-d, f64) too: no
+    /// host read here, none per parameter tensor.
+    pub fn clip_gradients(&self, per_tensor: f64, global: f64) -> Tensor {
         let grads: Vec<Tensor> = self.grads().map(|(_, g)| g).collect();
         if grads.is_empty() {
-            return 0.0;
+            return Tensor::zeros([], (Kind::Double, tch::Device::Cpu));
         }
         let squares = |gs: &[Tensor]| Tensor::stack(&gs.iter().map(|g| g.square().sum(Kind::Double)).collect::<Vec<_>>(), 0);
         let total = squares(&grads).sum(Kind::Double).sqrt();
@@ -112,7 +112,7 @@ impl AdamW {
                 }
             }
         });
-        total.double_value(&[])
+        total
     }
 }
 

@@ -1,7 +1,7 @@
 //! Embeds run-time search paths so the `egossl` binary (and the test
 //! binaries) find libtorch without LD_LIBRARY_PATH, keeps libtorch_cuda
 //! linked when the wheel carries it, so one build uses a GPU where there is
-//! one, and compiles the c10d shim (csrc/dist_shim.cpp) against libtorch's
+//! one, and compiles the c10d shim (csrc/dist_shim.cpp), the autocast and multi-tensor shims against libtorch's
 //! headers (gloo's own headers are not in the wheel: csrc/gloo_stub).
 
 use std::path::PathBuf;
@@ -40,6 +40,7 @@ fn compile_dist_shim(lib_dir: &std::path::Path) {
         .cpp(true)
         .file("csrc/dist_shim.cpp")
         .file("csrc/amp_shim.cpp")
+        .file("csrc/foreach_shim.cpp")
         .include("csrc/gloo_stub")
         .include(&include)
         .include(include.join("torch/csrc/api/include"))

@@ -98,3 +98,160 @@ pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::sh
     println!("render: {:.1} fps at {size}x{size}", (frames + 3) as f64 / t.elapsed().as_secs_f64());
     Ok(())
 }
+
+/// What `egossl bench step` runs.
+#[derive(Clone, Debug)]
+pub struct StepBench {
+    /// Timed steps, after `warmup` untimed ones.
+    pub steps: usize,
+    pub warmup: usize,
+    /// torch intra-op threads (both sides); None keeps torch's default.
+    pub threads: Option<usize>,
+    /// Also run the PyTorch reference (benches/reference/step.py) in the venv.
+    pub reference: bool,
+}
+
+/// One side's timings.
+#[derive(Clone, Debug, serde::Deserialize)]
+pub struct StepTiming {
+    pub median_s: f64,
+    pub min_s: f64,
+    pub max_s: f64,
+    /// Peak resident set of the process, MiB.
+    pub peak_rss_mib: f64,
+    /// Peak CUDA memory allocated, MiB (None on CPU, or not measurable).
+    pub peak_cuda_mib: Option<f64>,
+}
+
+/// A batch of the sample spec's exact shapes: standard-normal views (what a
+/// normalised image looks like to the model) and distinct captions.
+pub fn synthetic_batch(spec: &crate::data::loader::SampleSpec, batch_size: usize) -> crate::data::loader::Batch {
+    let (b, frames) = (batch_size as i64, spec.frames.count() as i64);
+    let views = spec.crops.iter().map(|c| tch::Tensor::randn([b, frames, 3, c.size as i64, c.size as i64], (tch::Kind::Float, tch::Device::Cpu))).collect();
+    let verbs = ["opens the drawer", "picks up the cup", "cuts the onion", "wipes the counter", "turns the tap"];
+    let captions = if spec.caption { (0..batch_size).map(|i| format!("{} {}", verbs[i % verbs.len()], i / verbs.len())).collect() } else { Vec::new() };
+    crate::data::loader::Batch { views, captions, clip_index: (0..batch_size).collect(), frame_index: vec![(0..frames as usize).collect(); batch_size] }
+}
+
+fn shallow(batch: &crate::data::loader::Batch) -> crate::data::loader::Batch {
+    crate::data::loader::Batch {
+        views: batch.views.iter().map(|v| v.shallow_clone()).collect(),
+        captions: batch.captions.clone(),
+        clip_index: batch.clip_index.clone(),
+        frame_index: batch.frame_index.clone(),
+    }
+}
+
+/// The process's peak resident set (VmHWM), MiB.
+pub fn peak_rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok()).map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// Median, min and max of step times.
+fn summarise(mut seconds: Vec<f64>) -> (f64, f64, f64) {
+    seconds.sort_by(f64::total_cmp);
+    let n = seconds.len();
+    let median = if n % 2 == 1 { seconds[n / 2] } else { (seconds[n / 2 - 1] + seconds[n / 2]) / 2.0 };
+    (median, seconds[0], seconds[n - 1])
+}
+
+/// The recipe's training step (`train::StepParts`, the code training runs)
+/// on a synthetic batch of its exact shapes, no loader: `warmup` untimed
+/// steps, then `steps` timed ones.
+pub fn step_egossl(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<StepTiming> {
+    let device = crate::config::probe_device(&recipe.run.device)?;
+    tch::manual_seed(recipe.run.seed as i64);
+    let mut parts = crate::train::StepParts::new(recipe, device)?;
+    let batch = synthetic_batch(&recipe.objective.recipe().sample_spec(&recipe.model), recipe.data.batch_size);
+    let total = (bench.warmup + bench.steps) as u64;
+    let bar = crate::util::progress_bar(total, "bench step");
+    let mut seconds = Vec::new();
+    for i in 0..total {
+        // Past any epoch-0 special case (DINO's frozen last layer), as in the reference.
+        let ctx = crate::objectives::StepContext { step: i + 1, total_steps: total + 1, steps_per_epoch: 1 };
+        let started = Instant::now();
+        let mut batches = std::iter::repeat_with(|| Ok(shallow(&batch)));
+        parts.step(&mut batches, ctx, recipe.optim.base_lr, recipe.optim.weight_decay, None)?;
+        if let tch::Device::Cuda(d) = device {
+            tch::Cuda::synchronize(d as i64);
+        }
+        if i >= bench.warmup as u64 {
+            seconds.push(started.elapsed().as_secs_f64());
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let (median_s, min_s, max_s) = summarise(seconds);
+    Ok(StepTiming { median_s, min_s, max_s, peak_rss_mib: peak_rss_mib(), peak_cuda_mib: None })
+}
+
+/// The PyTorch reference of the same step (benches/reference/step.py, in
+/// the bootstrap's venv), given the recipe as JSON.
+pub fn step_reference(recipe: &crate::config::Recipe, bench: &StepBench, device: tch::Device) -> Result<StepTiming> {
+    use anyhow::Context;
+    let spec = serde_json::json!({
+        "recipe": recipe,
+        "timm_name": recipe.model.arch.is_vit().then(|| recipe.model.arch.timm_name(recipe.model.patch_size)),
+        "device": match device { tch::Device::Cuda(d) => format!("cuda:{d}"), _ => "cpu".to_owned() },
+        "steps": bench.steps,
+        "warmup": bench.warmup,
+        "threads": tch::get_num_threads(),
+        "crops": recipe.objective.recipe().sample_spec(&recipe.model).crops.iter().map(|c| c.size).collect::<Vec<_>>(),
+        "frames": recipe.objective.recipe().sample_spec(&recipe.model).frames.count(),
+    });
+    let python = crate::util::venv_python();
+    let out = std::process::Command::new(&python)
+        .arg("benches/reference/step.py")
+        .arg(spec.to_string())
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .with_context(|| format!("cannot run {} (run scripts/bootstrap.sh)", python.display()))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    anyhow::ensure!(out.status.success(), "the PyTorch reference failed ({}): {stdout}", out.status);
+    let last = stdout.lines().last().unwrap_or_default();
+    serde_json::from_str(last).with_context(|| format!("the reference printed no timing line: {stdout}"))
+}
+
+/// `egossl bench step`: egossl's step and (with `reference`) PyTorch's, side by side.
+pub fn step(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<()> {
+    if let Some(n) = bench.threads {
+        tch::set_num_threads(n as i32);
+    }
+    let device = crate::config::probe_device(&recipe.run.device)?;
+    let spec = recipe.objective.recipe().sample_spec(&recipe.model);
+    let crops: Vec<String> = spec.crops.iter().map(|c| c.size.to_string()).collect();
+    println!(
+        "bench step {}: {} (patch {}), batch {} x {} frame(s), crops [{}], {:?} {:?}, {} torch threads, median of {} steps after {} warm-up",
+        recipe.objective.name(),
+        recipe.model.arch,
+        recipe.model.patch_size,
+        recipe.data.batch_size,
+        spec.frames.count(),
+        crops.join(", "),
+        device,
+        recipe.run.precision,
+        tch::get_num_threads(),
+        bench.steps,
+        bench.warmup
+    );
+    let line = |name: &str, t: &StepTiming| {
+        let cuda = t.peak_cuda_mib.map(|m| format!(", peak CUDA {m:.0} MiB")).unwrap_or_default();
+        println!(
+            "  {name:<8} {:.3} s/step (min {:.3}, max {:.3}), {:.2} samples/s, peak RSS {:.0} MiB{cuda}",
+            t.median_s,
+            t.min_s,
+            t.max_s,
+            recipe.data.batch_size as f64 * recipe.optim.accum_steps as f64 / t.median_s,
+            t.peak_rss_mib
+        );
+    };
+    let ours = step_egossl(recipe, bench)?;
+    line("egossl", &ours);
+    if bench.reference {
+        let theirs = step_reference(recipe, bench, device)?;
+        line("pytorch", &theirs);
+        println!("  egossl / pytorch step time: {:.2}", ours.median_s / theirs.median_s);
+    }
+    Ok(())
+}

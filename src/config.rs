@@ -227,6 +227,11 @@ impl Recipe {
         Self::parse(path, &read_text(path, "recipe")?, overrides)
     }
 
+    /// As `load`, without requiring the data to exist (`egossl bench step` makes its batches up).
+    pub fn load_without_data(path: &Path, overrides: &[String]) -> Result<Self, RecipeError> {
+        Self::parse_checked(path, &read_text(path, "recipe")?, overrides, false)
+    }
+
     /// A run's saved `recipe.toml`, to rebuild its model: its training data need not be here.
     /// A run folder's `recipe.toml`; one written before objective settings
     /// moved into `[objective]` is read in the old layout too.

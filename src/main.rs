@@ -381,6 +381,25 @@ enum BenchCommand {
         #[arg(long, default_value_t = 224)]
         size: u32,
     },
+    /// One training step of a recipe on synthetic batches of its exact shapes (no loader): median time, samples/s, peak memory; `--reference` runs the PyTorch reference beside it.
+    Step {
+        recipe: PathBuf,
+        /// Override a field: section.key=value (repeatable).
+        #[arg(long = "set")]
+        set: Vec<String>,
+        /// Timed steps.
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+        /// Untimed steps first.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// torch intra-op threads (default: torch's own choice, one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Also time the PyTorch reference (benches/reference/step.py: timm / torchvision models, the same loss, AdamW, clipping and EMA) and print the ratio.
+        #[arg(long)]
+        reference: bool,
+    },
     /// Closed-loop FrankaKitchen env steps/s (render + representation + policy + physics) at the quick protocol's settings.
     Rollouts {
         /// A run, checkpoint or encoder folder; without it, a random-init ViT-Tiny/16 at 64 px (the demo's architecture).
@@ -468,6 +487,10 @@ fn main() -> Result<()> {
             };
             let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
             egossl::bench::rollouts(rep, &name, image_size, egossl::eval::kitchen::HORIZON, episodes, workers, lanes)?;
+        }
+        Command::Bench { command: BenchCommand::Step { recipe, set, steps, warmup, threads, reference } } => {
+            let r = Recipe::load_without_data(&recipe, &set)?;
+            egossl::bench::step(&r, &egossl::bench::StepBench { steps, warmup, threads, reference })?;
         }
         Command::Bench { command: BenchCommand::Loader { manifest, objective, batch_size, workers, batches, size } } => {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;

@@ -458,3 +458,65 @@ fn exported_vit_configs_name_the_timm_model_registered_for_their_width_and_patch
     assert_eq!((tiny8.model_name.as_str(), &tiny8.model_kwargs["patch_size"], &tiny8.model_kwargs["num_heads"]), ("vit_tiny_patch16_224", &serde_json::json!(8), &serde_json::json!(3)));
     assert_eq!(config(Arch::Resnet50, 16, 2048).model_name, "resnet50");
 }
+
+#[test]
+fn fused_attention_equals_the_written_out_attention_forward_and_backward() {
+    let vs = VarStore::new(Device::Cpu);
+    let cfg = VitConfig { embed_dim: 192, depth: 3, heads: 3, patch_size: 16, img_size: 64, mlp_ratio: 4, drop_path: 0.0 };
+    let mut vit = VisionTransformer::new(&vs.root(), cfg);
+    let images = Tensor::randn([2, 3, 64, 64], (Kind::Float, Device::Cpu));
+    let qkv = vs.variables()["blocks.0.attn.qkv.weight"].shallow_clone();
+    // A random linear read-out: a sum of squares after the final LayerNorm is constant, so its gradient would be rounding noise.
+    let (read_cls, read_patches) = (Tensor::randn([2, 192], (Kind::Float, Device::Cpu)), Tensor::randn([2, 16, 192], (Kind::Float, Device::Cpu)));
+    let mut run = |explicit: bool| {
+        vit.set_explicit_attention(explicit);
+        let out = vit.forward_full(&images, true, false);
+        let mut g = qkv.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+        ((&out.patches * &read_patches).sum(Kind::Float) + (&out.cls * &read_cls).sum(Kind::Float)).backward();
+        (out.cls.detach(), out.patches.detach(), qkv.grad().copy())
+    };
+    let (cls_e, patches_e, grad_e) = run(true);
+    let (cls_f, patches_f, grad_f) = run(false);
+    let diff = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
+    assert!(diff(&cls_f, &cls_e) < 1e-5 && diff(&patches_f, &patches_e) < 1e-5, "forward differs: {} {}", diff(&cls_f, &cls_e), diff(&patches_f, &patches_e));
+    assert!(diff(&grad_f, &grad_e) < 1e-5, "first block's qkv gradient differs by {:.2e} of its scale", diff(&grad_f, &grad_e));
+    assert!(grad_e.abs().max().double_value(&[]) > 0.0, "a real gradient");
+}
+
+#[test]
+fn fused_adamw_follows_the_formula_over_several_steps() {
+    let vs = VarStore::new(Device::Cpu);
+    let root = vs.root();
+    let w = (&root / "layer").var("weight", &[3, 4], tch::nn::Init::Randn { mean: 0.0, stdev: 1.0 });
+    let b = (&root / "layer").var("bias", &[4], tch::nn::Init::Randn { mean: 0.0, stdev: 1.0 });
+    let (lr, wd, betas, eps) = (0.01, 0.1, [0.9, 0.95], 1e-8);
+    let mut opt = AdamW::new(&vs, betas);
+    // The formula in f64, per element: p (1 - lr wd) - lr m_hat / (sqrt(v_hat) + eps), decay on the matrix only.
+    let values = |t: &Tensor| Vec::<f64>::try_from(t.flatten(0, -1).to_kind(Kind::Double)).unwrap();
+    let mut expected = [values(&w), values(&b)];
+    let (mut m, mut v) = ([vec![0.0; 12], vec![0.0; 4]], [vec![0.0; 12], vec![0.0; 4]]);
+    for step in 1..=4 {
+        opt.zero_grad();
+        let c = Tensor::randn([3, 4], (Kind::Float, Device::Cpu));
+        ((&w * &c).sum(Kind::Float) + (&b * c.sum_dim_intlist([0i64].as_slice(), false, Kind::Float)).square().sum(Kind::Float)).backward();
+        let grads = [values(&w.grad()), values(&b.grad())];
+        opt.step(lr, wd);
+        let (bc1, bc2) = (1.0 - betas[0].powi(step), 1.0 - betas[1].powi(step));
+        for (i, decay) in [(0, wd), (1, 0.0)] {
+            for j in 0..expected[i].len() {
+                let g = grads[i][j];
+                m[i][j] = betas[0] * m[i][j] + (1.0 - betas[0]) * g;
+                v[i][j] = betas[1] * v[i][j] + (1.0 - betas[1]) * g * g;
+                expected[i][j] = expected[i][j] * (1.0 - lr * decay) - lr * (m[i][j] / bc1) / ((v[i][j] / bc2).sqrt() + eps);
+            }
+        }
+    }
+    for (got, want) in [values(&w), values(&b)].iter().zip(&expected) {
+        for (g, e) in got.iter().zip(want) {
+            assert!((g - e).abs() < 1e-5, "{g} vs {e}");
+        }
+    }
+}

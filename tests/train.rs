@@ -494,3 +494,31 @@ fn a_run_killed_at_ten_random_moments_and_resumed_each_time_ends_as_an_uninterru
         assert!((la - lb).abs() <= 1e-6 * la.abs().max(1.0), "step {step}: {la} vs {lb}");
     }
 }
+
+/// A GPU stalls on every read of a device value; a step may make one (its
+/// loss, terms and gradient norm together), never one per tensor.
+#[test]
+fn a_training_step_reads_device_values_once_not_per_tensor() {
+    use egossl::train::foreach::count_host_reads;
+    use egossl::train::{step_reads, StepParts};
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("manifest.jsonl");
+    std::fs::write(&manifest, "").unwrap();
+    // The counter sees item() reads: one here.
+    let (reads, _) = count_host_reads(|| tch::Tensor::from(2.5f64).double_value(&[]));
+    assert_eq!(reads, 1, "the hook counts an item() read");
+    let _serial = serial();
+    for objective in ["dino", "mae"] {
+        let r = recipe(&manifest, dir.path(), objective, &[&format!("objective.kind={objective}"), "optim.clip_grad=1.0", "optim.clip_grad_global=2.0"]);
+        let mut parts = StepParts::new(&r, tch::Device::Cpu).unwrap();
+        let before = step_reads();
+        for step in 0..2 {
+            let ctx = egossl::objectives::StepContext { step, total_steps: 10, steps_per_epoch: 5 };
+            let mut batches = std::iter::repeat_with(|| Ok(egossl::bench::synthetic_batch(&r.objective.recipe().sample_spec(&r.model), 2))).take(1);
+            let (item_reads, outcome) = count_host_reads(|| parts.step(&mut batches, ctx, 1e-3, 0.04, None));
+            outcome.unwrap();
+            assert_eq!(item_reads, 0, "{objective}: item() reads during step {step}");
+        }
+        assert_eq!(step_reads() - before, 2, "{objective}: one transfer per step");
+    }
+}

@@ -9,7 +9,8 @@
 //! stochastic depth (drop-path) in training. Inputs of any size multiple of
 //! the patch: the trained position-embedding grid is resized bicubically.
 //! The last block's attention (B x heads x N x N) can be returned, and heads
-//! can be masked by zeroing the q/k/v weights that feed them.
+//! can be masked by zeroing the q/k/v weights that feed them. Attention runs
+//! on libtorch's fused kernel except where its map is returned.
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -50,14 +51,22 @@ struct Attention {
 }
 
 impl Attention {
+    /// softmax(q k^T / sqrt(d_head)) v per head. Written out (matmul,
+    /// softmax, matmul) when the attention map is wanted; otherwise
+    /// libtorch's fused `scaled_dot_product_attention`, which never
+    /// materialises the map (the same result to float rounding).
     fn forward(&self, x: &Tensor, keep_attention: bool) -> (Tensor, Option<Tensor>) {
         let (b, n, d) = x.size3().expect("tokens are [B, N, D]");
         let hd = d / self.heads;
         let qkv = self.qkv.forward(x).reshape([b, n, 3, self.heads, hd]).permute([2, 0, 3, 1, 4]);
         let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
-        let attn = (q.matmul(&k.transpose(-2, -1)) * (hd as f64).powf(-0.5)).softmax(-1, Kind::Float).to_kind(v.kind());
-        let out = attn.matmul(&v).transpose(1, 2).reshape([b, n, d]);
-        (self.proj.forward(&out), keep_attention.then_some(attn))
+        let (out, attn) = if keep_attention {
+            let attn = (q.matmul(&k.transpose(-2, -1)) * (hd as f64).powf(-0.5)).softmax(-1, Kind::Float).to_kind(v.kind());
+            (attn.matmul(&v), Some(attn))
+        } else {
+            (Tensor::scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, None, false), None)
+        };
+        (self.proj.forward(&out.transpose(1, 2).reshape([b, n, d])), attn)
     }
 }
 
@@ -70,6 +79,8 @@ pub struct Block {
     fc1: nn::Linear,
     fc2: nn::Linear,
     drop_path: f64,
+    /// Always the written-out attention (maps of every block; the fused path's reference in tests).
+    explicit_attention: bool,
 }
 
 pub fn layer_norm(p: nn::Path, dim: i64) -> nn::LayerNorm {
@@ -108,11 +119,13 @@ impl Block {
             fc1: linear(&p / "mlp" / "fc1", d, mlp_ratio * d),
             fc2: linear(&p / "mlp" / "fc2", mlp_ratio * d, d),
             drop_path,
+            explicit_attention: false,
         }
     }
 
     pub fn forward(&self, x: &Tensor, train: bool, keep_attention: bool) -> (Tensor, Option<Tensor>) {
-        let (a, attn) = self.attn.forward(&self.norm1.forward(x), keep_attention);
+        let (a, attn) = self.attn.forward(&self.norm1.forward(x), keep_attention || self.explicit_attention);
+        let attn = attn.filter(|_| keep_attention);
         let x = x + drop_path(&a, self.drop_path, train);
         let m = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)).gelu("none"));
         (&x + drop_path(&m, self.drop_path, train), attn)
@@ -229,6 +242,14 @@ impl VisionTransformer {
         let (x, last_attention) = self.forward_tokens(self.embed(images), train, keep_attention);
         let n = x.size()[1];
         VitOutput { cls: x.select(1, 0), patches: x.narrow(1, 1, n - 1), last_attention }
+    }
+
+    /// Every block computes attention written out (matmul, softmax, matmul)
+    /// instead of the fused kernel: slower, the same result to rounding.
+    pub fn set_explicit_attention(&mut self, explicit: bool) {
+        for block in &mut self.blocks {
+            block.explicit_attention = explicit;
+        }
     }
 
     pub fn num_blocks(&self) -> usize {

@@ -256,16 +256,12 @@ impl Dino {
     }
 
     /// EMA update of every teacher variable (BatchNorm statistics included)
-    /// from the student's of the same name: t <- m t + (1 - m) s.
+    /// from the student's of the same name: t <- m t + (1 - m) s, as one
+    /// multi-tensor kernel over all pairs.
     pub fn ema_update(&mut self, momentum: f64) {
         let student = self.student_vs.variables();
-        tch::no_grad(|| {
-            for (name, mut t) in self.teacher_vs.variables() {
-                if let Some(s) = student.get(&name) {
-                    t.copy_(&(&t * momentum + s * (1.0 - momentum)));
-                }
-            }
-        });
+        let (teacher, sources): (Vec<Tensor>, Vec<Tensor>) = self.teacher_vs.variables().into_iter().filter_map(|(name, t)| student.get(&name).map(|s| (t, s.shallow_clone()))).unzip();
+        tch::no_grad(|| crate::train::foreach::ema(&teacher, &sources, momentum)).expect("EMA over the teacher's own tensors");
     }
 
     /// c <- m c + (1 - m) * mean over the batch (and ranks) of teacher outputs.

@@ -15,6 +15,7 @@
 pub mod amp;
 pub mod checkpoint;
 pub mod dist;
+pub mod foreach;
 pub mod log;
 pub mod optim;
 pub mod run_dir;
@@ -535,9 +536,15 @@ impl StepParts {
     }
 }
 
-/// Host reads of tensor values made by `read_step_scalars`, the training
-/// step's one transfer (tests check that a step makes exactly one).
-pub static HOST_READS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+thread_local! {
+    static STEP_READS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// Transfers `read_step_scalars` has made on this thread, the training
+/// step's one read of device values (tests check a step makes exactly one).
+pub fn step_reads() -> u64 {
+    STEP_READS.with(|c| c.get())
+}
 
 /// The step's loss, terms and gradient norm in one device-to-host transfer.
 fn read_step_scalars(loss: &tch::Tensor, terms: BTreeMap<String, tch::Tensor>, grad_norm: &tch::Tensor) -> (f64, BTreeMap<String, f64>, f64) {
@@ -545,7 +552,7 @@ fn read_step_scalars(loss: &tch::Tensor, terms: BTreeMap<String, tch::Tensor>, g
     let mut parts: Vec<tch::Tensor> = vec![loss.to_kind(tch::Kind::Double).reshape([1])];
     parts.extend(terms.values().map(|t| t.to_kind(tch::Kind::Double).reshape([1])));
     parts.push(grad_norm.to_device(device).to_kind(tch::Kind::Double).reshape([1]));
-    HOST_READS.fetch_add(1, Ordering::Relaxed);
+    STEP_READS.with(|c| c.set(c.get() + 1));
     let values = Vec::<f64>::try_from(tch::Tensor::cat(&parts, 0).to_device(tch::Device::Cpu)).expect("f64 values");
     let named = terms.into_keys().zip(values[1..values.len() - 1].iter().copied()).collect();
     (values[0], named, values[values.len() - 1])

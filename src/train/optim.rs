@@ -1,9 +1,11 @@
 //! AdamW (Loshchilov & Hutter) with two parameter groups: weight decay on
 //! weight matrices/kernels only, none on biases and 1-D parameters (norms,
 //! tokens are N-D and do decay, as in DINO's `get_params_groups`).
-//! Written out (rather than tch's optimiser) because its moments must go
-//! into checkpoints for exact resume. Also: per-tensor gradient clipping as
-//! DINO does, and global-norm clipping.
+//! Its own type (rather than tch's optimiser) because its moments must go
+//! into checkpoints for exact resume; the arithmetic is libtorch's fused
+//! AdamW kernel, one call per group (`foreach`). Also: per-tensor gradient
+//! clipping as DINO does, and global-norm clipping, on `_foreach_` kernels
+//! with no host read.
 
 use std::collections::BTreeMap;
 
@@ -17,6 +19,8 @@ pub struct Param {
     pub decay: bool,
     m: Tensor,
     v: Tensor,
+    /// This tensor's step count, a 0-d float on its device (the fused kernel's bias correction reads it there).
+    step: Tensor,
 }
 
 pub struct AdamW {
@@ -42,6 +46,7 @@ impl AdamW {
                 decay: decays(&name, &tensor),
                 m: tensor.zeros_like().detach(),
                 v: tensor.zeros_like().detach(),
+                step: Tensor::zeros([], (Kind::Float, tensor.device())),
                 name,
                 tensor,
             })
@@ -58,26 +63,22 @@ impl AdamW {
         }
     }
 
-    /// p <- p - lr * (wd * p + m_hat / (sqrt(v_hat) + eps)), skipping params without a gradient.
+    /// p <- p (1 - lr wd) - lr m_hat / (sqrt(v_hat) + eps), skipping params
+    /// without a gradient: one fused kernel call per weight-decay group.
     pub fn step(&mut self, lr: f64, weight_decay: f64) {
         self.steps += 1;
-        let bc1 = 1.0 - self.beta1.powi(self.steps as i32);
-        let bc2 = 1.0 - self.beta2.powi(self.steps as i32);
-        tch::no_grad(|| {
-            for p in &mut self.params {
-                let g = p.tensor.grad();
-                if !g.defined() {
-                    continue;
-                }
-                if p.decay && weight_decay > 0.0 {
-                    let _ = p.tensor.g_mul_scalar_(1.0 - lr * weight_decay);
-                }
-                p.m.copy_(&(&p.m * self.beta1 + &g * (1.0 - self.beta1)));
-                p.v.copy_(&(&p.v * self.beta2 + (&g * &g) * (1.0 - self.beta2)));
-                let update = (&p.m / bc1) / ((&p.v / bc2).sqrt() + self.eps);
-                let _ = p.tensor.g_sub_(&(update * lr));
-            }
-        });
+        for decay in [true, false] {
+            let group: Vec<&Param> = self.params.iter().filter(|p| p.decay == decay && p.tensor.grad().defined()).collect();
+            let take = |f: fn(&Param) -> Tensor| group.iter().map(|p| f(p)).collect::<Vec<Tensor>>();
+            let wd = if decay { weight_decay } else { 0.0 };
+            let (params, grads) = (take(|p| p.tensor.shallow_clone()), take(|p| p.tensor.grad()));
+            let (m, v, steps) = (take(|p| p.m.shallow_clone()), take(|p| p.v.shallow_clone()), take(|p| p.step.shallow_clone()));
+            tch::no_grad(|| super::foreach::fused_adamw(&params, &grads, &m, &v, &steps, lr, [self.beta1, self.beta2], wd, self.eps)).expect("fused AdamW on the optimiser's own tensors");
+        }
+        // Every tensor's count stays the optimiser's (what checkpoints save), gradient or not.
+        for p in self.params.iter_mut().filter(|p| !p.tensor.grad().defined()) {
+            let _ = p.step.g_add_scalar_(1.0);
+        }
     }
 
     fn grads(&self) -> impl Iterator<Item = (&Param, Tensor)> {
@@ -95,21 +96,18 @@ impl AdamW {
         if grads.is_empty() {
             return Tensor::zeros([], (Kind::Double, tch::Device::Cpu));
         }
-        let squares = |gs: &[Tensor]| Tensor::stack(&gs.iter().map(|g| g.square().sum(Kind::Double)).collect::<Vec<_>>(), 0);
-        let total = squares(&grads).sum(Kind::Double).sqrt();
+        let norms = |gs: &[Tensor]| super::foreach::norms(gs).expect("norms of the optimiser's gradients");
+        let before = norms(&grads);
+        let total = before.square().sum(Kind::Double).sqrt();
         tch::no_grad(|| {
             if per_tensor > 0.0 {
-                let norms = Tensor::stack(&grads.iter().map(|g| g.norm().to_kind(Kind::Double)).collect::<Vec<_>>(), 0);
-                let coef = (per_tensor / (norms + 1e-6)).clamp_max(1.0);
-                for (i, g) in grads.iter().enumerate() {
-                    let _ = g.shallow_clone().g_mul_(&coef.get(i as i64));
-                }
+                let coef = (per_tensor / (&before + 1e-6)).clamp_max(1.0);
+                super::foreach::scale(&grads, &coef).expect("scaling the optimiser's gradients");
             }
             if global > 0.0 {
-                let coef = (global / (squares(&grads).sum(Kind::Double).sqrt() + 1e-6)).clamp_max(1.0);
-                for g in &grads {
-                    let _ = g.shallow_clone().g_mul_(&coef);
-                }
+                let after = if per_tensor > 0.0 { norms(&grads).square().sum(Kind::Double).sqrt() } else { total.shallow_clone() };
+                let coef = (global / (after + 1e-6)).clamp_max(1.0).expand([grads.len() as i64], false);
+                super::foreach::scale(&grads, &coef).expect("scaling the optimiser's gradients");
             }
         });
         total
@@ -132,6 +130,7 @@ impl super::Stateful for AdamW {
         self.steps = get("adamw.steps")?.int64_value(&[]);
         tch::no_grad(|| -> Result<()> {
             for p in &mut self.params {
+                let _ = p.step.fill_(self.steps as f64);
                 p.m.copy_(get(&format!("adamw.m.{}", p.name))?);
                 p.v.copy_(get(&format!("adamw.v.{}", p.name))?);
             }

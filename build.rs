@@ -40,7 +40,7 @@ fn compile_dist_shim(lib_dir: &std::path::Path) {
         .cpp(true)
         .file("csrc/dist_shim.cpp")
         .file("csrc/amp_shim.cpp")
-        .file("csrc/foreach_shim.cpp")
+        .file("csrc/kernels_shim.cpp")
         .include("csrc/gloo_stub")
         .include(&include)
         .include(include.join("torch/csrc/api/include"))

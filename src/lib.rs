@@ -7,6 +7,7 @@ pub mod demo;
 pub mod eval;
 pub mod encoder;
 pub mod inspect;
+pub mod kernels;
 pub mod models;
 pub mod objectives;
 pub mod probe;

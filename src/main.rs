@@ -426,6 +426,7 @@ fn main() -> Result<()> {
     if std::env::var_os("LP_NUM_THREADS").is_none() {
         std::env::set_var("LP_NUM_THREADS", "0");
     }
+    egossl::util::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Synth { out, videos, seconds, fps, width, height, seed } => {

@@ -95,3 +95,18 @@ pub fn progress_bar(total: u64, label: &str) -> indicatif::ProgressBar {
 pub fn venv_python() -> std::path::PathBuf {
     std::env::var_os("EGOSSL_PYTHON").map(Into::into).unwrap_or_else(|| Path::new(".deps/venv/bin/python").to_owned())
 }
+
+/// Makes glibc keep freed memory for reuse instead of returning it to the
+/// kernel: no allocation is served by its own mmap, and the heap is never
+/// trimmed. A training step allocates and frees the same large activations
+/// every step; with glibc's defaults each one is a fresh mmap whose pages
+/// the kernel faults in and zeroes again (measured: 4.3 s of system time in
+/// 4 ViT-S/16 DINO steps, 9% of the step; docs/PERFORMANCE.md). The cost is
+/// that the process's resident memory stays at its peak.
+pub fn keep_freed_memory() {
+    // SAFETY: mallopt only changes allocator parameters; it is called before other threads start.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}

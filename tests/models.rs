@@ -520,3 +520,29 @@ fn fused_adamw_follows_the_formula_over_several_steps() {
         }
     }
 }
+
+#[test]
+fn a_resnet_fed_channels_last_gives_the_default_layouts_embeddings_and_gradients() {
+    let vs = VarStore::new(Device::Cpu);
+    let cfg = ModelConfig { arch: egossl::models::Arch::Resnet18, img_size: 64, ..ModelConfig::default() };
+    let backbone = Backbone::new(&vs.root(), &cfg).unwrap();
+    let Backbone::ResNet { net, .. } = &backbone else { panic!("a ResNet") };
+    let images = Tensor::randn([3, 3, 64, 64], (Kind::Float, Device::Cpu));
+    let read_out = Tensor::randn([3, 512], (Kind::Float, Device::Cpu));
+    let conv1 = vs.variables()["conv1.weight"].shallow_clone();
+    let run = |channels_last: bool| {
+        let mut g = conv1.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+        let z = if channels_last { backbone.forward(&images, false) } else { net.forward_t(&images, false) };
+        (&z * &read_out).sum(Kind::Float).backward();
+        (z.detach(), conv1.grad().copy())
+    };
+    let (z_default, g_default) = run(false);
+    let (z_last, g_last) = run(true);
+    let diff = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
+    assert!(diff(&z_last, &z_default) < 1e-5, "embeddings differ by {:.2e}", diff(&z_last, &z_default));
+    assert!(diff(&g_last, &g_default) < 1e-4, "conv1 gradient differs by {:.2e}", diff(&g_last, &g_default));
+    assert!(g_default.abs().max().double_value(&[]) > 0.0);
+}

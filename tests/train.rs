@@ -499,7 +499,7 @@ fn a_run_killed_at_ten_random_moments_and_resumed_each_time_ends_as_an_uninterru
 /// loss, terms and gradient norm together), never one per tensor.
 #[test]
 fn a_training_step_reads_device_values_once_not_per_tensor() {
-    use egossl::train::foreach::count_host_reads;
+    use egossl::kernels::count_host_reads;
     use egossl::train::{step_reads, StepParts};
     let dir = tempfile::tempdir().unwrap();
     let manifest = dir.path().join("manifest.jsonl");

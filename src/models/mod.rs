@@ -188,11 +188,13 @@ impl Backbone {
 
     /// [B, 3, H, W] normalised images -> [B, D] embeddings (ViT: CLS after
     /// the final norm; ResNet: global average pool). `train` switches
-    /// drop-path / BatchNorm statistics.
+    /// drop-path / BatchNorm statistics. A ResNet sees its input
+    /// channels-last, which its convolutions keep: 1.4x faster training on
+    /// CPU than the default layout (docs/PERFORMANCE.md), the same numbers.
     pub fn forward(&self, images: &Tensor, train: bool) -> Tensor {
         match self {
             Backbone::Vit(v) => v.forward_full(images, train, false).cls,
-            Backbone::ResNet { net, .. } => net.forward_t(images, train),
+            Backbone::ResNet { net, .. } => net.forward_t(&crate::kernels::channels_last(images).expect("a 4-D image batch"), train),
         }
     }
 

@@ -261,7 +261,7 @@ impl Dino {
     pub fn ema_update(&mut self, momentum: f64) {
         let student = self.student_vs.variables();
         let (teacher, sources): (Vec<Tensor>, Vec<Tensor>) = self.teacher_vs.variables().into_iter().filter_map(|(name, t)| student.get(&name).map(|s| (t, s.shallow_clone()))).unzip();
-        tch::no_grad(|| crate::train::foreach::ema(&teacher, &sources, momentum)).expect("EMA over the teacher's own tensors");
+        tch::no_grad(|| crate::kernels::ema(&teacher, &sources, momentum)).expect("EMA over the teacher's own tensors");
     }
 
     /// c <- m c + (1 - m) * mean over the batch (and ranks) of teacher outputs.

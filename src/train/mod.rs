@@ -15,7 +15,6 @@
 pub mod amp;
 pub mod checkpoint;
 pub mod dist;
-pub mod foreach;
 pub mod log;
 pub mod optim;
 pub mod run_dir;

@@ -73,7 +73,7 @@ impl AdamW {
             let wd = if decay { weight_decay } else { 0.0 };
             let (params, grads) = (take(|p| p.tensor.shallow_clone()), take(|p| p.tensor.grad()));
             let (m, v, steps) = (take(|p| p.m.shallow_clone()), take(|p| p.v.shallow_clone()), take(|p| p.step.shallow_clone()));
-            tch::no_grad(|| super::foreach::fused_adamw(&params, &grads, &m, &v, &steps, lr, [self.beta1, self.beta2], wd, self.eps)).expect("fused AdamW on the optimiser's own tensors");
+            tch::no_grad(|| crate::kernels::fused_adamw(&params, &grads, &m, &v, &steps, lr, [self.beta1, self.beta2], wd, self.eps)).expect("fused AdamW on the optimiser's own tensors");
         }
         // Every tensor's count stays the optimiser's (what checkpoints save), gradient or not.
         for p in self.params.iter_mut().filter(|p| !p.tensor.grad().defined()) {
@@ -96,18 +96,18 @@ impl AdamW {
         if grads.is_empty() {
             return Tensor::zeros([], (Kind::Double, tch::Device::Cpu));
         }
-        let norms = |gs: &[Tensor]| super::foreach::norms(gs).expect("norms of the optimiser's gradients");
+        let norms = |gs: &[Tensor]| crate::kernels::norms(gs).expect("norms of the optimiser's gradients");
         let before = norms(&grads);
         let total = before.square().sum(Kind::Double).sqrt();
         tch::no_grad(|| {
             if per_tensor > 0.0 {
                 let coef = (per_tensor / (&before + 1e-6)).clamp_max(1.0);
-                super::foreach::scale(&grads, &coef).expect("scaling the optimiser's gradients");
+                crate::kernels::scale(&grads, &coef).expect("scaling the optimiser's gradients");
             }
             if global > 0.0 {
                 let after = if per_tensor > 0.0 { norms(&grads).square().sum(Kind::Double).sqrt() } else { total.shallow_clone() };
                 let coef = (global / (after + 1e-6)).clamp_max(1.0).expand([grads.len() as i64], false);
-                super::foreach::scale(&grads, &coef).expect("scaling the optimiser's gradients");
+                crate::kernels::scale(&grads, &coef).expect("scaling the optimiser's gradients");
             }
         });
         total

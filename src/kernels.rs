@@ -1,8 +1,9 @@
-//! libtorch's multi-tensor kernels through `csrc/foreach_shim.cpp` (tch does
-//! not bind them): the fused AdamW step, `_foreach_` arithmetic for the EMA
-//! teacher and for clipping, and a per-thread count of host reads for tests.
-//! On a GPU each replaces a loop of small kernels per parameter tensor by a
-//! few launches; on a CPU, one parallel loop over all tensors.
+//! libtorch calls tch does not bind, through `csrc/kernels_shim.cpp`: the
+//! fused AdamW step, `_foreach_` arithmetic for the EMA teacher and for
+//! clipping (on a GPU each replaces a loop of small kernels per parameter
+//! tensor by a few launches; on a CPU, one parallel loop over all tensors),
+//! the channels-last layout convolutions run fastest in, and a per-thread
+//! count of host reads for tests.
 
 use std::os::raw::{c_char, c_int};
 
@@ -16,6 +17,7 @@ extern "C" {
     fn egossl_foreach_ema(targets: *const Raw, sources: *const Raw, n: c_int, momentum: f64, err: *mut c_char, err_len: usize) -> c_int;
     fn egossl_foreach_norms(tensors: *const Raw, n: c_int, err: *mut c_char, err_len: usize) -> *mut torch_sys::C_tensor;
     fn egossl_foreach_scale(tensors: *const Raw, n: c_int, factors: Raw, err: *mut c_char, err_len: usize) -> c_int;
+    fn egossl_channels_last(t: Raw, err: *mut c_char, err_len: usize) -> *mut torch_sys::C_tensor;
     fn egossl_host_reads_start() -> u64;
     fn egossl_host_reads_stop(handle: u64) -> i64;
 }
@@ -76,6 +78,17 @@ pub fn scale(tensors: &[Tensor], factors: &Tensor) -> Result<()> {
     // SAFETY: as above.
     let rc = unsafe { egossl_foreach_scale(t.as_ptr(), t.len() as c_int, factors.as_ptr(), err.as_mut_ptr() as *mut c_char, ERR_LEN) };
     check("foreach scale", rc != 0, &err)
+}
+
+/// `images` [B, C, H, W] stored channels-last (NHWC): the same tensor to
+/// every op, but oneDNN's (CPU) and cuDNN's convolutions run faster on it,
+/// and their outputs stay channels-last through the network.
+pub fn channels_last(images: &Tensor) -> Result<Tensor> {
+    let mut err = vec![0u8; ERR_LEN];
+    // SAFETY: as above; the shim returns a new tensor that Rust then owns.
+    let raw = unsafe { egossl_channels_last(images.as_ptr(), err.as_mut_ptr() as *mut c_char, ERR_LEN) };
+    check("channels-last copy", raw.is_null(), &err)?;
+    Ok(unsafe { Tensor::from_ptr(raw) })
 }
 
 /// Host reads of tensor values (libtorch's `_local_scalar_dense`, what

@@ -1,9 +1,9 @@
-// libtorch's multi-tensor kernels, which tch does not expose: the fused
-// AdamW step (one kernel launch per parameter group on CUDA, one parallel
-// loop on CPU, instead of several small kernels per tensor), `_foreach_`
-// arithmetic for the EMA teacher and gradient clipping, and a per-thread
-// count of host reads (`aten::_local_scalar_dense`, what `item()` runs) for
-// tests. Every call catches C++ exceptions and returns their text.
+// libtorch calls tch does not bind: the fused AdamW step (one kernel launch
+// per parameter group on CUDA, one parallel loop on CPU, instead of several
+// small kernels per tensor), `_foreach_` arithmetic for the EMA teacher and
+// gradient clipping, the channels-last memory layout, and a per-thread count
+// of host reads (`aten::_local_scalar_dense`, what `item()` runs) for tests.
+// Every call catches C++ exceptions and returns their text.
 
 #include <ATen/ATen.h>
 #include <ATen/record_function.h>
@@ -96,6 +96,16 @@ int egossl_foreach_scale(at::Tensor** tensors, int n, at::Tensor* factors, char*
   } catch (const std::exception& e) {
     write_error(e, err, err_len);
     return 1;
+  }
+}
+
+// A copy of a 4-D tensor in channels-last (NHWC) memory order, same shape.
+at::Tensor* egossl_channels_last(at::Tensor* t, char* err, size_t err_len) {
+  try {
+    return new at::Tensor(t->contiguous(at::MemoryFormat::ChannelsLast));
+  } catch (const std::exception& e) {
+    write_error(e, err, err_len);
+    return nullptr;
   }
 }
 

@@ -142,12 +142,6 @@ fn shallow(batch: &crate::data::loader::Batch) -> crate::data::loader::Batch {
     }
 }
 
-/// The process's peak resident set (VmHWM), MiB.
-pub fn peak_rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok()).map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
 /// Median, min and max of step times.
 fn summarise(mut seconds: Vec<f64>) -> (f64, f64, f64) {
     seconds.sort_by(f64::total_cmp);
@@ -165,7 +159,7 @@ pub fn step_egossl(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<
     let mut parts = crate::train::StepParts::new(recipe, device)?;
     let batch = synthetic_batch(&recipe.objective.recipe().sample_spec(&recipe.model), recipe.data.batch_size);
     let total = (bench.warmup + bench.steps) as u64;
-    let bar = crate::util::progress_bar(total, "bench step");
+    let bar = crate::progress::Progress::new(total, "bench step", "steps");
     let mut seconds = Vec::new();
     for i in 0..total {
         // Past any epoch-0 special case (DINO's frozen last layer), as in the reference.
@@ -181,9 +175,9 @@ pub fn step_egossl(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<
         }
         bar.inc(1);
     }
-    bar.finish_and_clear();
+    bar.finish();
     let (median_s, min_s, max_s) = summarise(seconds);
-    Ok(StepTiming { median_s, min_s, max_s, peak_rss_mib: peak_rss_mib(), peak_cuda_mib: None })
+    Ok(StepTiming { median_s, min_s, max_s, peak_rss_mib: crate::util::peak_rss_mib(), peak_cuda_mib: None })
 }
 
 /// The PyTorch reference of the same step (benches/reference/step.py, in

@@ -11,6 +11,7 @@ pub mod kernels;
 pub mod models;
 pub mod objectives;
 pub mod probe;
+pub mod progress;
 pub mod study;
 pub mod train;
 pub mod util;

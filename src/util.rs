@@ -83,14 +83,6 @@ pub fn cosine(start: f64, end: f64, t: u64, len: u64) -> f64 {
     end + (start - end) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
 }
 
-/// A progress bar for `total` items of long work, labelled, with rate and ETA.
-pub fn progress_bar(total: u64, label: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(total);
-    let template = format!("{label} {{bar:30}} {{pos}}/{{len}}  {{per_sec}}  ETA {{eta}}  {{msg}}");
-    bar.set_style(indicatif::ProgressStyle::with_template(&template).expect("a valid template"));
-    bar
-}
-
 /// The bootstrap's Python (its venv holds torch, timm, torchvision): `$EGOSSL_PYTHON` or `.deps/venv/bin/python`.
 pub fn venv_python() -> std::path::PathBuf {
     std::env::var_os("EGOSSL_PYTHON").map(Into::into).unwrap_or_else(|| Path::new(".deps/venv/bin/python").to_owned())
@@ -109,4 +101,10 @@ pub fn keep_freed_memory() {
         libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
     }
+}
+
+/// The process's peak resident set (VmHWM), MiB.
+pub fn peak_rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok()).map_or(f64::NAN, |kb| kb / 1024.0)
 }

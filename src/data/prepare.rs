@@ -13,7 +13,6 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -121,16 +120,13 @@ pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
         }
     }
     let total: usize = by_video.iter().map(|(_, l)| l.len()).sum();
-    let bar = ProgressBar::new(total as u64).with_style(
-        ProgressStyle::with_template("prepare {bar:30} {pos}/{len} clips  {per_sec}  ETA {eta}  {msg}")
-            .expect("valid template"),
-    );
+    let bar = crate::progress::Progress::new(total as u64, "prepare", "narrations");
     let reused = AtomicUsize::new(0);
     let per_video: Vec<(Vec<ClipRecord>, SkipReport)> = by_video
         .par_iter()
         .map(|(uid, narrations)| prepare_video(opts, ann.videos.get(uid), uid, narrations, &bar, &reused))
         .collect();
-    bar.finish_and_clear();
+    bar.finish();
 
     let mut records = Vec::new();
     let mut skipped = SkipReport::default();
@@ -156,7 +152,7 @@ fn prepare_video(
     meta: Option<&Ego4dVideo>,
     uid: &str,
     narrations: &[Narration],
-    bar: &ProgressBar,
+    bar: &crate::progress::Progress,
     reused: &AtomicUsize,
 ) -> (Vec<ClipRecord>, SkipReport) {
     let mut skips = SkipReport::default();

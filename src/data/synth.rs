@@ -443,12 +443,14 @@ pub fn synthesize(root: &Path, cfg: &SynthConfig) -> Result<SynthOutput> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let plans: Vec<(String, u64)> = (0..cfg.videos).map(|_| (uid(&mut rng), rng.gen())).collect();
 
+    let bar = crate::progress::Progress::new(plans.len() as u64, "synth", "videos");
     let results: Vec<Result<(serde_json::Value, serde_json::Value, usize)>> = plans
         .par_iter()
         .map(|(video_uid, seed)| {
             let mut rng = ChaCha8Rng::seed_from_u64(*seed);
             let scene = Scene::random(&mut rng, cfg.seconds);
             write_video(&video_dir.join(format!("{video_uid}.mp4")), &scene, cfg)?;
+            bar.inc(1);
             let (passes, clean) = narrations(&scene, cfg, &mut rng);
             let meta = json!({
                 "video_uid": video_uid,
@@ -462,6 +464,7 @@ pub fn synthesize(root: &Path, cfg: &SynthConfig) -> Result<SynthOutput> {
             Ok((meta, passes, clean))
         })
         .collect();
+    bar.finish();
     let mut videos = Vec::new();
     let mut narration_map = serde_json::Map::new();
     let mut clean_narrations = 0;

@@ -53,15 +53,14 @@ pub fn embed(encoder: &Encoder, input: &EmbedInput, out: &Path, batch_size: usiz
     if names.is_empty() {
         bail!("nothing to embed");
     }
-    let bar = if progress { indicatif::ProgressBar::new(names.len() as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("embed {bar:30} {pos}/{len} images  {per_sec}  ETA {eta}").expect("template"));
+    let bar = crate::progress::Progress::new_if(progress, names.len() as u64, "embed", "images");
     let mut rows = Vec::new();
     for start in (0..names.len()).step_by(batch_size) {
         let chunk = read_batch(start..(start + batch_size).min(names.len()))?;
         rows.push(encoder.embed_images(&chunk));
         bar.inc(chunk.len() as u64);
     }
-    bar.finish_and_clear();
+    bar.finish();
     let mut tensors = vec![("embeddings".to_owned(), Tensor::cat(&rows, 0))];
     if let Some(t) = timestamps {
         tensors.push(("timestamps".to_owned(), Tensor::from_slice(&t).to_kind(Kind::Float)));

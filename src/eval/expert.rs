@@ -340,7 +340,7 @@ impl Demo {
 /// `egossl kitchen expert`: the scripted expert over seeded starts: successes, steps to success, speed.
 pub fn statistics(episodes: u64, horizon: usize) -> Result<()> {
     let mut env = Kitchen::new(64)?;
-    let bar = indicatif::ProgressBar::new(episodes);
+    let bar = crate::progress::Progress::new(episodes, "expert", "episodes");
     let (mut wins, mut steps, mut win_steps) = (0, 0, Vec::new());
     let t = std::time::Instant::now();
     let mut failures = Vec::new();
@@ -351,7 +351,7 @@ pub fn statistics(episodes: u64, horizon: usize) -> Result<()> {
         if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: door {:.3} m", ep.max_opening)) }
         bar.inc(1);
     }
-    bar.finish_and_clear();
+    bar.finish();
     println!("expert: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
     win_steps.sort();
     if let (Some(lo), Some(hi)) = (win_steps.first(), win_steps.last()) {

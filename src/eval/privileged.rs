@@ -88,8 +88,7 @@ pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &
     let mut opt = nn::Adam::default().build(encoder.var_store(), s.lr)?;
     let mut head_opt = nn::Adam::default().build(&head_vs, s.lr)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0x7072_6976);
-    let bar = indicatif::ProgressBar::new(s.steps as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("privileged {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"));
+    let bar = crate::progress::Progress::new(s.steps as u64, "privileged", "steps");
     for step in 1..=s.steps {
         let idx: Vec<i64> = (0..s.batch.min(n_train)).map(|_| rng.gen_range(0..n_train)).collect();
         let idx = Tensor::from_slice(&idx);
@@ -105,7 +104,7 @@ pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &
         }
         bar.inc(1);
     }
-    bar.finish_and_clear();
+    bar.finish();
     let val = Tensor::arange_start(n_train, n, (Kind::Int64, Device::Cpu));
     let val_mse = tch::no_grad(|| (head.forward(&encoder.embed(&images.index_select(0, &val))) - y.index_select(0, &val)).square().mean(Kind::Float).double_value(&[]));
     let source = [

@@ -399,8 +399,7 @@ fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)]
     let cells: Vec<(usize, u64, usize, View)> = (0..reps.len())
         .flat_map(|e| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (e, s, d, v)))))
         .collect();
-    let bar = if progress { indicatif::ProgressBar::new(cells.len() as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(indicatif::ProgressStyle::with_template("eval {bar:30} {pos}/{len} cells  {per_sec}  ETA {eta}  {msg}").expect("template"));
+    let bar = crate::progress::Progress::new_if(progress, cells.len() as u64, "eval", "cells");
     let mut results = Vec::new();
     for (e, seed, n, view) in cells {
         let (name, rep) = &reps[e];
@@ -421,6 +420,6 @@ fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)]
         results.extend(cell.runs);
         bar.inc(1);
     }
-    bar.finish_and_clear();
+    bar.finish();
     Ok(results)
 }

@@ -27,7 +27,6 @@ use std::sync::Once;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::config::Recipe;
 use crate::data::loader::{open_source, Batch, Loader, LoaderConfig};
@@ -346,6 +345,20 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
+    /// What a progress line says about the latest step: loss, lr, step time, the loader's share of wall time, peak memory.
+    fn progress_message(&self, outcome: &StepOutcome, timing: &Timing) -> String {
+        let elapsed = timing.started.elapsed().as_secs_f64().max(1e-9);
+        let wait = (self.loader.stats.wait() - timing.loader_wait).as_secs_f64() / elapsed;
+        format!(
+            "loss {:.4}  lr {:.2e}  {:.2} s/step  data wait {:.0}%  peak RSS {:.1} GB",
+            outcome.loss,
+            outcome.lr,
+            outcome.seconds,
+            100.0 * wait,
+            crate::util::peak_rss_mib() / 1024.0
+        )
+    }
+
     /// Saves the weights and every `Stateful` part at the current step, keeping the newest `checkpoint.keep_last`.
     fn checkpoint(&self) -> Result<PathBuf> {
         let meta = CheckpointMeta {
@@ -377,8 +390,7 @@ impl<'a> Trainer<'a> {
     /// Steps until the last one or a stop, then the final (or interrupted) checkpoint.
     pub fn run(mut self) -> Result<TrainSummary> {
         install_interrupt_handler();
-        let bar = if self.opts.progress && self.is_main() { ProgressBar::new(self.total_steps) } else { ProgressBar::hidden() };
-        bar.set_style(ProgressStyle::with_template("train {bar:30} {pos}/{len} steps  {per_sec}  ETA {eta}  {msg}").expect("template"));
+        let bar = crate::progress::Progress::new_if(self.opts.progress && self.is_main(), self.total_steps, "train", "steps");
         bar.set_position(self.step);
         let timing = Timing { started: Instant::now(), loader_wait: self.loader.stats.wait(), step: self.step };
         // A resumed run that had already finished trains nothing and keeps its final checkpoint as it is.
@@ -394,8 +406,8 @@ impl<'a> Trainer<'a> {
             while self.step < self.total_steps && self.step / self.steps_per_epoch == epoch {
                 let outcome = self.step(&mut batches)?;
                 losses.push((self.step, outcome.loss));
+                bar.set_message(self.progress_message(&outcome, &timing));
                 bar.set_position(self.step);
-                bar.set_message(format!("loss {:.4}", outcome.loss));
                 self.log(&outcome, &timing)?;
                 if self.is_main() && self.step % self.recipe.checkpoint.every_steps == 0 && self.step < self.total_steps {
                     self.last_good = Some(self.checkpoint()?);
@@ -406,7 +418,7 @@ impl<'a> Trainer<'a> {
                 }
             }
         }
-        bar.finish_and_clear();
+        bar.finish();
         let final_checkpoint = if already_finished {
             self.last_good.clone()
         } else if self.is_main() && (interrupted || self.step == self.total_steps) {

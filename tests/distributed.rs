@@ -165,3 +165,47 @@ fn torchrun_launches_ranks_with_its_agent_store() {
     assert_eq!(read_log(&dir.path().join("trun")).unwrap().len(), 2);
     assert!(checkpoint::resolve(&dir.path().join("trun")).unwrap().ends_with("step-00000002"));
 }
+
+/// The value a script line `export NAME="${NAME:-default}"` or `NAME="${NAME:-default}"` gives NAME when it is unset.
+fn script_default(script: &str, name: &str) -> Option<String> {
+    let prefix = format!("{name}=\"${{{name}:-");
+    script.lines().map(|l| l.trim().trim_start_matches("export ")).find_map(|l| l.strip_prefix(prefix.as_str())?.strip_suffix("}\"").map(str::to_owned))
+}
+
+/// scripts/slurm_dino.sbatch, read as SLURM and egossl would: one task per
+/// GPU, and the environment SLURM gives its last task makes the rank,
+/// world size, local rank and rendezvous egossl's launcher code reads.
+#[test]
+fn the_sbatch_script_sets_what_egossl_reads_from_slurm() {
+    let path = Path::new("scripts/slurm_dino.sbatch");
+    let script = std::fs::read_to_string(path).unwrap();
+    let syntax = Command::new("bash").arg("-n").arg(path).output().unwrap();
+    assert!(syntax.status.success(), "bash -n: {}", String::from_utf8_lossy(&syntax.stderr));
+    let sbatch: BTreeMap<&str, &str> = script.lines().filter_map(|l| l.strip_prefix("#SBATCH --")).filter_map(|o| o.split_once('=')).collect();
+    let count = |key: &str| -> usize { sbatch.get(key).unwrap_or_else(|| panic!("#SBATCH --{key}")).parse().unwrap() };
+    let (nodes, tasks, gpus) = (count("nodes"), count("ntasks-per-node"), count("gpus-per-node"));
+    assert_eq!(tasks, gpus, "one task per GPU");
+    assert!(sbatch.contains_key("requeue") || script.contains("#SBATCH --requeue"), "requeues");
+    // Variables that would override SLURM's in egossl's reading must not be set.
+    for overriding in ["RANK=", "WORLD_SIZE=", "LOCAL_RANK=", "MASTER_ADDR="] {
+        assert!(!script.lines().any(|l| l.trim().trim_start_matches("export ").starts_with(overriding)), "the script sets {overriding}");
+    }
+    let port = script_default(&script, "MASTER_PORT").expect("MASTER_PORT exported");
+    let slurm = BTreeMap::from([
+        ("SLURM_PROCID", (nodes * tasks - 1).to_string()),
+        ("SLURM_NTASKS", (nodes * tasks).to_string()),
+        ("SLURM_LOCALID", (tasks - 1).to_string()),
+        ("SLURM_NODELIST", "gpu[03-04]".to_owned()),
+        ("MASTER_PORT", port.clone()),
+    ]);
+    let env = egossl::train::dist::DistEnv::from_vars(|k| slurm.get(k).cloned()).unwrap().expect("a distributed environment");
+    assert_eq!((env.rank, env.world_size, env.local_rank), (nodes * tasks - 1, nodes * tasks, tasks - 1));
+    assert!(env.local_rank < gpus, "the local rank names a GPU of the node");
+    assert_eq!((env.master_addr.as_str(), env.master_port.to_string()), ("gpu03", port));
+    // Resuming looks where the recipe's run folder is.
+    let recipe = script_default(&script, "RECIPE").expect("a default recipe");
+    let run_dir = script_default(&script, "RUN_DIR").expect("a default run folder").replace("$(basename \"$RECIPE\" .toml)", Path::new(&recipe).file_stem().unwrap().to_str().unwrap());
+    let r = egossl::config::Recipe::load_without_data(Path::new(&recipe), &[]).unwrap();
+    assert_eq!(Path::new(&run_dir), egossl::train::RunDir::of(&r).path());
+    assert!(script.contains("egossl train \"$RECIPE\" \"${resume[@]}\""), "srun runs the training with --resume when a checkpoint is there");
+}

@@ -240,6 +240,22 @@ struct Item {
     views: Vec<Vec<f32>>,
 }
 
+/// Loader threads run under SCHED_IDLE (Linux schedules policies per
+/// thread): they take a core only when no training thread wants it. The
+/// loader needs a few percent of the cores and runs `prefetch` batches
+/// ahead; at equal priority a loader thread that takes a core mid-step
+/// stalls every torch thread at the next barrier of its parallel region.
+/// Measured on DINO ViT-S/16, batch 8, 2 cores: the step with its loader
+/// 8% slower than the step alone at equal priority, 7% at nice +10, 4% at
+/// SCHED_IDLE, with the loader wait unchanged at 0.2% (docs/PERFORMANCE.md).
+fn run_when_cores_are_idle() {
+    // SAFETY: changes the calling thread's own policy; failure only leaves it as it was.
+    unsafe {
+        let param = libc::sched_param { sched_priority: 0 };
+        libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
+    }
+}
+
 pub struct Loader {
     source: Arc<dyn ClipSource>,
     spec: SampleSpec,
@@ -259,6 +275,7 @@ impl Loader {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(cfg.workers.max(1))
             .thread_name(|i| format!("egossl-loader-{i}"))
+            .start_handler(|_| run_when_cores_are_idle())
             .build()?;
         Ok(Self { source, spec, cfg, pool: Arc::new(pool), stats: Arc::default() })
     }
@@ -307,6 +324,7 @@ impl Loader {
         let pool = self.pool.clone();
         let stats = self.stats.clone();
         let producer = std::thread::spawn(move || {
+            run_when_cores_are_idle();
             for b in start_batch..n_batches {
                 let lo = b * cfg.batch_size;
                 let hi = ((b + 1) * cfg.batch_size).min(order.len());

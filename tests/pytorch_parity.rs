@@ -263,8 +263,10 @@ fn public_checkpoints_import_with_their_pytorch_embeddings() {
         let cfg = import::import(layout, &file, &folder).unwrap();
         assert_eq!((cfg.model.arch.name(), cfg.model.img_size), (arch, if arch == "resnet50" { 224 } else { 64 }));
         let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
-        let d = max_abs_diff(&rust, &reference[name]);
-        assert!(d <= 1e-4, "{name}: max abs diff to PyTorch {d:.2e}");
+        // egossl's ResNet convolves channels-last (oneDNN's NHWC kernels), PyTorch's here NCHW:
+        // the same maths in another summation order, so the bound is relative to the embedding's scale.
+        let d = relative_diff(&rust, &reference[name]);
+        assert!(d <= 1e-5, "{name}: max abs diff to PyTorch {d:.2e} of the largest embedding entry");
     }
     // The wrong layout names what is missing; a stray key is named as unexpected.
     let err = format!("{:#}", import::import(PublicLayout::R3m, &dir.path().join("mae.safetensors"), &dir.path().join("x")).unwrap_err());

@@ -104,7 +104,7 @@ fn dino_step_matches_pytorch() {
     let loss = dino.loss(&batch, &ctx).unwrap().total;
     loss.backward();
     let grads: BTreeMap<String, Tensor> = optimizer.params.iter().map(|p| (p.name.clone(), p.tensor.grad().copy())).collect();
-    optimizer.clip_gradients(clip, 0.0);
+    let _ = optimizer.clip_gradients(clip, 0.0);
     optimizer.step(lr, wd);
     dino.after_step(&ctx, &NoReduce).unwrap();
 

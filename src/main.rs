@@ -129,14 +129,14 @@ enum Command {
         #[arg(long, value_enum, default_value_t = Network::Teacher)]
         network: Network,
     },
-    /// Write a run's encoder for PyTorch: model.safetensors (timm / torchvision names) + config.json.
+    /// Write a run's encoder as a timm / Hugging Face hub folder: model.safetensors, config.json, README.md model card.
     Export {
         /// A run folder or checkpoint folder.
         run: PathBuf,
         /// Encoder folder to write.
         #[arg(long)]
         out: PathBuf,
-        /// Only `timm` (ViT: timm's VisionTransformer; ResNet: torchvision).
+        /// Only `timm`: a folder `timm.create_model("local-dir:OUT", pretrained=True)` loads (ResNet weights keep torchvision's names).
         #[arg(long, value_enum, default_value_t = ExportFormat::Timm)]
         format: ExportFormat,
         /// DINO: which network (the DINO authors release the teacher).
@@ -145,6 +145,12 @@ enum Command {
         /// ViT embedding: CLS after the final norm, or the mean of the normed patch tokens.
         #[arg(long, value_enum, default_value_t = Pooling::Cls)]
         pooling: Pooling,
+        /// An eval results.json (a study's eval/results.json or `egossl eval`'s) whose numbers the model card reports.
+        #[arg(long)]
+        results: Option<PathBuf>,
+        /// The row of --results that is this encoder (default: the run's name).
+        #[arg(long, requires = "results")]
+        row: Option<String>,
     },
     /// Convert a public checkpoint (converted to safetensors, see docs/EXPORT.md) into an encoder folder.
     Import {
@@ -327,7 +333,7 @@ enum KitchenCommand {
     },
 }
 
-/// What `export` writes: model.safetensors with timm's (ViT) or torchvision's (ResNet) names + config.json.
+/// What `export` writes: model.safetensors with timm's names (a ResNet's are torchvision's too), timm's config.json, a model card.
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 enum ExportFormat {
     Timm,
@@ -527,11 +533,13 @@ fn main() -> Result<()> {
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
         }
-        Command::Export { run, out, format, network, pooling } => {
+        Command::Export { run, out, format, network, pooling, results, row } => {
             let ExportFormat::Timm = format;
-            let cfg = egossl::encoder::export(&run, &out, network, pooling)?;
-            println!("wrote {} ({} `{}`, {:?} embedding of {} dims); load it in PyTorch with:", out.display(), cfg.library, cfg.model_name, cfg.pooling, cfg.embed_dim);
-            cfg.pytorch_snippet().iter().for_each(|l| println!("    {l}"));
+            let row = row.unwrap_or_else(|| egossl::train::checkpoint::run_of(&run, &[]).map(|(_, recipe)| recipe.run.name).unwrap_or_default());
+            let evaluation = results.map(|file| egossl::encoder::card::Evaluation::from_results(&file, &row)).transpose()?;
+            let cfg = egossl::encoder::export(&run, &out, network, pooling, evaluation.as_ref())?;
+            println!("wrote {} (timm `{}`, {:?} embedding of {} dims, model card README.md); load it in PyTorch with:", out.display(), cfg.timm_architecture(), cfg.pooling, cfg.embed_dim);
+            cfg.pytorch_snippet(&out).iter().for_each(|l| println!("    {l}"));
         }
         Command::Import { layout, file, out } => {
             let cfg = egossl::encoder::import::import(layout, &file, &out)?;

@@ -373,7 +373,7 @@ fn bad_encoder_folders_and_state_dicts_are_errors_naming_the_field_not_panics() 
     let dir = tempfile::tempdir().unwrap();
     let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let folder = dir.path().join("enc");
-    Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&folder).unwrap();
+    Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&folder, None).unwrap();
     let config_path = folder.join("config.json");
     let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path).unwrap()).unwrap();
     let edited = |edit: &dyn Fn(&mut serde_json::Value)| {
@@ -382,11 +382,11 @@ fn bad_encoder_folders_and_state_dicts_are_errors_naming_the_field_not_panics() 
         std::fs::write(&config_path, c.to_string()).unwrap();
         format!("{:#}", Encoder::load(&folder, Device::Cpu, egossl::objectives::Network::Teacher, None).err().expect("a bad config.json loaded"))
     };
-    let err = edited(&|c| c["model"]["patch_size"] = 0.into());
+    let err = edited(&|c| c["egossl"]["model"]["patch_size"] = 0.into());
     assert!(err.contains("config.json") && err.contains("model.patch_size"), "{err}");
-    let err = edited(&|c| c["model"]["img_size"] = 1_000_000.into());
+    let err = edited(&|c| c["egossl"]["model"]["img_size"] = 1_000_000.into());
     assert!(err.contains("model.img_size"), "{err}");
-    let err = edited(&|c| c["embed_dim"] = 7.into());
+    let err = edited(&|c| c["egossl"]["embed_dim"] = 7.into());
     assert!(err.contains("embed_dim") && err.contains("192"), "{err}");
 
     // A ViT state dict with a 1-D position embedding, or a patch kernel of side 0.
@@ -408,13 +408,13 @@ fn an_encoder_is_not_written_over_a_folder_of_other_files() {
     std::fs::write(dir.path().join("notes.txt"), "mine").unwrap();
     let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let encoder = Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap();
-    let err = format!("{:#}", encoder.save(dir.path()).unwrap_err());
+    let err = format!("{:#}", encoder.save(dir.path(), None).unwrap_err());
     assert!(err.contains("notes.txt"), "{err}");
     assert_eq!(std::fs::read_to_string(dir.path().join("notes.txt")).unwrap(), "mine");
     // Saving over an encoder folder replaces both files together.
     let folder = dir.path().join("enc");
-    encoder.save(&folder).unwrap();
-    Encoder::random(&model, Device::Cpu, Pooling::Mean, 1).unwrap().save(&folder).unwrap();
+    encoder.save(&folder, None).unwrap();
+    Encoder::random(&model, Device::Cpu, Pooling::Mean, 1).unwrap().save(&folder, None).unwrap();
     let names: std::collections::BTreeSet<String> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
     assert_eq!(names, ["enc", "notes.txt"].map(String::from).into_iter().collect(), "temporary folders left behind");
     let loaded = Encoder::load(&folder, Device::Cpu, egossl::objectives::Network::Teacher, None).unwrap();
@@ -429,8 +429,8 @@ fn an_eval_cell_key_follows_the_weights_not_the_config() {
     let dir = tempfile::tempdir().unwrap();
     let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-    Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&a).unwrap();
-    Encoder::random(&model, Device::Cpu, Pooling::Cls, 1).unwrap().save(&b).unwrap();
+    Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&a, None).unwrap();
+    Encoder::random(&model, Device::Cpu, Pooling::Cls, 1).unwrap().save(&b, None).unwrap();
     let key = |dir: &Path| Representation::Encoder(Encoder::load(dir, Device::Cpu, Network::Teacher, None).unwrap()).key();
     let before = key(&a);
     assert_eq!(before, key(&a), "the same folder gave two keys");
@@ -450,13 +450,19 @@ fn exported_vit_configs_name_the_timm_model_registered_for_their_width_and_patch
         EncoderConfig::new(&model, embed_dim, Pooling::Cls, Default::default()).unwrap()
     };
     // timm registers vit_small_patch8_224 and vit_base_patch8_224 (DINO's), but no ViT-Tiny/8.
-    let small8 = config(Arch::VitSmall, 8, 384);
-    assert_eq!(small8.model_name, "vit_small_patch8_224");
-    assert_eq!((&small8.model_kwargs["patch_size"], &small8.model_kwargs["depth"], &small8.model_kwargs["num_heads"]), (&serde_json::json!(8), &serde_json::json!(12), &serde_json::json!(6)));
-    assert_eq!(config(Arch::VitBase, 16, 768).model_name, "vit_base_patch16_224");
-    let tiny8 = config(Arch::VitTiny, 8, 192);
-    assert_eq!((tiny8.model_name.as_str(), &tiny8.model_kwargs["patch_size"], &tiny8.model_kwargs["num_heads"]), ("vit_tiny_patch16_224", &serde_json::json!(8), &serde_json::json!(3)));
-    assert_eq!(config(Arch::Resnet50, 16, 2048).model_name, "resnet50");
+    let small8 = config(Arch::VitSmall, 8, 384).to_json();
+    assert_eq!(small8["architecture"], "vit_small_patch8_224");
+    let args = &small8["model_args"];
+    assert_eq!((&args["patch_size"], &args["depth"], &args["num_heads"], &args["embed_dim"]), (&serde_json::json!(8), &serde_json::json!(12), &serde_json::json!(6), &serde_json::json!(384)));
+    assert_eq!(config(Arch::VitBase, 16, 768).to_json()["architecture"], "vit_base_patch16_224");
+    let tiny8 = config(Arch::VitTiny, 8, 192).to_json();
+    assert_eq!((&tiny8["architecture"], &tiny8["model_args"]["patch_size"], &tiny8["model_args"]["num_heads"]), (&serde_json::json!("vit_tiny_patch16_224"), &serde_json::json!(8), &serde_json::json!(3)));
+    let resnet = config(Arch::Resnet50, 16, 2048).to_json();
+    assert_eq!((&resnet["architecture"], &resnet["num_features"], &resnet["pretrained_cfg"]["first_conv"]), (&serde_json::json!("resnet50"), &serde_json::json!(2048), &serde_json::json!("conv1")));
+    // timm's eval transform at 224: resize 256 (224 / crop_pct), centre-crop 224; ImageNet statistics.
+    let cfg = &small8["pretrained_cfg"];
+    assert_eq!((&cfg["input_size"], &cfg["crop_pct"], &cfg["crop_mode"], &cfg["interpolation"]), (&serde_json::json!([3, 224, 224]), &serde_json::json!(0.875), &serde_json::json!("center"), &serde_json::json!("bicubic")));
+    assert_eq!(egossl::encoder::preprocess::resize_short_side(224), 256);
 }
 
 #[test]

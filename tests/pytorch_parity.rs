@@ -184,9 +184,17 @@ fn fake_run(dir: &Path, objective_section: &str, model: &str) -> std::path::Path
     run
 }
 
-/// Embeddings of `images` from an encoder folder, computed by PyTorch with the folder's own load lines.
+/// Embeddings of `images` from an encoder folder, computed by timm from
+/// `local-dir:FOLDER` alone; checks the eval transform timm resolves from
+/// the folder against egossl's preprocessing.
 fn pytorch_embeddings(folder: &Path, images: &Tensor) -> Tensor {
     let out = python("encoder_embed.py", &[("images".into(), images.shallow_clone())], &[folder.display().to_string()]);
+    let size = images.size()[2];
+    let ints = |name: &str| Vec::<i64>::try_from(&out[name]).unwrap();
+    assert_eq!(ints("resize"), [egossl::encoder::preprocess::resize_short_side(size as u32) as i64], "timm resizes to another short side than egossl");
+    assert_eq!(ints("crop"), [size, size]);
+    let floats = |name: &str| Vec::<f32>::try_from(&out[name]).unwrap();
+    assert_eq!((floats("mean"), floats("std")), (egossl::data::augment::IMAGENET_MEAN.to_vec(), egossl::data::augment::IMAGENET_STD.to_vec()));
     out["embeddings"].shallow_clone()
 }
 
@@ -196,7 +204,7 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 #[test]
-fn exported_vit_gives_the_same_embeddings_in_timm() {
+fn exported_vit_loads_in_timm_from_local_dir_with_the_same_embeddings() {
     let _guard = serial();
     let dir = tempfile::tempdir().unwrap();
     let dino = "[objective]\nkind = \"dino\"\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 48\nlocal_size = 16\nlocal_crops = 0";
@@ -205,8 +213,8 @@ fn exported_vit_gives_the_same_embeddings_in_timm() {
     let mut ours = BTreeMap::new();
     for (network, pooling, name) in [(Network::Teacher, Pooling::Cls, "teacher"), (Network::Student, Pooling::Cls, "student"), (Network::Teacher, Pooling::Mean, "mean")] {
         let folder = dir.path().join(name);
-        let cfg = encoder::export(&run, &folder, network, pooling).unwrap();
-        assert_eq!((cfg.library.as_str(), cfg.embed_dim), ("timm", 192));
+        let cfg = encoder::export(&run, &folder, network, pooling, None).unwrap();
+        assert_eq!((cfg.timm_architecture().as_str(), cfg.embed_dim), ("vit_tiny_patch16_224", 192));
         let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
         let from_run = Encoder::load(&run, tch::Device::Cpu, network, Some(pooling)).unwrap().embed(&x);
         assert!(max_abs_diff(&rust, &from_run) < 1e-6, "{name}: the folder and the run disagree");
@@ -220,18 +228,18 @@ fn exported_vit_gives_the_same_embeddings_in_timm() {
 }
 
 #[test]
-fn exported_resnet_gives_the_same_embeddings_in_torchvision() {
+fn exported_resnet_loads_in_timm_from_local_dir_with_the_same_embeddings() {
     let _guard = serial();
     let dir = tempfile::tempdir().unwrap();
     let r3m = "[objective]\nkind = \"r3m\"\nlang_weight = 0.0\nnegatives = 1";
     let run = fake_run(dir.path(), r3m, "arch = \"resnet18\"\nimg_size = 64");
     let folder = dir.path().join("export");
-    let cfg = encoder::export(&run, &folder, Network::Teacher, Pooling::Cls).unwrap();
-    assert_eq!((cfg.library.as_str(), cfg.model_name.as_str(), cfg.embed_dim), ("torchvision", "resnet18", 512));
+    let cfg = encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, None).unwrap();
+    assert_eq!((cfg.timm_architecture().as_str(), cfg.embed_dim), ("resnet18", 512));
     let x = images(64);
     let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
     let d = max_abs_diff(&rust, &pytorch_embeddings(&folder, &x));
-    assert!(d <= 1e-4, "max abs diff to torchvision {d:.2e}");
+    assert!(d <= 1e-4, "max abs diff to timm's resnet18 {d:.2e}");
 }
 
 /// The .pth -> safetensors command of docs/EXPORT.md, run as written there.
@@ -329,4 +337,65 @@ fn embed_streams_a_video_in_batches_and_rejects_a_non_positive_fps() {
         let err = format!("{:#}", embed::embed(&encoder, &EmbedInput::Video { file: video.clone(), fps }, &out, 3, false).unwrap_err());
         assert!(err.contains("--fps"), "{err}");
     }
+}
+
+#[test]
+fn an_export_carries_a_model_card_with_its_run_and_the_studys_numbers() {
+    use egossl::eval::protocol::{EpisodeRecord, Evaluation, Protocol, RunResult};
+    use egossl::eval::{kitchen::View, shifts::Shift};
+    let dir = tempfile::tempdir().unwrap();
+    let dino = "[objective]\nkind = \"dino\"\nout_dim = 32\nhidden_dim = 32\nbottleneck_dim = 16\nglobal_size = 32\nlocal_size = 16\nlocal_crops = 0";
+    let run = fake_run(dir.path(), dino, "arch = \"vit_tiny\"\nimg_size = 32\npatch_size = 16");
+    // A results file with this run's row (3/5 unshifted, 1/4 under `wood`) and a random-init row.
+    let result = |encoder: &str, shift: Shift, k: usize, n: usize| {
+        let episodes = (0..n).map(|i| EpisodeRecord { start: i as u64, success: i < k, steps: 50, success_step: None, max_opening: 0.0 }).collect();
+        let evaluations = vec![Evaluation { step: 10, train_loss: 0.1, val_action_error: 0.1, val_successes: 1, val_episodes: 2 }];
+        RunResult { encoder: encoder.into(), seed: 0, demos: 5, view: View::Left, shift, eval_view: None, chosen_step: 10, episodes, evaluations }
+    };
+    let results = vec![result("run", Shift::None, 3, 5), result("run", Shift::Wood, 1, 4), result("random_vit", Shift::None, 0, 5), result("random_vit", Shift::Wood, 0, 4), result("state", Shift::None, 5, 5)];
+    let protocol = Protocol { shifts: vec![Shift::None, Shift::Wood], ..Protocol::quick() };
+    let results_file = dir.path().join("results.json");
+    egossl::eval::report::save_results(&results_file, &protocol, &results).unwrap();
+    let missing = egossl::encoder::card::Evaluation::from_results(&results_file, "nope").err().expect("an absent row was accepted");
+    assert!(format!("{missing:#}").contains("random_vit"), "{missing:#}");
+
+    let evaluation = egossl::encoder::card::Evaluation::from_results(&results_file, "run").unwrap();
+    let folder = dir.path().join("demo_dino");
+    encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, Some(&evaluation)).unwrap();
+    let card = std::fs::read_to_string(folder.join("README.md")).unwrap();
+    assert!(card.starts_with("---\nlibrary_name: timm\n"), "no hub header:\n{card}");
+    for needle in ["timm.create_model(\"local-dir:demo_dino\", pretrained=True)", "run `run` at step 1", "| run | 3/5 (60.0%", "| random_vit | 0/5", "1/4 (25.0%", "kind = \"dino\"", "192 dims"] {
+        assert!(card.contains(needle), "the card lacks `{needle}`:\n{card}");
+    }
+    assert!(!card.contains("| state |"), "a control's row is not this encoder's context:\n{card}");
+    let names: std::collections::BTreeSet<String> = std::fs::read_dir(&folder).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
+    assert_eq!(names, ["README.md", "config.json", "model.safetensors"].map(String::from).into_iter().collect());
+    // Re-exporting over the folder (now with its card) is allowed.
+    encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, None).unwrap();
+    assert!(std::fs::read_to_string(folder.join("README.md")).unwrap().contains("Not evaluated"));
+}
+
+#[test]
+fn an_encoder_folder_in_the_earlier_flat_layout_still_loads() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
+    let folder = dir.path().join("old");
+    let original = Encoder::random(&model, tch::Device::Cpu, Pooling::Mean, 3).unwrap();
+    original.save(&folder, None).unwrap();
+    // config.json exactly as egossl-encoder/1 wrote it (library, model_name, model_kwargs at the top).
+    let old = r#"{"format": "egossl-encoder/1", "library": "timm", "model_name": "vit_tiny_patch16_224",
+        "model_kwargs": {"img_size": 32, "patch_size": 16, "embed_dim": 192, "depth": 12, "num_heads": 3, "global_pool": "avg", "fc_norm": false},
+        "pooling": "mean", "embed_dim": 192, "model": {"arch": "vit_tiny", "patch_size": 16, "img_size": 32, "drop_path": 0.0},
+        "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225], "preprocess": "RGB", "source": {"random_init_seed": 3}}"#;
+    std::fs::write(folder.join("config.json"), old).unwrap();
+    std::fs::remove_file(folder.join("README.md")).unwrap();
+    let loaded = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap();
+    assert_eq!(loaded.config.pooling, Pooling::Mean);
+    let x = images(32);
+    assert!(max_abs_diff(&loaded.embed(&x), &original.embed(&x)) < 1e-6);
+    // Written again, it is timm's layout.
+    let new = dir.path().join("new");
+    loaded.save(&new, None).unwrap();
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(new.join("config.json")).unwrap()).unwrap();
+    assert_eq!((&config["architecture"], &config["egossl"]["format"]), (&serde_json::json!("vit_tiny_patch16_224"), &serde_json::json!("egossl-encoder/2")));
 }

@@ -114,7 +114,7 @@ pub fn import(layout: PublicLayout, file: &Path, out: &Path) -> Result<EncoderCo
     ]);
     let config = EncoderConfig::new(&model, backbone.embed_dim(), Pooling::Cls, source)?;
     let encoder = Encoder { backbone, config, vs };
-    encoder.save(out)?;
+    encoder.save(out, None)?;
     Ok(encoder.config)
 }
 

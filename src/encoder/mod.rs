@@ -27,6 +27,7 @@ use crate::models::Backbone;
 use crate::objectives::Network;
 use crate::train::checkpoint;
 
+pub mod card;
 pub mod embed;
 pub mod import;
 pub mod preprocess;
@@ -38,7 +39,12 @@ pub const WEIGHTS: &str = "model.safetensors";
 pub const CONFIG: &str = "config.json";
 /// Frames per encoder forward when embedding many (bounds memory).
 pub const EMBED_CHUNK: usize = 64;
-const FORMAT: &str = "egossl-encoder/1";
+const FORMAT: &str = "egossl-encoder/2";
+/// What egossl before the timm layout wrote (a flat config.json); still read.
+const LEGACY_FORMAT: &str = "egossl-encoder/1";
+pub const MODEL_CARD: &str = "README.md";
+/// Eval preprocessing resizes the short side to floor(size / 0.875) (256 at 224), as timm does.
+pub const EVAL_CROP_PCT: f64 = 0.875;
 
 /// Which vector an image becomes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -50,84 +56,150 @@ pub enum Pooling {
     Mean,
 }
 
-/// `config.json` of an encoder folder.
+/// egossl's part of an encoder folder's `config.json`, stored under the
+/// key `egossl` beside timm's own fields (`EncoderConfig::to_json`), where
+/// timm and the Hugging Face hub ignore it.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EncoderConfig {
     pub format: String,
-    /// `timm` or `torchvision`.
-    pub library: String,
-    pub model_name: String,
-    /// Keyword arguments for `timm.create_model(model_name, pretrained=False, num_classes=0, **model_kwargs)`.
-    pub model_kwargs: serde_json::Map<String, Value>,
     pub pooling: Pooling,
     pub embed_dim: i64,
     /// The egossl architecture (what `model` in a recipe says).
     pub model: ModelConfig,
-    pub mean: [f32; 3],
-    pub std: [f32; 3],
+    /// ImageNet's statistics, as the decimals torchvision writes (the f32 constants egossl normalises with).
+    pub mean: [f64; 3],
+    pub std: [f64; 3],
     pub preprocess: String,
-    /// Where the weights came from: run, checkpoint, step, objective, network; or the imported file.
+    /// Where the weights came from: run, checkpoint, step, objective, network, data, recipe; or the imported file.
     pub source: BTreeMap<String, Value>,
 }
 
 impl EncoderConfig {
     pub fn new(model: &ModelConfig, embed_dim: i64, pooling: Pooling, source: BTreeMap<String, Value>) -> Result<Self> {
-        let facts = model.arch.facts();
-        let (library, model_name, model_kwargs) = if model.arch.is_vit() {
-            let mut kwargs = json!({
-                "img_size": model.img_size, "patch_size": model.patch_size,
-                "embed_dim": facts.width, "depth": facts.depth, "num_heads": facts.heads,
-            });
-            if pooling == Pooling::Mean {
-                kwargs["global_pool"] = json!("avg");
-                kwargs["fc_norm"] = json!(false);
-            }
-            ("timm", model.arch.timm_name(model.patch_size), kwargs)
-        } else {
-            if pooling == Pooling::Mean {
-                bail!("a ResNet has one pooled embedding; --pooling mean is for ViTs");
-            }
-            ("torchvision", model.arch.name().to_owned(), json!({}))
-        };
-        let Value::Object(model_kwargs) = model_kwargs else { unreachable!("built as an object") };
+        if !model.arch.is_vit() && pooling == Pooling::Mean {
+            bail!("a ResNet has one pooled embedding; --pooling mean is for ViTs");
+        }
         Ok(Self {
             format: FORMAT.into(),
-            library: library.into(),
-            model_name,
-            model_kwargs,
             pooling,
             embed_dim,
             model: ModelConfig { drop_path: 0.0, ..model.clone() },
-            mean: IMAGENET_MEAN,
-            std: IMAGENET_STD,
+            mean: IMAGENET_MEAN.map(shortest_decimal),
+            std: IMAGENET_STD.map(shortest_decimal),
             preprocess: format!(
-                "RGB in [0, 1]; resize the short side to {} (bicubic), centre-crop {}; subtract mean, divide by std",
-                (model.img_size as f64 * 256.0 / 224.0).round(),
+                "RGB in [0, 1]; resize the short side to {} (bicubic; timm's crop_pct {EVAL_CROP_PCT}), centre-crop {}; subtract mean, divide by std",
+                preprocess::resize_short_side(model.img_size as u32),
                 model.img_size
             ),
             source,
         })
     }
 
-    /// The PyTorch lines that rebuild this encoder from its folder's data
-    /// (docs/EXPORT.md). Printed for the user; never stored in the folder,
-    /// which holds no code.
-    pub fn pytorch_snippet(&self) -> Vec<String> {
-        if self.library == "timm" {
-            vec![
-                "import json, timm, safetensors.torch".to_owned(),
-                "cfg = json.load(open(\"config.json\"))".to_owned(),
-                "model = timm.create_model(cfg[\"model_name\"], pretrained=False, num_classes=0, **cfg[\"model_kwargs\"])".to_owned(),
-                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
-            ]
+    /// timm's registered model name: `vit_{size}_patch{p}_224` (timm has no
+    /// ViT-Tiny/8, so tiny is always patch 16 and `model_args` set the
+    /// patch), or `resnet{n}`, whose timm names are torchvision's.
+    pub fn timm_architecture(&self) -> String {
+        if self.model.arch.is_vit() {
+            self.model.arch.timm_name(self.model.patch_size)
         } else {
-            vec![
-                "import torch, torchvision, safetensors.torch".to_owned(),
-                format!("model = torchvision.models.{}(weights=None); model.fc = torch.nn.Identity()", self.model_name),
-                "model.load_state_dict(safetensors.torch.load_file(\"model.safetensors\")); model.eval()".to_owned(),
-            ]
+            self.model.arch.name().to_owned()
         }
     }
+
+    /// The `model_args` timm passes to the constructor: every size of a
+    /// ViT, and the pooling; nothing for a ResNet.
+    pub fn timm_model_args(&self) -> serde_json::Map<String, Value> {
+        let facts = self.model.arch.facts();
+        let mut args = serde_json::Map::new();
+        if self.model.arch.is_vit() {
+            for (k, v) in [("img_size", self.model.img_size), ("patch_size", self.model.patch_size), ("embed_dim", facts.width), ("depth", facts.depth), ("num_heads", facts.heads)] {
+                args.insert(k.into(), json!(v));
+            }
+            if self.pooling == Pooling::Mean {
+                args.insert("global_pool".into(), json!("avg"));
+                args.insert("fc_norm".into(), json!(false));
+            }
+        }
+        args
+    }
+
+    /// `config.json` as timm writes it for the hub (`architecture`,
+    /// `num_classes` 0: a feature extractor, `num_features`, `global_pool`,
+    /// `model_args`, `pretrained_cfg` with the eval preprocessing), so that
+    /// `timm.create_model("local-dir:DIR", pretrained=True)` rebuilds the
+    /// encoder; egossl's own fields under `egossl`.
+    pub fn to_json(&self) -> Value {
+        let vit = self.model.arch.is_vit();
+        let size = self.model.img_size;
+        let global_pool = match (vit, self.pooling) {
+            (true, Pooling::Cls) => "token",
+            _ => "avg",
+        };
+        json!({
+            "architecture": self.timm_architecture(),
+            "num_classes": 0,
+            "num_features": self.embed_dim,
+            "global_pool": global_pool,
+            "model_args": self.timm_model_args(),
+            "pretrained_cfg": {
+                "tag": "egossl",
+                "custom_load": false,
+                "input_size": [3, size, size],
+                "fixed_input_size": vit,
+                "interpolation": "bicubic",
+                "crop_pct": EVAL_CROP_PCT,
+                "crop_mode": "center",
+                "mean": self.mean,
+                "std": self.std,
+                "num_classes": 0,
+                "pool_size": null,
+                "first_conv": if vit { "patch_embed.proj" } else { "conv1" },
+                "classifier": if vit { "head" } else { "fc" },
+            },
+            "egossl": self,
+        })
+    }
+
+    /// Reads `config.json`: timm's layout with egossl's fields under
+    /// `egossl` (this version), or the flat `egossl-encoder/1` file earlier
+    /// versions wrote (its `library`, `model_name`, `model_kwargs` are
+    /// derived again here, not read).
+    pub fn from_json(text: &str) -> Result<Self> {
+        let value: Value = serde_json::from_str(text).context("not JSON")?;
+        let (inner, legacy) = match value.get("egossl") {
+            Some(inner) => (inner.clone(), false),
+            None => (value.clone(), true),
+        };
+        let format = inner.get("format").and_then(Value::as_str).unwrap_or("");
+        let expected = if legacy { LEGACY_FORMAT } else { FORMAT };
+        if format != expected {
+            bail!("field `{}format`: `{format}`, expected `{expected}` (not an egossl encoder folder, or one from a newer egossl)", if legacy { "" } else { "egossl." });
+        }
+        let mut config: Self = serde_json::from_value(inner).context("not an egossl encoder config")?;
+        config.format = FORMAT.into();
+        if !legacy {
+            let architecture = value.get("architecture").and_then(Value::as_str).unwrap_or("");
+            if architecture != config.timm_architecture() {
+                bail!("field `architecture`: `{architecture}`, but `egossl.model` describes timm's `{}`", config.timm_architecture());
+            }
+        }
+        Ok(config)
+    }
+
+    /// The PyTorch lines that load this encoder's folder (docs/EXPORT.md).
+    /// Printed for the user; never stored as code in the folder.
+    pub fn pytorch_snippet(&self, folder: &Path) -> Vec<String> {
+        vec![
+            "import timm".to_owned(),
+            format!("model = timm.create_model(\"local-dir:{}\", pretrained=True).eval()", folder.display()),
+            "transform = timm.data.create_transform(**timm.data.resolve_data_config({}, model=model))".to_owned(),
+        ]
+    }
+}
+
+/// The f64 whose decimal is the f32's shortest one (0.485f32 -> 0.485, not 0.48500001430511475).
+fn shortest_decimal(v: f32) -> f64 {
+    v.to_string().parse().expect("a float's decimal parses")
 }
 
 /// A frozen encoder with its config, from any of the three sources.
@@ -168,6 +240,8 @@ impl Encoder {
             ("step".to_owned(), json!(loaded.meta.step)),
             ("weights_sha256".to_owned(), json!(checkpoint::weights_sha256(ckpt)?)),
             ("objective".to_owned(), json!(kind)),
+            ("data".to_owned(), json!(recipe.data.manifest.display().to_string())),
+            ("recipe".to_owned(), json!(recipe.to_toml())),
             ("network".to_owned(), json!(if recipe.objective.has_two_networks() { format!("{network:?}").to_lowercase() } else { "encoder".into() })),
         ]);
         let config = EncoderConfig::new(&recipe.model, backbone.embed_dim(), pooling, source)?;
@@ -176,10 +250,7 @@ impl Encoder {
 
     pub fn from_folder(dir: &Path, device: Device, pooling: Option<Pooling>) -> Result<Self> {
         let text = std::fs::read_to_string(dir.join(CONFIG)).with_context(|| format!("cannot read {}", dir.join(CONFIG).display()))?;
-        let mut config: EncoderConfig = serde_json::from_str(&text).with_context(|| format!("{}: not an egossl encoder config", dir.join(CONFIG).display()))?;
-        if config.format != FORMAT {
-            bail!("{}: format `{}`, expected `{FORMAT}`", dir.display(), config.format);
-        }
+        let mut config = EncoderConfig::from_json(&text).with_context(|| format!("{}", dir.join(CONFIG).display()))?;
         if let Err((field, message)) = config.model.validate() {
             bail!("{}: field `model.{field}`: {message}", dir.join(CONFIG).display());
         }
@@ -291,12 +362,13 @@ impl Encoder {
         out
     }
 
-    /// Writes the encoder folder so that weights and config change together:
-    /// both go into a temporary sibling folder that then replaces `dir`.
-    /// An existing `dir` must be an encoder folder (only these two files).
-    pub fn save(&self, dir: &Path) -> Result<()> {
+    /// Writes the encoder folder (weights, config, model card with
+    /// `evaluation` when given) so that they change together: all go into a
+    /// temporary sibling folder that then replaces `dir`. An existing `dir`
+    /// must be an encoder folder (only these files).
+    pub fn save(&self, dir: &Path, evaluation: Option<&card::Evaluation>) -> Result<()> {
         if let Ok(entries) = std::fs::read_dir(dir) {
-            let foreign: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n != WEIGHTS && n != CONFIG).collect();
+            let foreign: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| ![WEIGHTS, CONFIG, MODEL_CARD].contains(&n.as_str())).collect();
             if !foreign.is_empty() {
                 bail!("{} holds files that are not an encoder's ({}): write the encoder to a new or empty folder", dir.display(), foreign.join(", "));
             }
@@ -311,7 +383,8 @@ impl Encoder {
             }
             std::fs::create_dir_all(&tmp)?;
             write_safetensors(&tmp.join(WEIGHTS), &self.state_dict(), HashMap::from([("format".to_owned(), "pt".to_owned())]))?;
-            crate::util::write_atomic(&tmp.join(CONFIG), serde_json::to_string_pretty(&self.config)?.as_bytes())?;
+            crate::util::write_atomic(&tmp.join(CONFIG), serde_json::to_string_pretty(&self.config.to_json())?.as_bytes())?;
+            crate::util::write_atomic(&tmp.join(MODEL_CARD), card::render(&self.config, &name, evaluation).as_bytes())?;
             crate::util::fsync_dir(&tmp)?;
             crate::util::replace_dir(&tmp, dir, &parent.join(format!(".{name}.old")))
         })();
@@ -322,10 +395,11 @@ impl Encoder {
     }
 }
 
-/// `egossl export`: a run's encoder as an encoder folder.
-pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling) -> Result<EncoderConfig> {
+/// `egossl export`: a run's encoder as an encoder folder, its model card
+/// with `evaluation`'s numbers when given.
+pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling, evaluation: Option<&card::Evaluation>) -> Result<EncoderConfig> {
     let encoder = Encoder::load(source, Device::Cpu, network, Some(pooling))?;
-    encoder.save(out)?;
+    encoder.save(out, evaluation)?;
     Ok(encoder.config)
 }
 

@@ -1,14 +1,16 @@
 //! Eval preprocessing, the one path from frames to an encoder's input:
-//! resize the short side to size x 256 / 224, centre-crop size x size,
-//! ImageNet-normalise (R3M's eval transform at any size).
+//! resize the short side to floor(size / 0.875) (256 at 224), centre-crop
+//! size x size, ImageNet-normalise: R3M's eval transform at any size, and
+//! what timm's `create_transform` builds from an exported folder's
+//! `pretrained_cfg` (`crop_pct` 0.875, `crop_mode` center).
 
 use image::imageops::{self, FilterType};
 use tch::Tensor;
 
 use crate::data::augment::normalise_into;
 
-/// Resize so the short side is size * 256 / 224, centre-crop size (the R3M
-/// eval protocol at any size), normalise: [3, size, size] floats.
+/// Resize so the short side is `resize_short_side(size)`, centre-crop size
+/// (the R3M eval protocol at any size), normalise: [3, size, size] floats.
 pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
     let crop = eval_crop(img, size);
     let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
@@ -17,10 +19,16 @@ pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
     out
 }
 
+/// The short side eval resizes to before the centre crop: timm's
+/// `floor(size / crop_pct)` with crop_pct 0.875 (256 at 224, 73 at 64).
+pub fn resize_short_side(size: u32) -> u32 {
+    (size as f64 / super::EVAL_CROP_PCT).floor() as u32
+}
+
 /// The geometric part of eval preprocessing: resize the short side to
-/// size * 256 / 224, centre-crop size x size.
+/// `resize_short_side(size)`, centre-crop size x size.
 pub fn eval_crop(img: &image::RgbImage, size: u32) -> image::RgbImage {
-    let short = (size as f32 * 256.0 / 224.0).round() as u32;
+    let short = resize_short_side(size);
     let (w, h) = img.dimensions();
     let scale = short as f32 / w.min(h) as f32;
     let (rw, rh) = (((w as f32 * scale).round() as u32).max(size), ((h as f32 * scale).round() as u32).max(size));

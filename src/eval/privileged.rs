@@ -118,7 +118,7 @@ pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &
     ];
     let mut encoder = encoder;
     encoder.config.source = source.into_iter().collect();
-    encoder.save(out)?;
+    encoder.save(out, None)?;
     println!("[privileged] {} frames, validation MSE {val_mse:.3} (standardised; 1.0 = predicting the mean) -> {}", n, out.display());
     Ok(val_mse)
 }

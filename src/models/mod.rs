@@ -91,7 +91,7 @@ impl Arch {
     }
 
     /// timm's registered model name for this ViT at `patch_size` (its
-    /// `model_kwargs` set the sizes; timm registers no ViT-Tiny/8, so the
+    /// `model_args` set the sizes; timm registers no ViT-Tiny/8, so the
     /// tiny name is always patch 16).
     pub fn timm_name(self, patch_size: i64) -> String {
         let size = self.name().trim_start_matches("vit_");

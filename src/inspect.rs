@@ -6,10 +6,11 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Result;
-use image::{imageops, Rgb, RgbImage};
+use image::imageops;
 
 use crate::data::augment::denormalise;
 use crate::data::loader::{ClipSource, Loader, LoaderConfig, SampleSpec};
+use crate::figure::{Grid, Row};
 
 #[derive(Debug, serde::Serialize)]
 pub struct DatasetStats {
@@ -60,52 +61,57 @@ pub fn dataset_stats(source: &dyn ClipSource) -> DatasetStats {
     }
 }
 
-/// A grid: one row per item, one cell per (view, frame), cells `cell` px.
-pub fn contact_sheet(source: std::sync::Arc<dyn ClipSource>, spec: &SampleSpec, items: usize, seed: u64, cell: u32, out: &Path) -> Result<()> {
+/// What a contact sheet column holds: crop i's size and area range, and the frame within the item.
+fn crop_heading(crop: &crate::data::augment::CropSpec, index: usize, frame: usize, frames: usize) -> String {
+    let which = if frames > 1 { format!("crop {}, frame {}", index + 1, frame + 1) } else { format!("crop {}", index + 1) };
+    format!("{which}: {} px, area {}-{}", crop.size, crop.scale[0], crop.scale[1])
+}
+
+/// A grid: one row per item (its caption and frames above it), one tile
+/// per (crop, frame) as the loader makes them, tiles at least `cell` px.
+pub fn contact_sheet(title: &str, source: std::sync::Arc<dyn ClipSource>, spec: &SampleSpec, items: usize, seed: u64, cell: u32, out: &Path) -> Result<()> {
     let loader = Loader::new(
         source.clone(),
         spec.clone(),
         LoaderConfig { batch_size: 1, workers: 1, prefetch: 1, seed, rank: 0, world_size: 1, drop_last: false },
     )?;
     let order = loader.epoch_order(0);
-    let cols: usize = spec.crops.len() * spec.frames.count();
-    let rows = items.min(order.len());
-    let pad = 2;
-    let mut sheet = RgbImage::from_pixel((cols as u32) * (cell + pad), rows as u32 * (cell + pad), Rgb([255, 255, 255]));
-    for (row, &clip) in order.iter().take(rows).enumerate() {
-        let (_, views) = loader.item_views(0, clip)?;
-        let mut col = 0;
+    let frames = spec.frames.count();
+    let headings = spec.crops.iter().enumerate().flat_map(|(i, crop)| (0..frames).map(move |f| crop_heading(crop, i, f, frames))).collect();
+    let mut rows = Vec::new();
+    for &clip in order.iter().take(items) {
+        let (frame_index, views) = loader.item_views(0, clip)?;
+        let mut tiles = Vec::new();
         for (crop, data) in spec.crops.iter().zip(&views) {
             let per_frame = (3 * crop.size * crop.size) as usize;
-            for frame in data.chunks_exact(per_frame) {
-                let img = imageops::resize(&denormalise(frame, crop.size), cell, cell, imageops::FilterType::Triangle);
-                imageops::replace(&mut sheet, &img, (col * (cell + pad)) as i64, (row as u32 * (cell + pad)) as i64);
-                col += 1;
-            }
+            tiles.extend(data.chunks_exact(per_frame).map(|frame| imageops::resize(&denormalise(frame, crop.size), cell, cell, imageops::FilterType::Triangle)));
         }
+        let caption = source.caption(clip);
+        let label = format!("clip {clip}, frames {frame_index:?}: \"{}\"", if caption.is_empty() { "(no narration)" } else { caption });
+        rows.push(Row { label, tiles });
     }
-    sheet.save(out)?;
-    Ok(())
+    Grid { title: title.to_owned(), headings, rows, min_cell: cell }.save(out)
 }
 
 /// `mae-visualize`: a PNG grid, one row per item (the narrated frame of the
 /// first `items` clips, eval preprocessing at the model's size): original,
 /// masked, reconstruction, reconstruction + visible patches.
-pub fn mae_grid(mae: &crate::objectives::mae::Mae, source: &dyn ClipSource, items: usize, size: u32, cell: u32, seed: i64, out: &Path) -> Result<()> {
+pub fn mae_grid(mae: &crate::objectives::mae::Mae, title: &str, source: &dyn ClipSource, items: usize, size: u32, cell: u32, seed: i64, out: &Path) -> Result<()> {
     let n = items.min(source.len());
     let frames = (0..n).map(|clip| Ok(source.read(clip, &[source.frames(clip) / 2])?.remove(0))).collect::<Result<Vec<_>>>()?;
     let images = crate::encoder::preprocess::batch(&frames, size).to_device(mae.trainable_device());
     let panels = crate::objectives::mae::reconstruction_panels(mae, &images, seed);
-    let mut sheet = RgbImage::from_pixel(4 * cell + 5 * 2, n as u32 * (cell + 2) + 2, Rgb([255, 255, 255]));
-    for (row, panel) in panels.iter().enumerate() {
-        for (col, t) in panel.iter().enumerate() {
-            let chw: Vec<f32> = Vec::try_from(t.to(tch::Device::Cpu).to_kind(tch::Kind::Float).flatten(0, -1))?;
-            let tile = imageops::resize(&denormalise(&chw, size), cell, cell, imageops::FilterType::Nearest);
-            imageops::overlay(&mut sheet, &tile, (2 + col as u32 * (cell + 2)) as i64, (2 + row as u32 * (cell + 2)) as i64);
-        }
+    let mut rows = Vec::new();
+    for (clip, panel) in panels.iter().enumerate() {
+        let tiles = panel
+            .iter()
+            .map(|t| Ok(denormalise(&Vec::<f32>::try_from(t.to(tch::Device::Cpu).to_kind(tch::Kind::Float).flatten(0, -1))?, size)))
+            .collect::<Result<Vec<_>>>()?;
+        rows.push(Row { label: format!("clip {clip}: \"{}\"", source.caption(clip)), tiles });
     }
-    sheet.save(out)?;
-    Ok(())
+    let masked = format!("masked ({:.0}% of patches)", 100.0 * mae.mask_ratio());
+    let headings = vec!["original".to_owned(), masked, "reconstruction".to_owned(), "reconstruction + visible".to_owned()];
+    Grid { title: title.to_owned(), headings, rows, min_cell: cell }.save(out)
 }
 
 /// `egossl data inspect`: counts and caption statistics as JSON, and a contact sheet of `objective`'s augmented crops.
@@ -115,7 +121,8 @@ pub fn data_report(manifest: &Path, objective: &crate::objectives::ObjectiveConf
     println!("{}", serde_json::to_string_pretty(&stats)?);
     if let Some(sheet) = sheet {
         let spec = objective.recipe().sample_spec(&crate::models::ModelConfig::default());
-        contact_sheet(source, &spec, items, seed, 96, sheet)?;
+        let title = format!("{} augmentations as the loader makes them: {}", objective.name(), manifest.display());
+        contact_sheet(&title, source, &spec, items, seed, 96, sheet)?;
         println!("contact sheet: {}", sheet.display());
     }
     Ok(())
@@ -131,7 +138,8 @@ pub fn mae_visualize(run: &Path, out: &Path, items: usize, seed: i64) -> Result<
     let loaded = crate::train::checkpoint::load(&ckpt)?;
     crate::train::checkpoint::restore_stores(&crate::objectives::Objective::stores(&mae), &loaded.weights)?;
     let source = crate::data::loader::open_source(recipe.data.format, &recipe.data.manifest, 1)?;
-    mae_grid(&mae, &*source, items, recipe.model.img_size as u32, 128, seed, out)?;
+    let title = format!("MAE run {} at step {}: {}", recipe.run.name, loaded.meta.step, recipe.data.manifest.display());
+    mae_grid(&mae, &title, &*source, items, recipe.model.img_size as u32, 128, seed, out)?;
     println!("wrote {} ({} rows: original | masked | reconstruction | reconstruction + visible)", out.display(), items.min(source.len()));
     Ok(())
 }

@@ -5,6 +5,7 @@ pub mod config;
 pub mod data;
 pub mod demo;
 pub mod eval;
+pub mod figure;
 pub mod encoder;
 pub mod inspect;
 pub mod kernels;

@@ -680,3 +680,25 @@ fn prepare_reads_the_layout_the_ego4d_download_writes() {
     opts.narrations = Some(elsewhere);
     assert_eq!(prepare(&opts).unwrap().clips, synth.clean_narrations);
 }
+
+#[test]
+fn labelled_grids_scale_tiles_by_whole_factors_and_draw_their_text() {
+    use egossl::figure::{wrap, Grid, Row};
+    let red = image::RgbImage::from_pixel(16, 16, image::Rgb([255, 0, 0]));
+    let rows = (0..2).map(|r| Row { label: format!("row {r}"), tiles: vec![red.clone(); 3] }).collect();
+    let grid = Grid { title: "title".into(), headings: vec!["a".into(), "b".into(), "c".into()], rows, min_cell: 40 };
+    let sheet = grid.render().unwrap();
+    // 16 px tiles reach 40 px at a factor of 3: 48 px cells, 4 px apart.
+    assert_eq!(sheet.width(), 4 + 3 * (48 + 4));
+    let reds = sheet.pixels().filter(|p| p.0 == [255, 0, 0]).count();
+    assert_eq!(reds, 6 * 48 * 48, "tiles missing, cut or blended");
+    // The title, headings and row labels are drawn: dark pixels outside the tiles.
+    let dark = sheet.pixels().filter(|p| p.0.iter().all(|&c| c < 100)).count();
+    assert!(dark > 50, "no text drawn ({dark} dark pixels)");
+    // Text that cannot fit is cut with an ellipsis; text that fits is kept whole.
+    let cut = wrap("a rather long heading that cannot fit", 12, 60, 1);
+    assert_eq!(cut.len(), 1);
+    assert!(cut[0].ends_with('…') && cut[0].starts_with("a rather"), "{cut:?}");
+    assert_eq!(wrap("short", 12, 200, 2), vec!["short".to_owned()]);
+    assert_eq!(wrap("two words", 12, 40, 2).len(), 2);
+}

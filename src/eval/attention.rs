@@ -67,29 +67,51 @@ pub fn door_mask(env: &mut Kitchen, view: View) -> Result<Vec<bool>> {
     Ok(plain.pixels().zip(painted.pixels()).map(|(a, b)| (0..3).map(|c| (a[c] as i32 - b[c] as i32).abs()).sum::<i32>() > 24).collect())
 }
 
-/// A PNG row: the frame, then one tile per head (frame darkened, attention in red).
-pub fn heatmap_grid(frame: &image::RgbImage, maps: &Tensor, threshold: Option<f64>) -> image::RgbImage {
+/// The frame (eval crop; the door outlined in cyan when `door` is given)
+/// and one heat map per head (`figure::heat_colour` over the frame in
+/// grey), each headed with its head and, with `door`, its mass on the door.
+pub fn heatmap_grid(title: &str, frame: &image::RgbImage, maps: &Tensor, threshold: Option<f64>, door: Option<&[bool]>) -> crate::figure::Grid {
+    use crate::figure::{heat_colour, Grid, Row};
     let (h, s) = (maps.size()[0], maps.size()[1] as u32);
     let base = crate::encoder::preprocess::eval_crop(frame, s);
     let shown = match threshold {
         Some(mass) => maps * top_mass_mask(maps, mass),
         None => maps.shallow_clone(),
     };
-    let mut sheet = image::RgbImage::new(s * (h as u32 + 1), s);
-    image::imageops::replace(&mut sheet, &base, 0, 0);
+    let grey = |p: &image::Rgb<u8>| (0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64) / 255.0;
+    let mut outlined = base.clone();
+    if let Some(mask) = door {
+        let inside = |x: i64, y: i64| x >= 0 && y >= 0 && x < s as i64 && y < s as i64 && mask[(y * s as i64 + x) as usize];
+        for (x, y, p) in outlined.enumerate_pixels_mut() {
+            let (x, y) = (x as i64, y as i64);
+            if inside(x, y) && [(1, 0), (-1, 0), (0, 1), (0, -1)].iter().any(|(dx, dy)| !inside(x + dx, y + dy)) {
+                *p = image::Rgb([0, 255, 255]);
+            }
+        }
+    }
+    let masses = door.map(|mask| mass_on(maps, mask));
+    let mut tiles = vec![outlined];
+    let mut headings = vec![match door {
+        Some(mask) => format!("frame, door outlined ({:.1}% of pixels)", 100.0 * mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64),
+        None => "frame".to_owned(),
+    }];
     for head in 0..h {
         let m = shown.get(head);
         let peak = m.max().double_value(&[]).max(1e-12);
         let values = Vec::<f32>::try_from(m.flatten(0, -1)).unwrap_or_default();
-        let tile = image::RgbImage::from_fn(s, s, |x, y| {
+        tiles.push(image::RgbImage::from_fn(s, s, |x, y| {
             let a = (values[(y * s + x) as usize] as f64 / peak).clamp(0.0, 1.0);
-            let p = base.get_pixel(x, y);
-            let dim = |c: u8| (c as f64 * 0.35) as u8;
-            image::Rgb([(dim(p[0]) as f64 + a * 255.0).min(255.0) as u8, dim(p[1]), dim(p[2])])
+            let heat = heat_colour(a);
+            let g = 255.0 * grey(base.get_pixel(x, y));
+            let mix = |c: u8| (0.35 * g + 0.65 * c as f64).round() as u8;
+            image::Rgb([mix(heat[0]), mix(heat[1]), mix(heat[2])])
+        }));
+        headings.push(match &masses {
+            Some(m) => format!("head {head}: {:.1}% on door", 100.0 * m[head as usize]),
+            None => format!("head {head}"),
         });
-        image::imageops::replace(&mut sheet, &tile, (s * (head as u32 + 1)) as i64, 0);
     }
-    sheet
+    Grid { title: title.to_owned(), headings, rows: vec![Row { label: String::new(), tiles }], min_cell: 160 }
 }
 
 /// Heads ranked by attention mass on the door in `view` of the current scene, best first.
@@ -136,8 +158,8 @@ pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, view: 
     use super::{kitchen, shifts};
     let encoder = crate::encoder::Encoder::load(source, tch::Device::Cpu, crate::objectives::Network::Teacher, None)?;
     let size = encoder.config.model.img_size as u32;
-    let (frame, door) = match image {
-        Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None),
+    let (frame, door, scene) = match image {
+        Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None, path.display().to_string()),
         None => {
             let mut env = kitchen::Kitchen::new(224)?;
             let placement = env.placement(seed)?;
@@ -145,11 +167,13 @@ pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, view: 
             let baseline = shifts::Baseline::of(&env);
             shifts::apply(&mut env, &baseline, shift)?;
             let mask = door_mask(&mut env, view)?;
-            (env.render(view)?, Some(mask_to_input(&mask, 224, size)))
+            (env.render(view)?, Some(mask_to_input(&mask, 224, size)), format!("kitchen, {} view, placement {seed}, shift {}", view.name(), shift.name()))
         }
     };
     let maps = cls_attention(&encoder, &frame)?;
-    heatmap_grid(&frame, &maps, threshold).save(out)?;
+    let shown = threshold.map(|t| format!(", patches holding the top {:.0}% of each head's mass", 100.0 * t)).unwrap_or_default();
+    let title = format!("{}: last-block CLS attention per head on {scene}{shown}", source.display());
+    heatmap_grid(&title, &frame, &maps, threshold, door.as_deref()).save(out)?;
     println!("wrote {} (frame, then heads 0..{})", out.display(), maps.size()[0] - 1);
     if let Some(mask) = door {
         let ranked = rank_by_mass(&maps, &mask);

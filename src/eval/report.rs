@@ -248,22 +248,32 @@ pub fn summary(results: &[RunResult]) -> String {
     format!("{verdict}\n\n{line}")
 }
 
-/// Grouped bar plot of a table: one group per column (its name under it), one bar per row, 95% Wilson intervals.
+/// Bar colours: Tableau 10 (distinct, none too pale on white), cycled.
+const BAR_COLOURS: [(u8, u8, u8); 10] =
+    [(78, 121, 167), (242, 142, 43), (225, 87, 89), (118, 183, 178), (89, 161, 79), (237, 201, 72), (176, 122, 161), (255, 157, 167), (156, 117, 95), (186, 176, 172)];
+
+/// Grouped bar plot of a table: one group per column (its name under it),
+/// one bar per row, each with its 95% Wilson interval as a capped whisker;
+/// a bar at 0% shows as a coloured tick on the axis. Light gridlines every
+/// 20%, a faint rule between groups, the legend in its own strip (controls
+/// marked), all text at least 13 pt.
 pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
     use plotters::prelude::*;
     let Some((_, first)) = table.first() else { return Ok(()) };
     let groups = first.len();
-    let legend_width = 150;
-    let root = BitMapBackend::new(path, (110 * groups as u32 + 110 + legend_width, 460)).into_drawing_area();
+    let group_px = (18 * table.len() as u32).clamp(90, 180);
+    let legend_width = 190;
+    let plot_width = group_px * groups as u32 + 110;
+    let root = BitMapBackend::new(path, (plot_width + legend_width, 480)).into_drawing_area();
     root.fill(&WHITE)?;
     // The legend gets its own strip on the right, so it never covers a bar.
-    let (plot, legend) = root.split_horizontally(110 * groups as u32 + 110);
+    let (plot, legend) = root.split_horizontally(plot_width);
     let labels: Vec<String> = first.iter().map(|c| c.0.clone()).collect();
     let mut chart = ChartBuilder::on(&plot)
         .caption(title, ("sans-serif", 18))
         .margin(12)
         .x_label_area_size(36)
-        .y_label_area_size(48)
+        .y_label_area_size(52)
         .build_cartesian_2d(0f64..groups as f64, 0f64..100f64)?;
     chart
         .configure_mesh()
@@ -278,26 +288,30 @@ pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
             let g = (x - 0.5).round();
             if (x - 0.5 - g).abs() < 1e-6 && g >= 0.0 && (g as usize) < labels.len() { labels[g as usize].clone() } else { String::new() }
         })
-        .y_desc("success % (95% Wilson interval)")
-        .label_style(("sans-serif", 13))
+        .y_desc("test success % (95% Wilson interval)")
+        .label_style(("sans-serif", 14))
+        .axis_desc_style(("sans-serif", 14))
         .draw()?;
+    chart.draw_series((1..groups).map(|g| PathElement::new(vec![(g as f64, 0.0), (g as f64, 100.0)], BLACK.mix(0.08).stroke_width(1))))?;
     let width = 0.8 / table.len() as f64;
     for (i, (row, cols)) in table.iter().enumerate() {
-        let colour = Palette99::pick(i).to_rgba();
-        let bars = cols.iter().enumerate().map(|(g, (_, c))| {
-            let x0 = g as f64 + 0.1 + i as f64 * width;
-            Rectangle::new([(x0, 0.0), (x0 + width * 0.92, 100.0 * c.rate())], colour.filled())
-        });
-        chart.draw_series(bars)?;
-        let errors = cols.iter().enumerate().filter(|(_, (_, c))| c.n > 0).map(|(g, (_, c))| {
-            let x = g as f64 + 0.1 + (i as f64 + 0.46) * width;
+        let (r, g, b) = BAR_COLOURS[i % BAR_COLOURS.len()];
+        let colour = RGBColor(r, g, b);
+        let x0 = |group: usize| group as f64 + 0.1 + i as f64 * width;
+        chart.draw_series(cols.iter().enumerate().filter(|(_, (_, c))| c.n > 0).map(|(g, (_, c))| {
+            let top = (100.0 * c.rate()).max(0.6);
+            Rectangle::new([(x0(g), 0.0), (x0(g) + width * 0.9, top)], colour.filled())
+        }))?;
+        for (g, (_, c)) in cols.iter().enumerate().filter(|(_, (_, c))| c.n > 0) {
             let (lo, hi) = c.interval();
-            PathElement::new(vec![(x, 100.0 * lo), (x, 100.0 * hi)], BLACK.stroke_width(1))
-        });
-        chart.draw_series(errors)?;
-        let y = 50 + 22 * i as i32;
-        legend.draw(&Rectangle::new([(8, y - 6), (20, y + 6)], colour.filled()))?;
-        legend.draw(&Text::new(row.clone(), (26, y - 7), ("sans-serif", 13)))?;
+            let (x, cap) = (x0(g) + width * 0.45, width * 0.22);
+            let whisker = BLACK.mix(0.8).stroke_width(1);
+            chart.draw_series([(x, x, 100.0 * lo, 100.0 * hi), (x - cap, x + cap, 100.0 * lo, 100.0 * lo), (x - cap, x + cap, 100.0 * hi, 100.0 * hi)].map(|(xa, xb, ya, yb)| PathElement::new(vec![(xa, ya), (xb, yb)], whisker)))?;
+        }
+        let y = 50 + 24 * i as i32;
+        let name = if CONTROLS.contains(&row.as_str()) { format!("{row} (control)") } else { row.clone() };
+        legend.draw(&Rectangle::new([(8, y - 7), (22, y + 7)], colour.filled()))?;
+        legend.draw(&Text::new(name, (28, y - 8), ("sans-serif", 14)))?;
     }
     root.present()?;
     Ok(())

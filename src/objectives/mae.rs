@@ -215,6 +215,11 @@ impl Mae {
         self.encoder.vit().expect("MAE's encoder is a ViT")
     }
 
+    /// The fraction of patches each image hides.
+    pub fn mask_ratio(&self) -> f64 {
+        self.cfg.mask_ratio
+    }
+
     /// MAE's init: xavier-uniform for every linear weight and the patch
     /// embedding (as a linear over its flattened kernel), zero biases,
     /// LayerNorm (1, 0), CLS and mask tokens normal(0, 0.02).

@@ -9,7 +9,7 @@ use anyhow::Result;
 /// (resuming a killed run), run the learning check, then the kitchen eval
 /// with the state / blind / privileged controls.
 pub fn run(dir: &Path) -> Result<()> {
-    let manifest = crate::data::demo_dataset(dir)?;
+    let manifest = crate::data::demo_dataset(dir, crate::data::Scene::Tabletop)?;
     let objects = dir.join("raw").join(crate::data::synth::PROBE_OBJECTS);
     let sheet = dir.join("contact_sheet_dino.png");
     crate::inspect::data_report(&manifest, &crate::objectives::ObjectiveConfig::named("dino")?, Some(&sheet), 6, 0)?;

@@ -31,16 +31,21 @@ enum Command {
         /// Output folder (gets ego4d.json, narration.json, v2/full_scale/*.mp4).
         #[arg(long)]
         out: PathBuf,
+        /// tabletop (2-D objects and a hand) or kitchen (egocentric FrankaKitchen video; docs/DATA.md).
+        #[arg(long, value_enum, default_value_t = egossl::data::Scene::Tabletop)]
+        scene: egossl::data::Scene,
         #[arg(long, default_value_t = 6)]
         videos: usize,
         #[arg(long, default_value_t = 24.0)]
         seconds: f32,
         #[arg(long, default_value_t = 15)]
         fps: u32,
-        #[arg(long, default_value_t = 384)]
-        width: u32,
-        #[arg(long, default_value_t = 288)]
-        height: u32,
+        /// Frame width (default 384 tabletop, 256 kitchen).
+        #[arg(long)]
+        width: Option<u32>,
+        /// Frame height (default 288 tabletop, 192 kitchen).
+        #[arg(long)]
+        height: Option<u32>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -435,11 +440,22 @@ fn main() -> Result<()> {
     egossl::util::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
-        Command::Synth { out, videos, seconds, fps, width, height, seed } => {
+        Command::Synth { out, scene, videos, seconds, fps, width, height, seed } => {
+            use egossl::data::{synth_kitchen, Scene};
+            let kitchen = scene == Scene::Kitchen;
+            let width = width.unwrap_or(if kitchen { synth_kitchen::KITCHEN_WIDTH } else { 384 });
+            let height = height.unwrap_or(if kitchen { synth_kitchen::KITCHEN_HEIGHT } else { 288 });
             let cfg = SynthConfig { videos, seconds, fps, width, height, seed };
             let t = std::time::Instant::now();
-            let written = synthesize(&out, &cfg)?;
-            write_object_probe(&out.join(PROBE_OBJECTS), PROBE_PER_SHAPE, 128, seed)?;
+            let written = if kitchen {
+                let written = synth_kitchen::synthesize_kitchen(&out, &cfg)?;
+                synth_kitchen::write_kitchen_probes(&out, synth_kitchen::PROBE_KITCHEN_ITEMS, 128, seed)?;
+                written
+            } else {
+                let written = synthesize(&out, &cfg)?;
+                write_object_probe(&out.join(PROBE_OBJECTS), PROBE_PER_SHAPE, 128, seed)?;
+                written
+            };
             println!(
                 "wrote {} videos ({} clean narrations) to {} in {:.1}s",
                 written.video_uids.len(),

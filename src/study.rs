@@ -67,6 +67,9 @@ pub struct DataSection {
     /// (as `egossl demo` does) in the folder above `clips/`.
     #[serde(default)]
     pub synthesize: bool,
+    /// What `synthesize` renders: `tabletop` (default) or `kitchen` (egocentric FrankaKitchen video, docs/DATA.md).
+    #[serde(default)]
+    pub scene: crate::data::Scene,
 }
 
 /// One encoder of the study: exactly one of `recipe`, `path`, `import`, `random_like`, `control`.
@@ -232,7 +235,7 @@ impl Study {
                 bail!("{}: data.manifest {} does not exist (prepare it with `egossl prepare`, or set data.synthesize = true for the demo data)", self.file.display(), manifest.display());
             }
             let root = manifest.parent().and_then(Path::parent).context("data.manifest must be DIR/clips/manifest.jsonl to synthesise into DIR")?;
-            crate::data::demo_dataset(root)?;
+            crate::data::demo_dataset(root, self.spec.data.scene)?;
         }
         for enc in &self.spec.encoders {
             match enc.kind().map_err(anyhow::Error::msg)? {

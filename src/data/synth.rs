@@ -430,7 +430,7 @@ pub struct SynthOutput {
     pub clean_narrations: usize,
 }
 
-fn uid(rng: &mut ChaCha8Rng) -> String {
+pub fn uid(rng: &mut ChaCha8Rng) -> String {
     let b: [u8; 16] = rng.gen();
     let h: String = b.iter().map(|x| format!("{x:02x}")).collect();
     format!("{}-{}-{}-{}-{}", &h[0..8], &h[8..12], &h[12..16], &h[16..20], &h[20..32])
@@ -452,16 +452,7 @@ pub fn synthesize(root: &Path, cfg: &SynthConfig) -> Result<SynthOutput> {
             write_video(&video_dir.join(format!("{video_uid}.mp4")), &scene, cfg)?;
             bar.inc(1);
             let (passes, clean) = narrations(&scene, cfg, &mut rng);
-            let meta = json!({
-                "video_uid": video_uid,
-                "duration_sec": cfg.seconds,
-                "video_metadata": {
-                    "fps": cfg.fps as f64,
-                    "display_resolution_width": cfg.width,
-                    "display_resolution_height": cfg.height,
-                },
-            });
-            Ok((meta, passes, clean))
+            Ok((video_meta(video_uid, cfg), passes, clean))
         })
         .collect();
     bar.finish();
@@ -474,10 +465,28 @@ pub fn synthesize(root: &Path, cfg: &SynthConfig) -> Result<SynthOutput> {
         narration_map.insert(video_uid.clone(), passes);
         clean_narrations += clean;
     }
-    let ego4d = json!({ "version": "synthetic", "date": "2026-12-12", "videos": videos });
-    std::fs::write(root.join("ego4d.json"), serde_json::to_string_pretty(&ego4d)?)?;
-    std::fs::write(root.join("narration.json"), serde_json::to_string_pretty(&narration_map)?)?;
+    write_annotations(root, videos, narration_map)?;
     Ok(SynthOutput { root: root.to_owned(), video_uids: plans.into_iter().map(|p| p.0).collect(), clean_narrations })
+}
+
+/// A video's entry in `ego4d.json`.
+pub fn video_meta(video_uid: &str, cfg: &SynthConfig) -> serde_json::Value {
+    json!({
+        "video_uid": video_uid,
+        "duration_sec": cfg.seconds,
+        "video_metadata": {
+            "fps": cfg.fps as f64,
+            "display_resolution_width": cfg.width,
+            "display_resolution_height": cfg.height,
+        },
+    })
+}
+
+/// `ego4d.json` (the videos) and `narration.json` (both passes per video), written atomically.
+pub fn write_annotations(root: &Path, videos: Vec<serde_json::Value>, narrations: serde_json::Map<String, serde_json::Value>) -> Result<()> {
+    let ego4d = json!({ "version": "synthetic", "date": "2026-12-12", "videos": videos });
+    crate::util::write_atomic(&root.join("ego4d.json"), serde_json::to_string_pretty(&ego4d)?.as_bytes())?;
+    crate::util::write_atomic(&root.join("narration.json"), serde_json::to_string_pretty(&narrations)?.as_bytes())
 }
 
 fn write_video(path: &Path, scene: &Scene, cfg: &SynthConfig) -> Result<()> {
@@ -497,6 +506,23 @@ fn write_video(path: &Path, scene: &Scene, cfg: &SynthConfig) -> Result<()> {
 /// one `#O`, one `#unsure` and one empty narration per video. Returns the
 /// passes and how many narrations survive the default cleaning rules.
 fn narrations(scene: &Scene, cfg: &SynthConfig, rng: &mut ChaCha8Rng) -> (serde_json::Value, usize) {
+    let actions: Vec<(f32, String)> = scene
+        .actions
+        .iter()
+        .map(|a| {
+            let o = &scene.objects[a.object];
+            (a.t_touch, format!("#C C {} the {} {}", a.verb.phrase(), COLOURS[o.colour].0, SHAPES[o.shape]))
+        })
+        .collect();
+    narration_passes(&actions, "#O a man walks past the table", cfg, rng)
+}
+
+/// Ego4D's two narration passes for `actions` (time, `#C C ...` text):
+/// pass 1 has each; pass 2 repeats 30% of them 0.3 s later (duplicates)
+/// and adds `other` (a `#O` narration, kept by default), a `#C C looks
+/// around #unsure` and an empty one. Returns the passes and how many
+/// narrations survive the default cleaning rules.
+pub fn narration_passes(actions: &[(f32, String)], other: &str, cfg: &SynthConfig, rng: &mut ChaCha8Rng) -> (serde_json::Value, usize) {
     let entry = |t: f32, text: String, rng: &mut ChaCha8Rng| {
         json!({
             "timestamp_sec": t,
@@ -507,17 +533,15 @@ fn narrations(scene: &Scene, cfg: &SynthConfig, rng: &mut ChaCha8Rng) -> (serde_
     };
     let mut pass1 = Vec::new();
     let mut pass2 = Vec::new();
-    for a in &scene.actions {
-        let o = &scene.objects[a.object];
-        let text = format!("#C C {} the {} {}", a.verb.phrase(), COLOURS[o.colour].0, SHAPES[o.shape]);
-        pass1.push(entry(a.t_touch, text.clone(), rng));
+    for (t, text) in actions {
+        pass1.push(entry(*t, text.clone(), rng));
         if rng.gen_bool(0.3) {
-            pass2.push(entry(a.t_touch + 0.3, text, rng));
+            pass2.push(entry(t + 0.3, text.clone(), rng));
         }
     }
     let mut clean = pass1.len();
     let extra_t = |k: f32| (cfg.seconds * k).min(cfg.seconds - 0.5);
-    pass2.push(entry(extra_t(0.31), "#O a man walks past the table".into(), rng));
+    pass2.push(entry(extra_t(0.31), other.into(), rng));
     clean += 1; // #O narrations are kept by default
     pass2.push(entry(extra_t(0.53), "#C C looks around #unsure".into(), rng));
     pass2.push(entry(extra_t(0.77), "".into(), rng));

@@ -115,33 +115,43 @@ impl Expert {
     /// The action for the current state: 9 joint velocities in [-1, 1].
     pub fn act(&mut self, env: &Kitchen) -> [f64; 9] {
         let target = self.target(env);
-        let hand = env.site_pos(env.hand_site);
-        let mut err = [0.0; 6];
-        let dist = ((0..3).map(|i| (target[i] - hand[i]).powi(2)).sum::<f64>()).sqrt();
-        let scale = if dist > MAX_CARTESIAN_STEP { MAX_CARTESIAN_STEP / dist } else { 1.0 };
-        for i in 0..3 {
-            err[i] = (target[i] - hand[i]) * scale;
-        }
-        let rot = orientation_error(&env.data.site_xmat()[env.hand_site], &self.orientation);
-        for i in 0..3 { err[3 + i] = ORIENTATION_WEIGHT * rot[i]; }
-        let (jacp, jacr) = env.data.jac_site(true, true, env.hand_site);
-        let nv = env.model().ffi().nv as usize;
-        let jac: Vec<[f64; 7]> = (0..6)
-            .map(|r| {
-                let (row, w) = if r < 3 { (&jacp[r * nv..], 1.0) } else { (&jacr[(r - 3) * nv..], ORIENTATION_WEIGHT) };
-                std::array::from_fn(|c| w * row[c])
-            })
-            .collect();
-        // dq = J^T (J J^T + lambda^2 I)^-1 e
-        let jjt: Vec<Vec<f64>> =
-            (0..6).map(|i| (0..6).map(|j| (0..7).map(|k| jac[i][k] * jac[j][k]).sum::<f64>() + if i == j { LAMBDA * LAMBDA } else { 0.0 }).collect()).collect();
-        let y = solve(jjt, err.to_vec());
+        let dq = ik_step(env, target, &self.orientation);
         let q = env.proprio();
         std::array::from_fn(|k| {
-            let v = if k < 7 { COMMAND_GAIN * (0..6).map(|i| jac[i][k] * y[i]).sum::<f64>() / (MAX_JOINT_VELOCITY * DT) } else { -q[k] / (MAX_JOINT_VELOCITY * DT) };
+            let v = if k < 7 { COMMAND_GAIN * dq[k] / (MAX_JOINT_VELOCITY * DT) } else { -q[k] / (MAX_JOINT_VELOCITY * DT) };
             v.clamp(-1.0, 1.0)
         })
     }
+}
+
+/// One damped-least-squares IK step of the 7 arm joints moving the
+/// `end_effector` site towards `target` (Cartesian error capped at
+/// `MAX_CARTESIAN_STEP`) while holding `orientation` loosely (weight 0.01):
+/// dq = J^T (J J^T + lambda^2 I)^-1 e.
+pub fn ik_step(env: &Kitchen, target: [f64; 3], orientation: &[f64; 9]) -> [f64; 7] {
+    let hand = env.site_pos(env.hand_site);
+    let mut err = [0.0; 6];
+    let dist = ((0..3).map(|i| (target[i] - hand[i]).powi(2)).sum::<f64>()).sqrt();
+    let scale = if dist > MAX_CARTESIAN_STEP { MAX_CARTESIAN_STEP / dist } else { 1.0 };
+    for i in 0..3 {
+        err[i] = (target[i] - hand[i]) * scale;
+    }
+    let rot = orientation_error(&env.data.site_xmat()[env.hand_site], orientation);
+    for i in 0..3 {
+        err[3 + i] = ORIENTATION_WEIGHT * rot[i];
+    }
+    let (jacp, jacr) = env.data.jac_site(true, true, env.hand_site);
+    let nv = env.model().ffi().nv as usize;
+    let jac: Vec<[f64; 7]> = (0..6)
+        .map(|r| {
+            let (row, w) = if r < 3 { (&jacp[r * nv..], 1.0) } else { (&jacr[(r - 3) * nv..], ORIENTATION_WEIGHT) };
+            std::array::from_fn(|c| w * row[c])
+        })
+        .collect();
+    let jjt: Vec<Vec<f64>> =
+        (0..6).map(|i| (0..6).map(|j| (0..7).map(|k| jac[i][k] * jac[j][k]).sum::<f64>() + if i == j { LAMBDA * LAMBDA } else { 0.0 }).collect()).collect();
+    let y = solve(jjt, err.to_vec());
+    std::array::from_fn(|k| (0..6).map(|i| jac[i][k] * y[i]).sum::<f64>())
 }
 
 /// Outcome of one episode.

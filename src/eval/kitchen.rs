@@ -154,7 +154,10 @@ struct ObjectJoint {
 pub struct Kitchen {
     pub data: MjData<Box<MjModel>>,
     renderer: MjRenderer,
+    /// The eval's square frame side (the width of a non-square renderer).
     pub image_size: usize,
+    /// Rendered frames' (width, height).
+    frame: (u32, u32),
     desk_body: usize,
     desk_pos: [f64; 3],
     robot_ranges: [[f64; 2]; 9],
@@ -200,6 +203,12 @@ impl Kitchen {
     }
 
     pub fn from_xml(xml: &Path, image_size: usize) -> Result<Self> {
+        Self::with_frame(xml, image_size as u32, image_size as u32)
+    }
+
+    /// The scene with a `width` x `height` renderer (synth's egocentric video).
+    pub fn with_frame(xml: &Path, width: u32, height: u32) -> Result<Self> {
+        let image_size = width as usize;
         let mut model = Box::new(load_scene(xml)?);
         Self::make_cheap_to_render(&mut model);
         let desk_body = id(&model, MjtObjBase::mjOBJ_BODY, "desk")?;
@@ -223,8 +232,8 @@ impl Kitchen {
         let kettle_qpos = model.jnt_qposadr()[id(&model, MjtObjBase::mjOBJ_JOINT, "kettle")?] as usize;
         let target_bodies = [id(&model, MjtObjBase::mjOBJ_BODY, "knob 1")?, id(&model, MjtObjBase::mjOBJ_BODY, "microwave")?];
         let renderer = MjRenderer::builder()
-            .width(image_size as u32)
-            .height(image_size as u32)
+            .width(width)
+            .height(height)
             .build(&model)
             .map_err(|e| anyhow!("cannot create the offscreen renderer (EGL): {e:?}"))?;
         let data = MjData::new(model);
@@ -232,6 +241,7 @@ impl Kitchen {
             data,
             renderer,
             image_size,
+            frame: (width, height),
             desk_body,
             desk_pos,
             robot_ranges,
@@ -406,12 +416,42 @@ impl Kitchen {
     /// Renders one view (image_size square; mujoco-rs hands rows top to bottom).
     pub fn render(&mut self, view: View) -> Result<image::RgbImage> {
         let camera = self.camera(view);
+        self.render_camera(camera)
+    }
+
+    /// Renders from a free camera at `eye` looking at `target` (no roll).
+    pub fn render_from(&mut self, eye: [f64; 3], target: [f64; 3]) -> Result<image::RgbImage> {
+        let camera = camera_looking_at(self.model(), eye, target);
+        self.render_camera(camera)
+    }
+
+    fn render_camera(&mut self, camera: MjvCamera) -> Result<image::RgbImage> {
         self.renderer.set_camera(camera);
         self.renderer.sync_data(&mut self.data).map_err(|e| anyhow!("render: {e:?}"))?;
         self.renderer.render().map_err(|e| anyhow!("render: {e:?}"))?;
         let rgb = self.renderer.rgb_flat().context("RGB rendering is off")?;
-        let size = self.image_size as u32;
-        image::RgbImage::from_raw(size, size, rgb.to_vec()).context("frame size")
+        let (w, h) = self.frame;
+        image::RgbImage::from_raw(w, h, rgb.to_vec()).context("frame size")
+    }
+
+    /// The qpos address of joint `name`.
+    pub fn joint_qpos(&self, name: &str) -> Result<usize> {
+        Ok(self.model().jnt_qposadr()[id(self.model(), MjtObjBase::mjOBJ_JOINT, name)?] as usize)
+    }
+
+    /// The index of site `name`.
+    pub fn site(&self, name: &str) -> Result<usize> {
+        id(self.model(), MjtObjBase::mjOBJ_SITE, name)
+    }
+
+    /// The index of material `name`.
+    pub fn material(&self, name: &str) -> Result<usize> {
+        id(self.model(), MjtObjBase::mjOBJ_MATERIAL, name)
+    }
+
+    /// The desk's nominal position (the scene's, before placements move it).
+    pub fn desk_nominal(&self) -> [f64; 3] {
+        self.desk_pos
     }
 }
 

@@ -115,7 +115,7 @@ enum Command {
     Probe {
         /// A run folder or checkpoint folder.
         run: PathBuf,
-        /// Probe on the single-object renders in DIR (synth's probe_objects/).
+        /// Probe on the renders in DIR with a labels.csv (synth's probe_objects/, probe_kitchen_fixture/, probe_kitchen_door/).
         #[arg(long, conflicts_with = "manifest")]
         objects: Option<PathBuf>,
         /// With --objects: keep the central 1/ZOOM of each render, so the object fills more of the frame.
@@ -124,7 +124,7 @@ enum Command {
         /// Probe on one frame per clip of these prepared synthetic clips (default: the run recipe's data.manifest).
         #[arg(long)]
         manifest: Option<PathBuf>,
-        /// What to predict: shape or colour of the (narrated) object; on renders also pattern or table (texture), on clips verb or video.
+        /// What to predict: shape or colour of the (narrated) object; on object renders also pattern or table (texture); on kitchen renders (probe_kitchen_fixture/, probe_kitchen_door/) fixture or door; on clips verb or video.
         #[arg(long, value_enum, default_value_t = ProbeLabel::Shape)]
         label: ProbeLabel,
         /// ViT embedding: the CLS token (cls) or the mean of the patch tokens (mean).

@@ -43,6 +43,10 @@ pub enum ProbeLabel {
     Table,
     Verb,
     Video,
+    /// Kitchen renders (`probe_kitchen_fixture/`): which fixture the camera looks at.
+    Fixture,
+    /// Kitchen renders (`probe_kitchen_door/`): the sliding door closed, half or open.
+    Door,
 }
 
 impl ProbeLabel {
@@ -55,6 +59,8 @@ impl ProbeLabel {
             ProbeLabel::Table => "table",
             ProbeLabel::Verb => "verb",
             ProbeLabel::Video => "video",
+            ProbeLabel::Fixture => "fixture",
+            ProbeLabel::Door => "door",
         }
     }
 }
@@ -70,7 +76,7 @@ pub fn label(r: &ClipRecord, property: ProbeLabel) -> Option<String> {
         ProbeLabel::Shape => words.nth(1).map(str::to_owned),
         ProbeLabel::Verb => r.caption.split_whitespace().next().map(str::to_owned),
         ProbeLabel::Video => Some(r.video_uid.clone()),
-        ProbeLabel::Pattern | ProbeLabel::Table => None,
+        ProbeLabel::Pattern | ProbeLabel::Table | ProbeLabel::Fixture | ProbeLabel::Door => None,
     }
 }
 
@@ -88,8 +94,8 @@ impl ProbeSet {
     /// the narration; every third video is held out (for `video`, every
     /// third clip).
     pub fn from_clips(manifest: &Path, property: ProbeLabel) -> Result<Self> {
-        if matches!(property, ProbeLabel::Pattern | ProbeLabel::Table) {
-            bail!("`{}` is a label of the object renders (--objects), not of clips (clips: shape, colour, verb, video)", property.name());
+        if matches!(property, ProbeLabel::Pattern | ProbeLabel::Table | ProbeLabel::Fixture | ProbeLabel::Door) {
+            bail!("`{}` is a label of the renders (--objects DIR), not of clips (clips: shape, colour, verb, video)", property.name());
         }
         let records = read_manifest(manifest)?;
         let root = manifest.parent().unwrap_or(Path::new("."));
@@ -123,8 +129,14 @@ impl ProbeSet {
             let known: Vec<&str> = headers.iter().skip(1).collect();
             format!("{}: no label '{property}' (labels: {})", dir.join("labels.csv").display(), known.join(", "))
         })?;
-        let what = if property == "table" { "table texture" } else { property };
-        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: format!("{what}, single-object renders") };
+        let what = match property {
+            "table" => "table texture",
+            "door" => "sliding door closed / half / open",
+            "fixture" => "fixture in view",
+            other => other,
+        };
+        let renders = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let mut set = Self { images: Vec::new(), labels: Vec::new(), is_test: Vec::new(), description: format!("{what}, renders of {renders}") };
         for (i, row) in reader.records().enumerate() {
             let row = row?;
             let file = dir.join(&row[0]);

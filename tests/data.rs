@@ -702,3 +702,146 @@ fn labelled_grids_scale_tiles_by_whole_factors_and_draw_their_text() {
     assert_eq!(wrap("short", 12, 200, 2), vec!["short".to_owned()]);
     assert_eq!(wrap("two words", 12, 40, 2).len(), 2);
 }
+
+// ---------------------------------------------------------------- kitchen corpus
+
+fn kitchen_cfg(seed: u64) -> egossl::data::synth::SynthConfig {
+    egossl::data::synth::SynthConfig { videos: 2, seconds: 9.0, fps: 15, width: 64, height: 48, seed }
+}
+
+/// Every frame of every video under `root`, decoded.
+fn decoded_videos(root: &Path) -> Vec<Vec<RgbImage>> {
+    let mut files: Vec<_> = std::fs::read_dir(root.join("v2/full_scale")).unwrap().flatten().map(|e| e.path()).collect();
+    files.sort();
+    files
+        .iter()
+        .map(|f| {
+            let mut reader = VideoReader::open(f, 1).unwrap();
+            let n = reader.info().frames as usize;
+            let fps = reader.info().fps;
+            reader.frames_at(&(0..n).map(|i| i as f64 / fps).collect::<Vec<_>>(), FrameSize::Native).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn the_kitchen_corpus_is_deterministic_resumable_and_its_narrations_survive_prepare() {
+    use egossl::data::synth_kitchen::synthesize_kitchen;
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    let out = synthesize_kitchen(&a, &kitchen_cfg(0)).unwrap();
+    synthesize_kitchen(&b, &kitchen_cfg(0)).unwrap();
+    synthesize_kitchen(&c, &kitchen_cfg(1)).unwrap();
+    let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    assert_eq!(read(&a, "narration.json"), read(&b, "narration.json"));
+    assert_eq!(read(&a, "ego4d.json"), read(&b, "ego4d.json"));
+    let frames = decoded_videos(&a);
+    assert_eq!(frames.len(), 2);
+    assert!(frames.iter().all(|v| v.len() == 9 * 15 && v[0].dimensions() == (64, 48)));
+    assert!(frames == decoded_videos(&b), "the same seed rendered other frames");
+    assert_ne!(read(&a, "narration.json"), read(&c, "narration.json"), "another seed gave the same corpus");
+
+    // Narrations: Ego4D's two passes; the arm's actions in the fixture vocabulary, plus the awkward cases.
+    let narration: serde_json::Value = serde_json::from_str(&read(&a, "narration.json")).unwrap();
+    let texts = |pass: &str| -> Vec<String> {
+        narration.as_object().unwrap().values().flat_map(|v| v[pass]["narrations"].as_array().unwrap().iter().map(|n| n["narration_text"].as_str().unwrap().to_owned())).collect()
+    };
+    let (pass1, pass2) = (texts("narration_pass_1"), texts("narration_pass_2"));
+    assert!(!pass1.is_empty() && pass1.iter().all(|t| t.starts_with("#C C ") && ["opens", "closes", "turns", "switches", "pushes", "pulls"].iter().any(|v| t[5..].starts_with(v))), "{pass1:?}");
+    let duplicates = pass2.iter().filter(|t| pass1.contains(t)).count();
+    assert_eq!(pass2.iter().filter(|t| t.starts_with("#O ")).count(), 2);
+
+    // prepare keeps each action and #O narration, drops one #unsure and one empty per video and the duplicates.
+    let clips = dir.path().join("clips");
+    let mut opts = egossl::data::prepare::PrepareOptions::new(&a, &clips);
+    opts.short_side = 48;
+    let summary = prepare(&opts).unwrap();
+    assert_eq!((summary.clips, out.clean_narrations), (pass1.len() + 2, pass1.len() + 2));
+    assert_eq!((summary.dropped.counts["unsure"], summary.dropped.counts["empty"]), (2, 2));
+    assert_eq!(summary.dropped.counts.get("duplicate").copied().unwrap_or(0), duplicates);
+    assert_eq!(summary.skipped.total(), 0);
+
+    // A killed render resumes: a missing video is rendered again, identically; the other is not touched.
+    let mut videos: Vec<_> = std::fs::read_dir(a.join("v2/full_scale")).unwrap().flatten().map(|e| e.path()).collect();
+    videos.sort();
+    let kept_mtime = std::fs::metadata(&videos[1]).unwrap().modified().unwrap();
+    std::fs::remove_file(&videos[0]).unwrap();
+    synthesize_kitchen(&a, &kitchen_cfg(0)).unwrap();
+    assert_eq!(std::fs::metadata(&videos[1]).unwrap().modified().unwrap(), kept_mtime, "a finished video was rendered again");
+    assert!(decoded_videos(&a) == frames);
+    assert_eq!(read(&a, "narration.json"), read(&b, "narration.json"));
+}
+
+#[test]
+fn kitchen_looks_never_take_a_shifts_door_texture_or_lighting() {
+    use egossl::data::synth_kitchen::{angle_deg, look_for, scene_light_dirs, SHIFT_MARGIN_DEG};
+    use egossl::eval::kitchen::Kitchen;
+    use egossl::eval::shifts::{apply, Baseline, Shift};
+    let mut env = Kitchen::new(16).unwrap();
+    let base = Baseline::of(&env);
+    let scene_dirs = scene_light_dirs(&env);
+    let texture = |env: &Kitchen, mat: usize| env.model().mat_texid()[mat];
+    // What each shift sets, read off the scene after the real shift code ran.
+    let mut shifted_dirs: Vec<(Shift, usize, [f64; 3])> = Vec::new();
+    let mut shift_doors: Vec<(Shift, i32, Vec<i32>)> = Vec::new();
+    let mut switched_off: Vec<(Shift, usize)> = Vec::new();
+    for shift in Shift::ALL.into_iter().filter(|s| *s != Shift::None) {
+        apply(&mut env, &base, shift).unwrap();
+        let m = env.model();
+        for (i, d) in m.light_dir().iter().enumerate() {
+            if angle_deg(*d, scene_dirs[i]) > 1e-6 {
+                shifted_dirs.push((shift, i, *d));
+            }
+            if !m.light_active()[i] {
+                switched_off.push((shift, i));
+            }
+        }
+        if shift.is_texture() {
+            let mat = m.geom_matid()[env.door_geom];
+            shift_doors.push((shift, mat, texture(&env, mat as usize).to_vec()));
+        }
+    }
+    apply(&mut env, &base, Shift::None).unwrap();
+    assert_eq!(shift_doors.len(), 3, "wood, metal and tile retexture the door");
+    assert!(shifted_dirs.iter().any(|(s, _, _)| *s == Shift::Darker) && shifted_dirs.iter().any(|(s, _, _)| *s == Shift::CastLeft));
+    let mut closest = f64::MAX;
+    let mut materials = BTreeSet::new();
+    for seed in 0..500 {
+        let look = look_for(seed, &scene_dirs);
+        let door = env.material(&look.door_material).unwrap() as i32;
+        materials.insert(look.door_material.clone());
+        for (shift, mat, tex) in &shift_doors {
+            assert_ne!(door, *mat, "seed {seed}: the door got {shift:?}'s material");
+            let own = texture(&env, door as usize);
+            assert!(tex.iter().all(|t| *t < 0 || !own.contains(t)), "seed {seed}: the door's material carries {shift:?}'s texture");
+        }
+        for (shift, light, dir) in &shifted_dirs {
+            let angle = angle_deg(look.light_dirs[*light], *dir);
+            closest = closest.min(angle);
+            assert!(angle > SHIFT_MARGIN_DEG, "seed {seed}: light {light} within {angle:.1} deg of {shift:?}");
+        }
+        assert!(look.light_dirs.iter().zip(&scene_dirs).all(|(d, s)| angle_deg(*d, *s) <= egossl::data::synth_kitchen::LIGHT_TILT_MAX_DEG + 1e-9));
+    }
+    assert!(materials.len() >= 4, "the door pool is not drawn from: {materials:?}");
+    // `darker` switches a light off; a kitchen never does.
+    assert!(!switched_off.is_empty());
+    for seed in 0..20 {
+        let mut kitchen = Kitchen::new(16).unwrap();
+        look_for(seed, &scene_dirs).apply(&mut kitchen).unwrap();
+        assert!(kitchen.model().light_active().iter().all(|a| *a), "seed {seed}: a light was switched off");
+    }
+    assert!(closest < 60.0, "no look came near any shift ({closest:.1} deg): the check checks nothing");
+}
+
+#[test]
+fn kitchen_probe_renders_carry_every_class() {
+    let dir = tempfile::tempdir().unwrap();
+    egossl::data::synth_kitchen::write_kitchen_probes(dir.path(), 30, 32, 0).unwrap();
+    for (folder, label, classes) in [("probe_kitchen_door", "door", 3), ("probe_kitchen_fixture", "fixture", 4)] {
+        let set = egossl::probe::ProbeSet::from_object_renders(&dir.path().join(folder), 1.0, label).unwrap();
+        assert_eq!(set.images.len(), 30);
+        assert!(set.images.iter().all(|i| i.dimensions() == (32, 32)));
+        let seen: BTreeSet<&String> = set.labels.iter().collect();
+        assert!(seen.len() >= classes, "{folder}: classes {seen:?}");
+    }
+}

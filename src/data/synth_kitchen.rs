@@ -17,7 +17,7 @@
 //! - **Kitchens vary**: desk placement (U(+-0.1 m)^3, as the eval draws
 //!   it), the door panel's material from `DOOR_MATERIALS`, tints of the
 //!   counters, walls, floor and cabinets, each light's direction tilted up
-//!   to `LIGHT_TILT_MAX_DEG` from the scene's and its diffuse scaled in
+//!   to `LIGHT_TILT_MAX_DEG` (8) from the scene's and its diffuse scaled in
 //!   [0.7, 1.3]. The pool is **disjoint from the shift suite**: the door
 //!   never gets a shift's material or texture (wood, metal, tile), no light
 //!   is switched off, and every tilted light stays more than
@@ -54,7 +54,7 @@ pub const KITCHEN_HEIGHT: u32 = 192;
 pub const DOOR_MATERIALS: [&str; 6] = ["M_slide_blue", "M_hinge_blue", "counter_blue", "wall_blue", "counter_marble", "kettle_white"];
 /// Materials tinted per kitchen (rgb multipliers in [0.75, 1.25]).
 const TINTED_MATERIALS: [&str; 9] = ["MatPlane", "counter_marble", "counter_blue", "counter_metal", "wall_white", "wall_blue", "M_slide_blue", "M_hinge_blue", "oven_black"];
-pub const LIGHT_TILT_MAX_DEG: f64 = 15.0;
+pub const LIGHT_TILT_MAX_DEG: f64 = 8.0;
 /// The least angle between a kitchen's light and any direction a lighting shift sets for it.
 pub const SHIFT_MARGIN_DEG: f64 = 25.0;
 /// Hand speed limit of the kinematic arm (m per frame at 15 fps: 0.45 m/s).

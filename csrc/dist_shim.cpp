@@ -1,11 +1,16 @@
 // The C ABI egossl's Rust code uses to reach torch's own c10d: a TCPStore
 // for rendezvous (hosted by rank 0, or by torchrun's agent) and a
-// ProcessGroupGloo for collectives. Every call catches C++ exceptions and
-// returns their text, so none crosses into Rust.
+// ProcessGroupGloo (CPU) or, where build.rs found NCCL's and CUDA's headers
+// in the wheel (USE_C10D_NCCL), a ProcessGroupNCCL for collectives. Every
+// call catches C++ exceptions and returns their text, so none crosses into
+// Rust.
 
 #include <torch/csrc/distributed/c10d/PrefixStore.hpp>
 #include <torch/csrc/distributed/c10d/ProcessGroupGloo.hpp>
 #include <torch/csrc/distributed/c10d/TCPStore.hpp>
+#ifdef USE_C10D_NCCL
+#include <torch/csrc/distributed/c10d/ProcessGroupNCCL.hpp>
+#endif
 
 #include <cstring>
 #include <string>
@@ -17,7 +22,7 @@ static_assert(sizeof(c10d::ProcessGroupGloo::Options) == 184, "ProcessGroupGloo:
 
 struct egossl_group {
   c10::intrusive_ptr<c10d::Store> store;
-  c10::intrusive_ptr<c10d::ProcessGroupGloo> pg;
+  c10::intrusive_ptr<c10d::Backend> pg;
   std::chrono::milliseconds timeout;
 };
 
@@ -33,9 +38,11 @@ extern "C" {
 // host/port: the TCPStore; host_store: this process hosts it (rank 0 without
 // torchrun's agent store); prefix: key prefix ("" for none); device_host: the
 // address Gloo binds (empty: resolve this machine's hostname); iface: a
-// network interface name instead (GLOO_SOCKET_IFNAME), or empty.
+// network interface name instead (GLOO_SOCKET_IFNAME), or empty; nccl: NCCL
+// instead of Gloo (CUDA tensors; device_host and iface then unused).
 egossl_group* egossl_group_new(const char* host, int port, int rank, int world, bool host_store, const char* prefix,
-                               const char* device_host, const char* iface, long timeout_ms, char* err, size_t err_len) {
+                               const char* device_host, const char* iface, long timeout_ms, bool nccl, char* err,
+                               size_t err_len) {
   try {
     auto timeout = std::chrono::milliseconds(timeout_ms);
     c10d::TCPStoreOptions opts;
@@ -48,6 +55,16 @@ egossl_group* egossl_group_new(const char* host, int port, int rank, int world, 
     if (prefix && std::strlen(prefix) > 0) {
       store = c10::make_intrusive<c10d::PrefixStore>(prefix, store);
     }
+    if (nccl) {
+#ifdef USE_C10D_NCCL
+      auto options = c10d::ProcessGroupNCCL::Options::create();
+      options->timeout = timeout;
+      c10::intrusive_ptr<c10d::Backend> pg = c10::make_intrusive<c10d::ProcessGroupNCCL>(store, rank, world, options);
+      return new egossl_group{store, pg, timeout};
+#else
+      throw std::runtime_error("this egossl build has no NCCL (its libtorch wheel lacks NCCL or CUDA headers); use Gloo");
+#endif
+    }
     auto options = c10d::ProcessGroupGloo::Options::create(timeout);
     if (iface && std::strlen(iface) > 0) {
       options->devices.push_back(c10d::ProcessGroupGloo::createDeviceForInterface(iface));
@@ -56,7 +73,7 @@ egossl_group* egossl_group_new(const char* host, int port, int rank, int world, 
     } else {
       options->devices.push_back(c10d::ProcessGroupGloo::createDefaultDevice());
     }
-    auto pg = c10::make_intrusive<c10d::ProcessGroupGloo>(store, rank, world, options);
+    c10::intrusive_ptr<c10d::Backend> pg = c10::make_intrusive<c10d::ProcessGroupGloo>(store, rank, world, options);
     return new egossl_group{store, pg, timeout};
   } catch (const std::exception& e) {
     write_error(e, err, err_len);
@@ -109,6 +126,15 @@ int egossl_group_barrier(egossl_group* g, char* err, size_t err_len) {
     write_error(e, err, err_len);
     return 1;
   }
+}
+
+// 1 when this build carries ProcessGroupNCCL.
+int egossl_group_has_nccl() {
+#ifdef USE_C10D_NCCL
+  return 1;
+#else
+  return 0;
+#endif
 }
 
 void egossl_group_free(egossl_group* g) {

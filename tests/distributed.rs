@@ -209,3 +209,23 @@ fn the_sbatch_script_sets_what_egossl_reads_from_slurm() {
     assert_eq!(Path::new(&run_dir), egossl::train::RunDir::of(&r).path());
     assert!(script.contains("egossl train \"$RECIPE\" \"${resume[@]}\""), "srun runs the training with --resume when a checkpoint is there");
 }
+
+#[test]
+fn nccl_is_compiled_when_the_wheel_carries_its_headers_and_fails_clearly_without_a_gpu() {
+    use egossl::train::dist::{nccl_compiled, Backend, DistEnv, ProcessGroup};
+    let nvidia = std::path::Path::new(".deps/venv/lib/python3.11/site-packages/nvidia");
+    let headers = nvidia.join("nccl/include/nccl.h").is_file() && nvidia.join("cu13/include/crt/host_config.h").is_file() && nvidia.join("cu13/include/cccl/nv/target").is_file();
+    assert_eq!(nccl_compiled(), headers && std::path::Path::new(".deps/libtorch/lib/libtorch_cuda.so").exists(), "build.rs gated NCCL on something else");
+    // CPU tensors keep Gloo; CUDA picks NCCL exactly when it is compiled.
+    assert_eq!(Backend::for_device(tch::Device::Cpu), Backend::Gloo);
+    assert_eq!(Backend::for_device(tch::Device::Cuda(0)), if nccl_compiled() { Backend::Nccl } else { Backend::Gloo });
+    if tch::Cuda::is_available() {
+        return;
+    }
+    // Without a GPU an NCCL group is an error with NCCL's reason, not a crash.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let env = DistEnv { rank: 0, world_size: 1, local_rank: 0, master_addr: "127.0.0.1".into(), master_port: port, agent_store_prefix: None };
+    let err = ProcessGroup::init(&env, std::time::Duration::from_secs(20), Backend::Nccl).err().expect("an NCCL group without a GPU");
+    let text = format!("{err:#}");
+    assert!(text.contains("process group") && (text.to_lowercase().contains("gpu") || text.contains("NCCL") || text.to_lowercase().contains("cuda")), "{text}");
+}

@@ -133,7 +133,7 @@ impl Fixture {
         format!("#C C {text}")
     }
 
-    /// The probe's class of the fixture in view.
+    /// The probe's class of the fixture in view (one of `FIXTURE_CLASSES`).
     pub fn class(self) -> &'static str {
         match self {
             Fixture::SlideDoor => "sliding_door",
@@ -515,8 +515,10 @@ pub fn synthesize_kitchen(root: &Path, cfg: &SynthConfig) -> Result<SynthOutput>
 pub const PROBE_KITCHEN_FIXTURE: &str = "probe_kitchen_fixture";
 pub const PROBE_KITCHEN_DOOR: &str = "probe_kitchen_door";
 /// Sliding-door opening classes of the door probe (m): closed, half, open.
-/// Renders per kitchen probe set: a test third of 100 per label.
-pub const PROBE_KITCHEN_ITEMS: usize = 300;
+/// Renders per kitchen probe set: a test third of 200 (one binomial standard error at most 3.5 points).
+pub const PROBE_KITCHEN_ITEMS: usize = 600;
+/// The fixture probe's classes, drawn uniformly.
+pub const FIXTURE_CLASSES: [&str; 5] = ["sliding_door", "hinge_cabinet", "microwave", "stove", "light_switch"];
 pub const DOOR_BINS: [(&str, f64, f64); 3] = [("closed", 0.0, 0.05), ("half", 0.18, 0.26), ("open", 0.36, 0.44)];
 
 /// The two kitchen probe sets, `items` renders each (`size` square) with
@@ -606,8 +608,10 @@ fn probe_render(env: &mut Kitchen, look: &KitchenLook, label: &str, rng: &mut Ch
         env.data.qpos_mut()[adr] = rng.gen_range(lo..hi);
         (name.to_owned(), Fixture::SlideDoor)
     } else {
-        let f = fixtures[rng.gen_range(0..fixtures.len())];
-        (f.class().to_owned(), f)
+        // A class uniformly (chance is one in five), then one of its fixtures.
+        let class = FIXTURE_CLASSES[rng.gen_range(0..FIXTURE_CLASSES.len())];
+        let members: Vec<Fixture> = fixtures.into_iter().filter(|f| f.class() == class).collect();
+        (class.to_owned(), members[rng.gen_range(0..members.len())])
     };
     env.data.forward();
     let site = env.site_pos(env.site(&gaze_fixture.site())?);

@@ -1,5 +1,7 @@
 //! Data-parallel training on torch's own c10d: a `TCPStore` for rendezvous
-//! and a `ProcessGroupGloo` for collectives, reached through the small C++
+//! and a `ProcessGroupGloo` for collectives (or `ProcessGroupNCCL` when the
+//! run is on CUDA and the build carries it, `Backend::for_device`), reached
+//! through the small C++
 //! shim in csrc/dist_shim.cpp (compiled against libtorch's headers by
 //! build.rs). No collective is written here; this module only reads the
 //! launcher's environment and wraps the shim's C ABI safely.
@@ -38,9 +40,11 @@ extern "C" {
         device_host: *const c_char,
         iface: *const c_char,
         timeout_ms: c_long,
+        nccl: bool,
         err: *mut c_char,
         err_len: usize,
     ) -> *mut RawGroup;
+    fn egossl_group_has_nccl() -> c_int;
     fn egossl_group_allreduce_sum(g: *mut RawGroup, tensors: *const *const torch_sys::C_tensor, n: c_int, err: *mut c_char, err_len: usize) -> c_int;
     fn egossl_group_broadcast(g: *mut RawGroup, tensors: *const *const torch_sys::C_tensor, n: c_int, root: c_int, err: *mut c_char, err_len: usize) -> c_int;
     fn egossl_group_barrier(g: *mut RawGroup, err: *mut c_char, err_len: usize) -> c_int;
@@ -114,11 +118,37 @@ pub fn first_slurm_host(list: &str) -> String {
     format!("{prefix}{range}")
 }
 
-/// A c10d process group (Gloo) with its store.
+/// Which c10d backend carries the collectives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Gloo,
+    Nccl,
+}
+
+impl Backend {
+    /// NCCL for CUDA tensors when this build has it (build.rs compiles it
+    /// when the wheel carries NCCL's and CUDA's headers), Gloo otherwise.
+    pub fn for_device(device: tch::Device) -> Self {
+        if device.is_cuda() && nccl_compiled() {
+            Backend::Nccl
+        } else {
+            Backend::Gloo
+        }
+    }
+}
+
+/// Whether this build's c10d shim carries ProcessGroupNCCL.
+pub fn nccl_compiled() -> bool {
+    // SAFETY: a constant query.
+    unsafe { egossl_group_has_nccl() == 1 }
+}
+
+/// A c10d process group (Gloo or NCCL) with its store.
 pub struct ProcessGroup {
     raw: *mut RawGroup,
     pub rank: usize,
     pub world_size: usize,
+    pub backend: Backend,
 }
 
 const ERR_LEN: usize = 4096;
@@ -129,7 +159,7 @@ fn error_text(buf: &[u8]) -> String {
 
 impl ProcessGroup {
     /// Rendezvous with the other ranks (blocks until all arrive or the timeout).
-    pub fn init(env: &DistEnv, timeout: std::time::Duration) -> Result<Self> {
+    pub fn init(env: &DistEnv, timeout: std::time::Duration, backend: Backend) -> Result<Self> {
         let host = CString::new(env.master_addr.clone())?;
         let prefix = CString::new(env.agent_store_prefix.clone().unwrap_or_default())?;
         let loopback = env.master_addr == "localhost" || env.master_addr.starts_with("127.");
@@ -149,6 +179,7 @@ impl ProcessGroup {
                 device_host.as_ptr(),
                 iface.as_ptr(),
                 timeout.as_millis() as c_long,
+                backend == Backend::Nccl,
                 err.as_mut_ptr() as *mut c_char,
                 ERR_LEN,
             )
@@ -162,7 +193,7 @@ impl ProcessGroup {
                 error_text(&err)
             );
         }
-        Ok(Self { raw, rank: env.rank, world_size: env.world_size })
+        Ok(Self { raw, rank: env.rank, world_size: env.world_size, backend })
     }
 
     fn check(&self, what: &str, rc: c_int, err: &[u8]) -> Result<()> {

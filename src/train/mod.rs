@@ -192,16 +192,13 @@ struct Timing {
 
 impl<'a> Trainer<'a> {
     pub fn new(recipe: &'a Recipe, opts: &'a TrainOptions) -> Result<Self> {
-        let group = match dist::DistEnv::from_env()? {
-            Some(env) => Some(dist::ProcessGroup::init(&env, dist_timeout()).map(|g| (g, env.local_rank))?),
-            None => None,
-        };
-        let (rank, world) = group.as_ref().map(|(g, _)| (g.rank, g.world_size)).unwrap_or((0, 1));
+        let env = dist::DistEnv::from_env()?;
         let mut device = crate::config::probe_device(&recipe.run.device)?;
-        if let (tch::Device::Cuda(_), Some((_, local_rank))) = (device, &group) {
-            device = tch::Device::Cuda(*local_rank);
+        if let (tch::Device::Cuda(_), Some(env)) = (device, &env) {
+            device = tch::Device::Cuda(env.local_rank);
         }
-        let group = group.map(|(g, _)| g);
+        let group = env.map(|env| dist::ProcessGroup::init(&env, dist_timeout(), dist::Backend::for_device(device))).transpose()?;
+        let (rank, world) = group.as_ref().map(|g| (g.rank, g.world_size)).unwrap_or((0, 1));
         tch::manual_seed(recipe.run.seed as i64);
         let parts = StepParts::new(recipe, device)?;
         let dir = RunDir::of(recipe);

@@ -98,6 +98,14 @@ impl Progress {
         self.bar.set_message(message);
     }
 
+    /// `set_message` that also prints the plain line when the interval has
+    /// passed: for work whose position moves rarely (an eval cell takes minutes).
+    pub fn note(&self, message: impl Into<String>) {
+        let message = message.into();
+        self.bar.set_message(message.clone());
+        self.update(|p| p.message = message);
+    }
+
     /// Clears the bar; a plain log gets its last line.
     pub fn finish(&self) {
         self.bar.finish_and_clear();

@@ -290,7 +290,9 @@ impl DemoSet {
 }
 
 /// Runs one cell: BC on `demos`, checkpoint chosen on validation, then the test under every condition.
-pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path) -> Result<Vec<RunResult>> {
+/// `status` hears where the cell is (BC step, validation, test episodes), for progress lines.
+#[allow(clippy::too_many_arguments)]
+pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path, status: &dyn Fn(String)) -> Result<Vec<RunResult>> {
     let train = &demos.train[..n];
     // A fine-tuned copy per cell: every cell starts from the same pretrained encoder.
     let tuned;
@@ -315,6 +317,9 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
     let mut loss_sum = (0.0, 0usize);
     policy.fit(&inputs, &y, p.bc_steps, p.batch_size, p.lr, seed, |step, loss, policy| {
         loss_sum = (loss_sum.0 + loss, loss_sum.1 + 1);
+        if step % 250 == 0 {
+            status(format!("{}: BC step {step}/{}", cell_name(name, seed, n, view), p.bc_steps));
+        }
         let evaluate = step % p.eval_every == 0 || step == p.bc_steps;
         if !evaluate {
             if step % 50 == 0 {
@@ -323,6 +328,7 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
             return Ok(());
         }
         let val_action_error = held_out.as_ref().map(|(x, y)| policy.action_error(x, y)).unwrap_or(f64::NAN);
+        status(format!("{}: BC step {step}/{}, {} validation episodes", cell_name(name, seed, n, view), p.bc_steps, val_tasks.len()));
         let episodes = pool.run(rep, policy, val_tasks.clone(), p.horizon)?;
         let val_successes = episodes.iter().filter(|e| e.success).count();
         let evaluation = Evaluation { step, train_loss: loss_sum.0 / loss_sum.1.max(1) as f64, val_action_error, val_successes, val_episodes: p.val_episodes };
@@ -353,6 +359,7 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
             (0..count as u64).map(move |e| Task { shift, view: eval_view.unwrap_or(view), seed: TEST_SEED_BASE + e })
         })
         .collect();
+    status(format!("{}: testing BC step {chosen_step} on {} episodes", cell_name(name, seed, n, view), tasks.len()));
     let episodes = pool.run(rep, &chosen, tasks.clone(), p.horizon)?;
     let mut by_condition: BTreeMap<(Shift, Option<View>), Vec<EpisodeRecord>> = BTreeMap::new();
     for (task, episode) in tasks.iter().zip(&episodes) {
@@ -412,7 +419,7 @@ fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)]
         let cell = match saved.filter(|c| c.key == key) {
             Some(c) => c,
             None => {
-                let cell = Cell { key, runs: run_cell(pool, rep, name, &demos, n, seed, view, p, &out.join("logs"))? };
+                let cell = Cell { key, runs: run_cell(pool, rep, name, &demos, n, seed, view, p, &out.join("logs"), &|status| bar.note(status))? };
                 crate::util::write_atomic(&file, serde_json::to_string_pretty(&cell)?.as_bytes())?;
                 cell
             }

@@ -75,6 +75,30 @@ fn decodes_exact_frames_at_timestamps_after_seeking() {
 }
 
 #[test]
+fn sparse_frames_skip_the_gops_in_between_and_match_a_full_decode() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("gop5.mp4");
+    coded_video(&path, 100, 10, 5);
+    // R3M-like draws: first, last and three frames in between, one per GOP at most.
+    for (times, want) in [
+        (vec![0.1, 2.3, 4.4, 7.7, 9.9], vec![1, 23, 44, 77, 99]),
+        (vec![0.0, 0.4, 0.5, 5.0, 5.1], vec![0, 4, 5, 50, 51]),
+        (vec![3.0, 3.0, 8.45, 9.42], vec![30, 30, 84, 94]),
+    ] {
+        let mut r = VideoReader::open(&path, 1).unwrap();
+        let got: Vec<u32> = r.frames_at(&times, FrameSize::Native).unwrap().iter().map(read_code).collect();
+        assert_eq!(got, want, "times {times:?}");
+        // Each wanted frame costs at most its GOP's leading frames (plus one
+        // look-ahead frame that shows where the frame on screen ends).
+        let bound = 2 * 5 * times.len() as u64;
+        assert!(r.decoded_frames() <= bound, "{} frames decoded for {times:?}", r.decoded_frames());
+    }
+    let mut r = VideoReader::open(&path, 1).unwrap();
+    r.frames_at(&[0.1, 9.9], FrameSize::Native).unwrap();
+    assert!(r.decoded_frames() <= 8, "first and last frame decoded {} frames, not the 100 between", r.decoded_frames());
+}
+
+#[test]
 fn short_side_resize_keeps_aspect_and_even_sizes() {
     assert_eq!(FrameSize::ShortSide(64).resolve(384, 288), (86, 64));
     assert_eq!(FrameSize::ShortSide(256).resolve(1920, 1080), (456, 256));
@@ -375,7 +399,7 @@ fn crop_scales_and_ratios_stay_in_range() {
 #[test]
 fn normalisation_is_imagenet_mean_std() {
     let pixels: Vec<f32> = (0..4 * 4).flat_map(|_| [0.2f32, 0.5, 0.9]).collect();
-    let mut out = Vec::new();
+    let mut out = vec![0.0; 48];
     normalise_into(&pixels, &mut out);
     assert_eq!(out.len(), 48);
     for c in 0..3 {

@@ -399,3 +399,35 @@ fn an_encoder_folder_in_the_earlier_flat_layout_still_loads() {
     let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(new.join("config.json")).unwrap()).unwrap();
     assert_eq!((&config["architecture"], &config["egossl"]["format"]), (&serde_json::json!("vit_tiny_patch16_224"), &serde_json::json!("egossl-encoder/2")));
 }
+
+#[test]
+fn the_loaders_crop_and_resize_match_torchvisions_resized_crop_on_pil() {
+    use egossl::data::augment::{crop_resize, CropBox, Interpolation};
+    // A frame with edges, gradients and noise, so every filter tap matters.
+    let (w, h) = (342u32, 256u32);
+    let image = image::RgbImage::from_fn(w, h, |x, y| {
+        let noise = (x.wrapping_mul(2654435761) ^ y.wrapping_mul(40503)) >> 24;
+        image::Rgb([(x * 255 / w) as u8, if (x / 9 + y / 7) % 2 == 0 { 30 } else { 220 }, noise as u8])
+    });
+    // Downscales, upscales, a sliver, the whole frame; both filters.
+    let boxes: [(u32, u32, u32, u32, u32, bool); 5] =
+        [(10, 20, 300, 230, 224, true), (100, 50, 80, 60, 224, true), (0, 0, 342, 256, 96, true), (5, 7, 200, 40, 64, false), (40, 30, 150, 150, 224, false)];
+    let rows: Vec<i64> = boxes.iter().flat_map(|&(x, y, bw, bh, s, bicubic)| [x, y, bw, bh, s, bicubic as u32].map(i64::from)).collect();
+    let reference = python(
+        "pil_resized_crop.py",
+        &[
+            ("image".into(), Tensor::from_slice(image.as_raw()).view([h as i64, w as i64, 3])),
+            ("boxes".into(), Tensor::from_slice(&rows).view([boxes.len() as i64, 6])),
+        ],
+        &[],
+    );
+    for (i, &(x, y, bw, bh, size, bicubic)) in boxes.iter().enumerate() {
+        let interpolation = if bicubic { Interpolation::Bicubic } else { Interpolation::Bilinear };
+        let ours = Tensor::from_slice(&crop_resize(&image, &CropBox { x, y, w: bw, h: bh, flip: false }, size, interpolation));
+        let theirs = reference[&format!("crop{i}")].to_kind(Kind::Float).flatten(0, -1) / 255.0;
+        let diff = (&ours - &theirs).abs();
+        // PIL rounds its fixed-point convolution once per pass: one level of 255 at most.
+        let (max, mean) = (diff.max().double_value(&[]), diff.mean(Kind::Float).double_value(&[]));
+        assert!(max <= 1.01 / 255.0 && mean < 0.1 / 255.0, "box {i}: max {:.2} levels, mean {:.4} levels", max * 255.0, mean * 255.0);
+    }
+}

@@ -13,7 +13,8 @@
 //! of an area fraction in `scale` and a log-uniform aspect ratio in `ratio`,
 //! falling back to the largest centred crop of allowed ratio.
 
-use image::imageops::{self, FilterType};
+use fast_image_resize as fir;
+use image::imageops;
 use image::RgbImage;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -114,17 +115,32 @@ fn uniform(rng: &mut impl Rng, lo: f32, hi: f32) -> f32 {
 }
 
 /// Crops, resizes and flips `img` to an RGB float image in [0, 1], HWC.
+/// The resampling is fast_image_resize's SIMD convolution (Catmull-Rom or
+/// bilinear, support widened by the downscale factor), which matches
+/// torchvision's resized_crop on PIL images to one level of 255
+/// (tests/pytorch_parity.rs).
 pub fn crop_resize(img: &RgbImage, b: &CropBox, size: u32, interpolation: Interpolation) -> Vec<f32> {
     let filter = match interpolation {
-        Interpolation::Bicubic => FilterType::CatmullRom,
-        Interpolation::Bilinear => FilterType::Triangle,
+        Interpolation::Bicubic => fir::FilterType::CatmullRom,
+        Interpolation::Bilinear => fir::FilterType::Bilinear,
     };
-    let view = imageops::crop_imm(img, b.x, b.y, b.w, b.h);
-    let mut out = imageops::resize(&*view, size, size, filter);
+    // A cropped view, not a crop option: like torchvision (crop, then
+    // resize), the filter sees no pixels outside the box at its edges.
+    let view = fir::images::CroppedImage::new(img, b.x, b.y, b.w, b.h).expect("the crop box lies inside the frame");
+    let options = fir::ResizeOptions::new().resize_alg(fir::ResizeAlg::Convolution(filter));
+    let mut out = RgbImage::new(size, size);
+    RESIZER
+        .with_borrow_mut(|resizer| resizer.resize(&view, &mut out, &options))
+        .expect("an RGB8 view resizes into RGB8");
     if b.flip {
         imageops::flip_horizontal_in_place(&mut out);
     }
-    out.into_raw().into_iter().map(|v| v as f32 / 255.0).collect()
+    out.as_raw().iter().map(|&v| v as f32 * (1.0 / 255.0)).collect()
+}
+
+thread_local! {
+    /// One resizer per loader thread: it keeps its scratch buffers between crops.
+    static RESIZER: std::cell::RefCell<fir::Resizer> = std::cell::RefCell::new(fir::Resizer::new());
 }
 
 /// The photometric part of a crop spec, applied in place to HWC [0, 1] pixels.
@@ -148,10 +164,17 @@ pub fn photometric(pixels: &mut [f32], size: usize, spec: &CropSpec, rng: &mut i
     }
 }
 
-/// HWC [0, 1] -> CHW, ImageNet-normalised, appended to `out`.
-pub fn normalise_into(pixels: &[f32], out: &mut Vec<f32>) {
-    for c in 0..3 {
-        out.extend(pixels.iter().skip(c).step_by(3).map(|v| (v - IMAGENET_MEAN[c]) / IMAGENET_STD[c]));
+/// HWC [0, 1] -> CHW, ImageNet-normalised, into `out` (3 x H x W floats).
+pub fn normalise_into(pixels: &[f32], out: &mut [f32]) {
+    let plane = pixels.len() / 3;
+    assert_eq!(out.len(), 3 * plane, "output holds one CHW image");
+    let (r, rest) = out.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
+    let scale = IMAGENET_STD.map(|s| 1.0 / s);
+    for (i, p) in pixels.chunks_exact(3).enumerate() {
+        r[i] = (p[0] - IMAGENET_MEAN[0]) * scale[0];
+        g[i] = (p[1] - IMAGENET_MEAN[1]) * scale[1];
+        b[i] = (p[2] - IMAGENET_MEAN[2]) * scale[2];
     }
 }
 

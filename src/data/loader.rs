@@ -233,11 +233,11 @@ impl LoaderStats {
     }
 }
 
-/// One decoded, augmented item: per crop spec, F frames of CHW floats.
-struct Item {
+/// Which clip and frames one loaded item came from; its pixels went
+/// straight into the batch's tensors.
+struct ItemSource {
     clip: usize,
     frames: Vec<usize>,
-    views: Vec<Vec<f32>>,
 }
 
 /// Loader threads run under SCHED_IDLE (Linux schedules policies per
@@ -332,11 +332,8 @@ impl Loader {
                     break;
                 }
                 let t = Instant::now();
-                let items: Vec<Result<Item>> = pool.install(|| {
-                    (lo..hi).into_par_iter().map(|pos| load_with_fallback(&*source, &spec, &cfg, &order, epoch, pos, &stats)).collect()
-                });
+                let batch = pool.install(|| load_batch(&*source, &spec, &cfg, &order, epoch, lo..hi, &stats));
                 stats.decode_ns.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
-                let batch = items.into_iter().collect::<Result<Vec<_>>>().map(|items| collate(&spec, &*source, items));
                 if tx.send(batch).is_err() {
                     break; // consumer went away
                 }
@@ -347,8 +344,10 @@ impl Loader {
 
     /// One item exactly as the training loader makes it (for inspection).
     pub fn item_views(&self, epoch: u64, clip: usize) -> Result<(Vec<usize>, Vec<Vec<f32>>)> {
-        let item = load_item(&*self.source, &self.spec, self.cfg.seed, epoch, clip)?;
-        Ok((item.frames, item.views))
+        let mut views: Vec<Vec<f32>> = self.spec.crops.iter().map(|c| vec![0.0; item_len(&self.spec, c)]).collect();
+        let mut out: Vec<&mut [f32]> = views.iter_mut().map(|v| v.as_mut_slice()).collect();
+        let item = load_item(&*self.source, &self.spec, self.cfg.seed, epoch, clip, &mut out)?;
+        Ok((item.frames, views))
     }
 }
 
@@ -386,11 +385,12 @@ fn load_with_fallback(
     epoch: u64,
     pos: usize,
     stats: &LoaderStats,
-) -> Result<Item> {
+    out: &mut [&mut [f32]],
+) -> Result<ItemSource> {
     let mut last_error = None;
     for attempt in 0..8.min(order.len()) {
         let clip = order[(pos + attempt) % order.len()];
-        match load_item(source, spec, cfg.seed, epoch, clip) {
+        match load_item(source, spec, cfg.seed, epoch, clip, out) {
             Ok(item) => {
                 stats.items.fetch_add(1, Ordering::Relaxed);
                 return Ok(item);
@@ -408,44 +408,69 @@ fn load_with_fallback(
     Err(last_error.expect("at least one attempt").context("8 clips in a row failed to load"))
 }
 
-fn load_item(source: &dyn ClipSource, spec: &SampleSpec, seed: u64, epoch: u64, clip: usize) -> Result<Item> {
+/// Floats one item fills in one crop spec's view: F frames of 3 x S x S.
+fn item_len(spec: &SampleSpec, crop: &CropSpec) -> usize {
+    spec.frames.count() * 3 * (crop.size * crop.size) as usize
+}
+
+/// Decodes and augments one item into `out` (one slice per crop spec, each
+/// `item_len` long).
+fn load_item(source: &dyn ClipSource, spec: &SampleSpec, seed: u64, epoch: u64, clip: usize, out: &mut [&mut [f32]]) -> Result<ItemSource> {
     let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, epoch, clip as u64));
     let frames = spec.frames.draw(&mut rng, source.frames(clip))?;
     let images = source.read(clip, &frames)?;
-    let mut views = Vec::with_capacity(spec.crops.len());
-    for crop in &spec.crops {
+    for (crop, view) in spec.crops.iter().zip(out.iter_mut()) {
         let size = crop.size as usize;
-        let mut out = Vec::with_capacity(frames.len() * 3 * size * size);
         let shared: Option<CropBox> =
             spec.shared_crop.then(|| sample_crop(&mut rng, images[0].width(), images[0].height(), crop));
-        for image in &images {
+        for (image, frame_out) in images.iter().zip(view.chunks_exact_mut(3 * size * size)) {
             let b = shared.unwrap_or_else(|| sample_crop(&mut rng, image.width(), image.height(), crop));
             let mut pixels = crop_resize(image, &b, crop.size, crop.interpolation);
             photometric(&mut pixels, size, crop, &mut rng);
-            normalise_into(&pixels, &mut out);
+            normalise_into(&pixels, frame_out);
         }
-        views.push(out);
     }
-    Ok(Item { clip, frames, views })
+    Ok(ItemSource { clip, frames })
 }
 
-fn collate(spec: &SampleSpec, source: &dyn ClipSource, items: Vec<Item>) -> Batch {
-    let b = items.len() as i64;
+/// Loads the items at `positions` of the epoch order in parallel (on the
+/// calling rayon pool), each written straight into its rows of the batch's
+/// view tensors.
+fn load_batch(
+    source: &dyn ClipSource,
+    spec: &SampleSpec,
+    cfg: &LoaderConfig,
+    order: &[usize],
+    epoch: u64,
+    positions: std::ops::Range<usize>,
+    stats: &LoaderStats,
+) -> Result<Batch> {
+    let n = positions.len();
     let f = spec.frames.count() as i64;
-    let views = spec
+    let views: Vec<Tensor> = spec
         .crops
         .iter()
-        .enumerate()
-        .map(|(v, crop)| {
-            let s = crop.size as i64;
-            let flat: Vec<f32> = items.iter().flat_map(|it| it.views[v].iter().copied()).collect();
-            Tensor::from_slice(&flat).view([b, f, 3, s, s]).to_kind(Kind::Float)
-        })
+        .map(|c| Tensor::empty([n as i64, f, 3, c.size as i64, c.size as i64], (Kind::Float, tch::Device::Cpu)))
         .collect();
-    Batch {
+    let mut rows: Vec<Vec<&mut [f32]>> = (0..n).map(|_| Vec::with_capacity(views.len())).collect();
+    for (view, crop) in views.iter().zip(&spec.crops) {
+        // SAFETY: a fresh contiguous CPU float tensor of n * item_len floats,
+        // alive until this function returns it; nothing else reads or writes
+        // it meanwhile, and the rows handed out are disjoint.
+        let data = unsafe { std::slice::from_raw_parts_mut(view.data_ptr() as *mut f32, view.numel()) };
+        for (row, chunk) in rows.iter_mut().zip(data.chunks_exact_mut(item_len(spec, crop))) {
+            row.push(chunk);
+        }
+    }
+    let items: Vec<ItemSource> = rows
+        .into_par_iter()
+        .zip(positions)
+        .map(|(mut row, pos)| load_with_fallback(source, spec, cfg, order, epoch, pos, stats, &mut row))
+        .collect::<Result<_>>()?;
+    Ok(Batch {
         views,
         captions: if spec.caption { items.iter().map(|it| source.caption(it.clip).to_owned()).collect() } else { Vec::new() },
         clip_index: items.iter().map(|it| it.clip).collect(),
         frame_index: items.into_iter().map(|it| it.frames).collect(),
-    }
+    })
 }

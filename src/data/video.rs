@@ -2,7 +2,9 @@
 //!
 //! `VideoReader` returns the frame shown at each requested timestamp (the
 //! last frame whose presentation time is at or before it), after seeking to
-//! the keyframe before the first one. `VideoWriter` writes H.264 MP4 with a
+//! the keyframe before the first one, and again whenever the next wanted
+//! frame's keyframe lies past the decoded position, so sparse frames of a
+//! clip cost their GOPs' leading frames, not the whole clip. `VideoWriter` writes H.264 MP4 with a
 //! chosen keyframe interval, which is what makes clip random access cheap.
 
 use std::path::{Path, PathBuf};
@@ -66,6 +68,7 @@ pub struct VideoReader {
     start_time: f64,
     decoder: ffmpeg::decoder::Video,
     info: VideoInfo,
+    decoded: u64,
 }
 
 impl VideoReader {
@@ -110,11 +113,16 @@ impl VideoReader {
         if info.width == 0 || info.height == 0 {
             bail!("{}: video stream has zero size", path.display());
         }
-        Ok(Self { path: path.to_owned(), input, stream_index, time_base, start_time, decoder, info })
+        Ok(Self { path: path.to_owned(), input, stream_index, time_base, start_time, decoder, info, decoded: 0 })
     }
 
     pub fn info(&self) -> &VideoInfo {
         &self.info
+    }
+
+    /// Frames the decoder has produced since `open` (wanted or not).
+    pub fn decoded_frames(&self) -> u64 {
+        self.decoded
     }
 
     /// Decodes the frame on screen at each timestamp (seconds from the start
@@ -160,6 +168,16 @@ impl VideoReader {
         let mut decoded = ffmpeg::frame::Video::empty();
         let mut packets_done = false;
         while out.len() < times.len() {
+            // Jump ahead when the next wanted frame's keyframe lies past what
+            // is decoded: the frames in between are never shown.
+            let next = times[out.len()];
+            if let Some(held_time) = held.as_ref().map(|f| self.frame_time(f)) {
+                if self.keyframe_at_or_before(next).is_some_and(|k| k > held_time + slack) {
+                    self.seek(next)?;
+                    held = None;
+                    packets_done = false;
+                }
+            }
             if !self.receive(&mut decoded)? {
                 if packets_done {
                     break;
@@ -172,7 +190,13 @@ impl VideoReader {
                 let frame = held.as_ref().unwrap_or(&decoded);
                 out.push(to_rgb(frame)?);
             }
-            held = Some(decoded.clone());
+            // A frame within a quarter frame of the wanted time is the frame
+            // at that time: no need to decode the next one to know.
+            while out.len() < times.len() && (times[out.len()] - t).abs() <= slack {
+                out.push(to_rgb(&decoded)?);
+            }
+            // Keep the decoder's reference-counted buffer; no pixel copy.
+            held = Some(std::mem::replace(&mut decoded, ffmpeg::frame::Video::empty()));
         }
         let last = held.ok_or_else(|| anyhow!("{}: no frame could be decoded", self.path.display()))?;
         while out.len() < times.len() {
@@ -191,6 +215,25 @@ impl VideoReader {
         Ok(())
     }
 
+    /// Presentation time of the last keyframe at or before `t`, from the
+    /// container's index (None where the container keeps no index).
+    fn keyframe_at_or_before(&self, t: f64) -> Option<f64> {
+        let stream = self.input.stream(self.stream_index)?;
+        let ts = ((t + self.start_time) / self.time_base).round() as i64;
+        // SAFETY: the stream pointer lives as long as `self.input`; the entry
+        // is only read before the next call into the demuxer.
+        let entry = unsafe {
+            ffmpeg::ffi::avformat_index_get_entry_from_timestamp(
+                stream.as_ptr() as *mut _,
+                ts,
+                ffmpeg::ffi::AVSEEK_FLAG_BACKWARD,
+            )
+        };
+        // SAFETY: non-null entries point into the stream's index.
+        let entry = unsafe { entry.as_ref() }?;
+        Some(entry.timestamp as f64 * self.time_base - self.start_time)
+    }
+
     /// Sends the next packet of the video stream to the decoder; false at EOF.
     fn feed_packet(&mut self) -> Result<bool> {
         for (stream, packet) in self.input.packets() {
@@ -207,7 +250,10 @@ impl VideoReader {
 
     fn receive(&mut self, frame: &mut ffmpeg::frame::Video) -> Result<bool> {
         match self.decoder.receive_frame(frame) {
-            Ok(()) => Ok(true),
+            Ok(()) => {
+                self.decoded += 1;
+                Ok(true)
+            }
             Err(ffmpeg::Error::Other { errno }) if errno == ffmpeg::ffi::EAGAIN => Ok(false),
             Err(ffmpeg::Error::Eof) => Ok(false),
             Err(e) => Err(anyhow!("{}: decode error: {e}", self.path.display())),

@@ -14,7 +14,7 @@ use crate::data::augment::normalise_into;
 pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
     let crop = eval_crop(img, size);
     let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
-    let mut out = Vec::with_capacity(pixels.len());
+    let mut out = vec![0.0; pixels.len()];
     normalise_into(&pixels, &mut out);
     out
 }

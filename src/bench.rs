@@ -11,7 +11,9 @@ use crate::objectives::ObjectiveConfig;
 
 /// Augmented items/s of the loader for one objective's sample spec.
 /// Crops are `size` (DINO's local crops `size` x 96 / 224), every other setting the objective's default.
-pub fn loader(manifest: &Path, objective: &ObjectiveConfig, batch_size: usize, workers: usize, batches: usize, size: u32) -> Result<()> {
+/// With `reference`, the PyTorch loader of benches/reference/loader.py runs the same spec beside it.
+/// Returns egossl's items/s and the reference's.
+pub fn loader(manifest: &Path, objective: &ObjectiveConfig, batch_size: usize, workers: usize, batches: usize, size: u32, reference: bool) -> Result<(f64, Option<f64>)> {
     let source = open_source(format_of_manifest(manifest), manifest, 1)?;
     let mut objective = objective.clone();
     if let ObjectiveConfig::Dino(d) = &mut objective {
@@ -36,14 +38,49 @@ pub fn loader(manifest: &Path, objective: &ObjectiveConfig, batch_size: usize, w
         }
     }
     let secs = t.elapsed().as_secs_f64();
-    let items = (done * batch_size) as f64;
+    let ours = (done * batch_size) as f64 / secs;
     println!(
-        "loader {}: {done} batches x {batch_size} items, {workers} workers, crop {size}: {:.1} items/s ({:.3} s/batch)",
+        "loader {}: {done} batches x {batch_size} items, {workers} workers, crop {size}: {ours:.1} items/s ({:.3} s/batch)",
         objective.name(),
-        items / secs,
         secs / done.max(1) as f64
     );
-    Ok(())
+    if !reference {
+        return Ok((ours, None));
+    }
+    let spec = serde_json::json!({
+        "sample": loader.spec(), "manifest": manifest, "batch_size": batch_size, "workers": workers, "batches": batches,
+    });
+    let theirs: LoaderTiming = run_reference("benches/reference/loader.py", &spec)?;
+    println!(
+        "PyTorch DataLoader (PyAV + torchvision v2), same spec: {:.1} items/s ({:.3} s/batch); egossl / PyTorch items/s: {:.2}",
+        theirs.items_per_s,
+        theirs.s_per_batch,
+        ours / theirs.items_per_s
+    );
+    Ok((ours, Some(theirs.items_per_s)))
+}
+
+#[derive(serde::Deserialize)]
+struct LoaderTiming {
+    items_per_s: f64,
+    s_per_batch: f64,
+}
+
+/// Runs one of benches/reference/*.py in the bootstrap's venv with `spec`
+/// (JSON) as its argument; parses the JSON line it prints last.
+fn run_reference<T: serde::de::DeserializeOwned>(script: &str, spec: &serde_json::Value) -> Result<T> {
+    use anyhow::Context;
+    let python = crate::util::venv_python();
+    let out = std::process::Command::new(&python)
+        .arg(script)
+        .arg(spec.to_string())
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .with_context(|| format!("cannot run {} (run scripts/bootstrap.sh)", python.display()))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    anyhow::ensure!(out.status.success(), "the PyTorch reference {script} failed ({}): {stdout}", out.status);
+    let last = stdout.lines().last().unwrap_or_default();
+    serde_json::from_str(last).with_context(|| format!("{script} printed no timing line: {stdout}"))
 }
 
 /// Closed-loop env steps/s of the rollout pool at a protocol's settings:
@@ -183,7 +220,6 @@ pub fn step_egossl(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<
 /// The PyTorch reference of the same step (benches/reference/step.py, in
 /// the bootstrap's venv), given the recipe as JSON.
 pub fn step_reference(recipe: &crate::config::Recipe, bench: &StepBench, device: tch::Device) -> Result<StepTiming> {
-    use anyhow::Context;
     let spec = serde_json::json!({
         "recipe": recipe,
         "timm_name": recipe.model.arch.is_vit().then(|| recipe.model.arch.timm_name(recipe.model.patch_size)),
@@ -194,17 +230,7 @@ pub fn step_reference(recipe: &crate::config::Recipe, bench: &StepBench, device:
         "crops": recipe.objective.recipe().sample_spec(&recipe.model).crops.iter().map(|c| c.size).collect::<Vec<_>>(),
         "frames": recipe.objective.recipe().sample_spec(&recipe.model).frames.count(),
     });
-    let python = crate::util::venv_python();
-    let out = std::process::Command::new(&python)
-        .arg("benches/reference/step.py")
-        .arg(spec.to_string())
-        .stderr(std::process::Stdio::inherit())
-        .output()
-        .with_context(|| format!("cannot run {} (run scripts/bootstrap.sh)", python.display()))?;
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    anyhow::ensure!(out.status.success(), "the PyTorch reference failed ({}): {stdout}", out.status);
-    let last = stdout.lines().last().unwrap_or_default();
-    serde_json::from_str(last).with_context(|| format!("the reference printed no timing line: {stdout}"))
+    run_reference("benches/reference/step.py", &spec)
 }
 
 /// `egossl bench step`: egossl's step and (with `reference`) PyTorch's, side by side.

@@ -391,6 +391,9 @@ enum BenchCommand {
         /// Crop size of global (DINO) or single (MAE/R3M) crops.
         #[arg(long, default_value_t = 224)]
         size: u32,
+        /// Also run the PyTorch reference loader (benches/reference/loader.py: PyAV, torchvision v2, DataLoader) on the same spec.
+        #[arg(long)]
+        reference: bool,
     },
     /// One training step of a recipe on synthetic batches of its exact shapes (no loader): median time, samples/s, peak memory; `--reference` runs the PyTorch reference beside it.
     Step {
@@ -515,8 +518,8 @@ fn main() -> Result<()> {
             let r = Recipe::load_without_data(&recipe, &set)?;
             egossl::bench::step(&r, &egossl::bench::StepBench { steps, warmup, threads, reference })?;
         }
-        Command::Bench { command: BenchCommand::Loader { manifest, objective, batch_size, workers, batches, size } } => {
-            egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size)?;
+        Command::Bench { command: BenchCommand::Loader { manifest, objective, batch_size, workers, batches, size, reference } } => {
+            egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size, reference)?;
         }
         Command::Demo { dir } => egossl::demo::run(&dir)?,
         Command::Study { study, only } => {

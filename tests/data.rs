@@ -869,3 +869,16 @@ fn kitchen_probe_renders_carry_every_class() {
         assert!(seen.len() >= classes, "{folder}: classes {seen:?}");
     }
 }
+
+#[test]
+fn the_pytorch_reference_loader_reads_the_same_clips_in_the_specs_shapes() {
+    // benches/reference/loader.py asserts every batch's shapes against the
+    // spec egossl hands it; a wrong spec reading fails the command.
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    for kind in ["r3m", "dino"] {
+        let objective = egossl::objectives::ObjectiveConfig::named(kind).unwrap();
+        let (ours, theirs) = egossl::bench::loader(&manifest, &objective, 2, 1, 2, 32, true).unwrap();
+        assert!(ours > 0.0 && theirs.is_some_and(|r| r > 0.0), "{kind}: {ours} vs {theirs:?}");
+    }
+}

@@ -46,6 +46,7 @@ use super::synth::{narration_passes, uid, video_meta, write_annotations, SynthCo
 use super::video::VideoWriter;
 use crate::eval::expert::ik_step;
 use crate::eval::kitchen::{scene_xml, Kitchen, DESK_RANGE_M, START_QPOS};
+use crate::eval::shifts::unit;
 
 /// Frame size of kitchen videos (4:3; `prepare` at short side 128 keeps detail to spare).
 pub const KITCHEN_WIDTH: u32 = 256;
@@ -157,26 +158,21 @@ pub struct KitchenLook {
     pub light_diffuse_scale: Vec<f32>,
 }
 
-fn normalise(v: [f64; 3]) -> [f64; 3] {
-    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    [v[0] / n, v[1] / n, v[2] / n]
-}
-
 /// Angle between two directions, degrees.
 pub fn angle_deg(a: [f64; 3], b: [f64; 3]) -> f64 {
-    let (a, b) = (normalise(a), normalise(b));
+    let (a, b) = (unit(a), unit(b));
     (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
 /// `dir` tilted by `angle` degrees towards a random perpendicular.
 fn tilt(dir: [f64; 3], angle: f64, rng: &mut ChaCha8Rng) -> [f64; 3] {
-    let d = normalise(dir);
+    let d = unit(dir);
     let helper = if d[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
     let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
-    let (u, v) = (normalise(cross(d, helper)), normalise(cross(d, normalise(cross(d, helper)))));
+    let (u, v) = (unit(cross(d, helper)), unit(cross(d, unit(cross(d, helper)))));
     let phi = rng.gen_range(0.0..std::f64::consts::TAU);
     let (s, c) = angle.to_radians().sin_cos();
-    normalise(std::array::from_fn(|i| c * d[i] + s * (phi.cos() * u[i] + phi.sin() * v[i])))
+    unit(std::array::from_fn(|i| c * d[i] + s * (phi.cos() * u[i] + phi.sin() * v[i])))
 }
 
 impl KitchenLook {
@@ -195,8 +191,7 @@ impl KitchenLook {
         let door = env.door_geom;
         let material = env.material(&self.door_material)? as i32;
         let tinted: Vec<(usize, [f32; 3])> = self.tints.iter().map(|(m, t)| Ok((env.material(m)?, *t))).collect::<Result<_>>()?;
-        let desk = env.desk_nominal();
-        let desk_body = env.model().name_to_id(mujoco_rs::wrappers::mj_model::MjtObjBase::mjOBJ_BODY, "desk").context("no desk body")?;
+        let (desk, desk_body) = (env.desk_nominal(), env.desk_body());
         let m = env.model_mut();
         m.body_pos_mut()[desk_body] = std::array::from_fn(|i| desk[i] + self.desk_offset[i]);
         // SAFETY: a material index that exists in this model.
@@ -277,6 +272,10 @@ struct Episode {
     kettle_pushed: bool,
     /// (time, narration) so far.
     narrations: Vec<(f32, String)>,
+    /// The arm's 7 joint ranges.
+    arm_ranges: [[f64; 2]; 7],
+    /// Each fixture's handle site and joint qpos address, looked up once.
+    handles: Vec<(Fixture, usize, usize)>,
 }
 
 impl Episode {
@@ -295,6 +294,8 @@ impl Episode {
         let kettle_qpos = env.joint_qpos("kettle")?;
         let kettle_home = std::array::from_fn(|i| env.data.qpos()[kettle_qpos + i]);
         let gaze = [stand[0], 0.8, 2.1];
+        let arm_ranges = std::array::from_fn(|j| env.model().jnt_range()[j]);
+        let handles = Fixture::ALL.into_iter().map(|f| Ok((f, env.site(&f.site())?, env.joint_qpos(&f.joint().0)?))).collect::<Result<_>>()?;
         Ok(Self {
             env,
             walk_from,
@@ -311,11 +312,19 @@ impl Episode {
             kettle_home,
             kettle_pushed: false,
             narrations: Vec::new(),
+            arm_ranges,
+            handles,
         })
     }
 
+    /// `fixture`'s handle site and joint qpos address.
+    fn handle(&self, fixture: Fixture) -> (usize, usize) {
+        let &(_, site, qpos) = self.handles.iter().find(|h| h.0 == fixture).expect("every fixture is in Fixture::ALL");
+        (site, qpos)
+    }
+
     fn site(&self, fixture: Fixture) -> Result<[f64; 3]> {
-        Ok(self.env.site_pos(self.env.site(&fixture.site())?))
+        Ok(self.env.site_pos(self.handle(fixture).0))
     }
 
     /// The grasp point: the handle, 4 cm towards the wearer (-y) so the fingers stay outside the panel.
@@ -346,11 +355,11 @@ impl Episode {
             Phase::Reach { fixture, seconds, deadline } => {
                 let grasp = self.grasp(fixture)?;
                 if dist(hand, grasp) < 0.05 || t >= deadline {
-                    let (joint, open_value) = fixture.joint();
+                    let (_, open_value) = fixture.joint();
                     let (from, opening) = if fixture == Fixture::Kettle {
                         (if self.kettle_pushed { 1.0 } else { 0.0 }, !self.kettle_pushed)
                     } else {
-                        let from = self.env.data.qpos()[self.env.joint_qpos(&joint)?];
+                        let from = self.env.data.qpos()[self.handle(fixture).1];
                         (from, from.abs() < 0.5 * open_value.abs())
                     };
                     let to = match (fixture == Fixture::Kettle, opening) {
@@ -404,8 +413,7 @@ impl Episode {
             qpos[k + 2] = home[2];
             return Ok(());
         }
-        let (joint, _) = fixture.joint();
-        let adr = self.env.joint_qpos(&joint)?;
+        let adr = self.handle(fixture).1;
         self.env.data.qpos_mut()[adr] = value;
         Ok(())
     }
@@ -418,7 +426,7 @@ impl Episode {
         let d = dist(arm_target, hand);
         let step_target = if d > HAND_STEP_M { lerp3(hand, arm_target, HAND_STEP_M / d) } else { arm_target };
         let dq = ik_step(&self.env, step_target, &self.orientation);
-        let ranges: Vec<[f64; 2]> = (0..7).map(|j| self.env.model().jnt_range()[j]).collect();
+        let ranges = self.arm_ranges;
         let closing = matches!(self.phase, Phase::Hold { .. });
         let qpos = self.env.data.qpos_mut();
         for j in 0..7 {
@@ -537,11 +545,11 @@ pub fn write_kitchen_probes(root: &Path, items: usize, size: u32, seed: u64) -> 
             .map(|chunk| {
                 let mut env = Kitchen::with_frame(&scene_xml()?, size, size)?;
                 let lights = scene_light_dirs(&env);
-                let pristine = Kitchen::with_frame(&scene_xml()?, 8, 8)?;
+                let unlooked = Unlooked::of(&env);
                 let mut rows = Vec::new();
                 for &i in chunk {
                     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7072_6f62_0000_0000 ^ ((label.len() as u64) << 24) ^ i as u64);
-                    restore_from(&mut env, &pristine);
+                    unlooked.restore(&mut env);
                     let look = KitchenLook::draw(&mut rng, &lights);
                     let file = format!("{label}_{i:04}.png");
                     let value = probe_render(&mut env, &look, label, &mut rng)?.save_with(&dir.join(&file))?;
@@ -576,18 +584,38 @@ impl Labelled {
     }
 }
 
-/// Puts back the model fields a look changes (materials, lights, desk) from a pristine copy of the scene.
-fn restore_from(env: &mut Kitchen, pristine: &Kitchen) {
-    let p = pristine.model();
-    let (rgba, dirs, diffuse, bodies, matid) = (p.mat_rgba().to_vec(), p.light_dir().to_vec(), p.light_diffuse().to_vec(), p.body_pos().to_vec(), p.geom_matid().to_vec());
-    let m = env.model_mut();
-    m.mat_rgba_mut().copy_from_slice(&rgba);
-    m.light_dir_mut().copy_from_slice(&dirs);
-    m.light_diffuse_mut().copy_from_slice(&diffuse);
-    m.body_pos_mut().copy_from_slice(&bodies);
-    // SAFETY: material indices of the same scene.
-    unsafe { m.geom_matid_mut().copy_from_slice(&matid) };
-    env.data.reset();
+/// The model fields a look changes (materials, lights, desk), as the scene
+/// has them, to put back before the next look.
+struct Unlooked {
+    rgba: Vec<[f32; 4]>,
+    light_dir: Vec<[f64; 3]>,
+    light_diffuse: Vec<[f32; 3]>,
+    body_pos: Vec<[f64; 3]>,
+    geom_matid: Vec<i32>,
+}
+
+impl Unlooked {
+    fn of(env: &Kitchen) -> Self {
+        let m = env.model();
+        Self {
+            rgba: m.mat_rgba().to_vec(),
+            light_dir: m.light_dir().to_vec(),
+            light_diffuse: m.light_diffuse().to_vec(),
+            body_pos: m.body_pos().to_vec(),
+            geom_matid: m.geom_matid().to_vec(),
+        }
+    }
+
+    fn restore(&self, env: &mut Kitchen) {
+        let m = env.model_mut();
+        m.mat_rgba_mut().copy_from_slice(&self.rgba);
+        m.light_dir_mut().copy_from_slice(&self.light_dir);
+        m.light_diffuse_mut().copy_from_slice(&self.light_diffuse);
+        m.body_pos_mut().copy_from_slice(&self.body_pos);
+        // SAFETY: material indices of the same scene.
+        unsafe { m.geom_matid_mut().copy_from_slice(&self.geom_matid) };
+        env.data.reset();
+    }
 }
 
 fn probe_render(env: &mut Kitchen, look: &KitchenLook, label: &str, rng: &mut ChaCha8Rng) -> Result<Labelled> {

@@ -76,8 +76,7 @@ impl VideoReader {
     /// when rayon already runs one video per core.
     pub fn open(path: &Path, threads: usize) -> Result<Self> {
         init();
-        let input = ffmpeg::format::input(&path)
-            .with_context(|| format!("cannot open video {}", path.display()))?;
+        let input = open_input(path).with_context(|| format!("cannot open video {}", path.display()))?;
         let stream = input
             .streams()
             .best(ffmpeg::media::Type::Video)
@@ -264,6 +263,48 @@ impl VideoReader {
         let pts = frame.timestamp().or(frame.pts()).unwrap_or(0);
         pts as f64 * self.time_base - self.start_time
     }
+}
+
+/// Opens a container. Probing the streams (which decodes frames) is skipped
+/// when the header already gives the video stream's size, frame rate and
+/// decoder configuration, as an MP4's does (the pixel format then comes
+/// with the first decoded frame).
+fn open_input(path: &Path) -> Result<ffmpeg::format::context::Input> {
+    use std::os::unix::ffi::OsStrExt;
+    let c_path = std::ffi::CString::new(path.as_os_str().as_bytes())?;
+    let mut ctx = std::ptr::null_mut();
+    // SAFETY: FFmpeg's open/probe/close protocol on a context pointer we own until `wrap` takes it.
+    unsafe {
+        let opened = ffmpeg::ffi::avformat_open_input(&mut ctx, c_path.as_ptr(), std::ptr::null(), std::ptr::null_mut());
+        if opened < 0 {
+            return Err(ffmpeg::Error::from(opened).into());
+        }
+        if !header_describes_video(ctx) {
+            let probed = ffmpeg::ffi::avformat_find_stream_info(ctx, std::ptr::null_mut());
+            if probed < 0 {
+                ffmpeg::ffi::avformat_close_input(&mut ctx);
+                return Err(ffmpeg::Error::from(probed).into());
+            }
+        }
+        Ok(ffmpeg::format::context::Input::wrap(ctx))
+    }
+}
+
+/// Whether the container's header alone gives a video stream with its size,
+/// frame rate and decoder configuration (extradata).
+///
+/// # Safety
+/// `ctx` is an opened format context.
+unsafe fn header_describes_video(ctx: *mut ffmpeg::ffi::AVFormatContext) -> bool {
+    let streams = std::slice::from_raw_parts((*ctx).streams, (*ctx).nb_streams as usize);
+    streams.iter().any(|&st| {
+        let par = &*(*st).codecpar;
+        par.codec_type == ffmpeg::ffi::AVMediaType::AVMEDIA_TYPE_VIDEO
+            && par.width > 0
+            && par.height > 0
+            && par.extradata_size > 0
+            && (*st).avg_frame_rate.num > 0
+    })
 }
 
 /// Copies an RGB24 frame row by row (FFmpeg pads rows to its stride).

@@ -453,6 +453,11 @@ impl Kitchen {
     pub fn desk_nominal(&self) -> [f64; 3] {
         self.desk_pos
     }
+
+    /// The desk's body index (placements and kitchen looks move it).
+    pub fn desk_body(&self) -> usize {
+        self.desk_body
+    }
 }
 
 /// Compiles the scene with egossl's tile material added (for the `tile` shift).

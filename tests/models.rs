@@ -530,10 +530,13 @@ fn fused_adamw_follows_the_formula_over_several_steps() {
 #[test]
 fn a_resnet_fed_channels_last_gives_the_default_layouts_embeddings_and_gradients() {
     let vs = VarStore::new(Device::Cpu);
-    let cfg = ModelConfig { arch: egossl::models::Arch::Resnet18, img_size: 64, ..ModelConfig::default() };
+    let cfg = ModelConfig { arch: egossl::models::Arch::Resnet18, img_size: 128, ..ModelConfig::default() };
     let backbone = Backbone::new(&vs.root(), &cfg).unwrap();
     let Backbone::ResNet { net, .. } = &backbone else { panic!("a ResNet") };
-    let images = Tensor::randn([3, 3, 64, 64], (Kind::Float, Device::Cpu));
+    let images = Tensor::randn([3, 3, 128, 128], (Kind::Float, Device::Cpu));
+    // On CPU the channels-last path starts at 128 px; 64 px keeps the default layout.
+    assert!(Backbone::feeds_channels_last(&images));
+    assert!(!Backbone::feeds_channels_last(&Tensor::zeros([3, 3, 64, 64], (Kind::Float, Device::Cpu))));
     let read_out = Tensor::randn([3, 512], (Kind::Float, Device::Cpu));
     let conv1 = vs.variables()["conv1.weight"].shallow_clone();
     let run = |channels_last: bool| {

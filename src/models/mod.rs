@@ -189,13 +189,25 @@ impl Backbone {
     /// [B, 3, H, W] normalised images -> [B, D] embeddings (ViT: CLS after
     /// the final norm; ResNet: global average pool). `train` switches
     /// drop-path / BatchNorm statistics. A ResNet sees its input
-    /// channels-last, which its convolutions keep: 1.4x faster training on
-    /// CPU than the default layout (docs/PERFORMANCE.md), the same numbers.
+    /// channels-last where that is faster (`feeds_channels_last`), which its
+    /// convolutions keep; the numbers are the same.
     pub fn forward(&self, images: &Tensor, train: bool) -> Tensor {
         match self {
             Backbone::Vit(v) => v.forward_full(images, train, false).cls,
-            Backbone::ResNet { net, .. } => net.forward_t(&crate::kernels::channels_last(images).expect("a 4-D image batch"), train),
+            Backbone::ResNet { net, .. } if Self::feeds_channels_last(images) => {
+                net.forward_t(&crate::kernels::channels_last(images).expect("a 4-D image batch"), train)
+            }
+            Backbone::ResNet { net, .. } => net.forward_t(images, train),
         }
+    }
+
+    /// Whether a ResNet gets `images` channels-last: always on CUDA (its
+    /// convolution kernels prefer it, tensor cores most of all), on CPU from
+    /// 128 px up. Measured on 2 cores, R3M ResNet-18 steps of 16 x 5 frames:
+    /// channels-last 1.4x faster at 224 px, 1.19x at 160, 1.07x at 128, even
+    /// at 96 and 9% slower at 64 (docs/PERFORMANCE.md).
+    pub fn feeds_channels_last(images: &Tensor) -> bool {
+        images.device().is_cuda() || images.size().last().is_some_and(|&side| side >= 128)
     }
 
     /// `forward`, or for a ViT with `mean_patches` the mean of the normed

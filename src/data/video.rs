@@ -4,8 +4,9 @@
 //! last frame whose presentation time is at or before it), after seeking to
 //! the keyframe before the first one, and again whenever the next wanted
 //! frame's keyframe lies past the decoded position, so sparse frames of a
-//! clip cost their GOPs' leading frames, not the whole clip. `VideoWriter` writes H.264 MP4 with a
-//! chosen keyframe interval, which is what makes clip random access cheap.
+//! clip cost their GOPs' leading frames, not the whole clip. `VideoWriter`
+//! writes H.264 MP4 with a chosen keyframe interval, which is what makes
+//! clip random access cheap.
 
 use std::path::{Path, PathBuf};
 use std::sync::Once;

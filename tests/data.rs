@@ -99,6 +99,31 @@ fn sparse_frames_skip_the_gops_in_between_and_match_a_full_decode() {
 }
 
 #[test]
+fn videos_with_b_frames_give_the_frame_on_screen_dense_and_sparse() {
+    // Camera and Ego4D videos reorder frames (B-frames: decode order is not
+    // display order); prepare reads them densely, the loader sparsely.
+    let dir = tempfile::tempdir().unwrap();
+    for (bframes, gop) in [(3, 12), (2, 60)] {
+        let path = dir.path().join(format!("b{bframes}_g{gop}.mp4"));
+        let made = std::process::Command::new(".deps/venv/bin/python")
+            .args(["tests/python/bframes_video.py", path.to_str().unwrap(), &bframes.to_string(), &gop.to_string()])
+            .output()
+            .unwrap();
+        assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+        let dense: Vec<f64> = (0..80).map(|i| i as f64 * 3.0 / 30.0).collect();
+        for (times, want) in [
+            (dense.clone(), (0..80).map(|i| i * 3).collect::<Vec<u32>>()),
+            (vec![0.0, 1.0, 2.5, 2.5333, 7.9], vec![0, 30, 75, 76, 237]),
+            (vec![0.4, 0.45, 3.9, 4.0, 6.1], vec![12, 13, 117, 120, 183]),
+        ] {
+            let mut r = VideoReader::open(&path, 1).unwrap();
+            let got: Vec<u32> = r.frames_at(&times, FrameSize::Native).unwrap().iter().map(read_code).collect();
+            assert_eq!(got, want, "b-frames {bframes}, gop {gop}, times {:?}", &times[..times.len().min(6)]);
+        }
+    }
+}
+
+#[test]
 fn short_side_resize_keeps_aspect_and_even_sizes() {
     assert_eq!(FrameSize::ShortSide(64).resolve(384, 288), (86, 64));
     assert_eq!(FrameSize::ShortSide(256).resolve(1920, 1080), (456, 256));

@@ -167,13 +167,18 @@ impl VideoReader {
         let mut held: Option<ffmpeg::frame::Video> = None;
         let mut decoded = ffmpeg::frame::Video::empty();
         let mut packets_done = false;
+        // The wanted frame a seek was last made for: at most one seek each,
+        // whatever the index says (its times are decode times, which with
+        // B-frames run ahead of display times).
+        let mut sought_for = None;
         while out.len() < times.len() {
             // Jump ahead when the next wanted frame's keyframe lies past what
             // is decoded: the frames in between are never shown.
             let next = times[out.len()];
             if let Some(held_time) = held.as_ref().map(|f| self.frame_time(f)) {
-                if self.keyframe_at_or_before(next).is_some_and(|k| k > held_time + slack) {
+                if sought_for != Some(out.len()) && self.keyframe_at_or_before(next).is_some_and(|k| k > held_time + slack) {
                     self.seek(next)?;
+                    sought_for = Some(out.len());
                     held = None;
                     packets_done = false;
                 }

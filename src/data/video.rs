@@ -167,9 +167,11 @@ impl VideoReader {
         let mut held: Option<ffmpeg::frame::Video> = None;
         let mut decoded = ffmpeg::frame::Video::empty();
         let mut packets_done = false;
-        // The wanted frame a seek was last made for: at most one seek each,
-        // whatever the index says (its times are decode times, which with
-        // B-frames run ahead of display times).
+        // The wanted frame a seek was last made for: at most one seek each.
+        // The index keeps decode times, which with B-frames run behind the
+        // display times the seek is asked for, and a seek can land on an
+        // earlier keyframe than the lookup names: without the limit a B-frame
+        // MP4 was sought to the same place forever.
         let mut sought_for = None;
         while out.len() < times.len() {
             // Jump ahead when the next wanted frame's keyframe lies past what

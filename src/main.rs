@@ -212,7 +212,8 @@ enum Command {
         /// (privileged trains its encoder into OUT/privileged first when it is not there).
         #[arg(long, num_args = 1.., value_enum)]
         controls: Vec<egossl::eval::bc::ControlName>,
-        /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 50 test episodes + 20 per shift) or r3m (the full grid).
+        /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 50 test episodes + 20 per shift), r3m (R3M's grid:
+        /// 3 seeds x 5/10/25 demos x left/right) or seed_paper (Burns et al. 2024: 3 seeds x 10 demos x left/right); docs/EVAL.md.
         #[arg(long, default_value = "quick", value_parser = egossl::eval::protocol::Protocol::by_name)]
         protocol: egossl::eval::protocol::Protocol,
         /// Results folder (results.json, report.md, figure2.png, cells/).

@@ -25,7 +25,7 @@ use serde::Deserialize;
 use crate::config::{find_line_in_table_array, line_of_offset, Recipe, RecipeError};
 use crate::eval::bc::{ControlName, Representation};
 use crate::eval::kitchen::View;
-use crate::eval::protocol::{self, Protocol};
+use crate::eval::protocol::{self, Entry, Protocol};
 use crate::eval::{attention, report};
 use crate::encoder::import::PublicLayout;
 use crate::encoder::Encoder;
@@ -38,7 +38,7 @@ pub struct StudyFile {
     pub data: DataSection,
     #[serde(rename = "encoder")]
     pub encoders: Vec<EncoderSpec>,
-    /// `protocol = "quick" | "r3m"` plus any `Protocol` field to override.
+    /// `protocol = "quick" | "r3m" | "seed_paper"` plus any `Protocol` field to override.
     pub eval: toml::Table,
 }
 
@@ -106,6 +106,20 @@ pub struct EncoderSpec {
     /// DINO: which network to evaluate (teacher, the default, or student).
     #[serde(default)]
     pub student: bool,
+    /// Several pretraining runs of a `recipe` encoder (each its `run.seed`, run
+    /// folder `runs/<name>-pre<S>`), or init seeds of a `random_like` one; the
+    /// report's row pools them and its intervals resample them first.
+    #[serde(default)]
+    pub seeds: Option<Vec<u64>>,
+}
+
+/// One pretraining run (or random init) of a study encoder.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunOf {
+    /// None: the encoder is one run, named after the encoder.
+    pub seed: Option<u64>,
+    /// The run folder's name under `runs/`.
+    pub folder: String,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -157,6 +171,33 @@ impl EncoderSpec {
     }
 }
 
+impl EncoderSpec {
+    fn seeds_problem(&self) -> Option<String> {
+        let seeds = self.seeds.as_ref()?;
+        if self.recipe.is_none() && self.random_like.is_none() {
+            return Some("`seeds` is for `recipe` encoders (pretraining runs) and `random_like` ones (init seeds)".into());
+        }
+        if seeds.is_empty() {
+            return Some("give at least one seed, or leave `seeds` out".into());
+        }
+        if seeds.iter().enumerate().any(|(i, s)| seeds[..i].contains(s)) {
+            return Some(format!("{seeds:?}: each seed once"));
+        }
+        if self.set.iter().any(|s| s.split('=').next().unwrap_or("").trim() == "run.seed") {
+            return Some("`seeds` sets each run's `run.seed`: leave `run.seed` out of `set`".into());
+        }
+        None
+    }
+
+    /// The runs of this encoder: one per seed, or the encoder itself.
+    pub fn runs(&self) -> Vec<RunOf> {
+        match &self.seeds {
+            Some(seeds) => seeds.iter().map(|&s| RunOf { seed: Some(s), folder: format!("{}-pre{s}", self.name) }).collect(),
+            None => vec![RunOf { seed: None, folder: self.name.clone() }],
+        }
+    }
+}
+
 impl Study {
     pub fn load(file: &Path) -> Result<Self, RecipeError> {
         Self::parse(file, &crate::config::read_text(file, "study")?)
@@ -179,6 +220,9 @@ impl Study {
             if let Some(bad) = enc.set.iter().find(|s| ["run.name", "run.output_dir", "data.manifest"].contains(&s.split('=').next().unwrap_or("").trim())) {
                 return Err(error(line("set"), &field("set"), format!("`{bad}`: the study decides the run folder and the data")));
             }
+            if let Some(m) = enc.seeds_problem() {
+                return Err(error(line("seeds"), &field("seeds"), m));
+            }
             match enc.kind() {
                 Err(m) => return Err(error(line("name"), &field("name"), m)),
                 Ok(Kind::RandomLike(other)) if !spec.encoders.iter().any(|e| e.name == other && e.random_like.is_none()) => {
@@ -200,13 +244,14 @@ impl Study {
         self.dir.join("eval")
     }
 
-    /// The recipe of a pretraining encoder: its own recipe, the study's data and run folder, then its overrides.
-    pub fn recipe(&self, enc: &EncoderSpec, recipe: &Path) -> Result<Recipe> {
+    /// The recipe of one pretraining run: its own recipe, the study's data and run folder, the run's seed, then the encoder's overrides.
+    pub fn recipe(&self, enc: &EncoderSpec, run: &RunOf, recipe: &Path) -> Result<Recipe> {
         let mut set = vec![
             format!("data.manifest={}", toml_string(&self.spec.data.manifest)),
             format!("run.output_dir={}", toml_string(&self.runs_dir())),
-            format!("run.name={}", toml_string(Path::new(&enc.name))),
+            format!("run.name={}", toml_string(Path::new(&run.folder))),
         ];
+        set.extend(run.seed.map(|s| format!("run.seed={s}")));
         set.extend(enc.set.iter().cloned());
         Ok(Recipe::load(recipe, &set).with_context(|| format!("study encoder `{}`", enc.name))?)
     }
@@ -239,7 +284,11 @@ impl Study {
         }
         for enc in &self.spec.encoders {
             match enc.kind().map_err(anyhow::Error::msg)? {
-                Kind::Recipe(path) => self.pretrain_one(enc, path)?,
+                Kind::Recipe(path) => {
+                    for run in enc.runs() {
+                        self.pretrain_one(enc, &run, path)?;
+                    }
+                }
                 Kind::Import(layout, file) => self.import_one(enc, layout, file)?,
                 Kind::Control(ControlName::Privileged) => crate::eval::privileged::train_if_missing(&self.privileged_dir(), &self.protocol)?,
                 Kind::Path(_) | Kind::RandomLike(_) | Kind::Control(_) => {}
@@ -252,27 +301,28 @@ impl Study {
         self.dir.join("encoders").join("privileged")
     }
 
-    fn pretrain_one(&self, enc: &EncoderSpec, recipe_path: &Path) -> Result<()> {
-        let recipe = self.recipe(enc, recipe_path)?;
+    fn pretrain_one(&self, enc: &EncoderSpec, run_of: &RunOf, recipe_path: &Path) -> Result<()> {
+        let recipe = self.recipe(enc, run_of, recipe_path)?;
+        let label = &run_of.folder;
         let dir = crate::train::RunDir::of(&recipe);
         let run = dir.path().to_owned();
         // Compared as recipes, not as text: a run saved in an older layout is the same recipe.
         let saved = dir.recipe().is_file().then(|| Recipe::load_saved(&dir.recipe(), &[]));
         if saved.is_some_and(|s| s.map_or(true, |s| s != recipe)) {
-            bail!("study encoder `{}`: {} was trained with another recipe than {} now resolves to; delete that run folder (or rename the encoder) to retrain", enc.name, run.display(), recipe_path.display());
+            bail!("study run `{}`: {} was trained with another recipe than {} now resolves to; delete that run folder (or rename the encoder) to retrain", label, run.display(), recipe_path.display());
         }
         if dir.is_finished() {
-            println!("[study] {}: final checkpoint present, not retraining", enc.name);
+            println!("[study] {label}: final checkpoint present, not retraining");
             return Ok(());
         }
         let resume = crate::train::checkpoint::resolve(&run).ok().map(|_| run.clone());
-        println!("[study] {}: {} {} -> {}", enc.name, if resume.is_some() { "resuming" } else { "pretraining" }, recipe_path.display(), run.display());
+        println!("[study] {label}: {} {} -> {}", if resume.is_some() { "resuming" } else { "pretraining" }, recipe_path.display(), run.display());
         let summary = crate::train::train(&recipe, &crate::train::TrainOptions { resume, progress: true, ..Default::default() })?;
         if summary.interrupted {
-            bail!("study interrupted while pretraining `{}` (step {}); run the study again to resume", enc.name, summary.steps);
+            bail!("study interrupted while pretraining `{label}` (step {}); run the study again to resume", summary.steps);
         }
         if summary.skipped_clips > 0 {
-            println!("[study] {}: skipped {} clips that failed to decode", enc.name, summary.skipped_clips);
+            println!("[study] {label}: skipped {} clips that failed to decode", summary.skipped_clips);
         }
         Ok(())
     }
@@ -291,22 +341,26 @@ impl Study {
         Ok(())
     }
 
-    /// Where an encoder's weights are for eval; None for random-init and skipped optional ones.
-    fn encoder_source(&self, enc: &EncoderSpec) -> Result<Option<PathBuf>> {
+    /// Where each run of an encoder has its weights for eval; empty for random-init and skipped optional ones.
+    fn encoder_sources(&self, enc: &EncoderSpec) -> Result<Vec<(Option<u64>, PathBuf)>> {
         let path = match enc.kind().map_err(anyhow::Error::msg)? {
             Kind::Recipe(_) => {
                 // Not through the recipe: an eval-only job need not have the training data.
-                let run = self.runs_dir().join(&enc.name);
-                if !crate::train::RunDir::new(&run).is_finished() {
-                    bail!("study encoder `{}`: pretraining has not finished ({} has no final checkpoint); run `egossl study {} --only pretrain`", enc.name, run.display(), self.file.display());
+                let mut runs = Vec::new();
+                for run_of in enc.runs() {
+                    let run = self.runs_dir().join(&run_of.folder);
+                    if !crate::train::RunDir::new(&run).is_finished() {
+                        bail!("study encoder `{}`: pretraining has not finished ({} has no final checkpoint); run `egossl study {} --only pretrain`", enc.name, run.display(), self.file.display());
+                    }
+                    runs.push((run_of.seed, run));
                 }
-                run
+                return Ok(runs);
             }
             Kind::Import(_, file) => {
                 let dir = self.dir.join("encoders").join(&enc.name);
                 if !dir.join(crate::encoder::CONFIG).is_file() {
                     if enc.optional && !file.is_file() {
-                        return Ok(None);
+                        return Ok(Vec::new());
                     }
                     bail!("study encoder `{}`: not imported yet; run `egossl study {} --only pretrain`", enc.name, self.file.display());
                 }
@@ -314,7 +368,7 @@ impl Study {
             }
             Kind::Path(path) if enc.optional && !path.exists() => {
                 println!("[study] {}: {} not found, skipping this optional encoder", enc.name, path.display());
-                return Ok(None);
+                return Ok(Vec::new());
             }
             Kind::Path(path) => path.to_owned(),
             Kind::Control(ControlName::Privileged) => {
@@ -324,25 +378,29 @@ impl Study {
                 }
                 dir
             }
-            Kind::RandomLike(_) | Kind::Control(_) => return Ok(None),
+            Kind::RandomLike(_) | Kind::Control(_) => return Ok(Vec::new()),
         };
-        Ok(Some(path))
+        Ok(vec![(None, path)])
     }
 
-    /// The encoders to evaluate, in the file's order, head-masking variants after them.
-    fn encoders(&self) -> Result<Vec<(String, Representation)>> {
+    /// The encoders to evaluate, in the file's order (each run of each), head-masking variants after them.
+    fn encoders(&self) -> Result<Vec<Entry>> {
         let device = crate::config::parse_device(&self.spec.study.device).with_context(|| format!("study.device `{}`", self.spec.study.device))?;
-        let mut loaded: Vec<(String, Representation)> = Vec::new();
+        let mut loaded: Vec<Entry> = Vec::new();
         let mut variants = Vec::new();
         for enc in &self.spec.encoders {
             let network = if enc.student { Network::Student } else { Network::Teacher };
             if let Some(other) = &enc.random_like {
                 let Some(idx) = self.spec.encoders.iter().position(|e| &e.name == other) else { unreachable!("validated") };
-                let Some(path) = self.encoder_source(&self.spec.encoders[idx])? else {
+                let Some((_, path)) = self.encoder_sources(&self.spec.encoders[idx])?.into_iter().next() else {
                     println!("[study] {}: `{other}` is skipped, so is its random-init copy", enc.name);
                     continue;
                 };
-                loaded.push((enc.name.clone(), Representation::Encoder(Encoder::random_like(&Encoder::load(&path, device, Network::Teacher, None)?, 0)?)));
+                let like = Encoder::load(&path, device, Network::Teacher, None)?;
+                for run in enc.runs() {
+                    let rep = Representation::Encoder(Encoder::random_like(&like, run.seed.unwrap_or(0) as i64)?);
+                    loaded.push(Entry { row: enc.name.clone(), pretrain_seed: run.seed, rep });
+                }
                 continue;
             }
             let fixed_control = match enc.kind() {
@@ -350,14 +408,17 @@ impl Study {
                 _ => None,
             };
             if let Some(c) = fixed_control {
-                loaded.push((enc.name.clone(), Representation::Control(c)));
+                loaded.push(Entry::single(enc.name.clone(), Representation::Control(c)));
                 continue;
             }
-            let Some(path) = self.encoder_source(enc)? else { continue };
-            loaded.push((enc.name.clone(), Representation::Encoder(Encoder::load(&path, device, network, None)?)));
-            if enc.head_masking {
-                let masked = attention::head_masking_variants(&enc.name, || Encoder::load(&path, device, network, None), self.protocol.image_size, View::Left)?;
-                variants.extend(masked.into_iter().map(|(n, e)| (n, Representation::Encoder(e))));
+            for (seed, path) in self.encoder_sources(enc)? {
+                loaded.push(Entry { row: enc.name.clone(), pretrain_seed: seed, rep: Representation::Encoder(Encoder::load(&path, device, network, None)?) });
+                if enc.head_masking {
+                    let masked = attention::head_masking_variants(&enc.name, || Encoder::load(&path, device, network, None), self.protocol.image_size, View::Left)?;
+                    // Pooled over pretraining runs, a row is "the door head", whichever head that is in each run.
+                    let row = |n: String| if seed.is_some() { n.trim_end_matches(|c: char| c.is_ascii_digit()).to_owned() } else { n };
+                    variants.extend(masked.into_iter().map(|(n, e)| Entry { row: row(n), pretrain_seed: seed, rep: Representation::Encoder(e) }));
+                }
             }
         }
         loaded.extend(variants);
@@ -374,8 +435,8 @@ impl Study {
     }
 
     fn report(&self) -> Result<()> {
-        let (p, results) = report::load_results(&self.eval_dir().join("results.json"))?;
-        let md = report::write(&self.dir, &format!("Study `{}`", self.spec.study.name), &p, &results)?;
+        let saved = report::load(&self.eval_dir().join("results.json"))?;
+        let md = report::write(&self.dir, &format!("Study `{}`", self.spec.study.name), &saved.protocol, &saved.runs, saved.provenance.as_ref())?;
         println!("{md}");
         println!("[study] wrote {}", self.dir.join("report.md").display());
         Ok(())
@@ -386,7 +447,7 @@ impl Study {
 fn eval_protocol(eval: &toml::Table) -> Result<Protocol, (String, String)> {
     let name = match eval.get("protocol") {
         Some(toml::Value::String(n)) => n.as_str(),
-        Some(_) => return Err(("protocol".into(), "must be a string: quick or r3m".into())),
+        Some(_) => return Err(("protocol".into(), "must be a string: quick, r3m or seed_paper".into())),
         None => "quick",
     };
     let base = Protocol::by_name(name).map_err(|e| ("protocol".to_owned(), e.to_string()))?;

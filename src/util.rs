@@ -108,3 +108,27 @@ pub fn peak_rss_mib() -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok()).map_or(f64::NAN, |kb| kb / 1024.0)
 }
+
+/// Where a result came from: the commit of the checkout this binary was
+/// built from (`-dirty` when tracked files differ from it; `unknown` without
+/// git) and the exact command line.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Provenance {
+    pub commit: String,
+    pub command: String,
+}
+
+impl Provenance {
+    pub fn of_this_process() -> Self {
+        let repo = env!("CARGO_MANIFEST_DIR");
+        let git = |args: &[&str]| std::process::Command::new("git").arg("-C").arg(repo).args(args).output().ok().filter(|o| o.status.success()).map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned());
+        let commit = match (git(&["rev-parse", "--short=12", "HEAD"]), git(&["status", "--porcelain", "--untracked-files=no"])) {
+            (Some(head), Some(status)) if !status.is_empty() => format!("{head}-dirty"),
+            (Some(head), _) => head,
+            _ => "unknown".into(),
+        };
+        let quote = |a: String| if a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:@,".contains(c)) { a } else { format!("'{}'", a.replace('\'', "'\\''")) };
+        let command = std::env::args().map(quote).collect::<Vec<_>>().join(" ");
+        Self { commit, command }
+    }
+}

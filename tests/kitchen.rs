@@ -6,7 +6,7 @@ use egossl::eval::bc::{rows, Inputs, Policy};
 use egossl::eval::expert::{run_expert, run_expert_perturbed, Perturbation};
 use egossl::eval::kitchen::{episode_success, Kitchen, Placement, View, DT, HORIZON, MAX_JOINT_VELOCITY, SUCCESS_OPENING};
 use egossl::eval::protocol::{EpisodeRecord, Evaluation, RunResult};
-use egossl::eval::report::{figure2, markdown_table, Count};
+use egossl::eval::report::{figure2, markdown_table};
 use egossl::eval::shifts::{self, Baseline, Shift};
 use tch::Tensor;
 
@@ -221,9 +221,11 @@ fn bc_fine_tuning_trains_a_copy_of_the_encoder_with_the_policy() {
 }
 
 fn run(enc: &str, seed: u64, shift: Shift, eval_view: Option<View>, outcomes: &[bool]) -> RunResult {
-    let episodes = outcomes.iter().enumerate().map(|(i, &success)| EpisodeRecord { start: 20_000 + i as u64, success, steps: 50, success_step: None, max_opening: 0.0 }).collect();
+    // Each episode's maximum opening depends on the condition, as a real shift's frames would make it.
+    let opening = |i: usize| i as f64 * 1e-3 + shift.name().len() as f64 * 1e-2 + eval_view.map_or(0.0, |v| v.name().len() as f64 * 0.1);
+    let episodes = outcomes.iter().enumerate().map(|(i, &success)| EpisodeRecord { start: 20_000 + i as u64, success, steps: 50, success_step: None, max_opening: opening(i) }).collect();
     let evaluations = vec![Evaluation { step: 1000, train_loss: 0.1, val_action_error: 0.1, val_successes: 3, val_episodes: 4 }];
-    RunResult { encoder: enc.into(), seed, demos: 5, view: View::Left, shift, eval_view, chosen_step: 1000, episodes, evaluations }
+    RunResult { encoder: enc.into(), pretrain_seed: None, random_init: enc.contains("random"), seed, demos: 5, view: View::Left, shift, eval_view, chosen_step: 1000, episodes, evaluations }
 }
 
 fn outcomes(k: usize, n: usize) -> Vec<bool> {
@@ -231,28 +233,31 @@ fn outcomes(k: usize, n: usize) -> Vec<bool> {
 }
 
 #[test]
-fn figure2_pools_episodes_into_k_of_n_with_wilson_intervals() {
+fn figure2_counts_episodes_and_says_what_they_are_drawn_from() {
+    use egossl::eval::stats::Method;
     let results = vec![
-        run("dino", 0, Shift::None, None, &outcomes(1, 5)),
-        run("dino", 1, Shift::None, None, &outcomes(1, 5)),
+        run("dino", 0, Shift::None, None, &outcomes(2, 10)),
         run("dino", 0, Shift::Wood, None, &outcomes(0, 5)),
-        run("dino", 1, Shift::Wood, None, &outcomes(2, 5)),
         run("dino", 0, Shift::None, Some(View::Front), &outcomes(5, 5)),
+        run("mae", 0, Shift::None, None, &outcomes(1, 5)),
+        run("mae", 1, Shift::None, None, &outcomes(1, 5)),
     ];
     let table = figure2(&results, &[Shift::None, Shift::Wood]);
-    let cols = &table[0].1;
-    // none pools both seeds (2/10) and leaves out the viewpoint run.
-    assert_eq!(cols[0], ("none".to_owned(), Count { k: 2, n: 10 }));
-    assert_eq!(cols[1], ("wood".to_owned(), Count { k: 2, n: 10 }));
-    assert_eq!(cols[2].0, "all_shifts");
+    let dino = &table[0].1;
+    // One run, one policy seed, one condition, each start once: Wilson on its k/n, and the viewpoint run left out.
+    let none = dino[0].1.unwrap();
+    assert_eq!((none.k, none.n, none.starts, none.method), (2, 10, 10, Method::Wilson));
     // Wilson 95% for 2/10 by hand: centre (0.2 + 1.96^2/20) / (1 + 1.96^2/10) = 0.28326,
     // half-width 1.96 / 1.38415 x sqrt(0.016 + 1.96^2/400) = 0.22658 -> (0.0567, 0.5098).
-    let (lo, hi) = cols[0].1.interval();
-    assert!((lo - 0.0567).abs() < 5e-4 && (hi - 0.5098).abs() < 5e-4, "({lo}, {hi})");
+    assert!((none.lo - 0.0567).abs() < 5e-4 && (none.hi - 0.5098).abs() < 5e-4, "{none:?}");
+    assert_eq!(dino[2].0, "all_shifts");
     let md = markdown_table(&table);
-    assert!(md.contains("| dino | 2/10 (20.0%, 5.7–51.0) | 2/10 (20.0%, 5.7–51.0) | 2/10 (20.0%, 5.7–51.0) |"), "{md}");
-    // Zero successes still print an interval, never a bare 0 ± 0.
-    assert_eq!(egossl::eval::stats::format_rate(0, 20), "0/20 (0.0%, 0.0–16.1)");
+    assert!(md.contains("| dino | 2/10 from 10 starts (20.0%, 5.7–51.0) | 0/5 from 5 starts (0.0%, 0.0–43.4) | 0/5 from 5 starts (0.0%, 0.0–43.4) |"), "{md}");
+    // Two policy seeds on the same 5 starts: a pooled cell, so a cluster bootstrap, counted as 5 starts x 2 seeds.
+    let mae = table[1].1[0].1.unwrap();
+    assert_eq!((mae.k, mae.n, mae.starts, mae.seeds, mae.method), (2, 10, 5, 2, Method::ClusterBootstrap));
+    assert!(md.contains("| mae | 2/10 from 5 starts × 2 policy seeds (20.0%,"), "{md}");
+    assert!(md.contains("| — |"), "a row without shifted episodes prints a dash: {md}");
 }
 
 #[test]
@@ -271,62 +276,190 @@ fn figure3_and_the_viewpoint_table_pool_their_conditions() {
         run("mae", 0, Shift::Wood, None, &outcomes(4, 4)),
     ];
     let fig3 = figure3(&results, &[Shift::None, Shift::Wood]);
-    let rows: Vec<(&str, Vec<usize>)> = fig3.iter().map(|(e, c)| (e.as_str(), c.iter().map(|c| c.1.k).collect())).collect();
+    let rows: Vec<(&str, Vec<usize>)> = fig3.iter().map(|(e, c)| (e.as_str(), c.iter().map(|c| c.1.unwrap().k).collect())).collect();
     assert_eq!(rows, vec![("dino", vec![3, 1]), ("dino_door_head1", vec![4, 2]), ("dino_random_head2", vec![0, 1])]);
     assert_eq!(fig3[0].1.iter().map(|c| c.0.as_str()).collect::<Vec<_>>(), ["none", "all_shifts"]);
     let views = viewpoint(&results);
     assert_eq!(views.len(), 1, "only dino has viewpoint runs");
-    let cols: Vec<(&str, usize, usize)> = views[0].1.iter().map(|c| (c.0.as_str(), c.1.k, c.1.n)).collect();
+    let cols: Vec<(&str, usize, usize)> = views[0].1.iter().map(|c| (c.0.as_str(), c.1.unwrap().k, c.1.unwrap().n)).collect();
     assert_eq!(cols, [("same_view", 3, 4), ("to_front", 1, 4), ("to_right", 2, 4), ("other_views", 3, 8)]);
     // Masked variants stay out of Figure 2.
     assert_eq!(figure2(&results, &[Shift::None]).iter().map(|r| r.0.as_str()).collect::<Vec<_>>(), ["dino", "mae"]);
 }
 
-#[test]
-fn the_paired_bootstrap_follows_its_definition() {
-    use egossl::eval::stats::paired_bootstrap;
-    use std::collections::BTreeMap;
-    // a always wins where b loses: the difference is 1 in every resample.
-    let all = BTreeMap::from([(0, vec![(true, false); 20])]);
-    let p = paired_bootstrap(&all, 500).unwrap();
-    assert_eq!((p.diff, p.lo, p.hi, p.pairs), (1.0, 1.0, 1.0, 20));
-    // Equal outcomes on every pair: 0 with no spread, so nothing separates.
-    let same = BTreeMap::from([(0, vec![(true, true), (false, false), (true, true)])]);
-    let p = paired_bootstrap(&same, 500).unwrap();
-    assert_eq!((p.diff, p.lo, p.hi), (0.0, 0.0, 0.0));
-    assert!(!p.separates());
-    // 10 pairs a-only and 10 b-only: mean 0, a wide interval around it.
-    let mixed = BTreeMap::from([(0, [vec![(true, false); 10], vec![(false, true); 10]].concat())]);
-    let p = paired_bootstrap(&mixed, 2000).unwrap();
-    assert!(p.diff == 0.0 && p.lo < -0.2 && p.hi > 0.2 && !p.separates(), "{p:?}");
+/// The 2.5% and 97.5% quantiles of Binomial(n, p) / n, from its CDF summed here.
+fn binomial_quantiles(n: u64, p: f64) -> (f64, f64) {
+    let choose = |n: u64, k: u64| (0..k).fold(1.0, |c, i| c * (n - i) as f64 / (i + 1) as f64);
+    let mut cdf = 0.0;
+    let (mut lo, mut hi) = (None, None);
+    for k in 0..=n {
+        cdf += choose(n, k) * p.powi(k as i32) * (1.0 - p).powi((n - k) as i32);
+        if lo.is_none() && cdf >= 0.025 {
+            lo = Some(k);
+        }
+        if hi.is_none() && cdf >= 0.975 {
+            hi = Some(k);
+        }
+    }
+    (lo.unwrap() as f64 / n as f64, hi.unwrap() as f64 / n as f64)
 }
 
 #[test]
-fn the_instrument_check_needs_the_state_ceiling_and_privileged_above_blind() {
-    use egossl::eval::report::{instrument_check, summary};
-    let base = |state: usize, privileged: usize| {
-        vec![
-            run("state", 0, Shift::None, None, &outcomes(state, 50)),
-            run("blind", 0, Shift::None, None, &outcomes(10, 50)),
-            run("privileged", 0, Shift::None, None, &outcomes(privileged, 50)),
-            run("dino", 0, Shift::None, None, &outcomes(20, 50)),
-            run("dino", 0, Shift::Wood, None, &outcomes(20, 20)),
-            run("mae", 0, Shift::None, None, &outcomes(20, 50)),
-            run("mae", 0, Shift::Wood, None, &outcomes(2, 20)),
-        ]
+fn twenty_starts_copied_over_seven_shifts_have_the_interval_of_the_twenty() {
+    use egossl::eval::report::rate;
+    use egossl::eval::stats::wilson;
+    let twenty = outcomes(19, 20);
+    let shifts = [Shift::Darker, Shift::Brighter, Shift::CastLeft, Shift::CastRight, Shift::Wood, Shift::Metal, Shift::Tile];
+    let copied: Vec<RunResult> = shifts.iter().map(|&s| run("state", 0, s, None, &twenty)).collect();
+    let single = vec![run("state", 0, Shift::Wood, None, &twenty)];
+    let pooled = rate(&copied, "state", &|r| r.shift != Shift::None).unwrap();
+    let alone = rate(&single, "state", &|_| true).unwrap();
+    assert_eq!((pooled.k, pooled.n, pooled.starts), (133, 140, 20));
+    // Resampling 20 starts of 19/20 is Binomial(20, 0.95) / 20 (its 2.5% and 97.5% points, summed
+    // from its CDF above, are 17/20 and 20/20): the variance of 20 episodes, not of 140.
+    assert_eq!(binomial_quantiles(20, 0.95), (0.85, 1.0));
+    let samples = egossl::eval::stats::bootstrap_rates(&egossl::eval::report::nested(&copied, "state", &|r| r.shift != Shift::None), 4000);
+    let var = samples.iter().map(|s| (s - 0.95).powi(2)).sum::<f64>() / samples.len() as f64;
+    assert!((var / (0.95 * 0.05 / 20.0) - 1.0).abs() < 0.1, "bootstrap variance {var}");
+    // So the pooled cell has the interval of the 20 alone (Wilson 19/20: 76.4–99.1, by hand in
+    // figure2's test formula), not the 90.0–97.6 of 140 independent episodes.
+    let (wlo, whi) = wilson(19, 20);
+    assert!((wlo - 0.7639).abs() < 5e-4 && (whi - 0.9911).abs() < 5e-4);
+    assert!((pooled.lo - alone.lo).abs() < 0.02 && (pooled.hi - alone.hi).abs() < 0.01, "{pooled:?} vs the 20 alone {alone:?}");
+    let (nlo, nhi) = wilson(133, 140);
+    assert!(pooled.hi - pooled.lo > 1.8 * (nhi - nlo), "{pooled:?} is as narrow as 140 independent episodes");
+}
+
+#[test]
+fn the_cluster_bootstrap_of_a_two_level_design_has_the_variance_computed_by_hand() {
+    use egossl::eval::stats::{bootstrap_rates, rate, Nested};
+    // 3 pretraining runs x 1 policy seed x 20 starts, run rates 10/20, 15/20, 20/20.
+    let mut nested = Nested::new();
+    for (run, k) in [(0u64, 10u64), (1, 15), (2, 20)] {
+        let starts = nested.entry(run).or_default().entry(0).or_default();
+        for t in 0..20u64 {
+            starts.insert(t, vec![t < k]);
+        }
+    }
+    // Two-stage bootstrap with equal sizes: Var = (1/R) [ (1/R) sum (p_r - p)^2 + (1/R) sum p_r (1 - p_r) / n ]
+    // = (1/3) [ (0.0625 + 0 + 0.0625) / 3 + (0.25 + 0.1875 + 0) / 3 / 20 ] = 0.0163194; sd 0.12775.
+    let sd_by_hand = 0.0163194f64.sqrt();
+    let samples = bootstrap_rates(&nested, 20000);
+    let mean = samples.iter().sum::<f64>() / samples.len() as f64;
+    let sd = (samples.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / samples.len() as f64).sqrt();
+    assert!((mean - 0.75).abs() < 0.005 && (sd / sd_by_hand - 1.0).abs() < 0.03, "mean {mean}, sd {sd} vs {sd_by_hand}");
+    // The rate's interval is Wilson at p(1-p) / Var = 0.1875 / 0.0163194 = 11.49 effective episodes:
+    // centre (0.75 + 3.8415/22.98) / (1 + 3.8415/11.49) = 0.6873, half-width
+    // 1.96 / 1.3343 x sqrt(0.1875/11.49 + 3.8415/528.1) = 0.2264 -> (0.4617, 0.9130).
+    let r = rate(&nested).unwrap();
+    assert_eq!((r.k, r.n, r.starts, r.runs), (45, 60, 20, 3));
+    assert!((r.lo - 0.4617).abs() < 0.02 && (r.hi - 0.9130).abs() < 0.015, "{r:?}");
+    let mut one = Nested::new();
+    let starts = one.entry(0).or_default().entry(0).or_default();
+    for t in 0..60u64 {
+        starts.insert(t, vec![t < 45]);
+    }
+    let r1 = rate(&one).unwrap();
+    assert!(r.hi - r.lo > 1.5 * (r1.hi - r1.lo), "{r:?} vs {r1:?}");
+}
+
+#[test]
+fn the_paired_bootstrap_pairs_on_starts_and_resamples_each_row_s_runs() {
+    use egossl::eval::stats::{paired_bootstrap, Nested};
+    let nested = |runs: &[Vec<bool>]| -> Nested {
+        let mut n = Nested::new();
+        for (r, o) in runs.iter().enumerate() {
+            let starts = n.entry(r as u64).or_default().entry(0).or_default();
+            for (t, x) in o.iter().enumerate() {
+                starts.insert(t as u64, vec![*x]);
+            }
+        }
+        n
     };
-    let (ok, why) = instrument_check(&base(46, 40));
-    assert!(ok, "{why}");
-    let (ok, why) = instrument_check(&base(44, 40));
-    assert!(!ok && why.contains("44/50") && why.contains("behaviour cloning"), "88% is below the 90% ceiling: {why}");
-    let (ok, why) = instrument_check(&base(46, 18));
-    assert!(!ok && why.contains("visual pathway"), "16 points over blind is below 20: {why}");
-    let text = summary(&base(46, 18));
-    assert!(text.starts_with("**Instrument check: failed"), "{text}");
-    // dino 20/20 vs mae 2/20 under shift, paired on the same starts: outside the noise.
-    let text = summary(&base(46, 40));
+    // a wins every start b loses: 1 in every resample.
+    let p = paired_bootstrap(&nested(&[vec![true; 20]]), &nested(&[vec![false; 20]]), 500).unwrap();
+    assert_eq!((p.diff, p.lo, p.hi, p.starts, p.runs), (1.0, 1.0, 1.0, 20, (1, 1)));
+    // Equal outcomes on every start: 0 with no spread.
+    let same = nested(&[vec![true, false, true]]);
+    let p = paired_bootstrap(&same, &same, 500).unwrap();
+    assert_eq!((p.diff, p.lo, p.hi), (0.0, 0.0, 0.0));
+    assert!(!p.separates());
+    // 10 starts a-only and 10 b-only: mean 0, a wide interval.
+    let half = |first: bool| (0..20).map(|i| (i < 10) == first).collect::<Vec<_>>();
+    let p = paired_bootstrap(&nested(&[half(true)]), &nested(&[half(false)]), 2000).unwrap();
+    assert!(p.diff == 0.0 && p.lo < -0.2 && p.hi > 0.2 && !p.separates(), "{p:?}");
+    // a's three pretraining runs disagree (20/20, 10/20, 0/20) where b's one run is 5/20 everywhere: the
+    // mean difference is +25 points, but the runs' spread puts zero inside the interval.
+    let b = nested(&[outcomes(5, 20)]);
+    let a_one = nested(&[outcomes(15, 20)]);
+    let a_three = nested(&[vec![true; 20], outcomes(10, 20), vec![false; 20]]);
+    let (one, three) = (paired_bootstrap(&a_one, &b, 2000).unwrap(), paired_bootstrap(&a_three, &b, 2000).unwrap());
+    assert!((one.diff - 0.5).abs() < 1e-9 && one.separates(), "{one:?}");
+    assert!((three.diff - 0.25).abs() < 1e-9 && !three.separates() && three.runs == (3, 1), "{three:?}");
+}
+
+/// Results of a grid that passes every condition of the instrument check: two views, 50 starts each.
+fn calibrated(state: usize, blind: usize, privileged: usize, random: usize) -> Vec<RunResult> {
+    let mut results = Vec::new();
+    for view in [View::Left, View::Right] {
+        let at = |mut r: RunResult| {
+            r.view = view;
+            r
+        };
+        results.push(at(run("state", 0, Shift::None, None, &outcomes(state, 50))));
+        results.push(at(run("blind", 0, Shift::None, None, &outcomes(blind, 50))));
+        results.push(at(run("privileged", 0, Shift::None, None, &outcomes(privileged, 50))));
+        results.push(at(run("privileged", 0, Shift::Wood, None, &outcomes(privileged / 3, 20))));
+        results.push(at(run("random_vit", 0, Shift::None, None, &outcomes(random, 50))));
+        results.push(at(run("dino", 0, Shift::None, None, &outcomes(30, 50))));
+        results.push(at(run("dino", 0, Shift::Wood, None, &outcomes(20, 20))));
+        results.push(at(run("mae", 0, Shift::None, None, &outcomes(30, 50))));
+        results.push(at(run("mae", 0, Shift::Wood, None, &outcomes(2, 20))));
+    }
+    results
+}
+
+#[test]
+fn the_instrument_check_fails_where_the_probe_cannot_rank_encoders() {
+    use egossl::eval::report::{instrument_check, summary};
+    let failed = |results: &[RunResult]| -> Vec<String> { instrument_check(results).1.into_iter().filter(|c| !c.0).map(|c| c.1).collect() };
+    let good = calibrated(48, 10, 45, 20);
+    assert!(failed(&good).is_empty(), "{:?}", failed(&good));
+    let text = summary(&good);
     assert!(text.starts_with("**Instrument check: passed"), "{text}");
     assert!(text.contains("**dino** leads") && text.contains("outside the noise"), "{text}");
+    // state under 90% (44/50) in both cells: each cell named.
+    let f = failed(&calibrated(44, 10, 40, 20));
+    assert!(f.iter().any(|m| m.contains("5 demos, left view") && m.contains("44/50")) && f.iter().any(|m| m.contains("right view")), "{f:?}");
+    // blind 25 points under state: the task does not need vision.
+    let f = failed(&calibrated(48, 35, 45, 20));
+    assert!(f.len() == 1 && f[0].contains("`blind`") && f[0].contains("need vision"), "{f:?}");
+    // privileged 14 points under state: not the pixel ceiling.
+    let f = failed(&calibrated(48, 10, 41, 20));
+    assert!(f.iter().all(|m| m.contains("pixel path")) && f.len() == 2, "{f:?}");
+    // privileged no better than a random-init ViT: fails even when both are near state.
+    let f = failed(&calibrated(48, 10, 45, 45));
+    assert!(f.len() == 1 && f[0].contains("random_vit") && f[0].contains("knows nothing"), "{f:?}");
+    // Fewer than 50 distinct starts per cell cannot check the ceiling (9/10 does not pass).
+    let few: Vec<RunResult> = calibrated(48, 10, 45, 20).into_iter().map(|mut r| { r.episodes.truncate(10); r }).collect();
+    assert!(failed(&few).iter().any(|m| m.contains("too few distinct starts")), "{:?}", failed(&few));
+    // A broken view: privileged fails on the right view only, and the check names that cell.
+    let mut broken = calibrated(48, 10, 45, 20);
+    for r in broken.iter_mut().filter(|r| r.encoder == "privileged" && r.view == View::Right) {
+        r.episodes.iter_mut().for_each(|e| e.success = false);
+    }
+    let f = failed(&broken);
+    assert!(f.iter().any(|m| m.contains("5 demos, right view") && m.contains("pixel path")) && !f.iter().any(|m| m.contains("left view")), "{f:?}");
+    assert!(summary(&broken).starts_with("**Instrument check: failed") && summary(&broken).contains("right view"), "{}", summary(&broken));
+    // A shift that changes nothing: every frame-reading row's `wood` episode equals its unshifted one on the same start.
+    let mut no_op = calibrated(48, 10, 45, 20);
+    let unshifted: Vec<RunResult> = no_op.iter().filter(|r| r.shift == Shift::None).cloned().collect();
+    for r in no_op.iter_mut().filter(|r| r.shift == Shift::Wood) {
+        let twin = unshifted.iter().find(|u| u.encoder == r.encoder && u.view == r.view).unwrap();
+        r.episodes = twin.episodes[..r.episodes.len()].to_vec();
+    }
+    let f = failed(&no_op);
+    assert!(f.iter().any(|m| m.contains("shift `wood` changes nothing")), "{f:?}");
 }
 
 #[test]
@@ -421,7 +554,7 @@ fn the_state_control_gets_near_the_calibration_ceiling_on_a_small_grid() {
     // The quick protocol's BC (100 demos, 10000 steps), unshifted only: `state` never renders, so this is physics and a small MLP.
     let p = Protocol { shifts: vec![Shift::None], ..Protocol::quick() };
     let dir = tempfile::tempdir().unwrap();
-    let reps = vec![("state".to_owned(), Representation::Control(Control::State))];
+    let reps = vec![egossl::eval::protocol::Entry::single("state", Representation::Control(Control::State))];
     let results = run(&reps, &p, &dir.path().join("demos"), &dir.path().join("eval"), 2, false).unwrap();
     let k: usize = results.iter().map(|r| r.successes()).sum();
     let n: usize = results.iter().map(|r| r.episodes.len()).sum();
@@ -524,4 +657,89 @@ fn an_encoder_row_does_not_depend_on_its_batch_mates_at_a_fixed_batch_shape() {
     let policy = Policy::new(192, 2);
     let (a, b) = (policy.forward(&mixed, false), policy.forward(&padded, false));
     assert_eq!(row(&a, 0), row(&b, 0), "the policy's action for a row changed with its batch-mates");
+}
+
+#[test]
+fn start_seeds_of_different_purposes_never_meet() {
+    use egossl::eval::protocol::{start_seed, Purpose};
+    use std::collections::HashMap;
+    // Every purpose, policy seeds 0-1000 where a stream has them, indices 0-1000: all distinct.
+    let mut seen: HashMap<u64, (Purpose, u64, u64)> = HashMap::new();
+    let mut add = |purpose: Purpose, policy: u64, index: u64| {
+        if let Some(other) = seen.insert(start_seed(purpose, policy, index), (purpose, policy, index)) {
+            panic!("{purpose:?} {policy} {index} meets {other:?}");
+        }
+    };
+    for index in 0..=1000 {
+        for purpose in [Purpose::Demo, Purpose::HeldOutDemo, Purpose::Test, Purpose::Privileged] {
+            add(purpose, 0, index);
+        }
+        for policy in 0..=1000 {
+            add(Purpose::Validation, policy, index);
+        }
+    }
+    assert_eq!(seen.len(), 4 * 1001 + 1001 * 1001);
+}
+
+#[test]
+fn the_protocols_are_the_papers_grids() {
+    use egossl::eval::protocol::Protocol;
+    let r3m = Protocol::r3m();
+    assert_eq!((r3m.seeds.as_slice(), r3m.demo_counts.as_slice(), r3m.views.as_slice()), (&[0, 1, 2][..], &[5, 10, 25][..], &[View::Left, View::Right][..]));
+    assert_eq!((r3m.bc_steps, r3m.eval_every, r3m.val_episodes, r3m.episodes, r3m.shift_episodes), (20000, 1000, 50, 50, 20));
+    assert!(r3m.viewpoint_views.is_empty() && !r3m.finetune);
+    let paper = Protocol::by_name("seed_paper").unwrap();
+    assert_eq!((paper.demo_counts.as_slice(), paper.views.as_slice(), paper.seeds.len()), (&[10][..], &[View::Left, View::Right][..], 3));
+    assert!(Protocol::by_name("nope").unwrap_err().to_string().contains("seed_paper"));
+}
+
+#[test]
+fn every_eval_model_and_encoder_file_is_fingerprinted_or_named_as_not_affecting_cells() {
+    use egossl::eval::fingerprint::{CELL_SOURCES, ENVIRONMENT_SOURCES, NOT_FINGERPRINTED};
+    let listed: Vec<&str> = ENVIRONMENT_SOURCES.iter().chain(CELL_SOURCES).map(|(p, _)| *p).chain(NOT_FINGERPRINTED.iter().copied()).collect();
+    for dir in ["eval", "models", "encoder"] {
+        for entry in std::fs::read_dir(std::path::Path::new("src").join(dir)).unwrap().flatten() {
+            let path = format!("{dir}/{}", entry.file_name().to_string_lossy());
+            assert!(listed.contains(&path.as_str()), "src/{path} is neither fingerprinted nor listed in NOT_FINGERPRINTED");
+        }
+    }
+    // The embedded text is the file's.
+    for (path, text) in ENVIRONMENT_SOURCES.iter().chain(CELL_SOURCES) {
+        assert_eq!(*text, std::fs::read_to_string(std::path::Path::new("src").join(path)).unwrap(), "{path}");
+    }
+}
+
+#[test]
+fn a_cell_is_reused_only_for_the_same_code_and_protocol() {
+    use egossl::eval::bc::{Control, Representation};
+    use egossl::eval::protocol::{run_keyed, Entry, Protocol};
+    let dir = tempfile::tempdir().unwrap();
+    let p = Protocol { demo_counts: vec![2], val_demos: 0, bc_steps: 10, eval_every: 10, val_episodes: 1, episodes: 2, shift_episodes: 1, shifts: vec![Shift::None], image_size: 32, ..Protocol::quick() };
+    let reps = [Entry::single("state", Representation::Control(Control::State))];
+    let (demos, out) = (dir.path().join("demos"), dir.path().join("eval"));
+    let cell = out.join("cells/state__seed0__demos2__left.json");
+    let run = |p: &Protocol, code: &str| run_keyed(&reps, p, &demos, &out, 1, false, code).unwrap();
+    // Marks the saved cell, so a reuse shows as the mark in the results.
+    let mark = || {
+        let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cell).unwrap()).unwrap();
+        json["runs"][0]["chosen_step"] = serde_json::json!(12345);
+        std::fs::write(&cell, serde_json::to_string(&json).unwrap()).unwrap();
+    };
+    assert_eq!(run(&p, "code-a")[0].chosen_step, 10);
+    mark();
+    assert_eq!(run(&p, "code-a")[0].chosen_step, 12345, "nothing changed: the cell is reused");
+    assert_eq!(run(&p, "code-b")[0].chosen_step, 10, "another evaluation code: the cell is computed again");
+    mark();
+    let other = Protocol { lr: 5e-4, ..p.clone() };
+    assert_eq!(run(&other, "code-b")[0].chosen_step, 10, "another protocol field: the cell is computed again");
+}
+
+#[test]
+fn two_sources_of_one_run_get_distinct_rows_and_a_true_collision_is_an_error() {
+    use egossl::eval::row_names;
+    use std::path::PathBuf;
+    let names = row_names(&[PathBuf::from("checkpoints/demo/ckpt/step-250"), PathBuf::from("checkpoints/demo/ckpt/step-500"), PathBuf::from("exports/other")]).unwrap();
+    assert_eq!(names, ["demo@step-250", "demo@step-500", "other"]);
+    let e = row_names(&[PathBuf::from("a/demo"), PathBuf::from("b/demo")]).unwrap_err().to_string();
+    assert!(e.contains("a/demo") && e.contains("b/demo") && e.contains("`demo@latest`"), "{e}");
 }

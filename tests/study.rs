@@ -36,6 +36,7 @@ head_masking = true
 name = "mae"
 recipe = "recipes/demo_mae.toml"
 set = [{TINY}]
+seeds = [0, 1]
 
 [[encoder]]
 name = "random_vit"
@@ -72,6 +73,13 @@ fn run_study(file: &Path) -> std::process::Output {
     out
 }
 
+/// results.json without its provenance (the command differs between runs): the protocol and every episode, as text.
+fn episodes_of(path: &Path) -> String {
+    let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    json.as_object_mut().unwrap().remove("provenance");
+    serde_json::to_string_pretty(&json).unwrap()
+}
+
 fn cells(study: &Path) -> Vec<PathBuf> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(study.join("eval").join("cells")).map(|d| d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "json")).collect()).unwrap_or_default();
     files.sort();
@@ -86,7 +94,7 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     // Uninterrupted.
     let straight = tempfile::tempdir().unwrap();
     run_study(&study_file(straight.path(), &manifest));
-    let straight_results = std::fs::read_to_string(straight.path().join("study/eval/results.json")).unwrap();
+    let straight_results = episodes_of(&straight.path().join("study/eval/results.json"));
 
     // Killed as soon as the first eval cell is written, then restarted.
     let killed = tempfile::tempdir().unwrap();
@@ -112,7 +120,7 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     assert!(stdout.contains("dino: final checkpoint present, not retraining"), "{stdout}");
     assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), mtime, "a finished cell was recomputed");
     assert_eq!(std::fs::read(&first).unwrap(), bytes);
-    let restarted_results = std::fs::read_to_string(study.join("eval/results.json")).unwrap();
+    let restarted_results = episodes_of(&study.join("eval/results.json"));
     assert_eq!(restarted_results, straight_results, "restarted study differs from the uninterrupted one");
 
     // The eval stage alone, as a job on a machine without the training data: every cell is reused.
@@ -121,7 +129,11 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     let out = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--only", "eval"]).output().unwrap();
     std::fs::rename(&moved, &manifest).unwrap();
     assert!(out.status.success(), "eval-only study without the data failed: {}", String::from_utf8_lossy(&out.stderr));
-    assert_eq!(std::fs::read_to_string(study.join("eval/results.json")).unwrap(), straight_results);
+    assert_eq!(episodes_of(&study.join("eval/results.json")), straight_results);
+    // results.json says where it came from: this checkout's commit and the command.
+    let saved = report::load(&study.join("eval/results.json")).unwrap();
+    let provenance = saved.provenance.expect("results.json records its provenance");
+    assert!(provenance.commit.len() >= 12 && provenance.command.contains("--only eval"), "{provenance:?}");
 
     // What the results hold, and the report drawn from them.
     let (p, results) = report::load_results(&study.join("eval/results.json")).unwrap();
@@ -130,13 +142,18 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
         assert!(encoders.contains(&name), "{name} missing from {encoders:?}");
     }
     assert!(encoders.iter().any(|e| e.starts_with("dino_door_head")) && encoders.iter().any(|e| e.starts_with("dino_random_head")), "{encoders:?}");
-    // 6 rows x (2 shifts + 1 other view), each with evaluations at BC steps 10 and 20, one test episode each.
-    assert_eq!(results.len(), 6 * 3);
+    // 7 representations (mae twice: two pretraining runs in one row) x (2 shifts + 1 other view),
+    // each with evaluations at BC steps 10 and 20, one test episode each.
+    assert_eq!(results.len(), 7 * 3);
+    let mut mae_runs: Vec<Option<u64>> = results.iter().filter(|r| r.encoder == "mae").map(|r| r.pretrain_seed).collect();
+    mae_runs.dedup();
+    assert_eq!(mae_runs, [Some(0), Some(1)]);
     assert!(results.iter().all(|r| r.evaluations.iter().map(|e| e.step).collect::<Vec<_>>() == [10, 20]));
     assert!(results.iter().all(|r| r.episodes.len() == 1 && [10, 20].contains(&r.chosen_step)));
-    assert_eq!(results.iter().filter(|r| r.eval_view == Some(egossl::eval::kitchen::View::Front)).count(), 6);
+    assert_eq!(results.iter().filter(|r| r.eval_view == Some(egossl::eval::kitchen::View::Front)).count(), 7);
     // The checkpoint is chosen on validation: the test start seeds are never among the validation ones.
-    assert!(results.iter().all(|r| r.episodes.iter().all(|e| e.start >= egossl::eval::protocol::TEST_SEED_BASE)));
+    let test_stream = |s: u64| s >> 56 == egossl::eval::protocol::Purpose::Test as u64;
+    assert!(results.iter().all(|r| r.episodes.iter().all(|e| test_stream(e.start))));
     // Each cell logged its BC loss and validation numbers.
     let log = std::fs::read_to_string(study.join("eval/logs/blind__seed0__demos1__left/log.jsonl")).unwrap();
     assert!(log.contains("bc/loss") && log.contains("val/success") && log.contains("val/action_error"), "{log}");
@@ -149,8 +166,12 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
         assert!(img.width() > 200, "{png}");
     }
     // Pretraining went to the study folder, with the study's data.
-    let recipe = std::fs::read_to_string(study.join("runs/mae/recipe.toml")).unwrap();
-    assert!(recipe.contains(&manifest.display().to_string()));
+    // Each pretraining run of `mae` has its folder and its seed.
+    for seed in [0, 1] {
+        let recipe = egossl::config::Recipe::load_saved(&study.join(format!("runs/mae-pre{seed}/recipe.toml")), &[]).unwrap();
+        assert_eq!((recipe.run.seed, recipe.data.manifest.as_path()), (seed, manifest.as_path()));
+    }
+    assert!(md.contains("## Between pretraining runs") && md.contains("| mae | run 1 |"), "{md}");
 }
 
 #[test]
@@ -179,6 +200,19 @@ fn a_bad_study_file_names_the_field_and_line() {
         let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\n{field} = {value}\n"));
         assert!(e.contains(&format!("eval.{field}")), "{field} = {value}: {e}");
     }
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\npath = \"x\"\nseeds = [0, 1]\n\n[eval]\n"));
+    assert!(e.contains("s.toml:10") && e.contains("encoder[0].seeds") && e.contains("`recipe` encoders"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\nseeds = [1, 1]\n\n[eval]\n"));
+    assert!(e.contains("s.toml:10") && e.contains("each seed once"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\nseeds = []\n\n[eval]\n"));
+    assert!(e.contains("at least one seed"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\nset = [\"run.seed=3\"]\nseeds = [0]\n\n[eval]\n"));
+    assert!(e.contains("encoder[0].seeds") && e.contains("run.seed"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nseeds = [16777216]\n"));
+    assert!(e.contains("eval.seeds") && e.contains("below"), "{e}");
+    let seeded = Study::parse(Path::new("s.toml"), &format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\nseeds = [2, 0]\n\n[eval]\n")).unwrap();
+    let runs: Vec<(Option<u64>, String)> = seeded.spec.encoders[0].runs().into_iter().map(|r| (r.seed, r.folder)).collect();
+    assert_eq!(runs, [(Some(2), "a-pre2".to_owned()), (Some(0), "a-pre0".to_owned())]);
     let ok = Study::parse(Path::new("s.toml"), &format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nprotocol = \"r3m\"\nepisodes = 7\n")).unwrap();
     assert_eq!((ok.protocol.episodes, ok.protocol.bc_steps, ok.protocol.name.as_str()), (7, 20000, "r3m"));
     assert_eq!(ok.dir, Path::new("studies/s"));
@@ -193,6 +227,11 @@ fn the_shipped_studies_parse_and_the_demo_study_is_sized_to_answer() {
             assert!(names.contains(&control), "{file} lacks the `{control}` control: {names:?}");
         }
     }
-    let p = Study::load(Path::new("recipes/study_demo.toml")).unwrap().protocol;
+    let demo = Study::load(Path::new("recipes/study_demo.toml")).unwrap();
+    let p = &demo.protocol;
     assert!(p.episodes >= 50 && p.shift_episodes >= 20 && p.shifts.len() == 8, "{p:?}");
+    // Every pretrained objective, and the random-init row set against them, has at least 3 runs.
+    for enc in demo.spec.encoders.iter().filter(|e| e.recipe.is_some() || e.random_like.is_some()) {
+        assert!(enc.runs().len() >= 3, "{}: {} runs", enc.name, enc.runs().len());
+    }
 }

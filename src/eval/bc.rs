@@ -90,6 +90,11 @@ impl Representation {
         !matches!(self, Representation::Control(Control::State | Control::Blind))
     }
 
+    /// An encoder at random initialisation (`Encoder::random`, untrained).
+    pub fn is_random_init(&self) -> bool {
+        matches!(self, Representation::Encoder(e) if e.config.source.contains_key("random_init_seed"))
+    }
+
     pub fn try_clone(&self) -> Result<Self> {
         Ok(match self {
             Representation::Encoder(e) => Representation::Encoder(e.try_clone()?),

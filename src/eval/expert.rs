@@ -233,6 +233,8 @@ pub struct Demo {
     pub states: Vec<[f64; 4]>,
     pub actions: Vec<[f64; 9]>,
     pub episode: Episode,
+    /// The horizon it was recorded with.
+    pub horizon: usize,
 }
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -242,13 +244,13 @@ struct DemoMeta {
     episode: Episode,
     views: Vec<View>,
     image_size: usize,
-    /// The environment the demo was recorded in (`ENV_VERSION`); older demos are recorded again.
+    /// The environment code it was recorded with (`fingerprint::environment`); a demo of other code is recorded again.
     #[serde(default)]
     env: String,
+    /// The horizon it was recorded with (0 in older demos: recorded again).
+    #[serde(default)]
+    horizon: usize,
 }
-
-/// Names the environment's rules; demos of another version are recorded again.
-pub const ENV_VERSION: &str = "r3m-sdoor-v3/egossl-3";
 
 pub fn demo_dir(root: &Path, seed: u64) -> PathBuf {
     root.join(format!("demo_{seed:05}"))
@@ -269,7 +271,7 @@ pub fn record(env: &mut Kitchen, seed: u64, views: &[View], horizon: usize) -> R
         actions.push(*action);
         Ok(())
     })?;
-    Ok(Demo { seed, placement, frames, proprio, states, actions, episode })
+    Ok(Demo { seed, placement, frames, proprio, states, actions, episode, horizon })
 }
 
 fn unrows<const N: usize>(t: &Tensor) -> Result<Vec<[f64; N]>> {
@@ -297,7 +299,7 @@ impl Demo {
             }
         }
         Tensor::write_safetensors(&[("proprio", rows(&self.proprio)), ("state", rows(&self.states)), ("actions", rows(&self.actions))], tmp.join("steps.safetensors"))?;
-        let meta = DemoMeta { seed: self.seed, placement: self.placement, episode: self.episode.clone(), views: self.frames.iter().map(|(v, _)| *v).collect(), image_size: size as usize, env: ENV_VERSION.into() };
+        let meta = DemoMeta { seed: self.seed, placement: self.placement, episode: self.episode.clone(), views: self.frames.iter().map(|(v, _)| *v).collect(), image_size: size as usize, env: super::fingerprint::environment(), horizon: self.horizon };
         crate::util::write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
         let _ = std::fs::remove_dir_all(&dest);
         std::fs::rename(&tmp, &dest)?;
@@ -306,8 +308,9 @@ impl Demo {
 
     pub fn load(dir: &Path) -> Result<Self> {
         let meta: DemoMeta = serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).with_context(|| format!("{}: no meta.json", dir.display()))?)?;
-        if meta.env != ENV_VERSION {
-            anyhow::bail!("recorded in environment `{}`, not `{ENV_VERSION}`", meta.env);
+        let env = super::fingerprint::environment();
+        if meta.env != env {
+            anyhow::bail!("recorded with environment code `{}`, not this build's `{env}`", meta.env);
         }
         let steps: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(dir.join("steps.safetensors"))?.into_iter().collect();
         let get = |name: &str| steps.get(name).with_context(|| format!("{}: steps.safetensors has no `{name}`", dir.display()));
@@ -327,15 +330,15 @@ impl Demo {
                 .collect::<Result<Vec<_>>>()?;
             frames.push((*view, list));
         }
-        Ok(Self { seed: meta.seed, placement: meta.placement, frames, proprio, states, actions, episode: meta.episode })
+        Ok(Self { seed: meta.seed, placement: meta.placement, frames, proprio, states, actions, episode: meta.episode, horizon: meta.horizon })
     }
 
-    /// The demo from the cache, recorded first when missing, lacking a view, or unreadable.
+    /// The demo from the cache, recorded first when missing, lacking a view, of another horizon or environment code, or unreadable (the cache folder is per image size).
     pub fn cached(env: &mut Kitchen, root: &Path, seed: u64, views: &[View], horizon: usize) -> Result<Self> {
         let dir = demo_dir(root, seed);
         if dir.join("meta.json").is_file() {
             match Self::load(&dir) {
-                Ok(demo) if views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok(demo),
+                Ok(demo) if demo.horizon == horizon && views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok(demo),
                 Ok(_) => {}
                 Err(e) => eprintln!("[eval] cached demo {} is unusable ({e:#}); recording it again", dir.display()),
             }

@@ -1,11 +1,13 @@
 //! The `privileged` control: an image encoder trained by egossl with labels
 //! the simulator gives for free, to show that the probe's visual pathway
-//! works at the protocol's image size. Frames come from the expert's
-//! episodes (random placements, every 5th step, so arm poses and door
-//! openings are those rollouts see), rendered from the protocol's views;
+//! works at the protocol's image size. Frames come from expert episodes
+//! recorded as the demos are (random placements, noise on the executed
+//! commands; every 2nd step), so arm poses and door openings are those BC
+//! trains on and rollouts visit, rendered from the protocol's views;
 //! the encoder (ResNet-18 at 64 px, random init) with a linear head
 //! regresses the standardised desk offset (3) and door-handle position (3)
-//! with MSE (Adam). The result is an ordinary encoder folder
+//! with MSE (Adam) until the validation error (the last 10% of frames, whole
+//! episodes) stops falling. The result is an ordinary encoder folder
 //! (`config.json` + `model.safetensors`), so `eval`, `probe`, `embed` and
 //! `attention` take it like any other.
 
@@ -17,18 +19,21 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use super::expert::run_expert;
+use super::expert::{run_expert_perturbed, Perturbation, DEMO_NOISE_SIGMA};
 use super::kitchen::{Kitchen, View};
 use crate::models::{Arch, ModelConfig};
 use crate::encoder::{Encoder, Pooling};
 
-/// Placement seeds of the privileged training frames (disjoint from demos, validation and test).
-pub const SEED_BASE: u64 = 50_000;
-
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Settings {
     pub episodes: usize,
-    pub steps: usize,
+    /// Every `frame_every`-th step of each episode is a training frame.
+    pub frame_every: usize,
+    /// The most optimiser steps; training stops earlier once the validation error stops falling.
+    pub max_steps: usize,
+    /// Validation error is measured every this many steps; `patience` measurements without a 1% improvement stop training.
+    pub check_every: usize,
+    pub patience: usize,
     pub batch: i64,
     pub lr: f64,
     pub arch: Arch,
@@ -37,18 +42,22 @@ pub struct Settings {
 
 impl Default for Settings {
     fn default() -> Self {
-        Self { episodes: 200, steps: 1000, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64 }
+        Self { episodes: 200, frame_every: 2, max_steps: 6000, check_every: 250, patience: 3, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64 }
     }
 }
 
-/// Frames and labels [N, 6] (desk offset, handle position) from `s.episodes` expert episodes.
+/// Frames and labels [N, 6] (desk offset, handle position) from `s.episodes`
+/// expert episodes recorded as the demos are (with `DEMO_NOISE_SIGMA` on the
+/// executed commands), so the frames are those BC trains on and visits.
 fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> Result<(Vec<image::RgbImage>, Vec<[f64; 6]>)> {
     let (mut frames, mut labels) = (Vec::new(), Vec::new());
     for e in 0..s.episodes as u64 {
-        let placement = env.placement(SEED_BASE + e)?;
+        let seed = super::protocol::start_seed(super::protocol::Purpose::Privileged, 0, e);
+        let placement = env.placement(seed)?;
         let view = views[e as usize % views.len()];
-        run_expert(env, &placement, horizon, |env, _| {
-            if env.steps % 5 == 0 {
+        let noise = Perturbation { sigma: DEMO_NOISE_SIGMA, seed };
+        run_expert_perturbed(env, &placement, horizon, Some(noise), |env, _| {
+            if env.steps % s.frame_every == 0 {
                 frames.push(env.render(view)?);
                 let (d, h) = (env.placement.desk_offset, env.site_pos(env.handle_site));
                 labels.push([d[0], d[1], d[2], h[0], h[1], h[2]]);
@@ -59,13 +68,26 @@ fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> R
     Ok((frames, labels))
 }
 
-/// The privileged encoder for protocol `p` in `dir`, trained there first (default settings) when it is not.
+/// What the privileged encoder is a function of: its settings, the protocol's views, image size and horizon, and the evaluation code.
+fn training_key(views: &[View], image_size: usize, horizon: usize, s: &Settings) -> serde_json::Value {
+    serde_json::json!({"settings": s, "views": views, "render_size": image_size, "horizon": horizon, "code": super::fingerprint::cells()})
+}
+
+/// The privileged encoder for protocol `p` in `dir`, trained there first
+/// (default settings) when it is missing or was trained for another
+/// configuration (views, image size, horizon, settings or evaluation code).
 pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol) -> Result<()> {
+    let s = Settings::default();
+    let key = training_key(&p.views, p.image_size, p.horizon, &s);
     if dir.join(crate::encoder::CONFIG).is_file() {
-        println!("[privileged] encoder present at {}, not retraining", dir.display());
-        return Ok(());
+        let saved = std::fs::read_to_string(dir.join(crate::encoder::CONFIG)).ok().and_then(|t| crate::encoder::EncoderConfig::from_json(&t).ok()).and_then(|c| c.source.get("training_key").cloned());
+        if saved.as_ref() == Some(&key) {
+            println!("[privileged] encoder present at {}, trained for this configuration", dir.display());
+            return Ok(());
+        }
+        println!("[privileged] encoder at {} was trained for another configuration; training it again", dir.display());
     }
-    train(dir, &p.views, p.image_size, p.horizon, &Default::default())?;
+    train(dir, &p.views, p.image_size, p.horizon, &s)?;
     Ok(())
 }
 
@@ -88,8 +110,11 @@ pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &
     let mut opt = nn::Adam::default().build(encoder.var_store(), s.lr)?;
     let mut head_opt = nn::Adam::default().build(&head_vs, s.lr)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0x7072_6976);
-    let bar = crate::progress::Progress::new(s.steps as u64, "privileged", "steps");
-    for step in 1..=s.steps {
+    let val = Tensor::arange_start(n_train, n, (Kind::Int64, Device::Cpu));
+    let val_mse = |encoder: &Encoder| tch::no_grad(|| (head.forward(&encoder.embed(&images.index_select(0, &val))) - y.index_select(0, &val)).square().mean(Kind::Float).double_value(&[]));
+    let bar = crate::progress::Progress::new(s.max_steps as u64, "privileged", "steps");
+    let (mut best, mut since_best, mut steps) = (f64::INFINITY, 0, 0);
+    for step in 1..=s.max_steps {
         let idx: Vec<i64> = (0..s.batch.min(n_train)).map(|_| rng.gen_range(0..n_train)).collect();
         let idx = Tensor::from_slice(&idx);
         let pred = head.forward(&encoder.forward_train(&images.index_select(0, &idx)));
@@ -99,14 +124,24 @@ pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &
         loss.backward();
         opt.step();
         head_opt.step();
-        if step % 50 == 0 {
-            bar.set_message(format!("loss {:.3}", loss.double_value(&[])));
-        }
         bar.inc(1);
+        steps = step;
+        if step % s.check_every != 0 {
+            continue;
+        }
+        let v = val_mse(&encoder);
+        bar.set_message(format!("loss {:.3}, validation {v:.3}", loss.double_value(&[])));
+        if v < 0.99 * best {
+            (best, since_best) = (v, 0);
+        } else {
+            since_best += 1;
+        }
+        if since_best >= s.patience {
+            break;
+        }
     }
     bar.finish();
-    let val = Tensor::arange_start(n_train, n, (Kind::Int64, Device::Cpu));
-    let val_mse = tch::no_grad(|| (head.forward(&encoder.embed(&images.index_select(0, &val))) - y.index_select(0, &val)).square().mean(Kind::Float).double_value(&[]));
+    let val_mse = val_mse(&encoder);
     let source = [
         ("control".to_owned(), serde_json::json!("privileged")),
         ("labels".to_owned(), serde_json::json!("desk offset (3) + door-handle position (3), standardised")),
@@ -115,10 +150,12 @@ pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &
         ("render_size".to_owned(), serde_json::json!(image_size)),
         ("frames".to_owned(), serde_json::json!(n)),
         ("val_mse".to_owned(), serde_json::json!(val_mse)),
+        ("steps".to_owned(), serde_json::json!(steps)),
+        ("training_key".to_owned(), training_key(views, image_size, horizon, s)),
     ];
     let mut encoder = encoder;
     encoder.config.source = source.into_iter().collect();
     encoder.save(out, None)?;
-    println!("[privileged] {} frames, validation MSE {val_mse:.3} (standardised; 1.0 = predicting the mean) -> {}", n, out.display());
+    println!("[privileged] {} frames, {steps} steps, validation MSE {val_mse:.3} (standardised; 1.0 = predicting the mean) -> {}", n, out.display());
     Ok(val_mse)
 }

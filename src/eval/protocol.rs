@@ -6,10 +6,13 @@
 //! once on fresh *test* start seeds: unshifted, under every shift and on
 //! every other view. The test never chooses anything. Every test episode is
 //! kept (start seed, outcome, steps to success, maximum door opening), so
-//! reports can pair encoders over the same starts. Finished cells are saved
-//! one file each, keyed by the representation and the protocol, and reused
-//! when both match; each cell's BC loss, held-out action error and
-//! validation success go to `logs/<cell>/` (JSONL and TensorBoard).
+//! reports can pair encoders over the same starts. Start seeds of demos,
+//! held-out demos, validation, test and the privileged control come from
+//! separate streams (`start_seed`), so no flag can make two of them meet.
+//! Finished cells are saved one file each, keyed by the representation, the
+//! protocol and the evaluation code's fingerprint (`fingerprint::cells`),
+//! and reused when all three match; each cell's BC loss, held-out action
+//! error and validation success go to `logs/<cell>/` (JSONL and TensorBoard).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -76,16 +79,17 @@ const MAX_EPISODES: usize = 100_000;
 const MAX_LANES: usize = 256;
 
 impl Protocol {
-    /// R3M's grid (docs/EVAL.md) with the seed paper's shift evaluation:
-    /// 3 seeds x 5/10/25 demos x 3 views, 20000 BC steps evaluated every
-    /// 1000 with 50 validation episodes, then 50 test episodes unshifted and
-    /// 20 per shift at the chosen checkpoint; frames rendered at 256.
+    /// R3M's kitchen grid (docs/EVAL.md, "Protocols"): 3 seeds x 5/10/25
+    /// demos x the `left` and `right` views (R3M's `left_cap2`,
+    /// `right_cap2`), 20000 BC steps evaluated every 1000 on 50 validation
+    /// episodes, then 50 test episodes unshifted and 20 per shift at the
+    /// chosen checkpoint; frames rendered at 256.
     pub fn r3m() -> Self {
         Self {
             name: "r3m".into(),
             seeds: vec![0, 1, 2],
             demo_counts: vec![5, 10, 25],
-            views: View::ALL.to_vec(),
+            views: vec![View::Left, View::Right],
             bc_steps: 20000,
             eval_every: 1000,
             val_episodes: 50,
@@ -93,7 +97,7 @@ impl Protocol {
             episodes: 50,
             shift_episodes: 20,
             shifts: Shift::ALL.to_vec(),
-            viewpoint_views: View::ALL.to_vec(),
+            viewpoint_views: Vec::new(),
             horizon: HORIZON,
             image_size: 256,
             batch_size: 32,
@@ -102,6 +106,13 @@ impl Protocol {
             finetune_lr: default_finetune_lr(),
             rollout_lanes: default_rollout_lanes(),
         }
+    }
+
+    /// The full version of the seed paper (Burns et al., CoRL 2024): R3M's
+    /// grid at 10 demos only, frozen encoder, both views, 3 seeds, 50
+    /// in-domain test episodes and 20 per shift.
+    pub fn seed_paper() -> Self {
+        Self { name: "seed_paper".into(), demo_counts: vec![10], ..Self::r3m() }
     }
 
     /// CPU-sized: 1 seed, 100 demos, the left view, 10000 BC steps
@@ -113,11 +124,14 @@ impl Protocol {
         Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![100], views: vec![View::Left], bc_steps: 10000, eval_every: 2500, val_episodes: 10, episodes: 50, shift_episodes: 20, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
     }
 
+    pub const NAMES: [&'static str; 3] = ["quick", "r3m", "seed_paper"];
+
     pub fn by_name(name: &str) -> Result<Self> {
         match name {
             "quick" => Ok(Self::quick()),
             "r3m" => Ok(Self::r3m()),
-            other => bail!("unknown protocol `{other}` (quick, r3m)"),
+            "seed_paper" => Ok(Self::seed_paper()),
+            other => bail!("unknown protocol `{other}` ({})", Self::NAMES.join(", ")),
         }
     }
 
@@ -145,8 +159,11 @@ impl Protocol {
         if let Some((name, _)) = nonempty.iter().find(|c| c.1) {
             return Err((name.to_string(), "must not be empty".into()));
         }
-        if self.demo_counts.contains(&0) {
-            return Err(("demo_counts".into(), "every demo count must be at least 1".into()));
+        if self.demo_counts.iter().any(|&d| d == 0 || d > MAX_EPISODES) {
+            return Err(("demo_counts".into(), format!("every demo count must be between 1 and {MAX_EPISODES}")));
+        }
+        if let Some(s) = self.seeds.iter().find(|&&s| s >= MAX_POLICY_SEED) {
+            return Err(("seeds".into(), format!("policy seeds must be below {MAX_POLICY_SEED} (got {s})")));
         }
         if !self.shifts.contains(&Shift::None) {
             return Err(("shifts".into(), "must include `none` (the unshifted test)".into()));
@@ -187,16 +204,28 @@ pub struct Evaluation {
     pub step: usize,
     /// Mean training loss over the steps since the previous evaluation.
     pub train_loss: f64,
-    /// Mean squared action error on the held-out demos (NaN without them).
+    /// Mean squared action error on the held-out demos (NaN without them; JSON writes NaN as null).
+    #[serde(deserialize_with = "nan_if_null")]
     pub val_action_error: f64,
     pub val_successes: usize,
     pub val_episodes: usize,
 }
 
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// One (representation, seed, demos, view, condition) result.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RunResult {
+    /// The report row: every pretraining run of one study encoder shares it.
     pub encoder: String,
+    /// The pretraining run's seed when the row pools several (`seeds = [..]` in a study); None: the row is one encoder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pretrain_seed: Option<u64>,
+    /// The encoder was evaluated at random initialisation (the instrument check sets `privileged` against it).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub random_init: bool,
     pub seed: u64,
     pub demos: usize,
     /// The view the policy was trained on.
@@ -235,12 +264,57 @@ struct Cell {
     runs: Vec<RunResult>,
 }
 
-/// Start seeds: training demos 1000.., held-out demos 5000.., validation
-/// episodes 10000 + 1000 x policy seed.., test episodes 20000.. (the same for every policy seed and condition).
-pub const DEMO_SEED_BASE: u64 = 1000;
-pub const VAL_DEMO_SEED_BASE: u64 = 5000;
-pub const VAL_SEED_BASE: u64 = 10_000;
-pub const TEST_SEED_BASE: u64 = 20_000;
+/// What a start (placement) seed is drawn for. Each purpose has its own
+/// stream, so no protocol value can make two of them meet (`start_seed`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Purpose {
+    /// Training demos (shared by every policy seed: each cell takes the first `n`).
+    Demo = 1,
+    /// Held-out demos whose action error breaks validation ties.
+    HeldOutDemo = 2,
+    /// Validation episodes, one stream per policy seed.
+    Validation = 3,
+    /// Test episodes, the same for every policy seed, representation and condition (so comparisons pair on them).
+    Test = 4,
+    /// The privileged control's training episodes.
+    Privileged = 5,
+}
+
+/// Policy seeds are below this (they take 24 bits of a start seed).
+pub const MAX_POLICY_SEED: u64 = 1 << 24;
+/// Episode indices within one stream are below this (32 bits).
+pub const MAX_STREAM_INDEX: u64 = 1 << 32;
+
+/// The start seed of episode `index` of `purpose` (for policy seed `policy_seed`; 0 where the stream is shared):
+/// purpose in the top 8 bits, the policy seed in the next 24, the index in the low 32. Distinct
+/// (purpose, policy seed, index) give distinct seeds by construction; `Protocol::validate` keeps
+/// policy seeds and episode counts inside their fields.
+pub fn start_seed(purpose: Purpose, policy_seed: u64, index: u64) -> u64 {
+    assert!(policy_seed < MAX_POLICY_SEED && index < MAX_STREAM_INDEX, "start seed out of its stream: policy seed {policy_seed}, index {index}");
+    (purpose as u64) << 56 | policy_seed << 32 | index
+}
+
+/// One representation of the grid: the report row it belongs to, the pretraining run it is (when the row pools several), and itself.
+pub struct Entry {
+    pub row: String,
+    pub pretrain_seed: Option<u64>,
+    pub rep: Representation,
+}
+
+impl Entry {
+    /// A row that is one representation.
+    pub fn single(row: impl Into<String>, rep: Representation) -> Self {
+        Self { row: row.into(), pretrain_seed: None, rep }
+    }
+
+    /// The row and pretraining run, as cell files and logs name them: `dino` or `dino-pre1`.
+    pub fn run_name(&self) -> String {
+        match self.pretrain_seed {
+            Some(s) => format!("{}-pre{s}", self.row),
+            None => self.row.clone(),
+        }
+    }
+}
 
 fn cell_name(encoder: &str, seed: u64, demos: usize, view: View) -> String {
     format!("{encoder}__seed{seed}__demos{demos}__{}", view.name())
@@ -260,28 +334,29 @@ pub struct DemoSet {
 }
 
 impl DemoSet {
-    /// `train` successful demos from seeds 1000.. and `held_out` from 5000.., skipping (and counting) failed ones.
+    /// `train` successful demos from the demo stream and `held_out` from the held-out stream, skipping (and counting) failed ones.
     pub fn collect(env: &mut Kitchen, root: &Path, views: &[View], horizon: usize, train: usize, held_out: usize) -> Result<Self> {
         let mut failed = Vec::new();
-        let mut take = |base: u64, n: usize, failed: &mut Vec<u64>| -> Result<Vec<Demo>> {
+        let mut take = |purpose: Purpose, n: usize, failed: &mut Vec<u64>| -> Result<Vec<Demo>> {
             let mut demos = Vec::new();
-            let mut seed = base;
+            let mut index = 0;
             while demos.len() < n {
-                if seed >= base + 4 * n as u64 + 20 {
-                    bail!("the expert failed {} of {} demos from seed {base}: the environment or the expert is broken", failed.len(), seed - base);
+                if index >= 4 * n as u64 + 20 {
+                    bail!("the expert failed {} of {index} {purpose:?} demos: the environment or the expert is broken", failed.len());
                 }
+                let seed = start_seed(purpose, 0, index);
                 let demo = Demo::cached(env, root, seed, views, horizon)?;
                 if demo.episode.success {
                     demos.push(demo);
                 } else {
                     failed.push(seed);
                 }
-                seed += 1;
+                index += 1;
             }
             Ok(demos)
         };
-        let train = take(DEMO_SEED_BASE, train, &mut failed)?;
-        let held_out = take(VAL_DEMO_SEED_BASE, held_out, &mut failed)?;
+        let train = take(Purpose::Demo, train, &mut failed)?;
+        let held_out = take(Purpose::HeldOutDemo, held_out, &mut failed)?;
         if !failed.is_empty() {
             println!("[eval] left out {} failed expert demos (seeds {:?})", failed.len(), failed);
         }
@@ -292,7 +367,8 @@ impl DemoSet {
 /// Runs one cell: BC on `demos`, checkpoint chosen on validation, then the test under every condition.
 /// `status` hears where the cell is (BC step, validation, test episodes), for progress lines.
 #[allow(clippy::too_many_arguments)]
-pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path, status: &dyn Fn(String)) -> Result<Vec<RunResult>> {
+pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path, status: &dyn Fn(String)) -> Result<Vec<RunResult>> {
+    let (rep, name) = (&entry.rep, &entry.run_name());
     let train = &demos.train[..n];
     // A fine-tuned copy per cell: every cell starts from the same pretrained encoder.
     let tuned;
@@ -310,7 +386,7 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
     };
     let held_out = (!demos.held_out.is_empty()).then(|| training_rows(rep, &demos.held_out, view));
     let policy = Policy::new(inputs.width(), seed);
-    let val_tasks: Vec<Task> = (0..p.val_episodes as u64).map(|e| Task { shift: Shift::None, view, seed: VAL_SEED_BASE + 1000 * seed + e }).collect();
+    let val_tasks: Vec<Task> = (0..p.val_episodes as u64).map(|e| Task { shift: Shift::None, view, seed: start_seed(Purpose::Validation, seed, e) }).collect();
     let mut log = crate::train::log::RunLog::open(&log_dir.join(cell_name(name, seed, n, view)))?;
     let mut evaluations = Vec::new();
     let mut best: Option<(usize, f64, Policy, Option<Representation>)> = None;
@@ -356,7 +432,7 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
         .iter()
         .flat_map(|&(shift, eval_view)| {
             let count = if shift == Shift::None && eval_view.is_none() { p.episodes } else { p.shift_episodes };
-            (0..count as u64).map(move |e| Task { shift, view: eval_view.unwrap_or(view), seed: TEST_SEED_BASE + e })
+            (0..count as u64).map(move |e| Task { shift, view: eval_view.unwrap_or(view), seed: start_seed(Purpose::Test, 0, e) })
         })
         .collect();
     status(format!("{}: testing BC step {chosen_step} on {} episodes", cell_name(name, seed, n, view), tasks.len()));
@@ -369,7 +445,9 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
     Ok(conditions
         .into_iter()
         .map(|(shift, eval_view)| RunResult {
-            encoder: name.to_owned(),
+            encoder: entry.row.clone(),
+            pretrain_seed: entry.pretrain_seed,
+            random_init: rep.is_random_init(),
             seed,
             demos: n,
             view,
@@ -384,13 +462,20 @@ pub fn run_cell(pool: &RolloutPool, rep: &Representation, name: &str, demos: &De
 
 /// The whole grid for named representations, rollouts on `workers` threads;
 /// cells already in `out/cells` are read, not rerun.
-pub fn run(reps: &[(String, Representation)], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool) -> Result<Vec<RunResult>> {
+pub fn run(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool) -> Result<Vec<RunResult>> {
+    run_keyed(reps, p, demo_root, out, workers, progress, &super::fingerprint::cells())
+}
+
+/// `run` with the evaluation code's fingerprint given: a saved cell is
+/// reused only when its representation, the protocol and `code` all match
+/// (tests pass another `code` to see a change of code re-run cells).
+pub fn run_keyed(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, code: &str) -> Result<Vec<RunResult>> {
     let p = p.clone().validated()?;
     std::fs::create_dir_all(out.join("cells"))?;
     let mut env = Kitchen::new(p.image_size)?;
     std::thread::scope(|scope| {
         let pool = RolloutPool::start(scope, workers, p.rollout_lanes, p.image_size)?;
-        grid(&pool, &mut env, reps, &p, demo_root, out, progress)
+        grid(&pool, &mut env, reps, &p, demo_root, out, progress, code)
     })
 }
 
@@ -398,10 +483,11 @@ fn cell_file(out: &Path, name: &str) -> PathBuf {
     out.join("cells").join(format!("{name}.json"))
 }
 
-fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)], p: &Protocol, demo_root: &Path, out: &Path, progress: bool) -> Result<Vec<RunResult>> {
+#[allow(clippy::too_many_arguments)]
+fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, progress: bool, code: &str) -> Result<Vec<RunResult>> {
     let max_demos = p.demo_counts.iter().copied().max().unwrap_or(0);
     // Demos render the views only when some representation reads frames.
-    let views: &[View] = if reps.iter().any(|(_, r)| r.needs_frames()) { &p.views } else { &[] };
+    let views: &[View] = if reps.iter().any(|e| e.rep.needs_frames()) { &p.views } else { &[] };
     let demos = DemoSet::collect(env, demo_root, views, p.horizon, max_demos, p.val_demos)?;
     let cells: Vec<(usize, u64, usize, View)> = (0..reps.len())
         .flat_map(|e| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (e, s, d, v)))))
@@ -409,17 +495,18 @@ fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[(String, Representation)]
     let bar = crate::progress::Progress::new_if(progress, cells.len() as u64, "eval", "cells");
     let mut results = Vec::new();
     for (e, seed, n, view) in cells {
-        let (name, rep) = &reps[e];
-        let cell = cell_name(name, seed, n, view);
+        let entry = &reps[e];
+        let rep = &entry.rep;
+        let cell = cell_name(&entry.run_name(), seed, n, view);
         bar.set_message(cell.clone());
         let file = cell_file(out, &cell);
-        // A cell is reused only for the same representation and protocol.
-        let key = serde_json::json!({"representation": rep.key(), "protocol": p, "env": super::expert::ENV_VERSION});
+        // A cell is reused only for the same representation, protocol and evaluation code.
+        let key = serde_json::json!({"representation": rep.key(), "protocol": p, "code": code});
         let saved: Option<Cell> = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str(&t).ok());
         let cell = match saved.filter(|c| c.key == key) {
             Some(c) => c,
             None => {
-                let cell = Cell { key, runs: run_cell(pool, rep, name, &demos, n, seed, view, p, &out.join("logs"), &|status| bar.note(status))? };
+                let cell = Cell { key, runs: run_cell(pool, entry, &demos, n, seed, view, p, &out.join("logs"), &|status| bar.note(status))? };
                 crate::util::write_atomic(&file, serde_json::to_string_pretty(&cell)?.as_bytes())?;
                 cell
             }

@@ -19,27 +19,11 @@ use anyhow::{Context, Result};
 use super::kitchen::View;
 use super::protocol::{Protocol, RunResult};
 use super::shifts::Shift;
-use super::stats::{self, Paired};
+use super::stats::{self, Nested, Paired, Rate};
+use crate::util::Provenance;
 
-/// One table cell: successes, episodes.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Count {
-    pub k: usize,
-    pub n: usize,
-}
-
-impl Count {
-    pub fn rate(&self) -> f64 {
-        self.k as f64 / self.n.max(1) as f64
-    }
-
-    pub fn interval(&self) -> (f64, f64) {
-        stats::wilson(self.k, self.n)
-    }
-}
-
-/// Rows (representation, columns (name, count)).
-pub type Table = Vec<(String, Vec<(String, Count)>)>;
+/// Rows (representation, columns (name, rate; None where the row has no such episodes)).
+pub type Table = Vec<(String, Vec<(String, Option<Rate>)>)>;
 
 /// Head-masking rows are named `{encoder}{DOOR_HEAD}{h}` and `{encoder}{RANDOM_HEAD}{h}`.
 pub const DOOR_HEAD: &str = "_door_head";
@@ -48,9 +32,15 @@ pub const RANDOM_HEAD: &str = "_random_head";
 /// Rows with these names are the probe's controls (a control's row carries its name).
 pub const CONTROLS: [&str; 4] = ["state", "blind", "pixels", "privileged"];
 
-/// The calibration thresholds: `state` at least 90% unshifted, `privileged` at least 20 points above `blind`.
+/// The instrument check's thresholds (docs/EVAL.md, "Controls"): `state` at
+/// least 90% unshifted in every (view, demo count) cell, on at least 50
+/// distinct starts; `blind` at least 30 points under `state`; `privileged`
+/// within 10 points of `state` in every cell and above the random-init
+/// encoder with a paired interval above zero.
 pub const STATE_CEILING_MIN: f64 = 0.9;
-pub const PRIVILEGED_MARGIN_MIN: f64 = 0.2;
+pub const MIN_CELL_STARTS: usize = 50;
+pub const BLIND_GAP_MIN: f64 = 0.3;
+pub const PRIVILEGED_GAP_MAX: f64 = 0.1;
 
 /// One table column: the runs it pools.
 struct Column {
@@ -72,13 +62,29 @@ fn is_masked(name: &str) -> bool {
     name.contains(DOOR_HEAD) || name.contains(RANDOM_HEAD)
 }
 
-/// Successes and episodes of `encoder`'s runs that `select` keeps.
-fn count(results: &[RunResult], encoder: &str, select: &dyn Fn(&RunResult) -> bool) -> Count {
-    results.iter().filter(|r| r.encoder == encoder && select(r)).fold(Count { k: 0, n: 0 }, |c, r| Count { k: c.k + r.successes(), n: c.n + r.episodes.len() })
+/// The test episodes of `encoder`'s runs that `select` keeps, nested as the evaluation drew them (pretraining run, policy seed, start).
+pub fn nested(results: &[RunResult], encoder: &str, select: &dyn Fn(&RunResult) -> bool) -> Nested {
+    let mut nested = Nested::new();
+    for r in results.iter().filter(|r| r.encoder == encoder && select(r)) {
+        let starts = nested.entry(r.pretrain_seed.unwrap_or(0)).or_default().entry(r.seed).or_default();
+        for e in &r.episodes {
+            starts.entry(e.start).or_default().push(e.success);
+        }
+    }
+    nested
+}
+
+/// `encoder`'s rate over the runs `select` keeps, with the interval its design calls for (`stats::rate`).
+pub fn rate(results: &[RunResult], encoder: &str, select: &dyn Fn(&RunResult) -> bool) -> Option<Rate> {
+    stats::rate(&nested(results, encoder, select))
 }
 
 fn build(results: &[RunResult], rows: &[String], columns: &[Column]) -> Table {
-    rows.iter().map(|row| (row.clone(), columns.iter().map(|c| (c.name.clone(), count(results, row, &*c.select))).collect())).collect()
+    rows.iter().map(|row| (row.clone(), columns.iter().map(|c| (c.name.clone(), rate(results, row, &*c.select))).collect())).collect()
+}
+
+fn format_rate(r: &Option<Rate>) -> String {
+    r.as_ref().map_or_else(|| "—".to_owned(), Rate::format)
 }
 
 fn unshifted(r: &RunResult) -> bool {
@@ -135,76 +141,116 @@ pub fn viewpoint(results: &[RunResult]) -> Table {
     build(results, &rows, &columns)
 }
 
-/// The markdown table: k/n (rate%, 95% Wilson interval).
+/// The markdown table: `k/n from S starts (rate%, 95% interval)`.
 pub fn markdown_table(table: &Table) -> String {
     let Some((_, first)) = table.first() else { return String::new() };
     let mut md = format!("| representation | {} |\n|---|{}\n", first.iter().map(|c| c.0.as_str()).collect::<Vec<_>>().join(" | "), "---|".repeat(first.len()));
     for (row, cols) in table {
-        let cells: Vec<String> = cols.iter().map(|(_, c)| stats::format_rate(c.k, c.n)).collect();
+        let cells: Vec<String> = cols.iter().map(|(_, c)| format_rate(c)).collect();
         md.push_str(&format!("| {row} | {} |\n", cells.join(" | ")));
     }
     md
 }
 
-/// The paired comparison of rows `a` and `b` over the test episodes both ran that `select` keeps.
+/// The paired comparison of rows `a` and `b` over the test starts both ran that `select` keeps (`stats::paired_bootstrap`).
 pub fn compare(results: &[RunResult], a: &str, b: &str, select: &dyn Fn(&RunResult) -> bool) -> Option<Paired> {
-    type Key = (u64, usize, View, Shift, Option<View>, u64);
-    let outcomes = |name: &str| -> BTreeMap<Key, bool> {
-        results
-            .iter()
-            .filter(|r| r.encoder == name && select(r))
-            .flat_map(|r| r.episodes.iter().map(move |e| ((r.seed, r.demos, r.view, r.shift, r.eval_view, e.start), e.success)))
-            .collect()
-    };
-    let (oa, ob) = (outcomes(a), outcomes(b));
-    let mut groups: BTreeMap<u64, Vec<(bool, bool)>> = BTreeMap::new();
-    for (key, sa) in &oa {
-        if let Some(sb) = ob.get(key) {
-            groups.entry(key.0).or_default().push((*sa, *sb));
-        }
-    }
-    stats::paired_bootstrap(&groups, 2000)
+    stats::paired_bootstrap(&nested(results, a, select), &nested(results, b, select), stats::RESAMPLES)
 }
 
-fn format_paired(p: &Paired) -> String {
-    format!("{:+.1} points (95% CI {:+.1} to {:+.1}, {} paired episodes)", 100.0 * p.diff, 100.0 * p.lo, 100.0 * p.hi, p.pairs)
+/// The (demo count, training view) cells of the grid.
+fn cells_of(results: &[RunResult]) -> Vec<(usize, View)> {
+    let mut cells: Vec<(usize, View)> = results.iter().map(|r| (r.demos, r.view)).collect();
+    cells.sort_by_key(|(d, v)| (*d, v.name()));
+    cells.dedup();
+    cells
 }
 
-/// The instrument check: (calibrated, the explanation).
-pub fn instrument_check(results: &[RunResult]) -> (bool, String) {
+fn cell_label(demos: usize, view: View) -> String {
+    format!("{demos} demos, {} view", view.name())
+}
+
+/// Rows that read frames: every one but `state` and `blind`.
+fn reads_frames(name: &str) -> bool {
+    name != "state" && name != "blind"
+}
+
+/// The rows evaluated at random initialisation.
+fn random_init_rows(results: &[RunResult]) -> Vec<String> {
+    names_in_order(results).into_iter().filter(|n| results.iter().any(|r| &r.encoder == n && r.random_init)).collect()
+}
+
+/// Shifts under which no frame-reading row's episode differs from its unshifted episode on the same start (outcome, steps and maximum opening all equal): the shift changed nothing the encoders see.
+pub fn shifts_that_change_nothing(results: &[RunResult]) -> Vec<Shift> {
+    type Key = (String, Option<u64>, u64, usize, View, u64);
+    let key = |r: &RunResult, start: u64| (r.encoder.clone(), r.pretrain_seed, r.seed, r.demos, r.view, start);
+    let unshifted: BTreeMap<Key, &super::protocol::EpisodeRecord> = results.iter().filter(|r| reads_frames(&r.encoder) && unshifted(r)).flat_map(|r| r.episodes.iter().map(move |e| (key(r, e.start), e))).collect();
+    let mut shifts: Vec<Shift> = results.iter().filter(|r| shifted(r)).map(|r| r.shift).collect();
+    shifts.sort_by_key(|s| s.name());
+    shifts.dedup();
+    shifts
+        .into_iter()
+        .filter(|&shift| {
+            let mut compared = 0;
+            let same = results.iter().filter(|r| reads_frames(&r.encoder) && r.shift == shift && r.eval_view.is_none()).flat_map(|r| r.episodes.iter().map(move |e| (key(r, e.start), e))).all(|(k, e)| match unshifted.get(&k) {
+                Some(u) => {
+                    compared += 1;
+                    u.success == e.success && u.steps == e.steps && u.max_opening == e.max_opening
+                }
+                None => true,
+            });
+            same && compared > 0
+        })
+        .collect()
+}
+
+/// The instrument check (docs/EVAL.md, "Controls"): (passed, each condition with its numbers). It fails when this probe cannot rank encoders:
+/// - `state` under 90% unshifted in any (demo count, view) cell, or on fewer than 50 distinct starts there;
+/// - `blind` less than 30 points under `state`;
+/// - `privileged` more than 10 points under `state` in any cell, or not above the random-init encoder with a paired interval above zero;
+/// - a shift that changes nothing a frame-reading row sees.
+pub fn instrument_check(results: &[RunResult]) -> (bool, Vec<(bool, String)>) {
     let has = |name: &str| results.iter().any(|r| r.encoder == name);
-    let mut reasons = Vec::new();
-    let mut ok = true;
-    if has("state") {
-        let c = count(results, "state", &unshifted);
-        if c.rate() >= STATE_CEILING_MIN {
-            reasons.push(format!("`state` reaches {} with no shift (needed: at least 90%)", stats::format_rate(c.k, c.n)));
+    let mut checks: Vec<(bool, String)> = Vec::new();
+    let in_cell = |d: usize, v: View| move |r: &RunResult| unshifted(r) && r.demos == d && r.view == v;
+    if !has("state") {
+        checks.push((false, "no `state` control was evaluated".into()));
+    }
+    for (d, v) in cells_of(results).into_iter().filter(|_| has("state")) {
+        let Some(state) = rate(results, "state", &in_cell(d, v)) else { continue };
+        let label = cell_label(d, v);
+        if state.starts < MIN_CELL_STARTS {
+            checks.push((false, format!("`state` at {label}: {} — too few distinct starts to check the ceiling (needed: at least {MIN_CELL_STARTS})", state.format())));
+        } else if state.rate() < STATE_CEILING_MIN {
+            checks.push((false, format!("`state` at {label} reaches only {} with no shift (needed: at least 90%), so behaviour cloning itself falls short there", state.format())));
         } else {
-            ok = false;
-            reasons.push(format!("`state` reaches only {} with no shift (needed: at least 90%), so the behaviour cloning itself falls short", stats::format_rate(c.k, c.n)));
+            checks.push((true, format!("`state` at {label}: {} with no shift (needed: at least 90%)", state.format())));
         }
-    } else {
-        ok = false;
-        reasons.push("no `state` control was evaluated".into());
+        if has("privileged") {
+            match rate(results, "privileged", &in_cell(d, v)) {
+                Some(p) if p.rate() + PRIVILEGED_GAP_MAX + 1e-9 >= state.rate() => checks.push((true, format!("`privileged` at {label}: {}, within 10 points of `state`", p.format()))),
+                Some(p) => checks.push((false, format!("`privileged` at {label} reaches only {}, {:.1} points under `state` (needed: within 10), so the pixel path does not reach the ceiling there", p.format(), 100.0 * (state.rate() - p.rate())))),
+                None => checks.push((false, format!("`privileged` has no unshifted episodes at {label}"))),
+            }
+        }
     }
-    match (has("privileged"), has("blind")) {
-        (true, true) => match compare(results, "privileged", "blind", &unshifted) {
-            Some(p) if p.diff >= PRIVILEGED_MARGIN_MIN && p.lo > 0.0 => reasons.push(format!("`privileged` beats `blind` by {} with no shift (needed: at least 20 points, interval above zero)", format_paired(&p))),
-            Some(p) => {
-                ok = false;
-                reasons.push(format!("`privileged` vs `blind` with no shift: {} (needed: at least 20 points, interval above zero), so the visual pathway of this probe is not shown to work", format_paired(&p)));
-            }
-            None => {
-                ok = false;
-                reasons.push("`privileged` and `blind` share no test episodes".into());
-            }
+    match (rate(results, "state", &unshifted), rate(results, "blind", &unshifted)) {
+        (Some(s), Some(b)) if s.rate() - b.rate() >= BLIND_GAP_MIN - 1e-9 => checks.push((true, format!("`blind` {} is {:.1} points under `state` (needed: at least 30)", b.format(), 100.0 * (s.rate() - b.rate())))),
+        (Some(s), Some(b)) => checks.push((false, format!("`blind` reaches {}, only {:.1} points under `state` (needed: at least 30), so the task does not need vision", b.format(), 100.0 * (s.rate() - b.rate())))),
+        _ => checks.push((false, "the `state` and `blind` controls were not both evaluated".into())),
+    }
+    match (has("privileged"), random_init_rows(results).first()) {
+        (true, Some(random)) => match compare(results, "privileged", random, &unshifted) {
+            Some(p) if p.lo > 0.0 => checks.push((true, format!("`privileged` beats `{random}` (random init) by {} with no shift", p.format()))),
+            Some(p) => checks.push((false, format!("`privileged` vs `{random}` (random init) with no shift: {} (needed: interval above zero), so an encoder that knows the scene does not separate from one that knows nothing", p.format()))),
+            None => checks.push((false, format!("`privileged` and `{random}` share no test starts"))),
         },
-        _ => {
-            ok = false;
-            reasons.push("the `privileged` and `blind` controls were not both evaluated".into());
-        }
+        (true, None) => checks.push((false, "no random-init encoder was evaluated to set `privileged` against".into())),
+        (false, _) => checks.push((false, "the `privileged` control was not evaluated".into())),
     }
-    (ok, reasons.join("; "))
+    for shift in shifts_that_change_nothing(results) {
+        checks.push((false, format!("shift `{}` changes nothing the encoders see: every frame-reading row's episode under it equals its unshifted one on the same start", shift.name())));
+    }
+    (checks.iter().all(|c| c.0), checks)
 }
 
 /// Paired comparisons of every two non-control representations, unshifted and under all shifts.
@@ -215,7 +261,7 @@ pub fn comparisons(results: &[RunResult]) -> String {
     for (i, a) in rows.iter().enumerate() {
         for b in &rows[i + 1..] {
             let cell = |select: &dyn Fn(&RunResult) -> bool| match compare(results, a, b, select) {
-                Some(p) => format!("{}: {}", format_paired(&p), if p.separates() { "outside the noise" } else { "within the noise" }),
+                Some(p) => format!("{}: {}", p.format(), if p.separates() { "outside the noise" } else { "within the noise" }),
                 None => "no shared episodes".into(),
             };
             md.push_str(&format!("| {a} vs {b} | {} | {} |\n", cell(&unshifted), cell(&shifted)));
@@ -225,15 +271,16 @@ pub fn comparisons(results: &[RunResult]) -> String {
     if any { md } else { String::new() }
 }
 
-/// The summary: the instrument verdict first, then which representation leads under shift and whether that is outside the noise.
+/// The summary: the instrument verdict first (each failed condition named with its numbers), then which representation leads under shift and whether that is outside the noise.
 pub fn summary(results: &[RunResult]) -> String {
-    let (calibrated, why) = instrument_check(results);
+    let (calibrated, checks) = instrument_check(results);
     let verdict = if calibrated {
-        format!("**Instrument check: passed.** {why}.")
+        format!("**Instrument check: passed.** {}.", checks.iter().map(|c| c.1.as_str()).collect::<Vec<_>>().join("; "))
     } else {
-        format!("**Instrument check: failed — the comparisons below between encoders are not trustworthy.** {why}.")
+        let failed: Vec<&str> = checks.iter().filter(|c| !c.0).map(|c| c.1.as_str()).collect();
+        format!("**Instrument check: failed — the comparisons below between encoders are not trustworthy.** {}.", failed.join("; "))
     };
-    let rows: Vec<(String, Count)> = names_in_order(results).into_iter().filter(|n| !is_masked(n) && !CONTROLS.contains(&n.as_str())).map(|n| { let c = count(results, &n, &shifted); (n, c) }).filter(|(_, c)| c.n > 0).collect();
+    let rows: Vec<(String, Rate)> = names_in_order(results).into_iter().filter(|n| !is_masked(n) && !CONTROLS.contains(&n.as_str())).filter_map(|n| rate(results, &n, &shifted).map(|r| (n, r))).collect();
     if rows.len() < 2 {
         return format!("{verdict}\n\nFewer than two encoders were evaluated under shift; there is nothing to compare.");
     }
@@ -241,11 +288,33 @@ pub fn summary(results: &[RunResult]) -> String {
     sorted.sort_by(|a, b| b.1.rate().total_cmp(&a.1.rate()));
     let (best, runner) = (&sorted[0], &sorted[1]);
     let line = match compare(results, &best.0, &runner.0, &shifted) {
-        Some(p) if p.separates() => format!("Under shift (all shifts pooled), **{}** leads with {}, ahead of {} ({}) by {}: outside the noise.", best.0, stats::format_rate(best.1.k, best.1.n), runner.0, stats::format_rate(runner.1.k, runner.1.n), format_paired(&p)),
-        Some(p) => format!("Under shift (all shifts pooled), {} ({}) and {} ({}) differ by {}: within the noise, so this run does not rank them.", best.0, stats::format_rate(best.1.k, best.1.n), runner.0, stats::format_rate(runner.1.k, runner.1.n), format_paired(&p)),
+        Some(p) if p.separates() => format!("Under shift (all shifts pooled), **{}** leads with {}, ahead of {} ({}) by {}: outside the noise.", best.0, best.1.format(), runner.0, runner.1.format(), p.format()),
+        Some(p) => format!("Under shift (all shifts pooled), {} ({}) and {} ({}) differ by {}: within the noise, so this run does not rank them.", best.0, best.1.format(), runner.0, runner.1.format(), p.format()),
         None => "The encoders share no shifted test episodes; there is nothing to compare.".into(),
     };
     format!("{verdict}\n\n{line}")
+}
+
+/// The spread between pretraining runs: for each row with several, each run's own rate (unshifted, all shifts) beside the pooled one.
+pub fn run_spread(results: &[RunResult]) -> String {
+    let mut md = String::new();
+    for row in names_in_order(results).into_iter().filter(|n| !is_masked(n)) {
+        let mut seeds: Vec<u64> = results.iter().filter(|r| r.encoder == row).filter_map(|r| r.pretrain_seed).collect();
+        seeds.sort();
+        seeds.dedup();
+        if seeds.len() < 2 {
+            continue;
+        }
+        for seed in &seeds {
+            let of = |select: fn(&RunResult) -> bool| move |r: &RunResult| r.pretrain_seed == Some(*seed) && select(r);
+            md.push_str(&format!("| {row} | run {seed} | {} | {} |\n", format_rate(&rate(results, &row, &of(unshifted))), format_rate(&rate(results, &row, &of(shifted)))));
+        }
+        md.push_str(&format!("| **{row}** | **pooled** | {} | {} |\n", format_rate(&rate(results, &row, &unshifted)), format_rate(&rate(results, &row, &shifted))));
+    }
+    if md.is_empty() {
+        return md;
+    }
+    format!("| representation | pretraining run | none | all_shifts |\n|---|---|---|---|\n{md}")
 }
 
 /// Bar colours: Tableau 10 (distinct, none too pale on white), cycled.
@@ -288,7 +357,7 @@ pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
             let g = (x - 0.5).round();
             if (x - 0.5 - g).abs() < 1e-6 && g >= 0.0 && (g as usize) < labels.len() { labels[g as usize].clone() } else { String::new() }
         })
-        .y_desc("test success % (95% Wilson interval)")
+        .y_desc("test success % (95% interval)")
         .label_style(("sans-serif", 14))
         .axis_desc_style(("sans-serif", 14))
         .draw()?;
@@ -298,12 +367,12 @@ pub fn bar_plot(table: &Table, title: &str, path: &Path) -> Result<()> {
         let (r, g, b) = BAR_COLOURS[i % BAR_COLOURS.len()];
         let colour = RGBColor(r, g, b);
         let x0 = |group: usize| group as f64 + 0.1 + i as f64 * width;
-        chart.draw_series(cols.iter().enumerate().filter(|(_, (_, c))| c.n > 0).map(|(g, (_, c))| {
+        chart.draw_series(cols.iter().enumerate().filter_map(|(g, (_, c))| c.map(|c| (g, c))).map(|(g, c)| {
             let top = (100.0 * c.rate()).max(0.6);
             Rectangle::new([(x0(g), 0.0), (x0(g) + width * 0.9, top)], colour.filled())
         }))?;
-        for (g, (_, c)) in cols.iter().enumerate().filter(|(_, (_, c))| c.n > 0) {
-            let (lo, hi) = c.interval();
+        for (g, c) in cols.iter().enumerate().filter_map(|(g, (_, c))| c.map(|c| (g, c))) {
+            let (lo, hi) = (c.lo, c.hi);
             let (x, cap) = (x0(g) + width * 0.45, width * 0.22);
             let whisker = BLACK.mix(0.8).stroke_width(1);
             chart.draw_series([(x, x, 100.0 * lo, 100.0 * hi), (x - cap, x + cap, 100.0 * lo, 100.0 * lo), (x - cap, x + cap, 100.0 * hi, 100.0 * hi)].map(|(xa, xb, ya, yb)| PathElement::new(vec![(xa, ya), (xb, yb)], whisker)))?;
@@ -321,20 +390,29 @@ fn view_names(views: &[View]) -> Vec<&'static str> {
     views.iter().map(|v| v.name()).collect()
 }
 
-/// results.json: the protocol and every run (each with its test episodes and training evaluations).
+/// results.json: where it came from (commit, command), the protocol and every run (each with its test episodes and training evaluations).
 pub fn save_results(path: &Path, p: &Protocol, results: &[RunResult]) -> Result<()> {
-    let json = serde_json::json!({"protocol": p, "runs": results});
+    let json = serde_json::json!({"provenance": Provenance::of_this_process(), "protocol": p, "runs": results});
     crate::util::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())
 }
 
-pub fn load_results(path: &Path) -> Result<(Protocol, Vec<RunResult>)> {
-    #[derive(serde::Deserialize)]
-    struct Saved {
-        protocol: Protocol,
-        runs: Vec<RunResult>,
-    }
+/// A results.json as written by `save_results`.
+#[derive(serde::Deserialize)]
+pub struct Saved {
+    /// Absent in files written before provenance was recorded.
+    #[serde(default)]
+    pub provenance: Option<Provenance>,
+    pub protocol: Protocol,
+    pub runs: Vec<RunResult>,
+}
+
+pub fn load(path: &Path) -> Result<Saved> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {} (has the eval stage run?)", path.display()))?;
-    let saved: Saved = serde_json::from_str(&text).with_context(|| format!("{}: not an egossl results file of this version (rerun the eval stage)", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not an egossl results file of this version (rerun the eval stage)", path.display()))
+}
+
+pub fn load_results(path: &Path) -> Result<(Protocol, Vec<RunResult>)> {
+    let saved = load(path)?;
     Ok((saved.protocol, saved.runs))
 }
 
@@ -352,12 +430,18 @@ fn selection_table(results: &[RunResult]) -> String {
 
 /// Writes `dir/report.md` with figure2.png, and figure3.png / viewpoint.png
 /// when the results have head-masking rows / viewpoint runs; returns the markdown.
-pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult]) -> Result<String> {
+/// `provenance` is the eval's (from results.json); the report adds the command that drew it.
+pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], provenance: Option<&Provenance>) -> Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let fig2 = figure2(results, &p.shifts);
     let controls: Table = fig2.iter().filter(|(n, _)| CONTROLS.contains(&n.as_str())).cloned().collect();
+    let now = Provenance::of_this_process();
+    let measured = match provenance {
+        Some(e) => format!("Episodes measured at commit `{}` by `{}`; report drawn at commit `{}` by `{}`.", e.commit, e.command, now.commit, now.command),
+        None => format!("Episodes from a results file that does not record its commit; report drawn at commit `{}` by `{}`.", now.commit, now.command),
+    };
     let mut md = format!(
-        "# {title}\n\n{}\n\nSliding door (R3M's `kitchen_sdoor_open-v3` rules, horizon {}), protocol `{}`: {} BC steps; every {} steps the policy is evaluated on {} unshifted validation episodes, and the best is tested once on {} unshifted episodes and {} per shift and per other view (fresh start seeds). Success k/n (rate, 95% Wilson interval), pooled over seeds {:?}, demo counts {:?} and views {:?}.\n",
+        "# {title}\n\n{}\n\n{measured}\n\nSliding door (R3M's `kitchen_sdoor_open-v3` rules, horizon {}), protocol `{}`: {} BC steps; every {} steps the policy is evaluated on {} unshifted validation episodes, and the best is tested once on {} unshifted episodes and {} per shift and per other view (start seeds of their own, the same for every representation). Each cell is `k/n` test episodes `from` the independent draws behind them (distinct start seeds, policy seeds {:?}, pretraining runs), pooled over demo counts {:?} and views {:?}, with a 95% interval: Wilson for one run, one policy seed and one condition; otherwise a cluster bootstrap that resamples pretraining runs, then policy seeds, then starts with all their episodes (docs/EVAL.md, \"Statistics\").\n",
         summary(results),
         p.horizon,
         p.name,
@@ -374,10 +458,14 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult]) -> Re
         md.push_str(&format!("\n## Instrument check: the controls\n\n`state`: proprioception + desk offset + door opening (no rendering, the ceiling). `blind`: proprioception only (the floor). `pixels`: the frame at 16 x 16. `privileged`: an encoder trained by egossl to regress the desk offset and the handle position from frames.\n\n{}", markdown_table(&controls)));
     }
     md.push_str(&format!("\n## Figure 2: visual shifts\n\n{}\n![figure 2](figure2.png)\n", markdown_table(&fig2)));
+    let spread = run_spread(results);
+    if !spread.is_empty() {
+        md.push_str(&format!("\n## Between pretraining runs\n\nEach pretraining run's own rate beside its row's pooled one: the spread between runs of one recipe is part of every pooled interval above.\n\n{spread}"));
+    }
     bar_plot(&fig2, "sliding door under visual shift: test success (%)", &dir.join("figure2.png"))?;
     let pairs = comparisons(results);
     if !pairs.is_empty() {
-        md.push_str(&format!("\n## Paired comparisons\n\nDifference in success, paired over the test episodes both ran, 95% bootstrap interval over seeds and episodes.\n\n{pairs}"));
+        md.push_str(&format!("\n## Paired comparisons\n\nDifference in success over the test starts both rows ran; 95% bootstrap interval resampling each row's pretraining runs on its own, then policy seeds and starts (with all their episodes) for both.\n\n{pairs}"));
     }
     let fig3 = figure3(results, &p.shifts);
     if !fig3.is_empty() {

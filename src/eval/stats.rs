@@ -1,7 +1,22 @@
-//! Uncertainty for success rates: the Wilson score interval of k successes
-//! in n episodes, and a paired bootstrap for the difference of two
-//! representations' success over the episodes they share (same policy seed,
-//! demo count, view, condition and start seed).
+//! Uncertainty for success rates, respecting how the episodes were drawn.
+//!
+//! The evaluation is nested: a report row pools pretraining runs; each run
+//! is evaluated with policy seeds; each policy is tested on start seeds, and
+//! a start's episodes under every shift, view and demo count are one draw
+//! (the same start seed, so they are not independent). So:
+//! - a rate from one run, one policy seed and one condition, each start
+//!   once, gets the Wilson score interval of its k/n;
+//! - any pooled rate gets the Wilson interval at its *effective* number of
+//!   episodes: p(1-p) over the variance that a cluster bootstrap measures,
+//!   resampling pretraining runs, then policy seeds within each, then starts
+//!   within each (with all their episodes). 20 starts copied over 7 shifts
+//!   are worth 20 episodes and get the interval of the 20, not one as narrow
+//!   as 140 independent episodes would give. (Wilson at the effective size,
+//!   not the bootstrap's own percentiles: those are too narrow for rates near
+//!   0 or 1 on tens of starts, 85–100% for 19/20 where Wilson says 76–99%.)
+//! - a difference of two rows is paired on starts: each resample draws each
+//!   row's runs on its own (they are different pretraining runs), then policy
+//!   seeds and starts once for both.
 
 use std::collections::BTreeMap;
 
@@ -11,22 +26,158 @@ use rand_chacha::ChaCha8Rng;
 /// z for a two-sided 95% interval.
 pub const Z95: f64 = 1.959963984540054;
 
+/// Bootstrap resamples behind every interval.
+pub const RESAMPLES: usize = 2000;
+
 /// The 95% Wilson score interval (lo, hi) of k successes in n trials; (0, 1) for n = 0.
 pub fn wilson(k: usize, n: usize) -> (f64, f64) {
     if n == 0 {
         return (0.0, 1.0);
     }
-    let (k, n, z2) = (k as f64, n as f64, Z95 * Z95);
-    let p = k / n;
+    wilson_rate(k as f64 / n as f64, n as f64)
+}
+
+/// Episodes in the evaluation's nesting: pretraining run -> policy seed ->
+/// start seed -> that start's outcomes (every condition the selection keeps).
+pub type Nested = BTreeMap<u64, BTreeMap<u64, BTreeMap<u64, Vec<bool>>>>;
+
+/// How an interval was computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Method {
+    /// One run, one policy seed, each start once: the Wilson interval of k/n.
+    Wilson,
+    /// Wilson at the effective number of episodes measured by resampling runs, then policy seeds, then starts.
+    ClusterBootstrap,
+}
+
+/// A success rate and what it counts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Rate {
+    pub k: usize,
+    pub n: usize,
+    pub lo: f64,
+    pub hi: f64,
+    /// Distinct start seeds behind it (the most any (run, policy seed) has).
+    pub starts: usize,
+    pub seeds: usize,
+    pub runs: usize,
+    pub method: Method,
+}
+
+impl Rate {
+    pub fn rate(&self) -> f64 {
+        self.k as f64 / self.n.max(1) as f64
+    }
+
+    /// `82/140 from 20 starts × 3 runs (58.6%, 45.0–70.7)`: counts first, then what they are drawn from.
+    pub fn format(&self) -> String {
+        format!("{}/{} from {} ({:.1}%, {:.1}–{:.1})", self.k, self.n, self.drawn_from(), 100.0 * self.rate(), 100.0 * self.lo, 100.0 * self.hi)
+    }
+
+    /// `20 starts × 3 runs`: the independent draws behind the count.
+    pub fn drawn_from(&self) -> String {
+        let mut s = format!("{} starts", self.starts);
+        if self.seeds > 1 {
+            s.push_str(&format!(" × {} policy seeds", self.seeds));
+        }
+        if self.runs > 1 {
+            s.push_str(&format!(" × {} runs", self.runs));
+        }
+        s
+    }
+}
+
+fn totals(nested: &Nested) -> (usize, usize) {
+    nested.values().flat_map(|s| s.values()).flat_map(|t| t.values()).fold((0, 0), |(k, n), o| (k + o.iter().filter(|x| **x).count(), n + o.len()))
+}
+
+/// The rate of `nested` with its 95% interval (Wilson or cluster bootstrap, see the module doc); None without episodes.
+pub fn rate(nested: &Nested) -> Option<Rate> {
+    let (k, n) = totals(nested);
+    if n == 0 {
+        return None;
+    }
+    let runs = nested.values().filter(|s| s.values().any(|t| !t.is_empty())).count();
+    let seeds = nested.values().map(|s| s.values().filter(|t| !t.is_empty()).count()).max().unwrap_or(0);
+    let starts = nested.values().flat_map(|s| s.values()).map(|t| t.len()).max().unwrap_or(0);
+    let single = runs == 1 && seeds == 1 && nested.values().flat_map(|s| s.values()).flat_map(|t| t.values()).all(|o| o.len() == 1);
+    let (lo, hi, method) = if single {
+        let (lo, hi) = wilson(k, n);
+        (lo, hi, Method::Wilson)
+    } else {
+        let clusters = nested.values().flat_map(|s| s.values()).map(|t| t.values().filter(|o| !o.is_empty()).count()).sum::<usize>();
+        let (lo, hi) = wilson_rate(k as f64 / n as f64, effective_episodes(&bootstrap_rates(nested, RESAMPLES), k, n, clusters));
+        (lo, hi, Method::ClusterBootstrap)
+    };
+    Some(Rate { k, n, lo, hi, starts, seeds, runs, method })
+}
+
+/// The Wilson interval of rate `p` over `n` (possibly fractional) independent trials.
+pub fn wilson_rate(p: f64, n: f64) -> (f64, f64) {
+    let z2 = Z95 * Z95;
     let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
     let half = Z95 / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
     ((centre - half).max(0.0), (centre + half).min(1.0))
 }
 
-/// k/n with its rate and 95% Wilson interval, in percent: `12/50 (24.0%, 14.3–37.4)`.
-pub fn format_rate(k: usize, n: usize) -> String {
-    let (lo, hi) = wilson(k, n);
-    format!("{k}/{n} ({:.1}%, {:.1}–{:.1})", 100.0 * k as f64 / n.max(1) as f64, 100.0 * lo, 100.0 * hi)
+/// How many independent episodes the pooled episodes are worth: p(1-p) over
+/// the cluster bootstrap's variance of the rate (n over the design effect),
+/// between 1 and n. A rate of 0 or 1 has no variance to measure, and counts
+/// as its independent clusters (distinct run, policy seed and start).
+pub fn effective_episodes(samples: &[f64], k: usize, n: usize, clusters: usize) -> f64 {
+    let p = k as f64 / n as f64;
+    let mean = samples.iter().sum::<f64>() / samples.len().max(1) as f64;
+    let var = samples.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / samples.len().max(1) as f64;
+    let n_eff = if k == 0 || k == n || var <= 0.0 { clusters as f64 } else { p * (1.0 - p) / var };
+    n_eff.clamp(1.0, n as f64)
+}
+
+fn rng() -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(0x626f_6f74)
+}
+
+fn draw<'a, T>(rng: &mut ChaCha8Rng, items: &'a [T]) -> &'a T {
+    &items[rng.gen_range(0..items.len())]
+}
+
+/// The cluster bootstrap's resampled rates: runs, then policy seeds within each drawn run, then starts within each drawn seed. Deterministic.
+pub fn bootstrap_rates(nested: &Nested, resamples: usize) -> Vec<f64> {
+    let runs: Vec<Vec<Vec<&Vec<bool>>>> = nested
+        .values()
+        .map(|seeds| seeds.values().map(|starts| starts.values().filter(|o| !o.is_empty()).collect::<Vec<_>>()).filter(|s| !s.is_empty()).collect::<Vec<_>>())
+        .filter(|r| !r.is_empty())
+        .collect();
+    if runs.is_empty() {
+        return Vec::new();
+    }
+    let mut rng = rng();
+    (0..resamples)
+        .map(|_| {
+            let (mut k, mut n) = (0usize, 0usize);
+            for _ in 0..runs.len() {
+                let run = draw(&mut rng, &runs);
+                for _ in 0..run.len() {
+                    let seed = draw(&mut rng, run);
+                    for _ in 0..seed.len() {
+                        let outcomes = draw(&mut rng, seed);
+                        k += outcomes.iter().filter(|x| **x).count();
+                        n += outcomes.len();
+                    }
+                }
+            }
+            k as f64 / n.max(1) as f64
+        })
+        .collect()
+}
+
+/// The 2.5% and 97.5% points of bootstrap samples (paired differences).
+fn percentile_interval(mut samples: Vec<f64>) -> (f64, f64) {
+    if samples.is_empty() {
+        return (0.0, 1.0);
+    }
+    samples.sort_by(f64::total_cmp);
+    let at = |q: f64| samples[((q * (samples.len() - 1) as f64).round() as usize).min(samples.len() - 1)];
+    (at(0.025), at(0.975))
 }
 
 /// A paired comparison: mean difference a - b of success and its 95% bootstrap interval.
@@ -35,8 +186,10 @@ pub struct Paired {
     pub diff: f64,
     pub lo: f64,
     pub hi: f64,
-    /// Paired episodes behind it.
-    pub pairs: usize,
+    /// Distinct starts both rows ran (the most any policy seed has), policy seeds, and each row's pretraining runs.
+    pub starts: usize,
+    pub seeds: usize,
+    pub runs: (usize, usize),
 }
 
 impl Paired {
@@ -44,40 +197,68 @@ impl Paired {
     pub fn separates(&self) -> bool {
         self.lo > 0.0 || self.hi < 0.0
     }
+
+    /// `+13.6 points (95% CI +4.3 to +22.9; 20 paired starts, 3 vs 3 runs)`.
+    pub fn format(&self) -> String {
+        let seeds = if self.seeds > 1 { format!(" × {} policy seeds", self.seeds) } else { String::new() };
+        format!("{:+.1} points (95% CI {:+.1} to {:+.1}; {} paired starts{seeds}, {} vs {} runs)", 100.0 * self.diff, 100.0 * self.lo, 100.0 * self.hi, self.starts, self.runs.0, self.runs.1)
+    }
 }
 
-/// Paired bootstrap of mean(a) - mean(b) over outcome pairs grouped by
-/// policy seed: each resample draws seeds with replacement, then pairs with
-/// replacement within each drawn seed, so both the seed-to-seed and the
-/// episode-to-episode variation enter. `groups` maps a seed to its (a, b)
-/// outcome pairs. Deterministic (fixed generator seed).
-pub fn paired_bootstrap(groups: &BTreeMap<u64, Vec<(bool, bool)>>, resamples: usize) -> Option<Paired> {
-    let groups: Vec<&Vec<(bool, bool)>> = groups.values().filter(|g| !g.is_empty()).collect();
-    let pairs: usize = groups.iter().map(|g| g.len()).sum();
-    if pairs == 0 {
+/// For each policy seed both rows have, the starts every run of both has.
+fn shared_starts(a: &Nested, b: &Nested) -> BTreeMap<u64, Vec<u64>> {
+    let all: Vec<&BTreeMap<u64, BTreeMap<u64, Vec<bool>>>> = a.values().chain(b.values()).collect();
+    let mut shared = BTreeMap::new();
+    let Some(first) = all.first() else { return shared };
+    for (seed, starts) in first.iter() {
+        let common: Vec<u64> = starts.keys().copied().filter(|t| all.iter().all(|run| run.get(seed).and_then(|s| s.get(t)).is_some_and(|o| !o.is_empty()))).collect();
+        if !common.is_empty() {
+            shared.insert(*seed, common);
+        }
+    }
+    shared
+}
+
+/// Sum of successes and episodes of `runs` over the drawn (seed, start) pairs.
+fn tally(runs: &[&BTreeMap<u64, BTreeMap<u64, Vec<bool>>>], drawn: &[(u64, u64)]) -> f64 {
+    let (mut k, mut n) = (0usize, 0usize);
+    for run in runs {
+        for (seed, start) in drawn {
+            let o = &run[seed][start];
+            k += o.iter().filter(|x| **x).count();
+            n += o.len();
+        }
+    }
+    k as f64 / n.max(1) as f64
+}
+
+/// Paired bootstrap of rate(a) - rate(b) over the starts both ran: each
+/// resample draws a's runs and b's runs (each with replacement, on their
+/// own), then policy seeds, then starts within each drawn seed, the same
+/// (seed, start) draws for both rows. Deterministic. None when they share no start.
+pub fn paired_bootstrap(a: &Nested, b: &Nested, resamples: usize) -> Option<Paired> {
+    let shared = shared_starts(a, b);
+    if shared.is_empty() {
         return None;
     }
-    let diff_of = |pairs: &mut dyn Iterator<Item = (bool, bool)>| {
-        let (mut sum, mut n) = (0.0, 0usize);
-        for (a, b) in pairs {
-            sum += a as u8 as f64 - b as u8 as f64;
-            n += 1;
-        }
-        sum / n.max(1) as f64
-    };
-    let diff = diff_of(&mut groups.iter().flat_map(|g| g.iter().copied()));
-    let mut rng = ChaCha8Rng::seed_from_u64(0x626f_6f74);
-    let mut samples: Vec<f64> = (0..resamples)
+    let (runs_a, runs_b): (Vec<_>, Vec<_>) = (a.values().collect(), b.values().collect());
+    let all_pairs: Vec<(u64, u64)> = shared.iter().flat_map(|(s, ts)| ts.iter().map(move |t| (*s, *t))).collect();
+    let diff = tally(&runs_a, &all_pairs) - tally(&runs_b, &all_pairs);
+    let seeds: Vec<(&u64, &Vec<u64>)> = shared.iter().collect();
+    let mut rng = rng();
+    let samples: Vec<f64> = (0..resamples)
         .map(|_| {
-            let mut drawn = Vec::with_capacity(pairs);
-            for _ in 0..groups.len() {
-                let g = groups[rng.gen_range(0..groups.len())];
-                drawn.extend((0..g.len()).map(|_| g[rng.gen_range(0..g.len())]));
+            let ra: Vec<_> = (0..runs_a.len()).map(|_| *draw(&mut rng, &runs_a)).collect();
+            let rb: Vec<_> = (0..runs_b.len()).map(|_| *draw(&mut rng, &runs_b)).collect();
+            let mut drawn = Vec::with_capacity(all_pairs.len());
+            for _ in 0..seeds.len() {
+                let (seed, starts) = *draw(&mut rng, &seeds);
+                drawn.extend((0..starts.len()).map(|_| (*seed, *draw(&mut rng, starts))));
             }
-            diff_of(&mut drawn.into_iter())
+            tally(&ra, &drawn) - tally(&rb, &drawn)
         })
         .collect();
-    samples.sort_by(f64::total_cmp);
-    let at = |q: f64| samples[((q * (samples.len() - 1) as f64).round() as usize).min(samples.len() - 1)];
-    Some(Paired { diff, lo: at(0.025), hi: at(0.975), pairs })
+    let (lo, hi) = percentile_interval(samples);
+    let starts = shared.values().map(|t| t.len()).max().unwrap_or(0);
+    Some(Paired { diff, lo, hi, starts, seeds: shared.len(), runs: (runs_a.len(), runs_b.len()) })
 }

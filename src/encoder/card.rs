@@ -73,7 +73,7 @@ fn evaluation_section(evaluation: Option<&Evaluation>) -> String {
     };
     format!(
         "FrankaKitchen sliding-door behaviour-cloning probe with the Kitchen-Shift visual shifts (egossl's protocol, docs/EVAL.md), row `{}` of `{}`. \
-         Each cell is test successes k/n (rate, 95% Wilson interval) at the BC checkpoint chosen on validation episodes; \
+         Each cell is k/n test episodes at the BC checkpoint chosen on validation episodes, the draws behind them (starts, policy seeds, pretraining runs) and a 95% interval (Wilson for one run, seed and condition, else Wilson at the effective episodes a cluster bootstrap measures; docs/EVAL.md); \
          two rows differ only where their intervals (better: the report's paired comparisons) say so.\n\n{}",
         e.row,
         e.results_file.display(),

@@ -6,13 +6,19 @@
 //! context's work on the calling thread, so one renderer cannot use the
 //! machine; one worker per core can.
 //!
-//! The forward always has `lanes` rows: lanes without an episode are padded
-//! with a copy of a live row. Matrix kernels pick their algorithm by shape
-//! (a single row goes to gemv, several to gemm, which round differently), so
-//! a fixed shape is what makes an episode's actions independent of how many
-//! other episodes happen to share its step. Episodes are handed out one at a
-//! time as lanes free up and put back in task order, so a result depends on
-//! its task alone, not on the worker, lane or neighbours that ran it.
+//! The encoder forward always has `lanes` rows: lanes without an episode
+//! are padded with a copy of a live row. Matrix kernels pick their algorithm
+//! by shape (a single row goes to gemv, several to gemm, which round
+//! differently), so a fixed shape keeps the features from depending on how
+//! many other episodes share the step. A gemm's rounding also depends on a
+//! row's position in the batch (measured: the same input row gives other
+//! bits at another row), so the policy, which turns features into actions,
+//! runs one row at a time (it is a small MLP): for `state`, `blind` and
+//! `pixels`, whose features are computed per row, a result depends on its
+//! task alone, not on the worker, lane or neighbours that ran it (tested).
+//! An encoder's batched features can still differ by lane at rounding
+//! level (~1e-7); episodes are handed out one at a time as lanes free up and
+//! put back in task order.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
@@ -170,7 +176,7 @@ fn work(lanes: &mut [Lane], batch: &Batch) -> Result<()> {
     }
 }
 
-/// The policy's action for each live lane, from one forward of `lanes.len()` rows (padded with the first live lane).
+/// The policy's action for each live lane: features from one forward of `lanes.len()` rows (padded with the first live lane), then the policy row by row.
 fn act(lanes: &mut [Lane], live: &[usize], batch: &Batch) -> Result<Vec<Vec<f64>>> {
     let padded: Vec<usize> = (0..lanes.len()).map(|r| live.get(r).copied().unwrap_or(live[0])).collect();
     let mut frames = Vec::new();
@@ -185,9 +191,10 @@ fn act(lanes: &mut [Lane], live: &[usize], batch: &Batch) -> Result<Vec<Vec<f64>
     let states: Vec<[f64; 4]> = padded.iter().map(|&l| lanes[l].env.task_state()).collect();
     let proprio: Vec<[f64; 9]> = padded.iter().map(|&l| lanes[l].env.proprio()).collect();
     let x = Tensor::cat(&[batch.rep.features(&frames, &states), rows(&proprio)], 1);
-    let actions = tch::no_grad(|| batch.policy.forward(&x, false)).to_kind(tch::Kind::Double);
-    let actions: Vec<Vec<f64>> = Vec::<Vec<f64>>::try_from(actions)?;
-    Ok(actions.into_iter().take(live.len()).collect())
+    // One row at a time: a gemm's rounding depends on a row's position in the batch, not only on the
+    // batch's shape, so a batched policy forward would make a task's actions depend on its lane.
+    let actions = tch::no_grad(|| Tensor::cat(&(0..live.len() as i64).map(|r| batch.policy.forward(&x.narrow(0, r, 1), false)).collect::<Vec<_>>(), 0)).to_kind(tch::Kind::Double);
+    Ok(Vec::<Vec<f64>>::try_from(actions)?)
 }
 
 /// Prints the closed-loop env steps/s of every rollout so far in this process.

@@ -364,7 +364,7 @@ fn an_export_carries_a_model_card_with_its_run_and_the_studys_numbers() {
     encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, Some(&evaluation)).unwrap();
     let card = std::fs::read_to_string(folder.join("README.md")).unwrap();
     assert!(card.starts_with("---\nlibrary_name: timm\n"), "no hub header:\n{card}");
-    for needle in ["timm.create_model(\"local-dir:demo_dino\", pretrained=True)", "run `run` at step 1", "| run | 3/5 (60.0%", "| random_vit | 0/5", "1/4 (25.0%", "kind = \"dino\"", "192 dims"] {
+    for needle in ["timm.create_model(\"local-dir:demo_dino\", pretrained=True)", "run `run` at step 1", "| run | 3/5 from 5 starts (60.0%", "| random_vit | 0/5 from 5 starts", "1/4 from 4 starts (25.0%", "kind = \"dino\"", "192 dims"] {
         assert!(card.contains(needle), "the card lacks `{needle}`:\n{card}");
     }
     assert!(!card.contains("| state |"), "a control's row is not this encoder's context:\n{card}");

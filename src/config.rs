@@ -11,9 +11,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::loader::DataFormat;
 use crate::models::ModelConfig;
 use crate::objectives::ObjectiveConfig;
+use crate::toml_lines::{find_key_line, line_of_offset};
+
+pub use crate::data::loader::DataConfig;
 
 /// A recipe problem: which file, where, which field, and what is allowed.
 #[derive(Debug, thiserror::Error)]
@@ -72,26 +74,6 @@ pub struct RunConfig {
     /// Stop after this many optimiser steps (0: run all epochs).
     #[serde(default)]
     pub max_steps: u64,
-}
-
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct DataConfig {
-    /// `clips` (a `prepare` manifest.jsonl) or `r3m_frames` (manifest.csv + JPEG folders).
-    #[serde(default = "defaults::data_format")]
-    pub format: DataFormat,
-    /// The manifest file.
-    pub manifest: PathBuf,
-    /// Items per optimiser step per process.
-    pub batch_size: usize,
-    #[serde(default = "defaults::workers")]
-    pub workers: usize,
-    /// Batches decoded ahead of the trainer (bounds memory).
-    #[serde(default = "defaults::prefetch")]
-    pub prefetch: usize,
-    /// FFmpeg codec threads per decoded clip.
-    #[serde(default = "defaults::one")]
-    pub decode_threads: usize,
 }
 
 /// `run.precision`: fp32, or autocast in bf16 (CPU or CUDA) or fp16 with
@@ -186,10 +168,6 @@ mod defaults {
     pub fn device() -> String { "auto".into() }
     pub fn precision() -> super::Precision { super::Precision::Fp32 }
     pub fn output_dir() -> PathBuf { "checkpoints".into() }
-    pub fn data_format() -> crate::data::loader::DataFormat { crate::data::loader::DataFormat::Clips }
-    pub fn workers() -> usize { 2 }
-    pub fn prefetch() -> usize { 4 }
-    pub fn one() -> usize { 1 }
 }
 
 /// Where a recipe came from, kept for error messages.
@@ -304,12 +282,12 @@ impl Recipe {
         src.check(self.data.batch_size >= 1, "data.batch_size", "must be at least 1")?;
         src.check(self.data.workers >= 1, "data.workers", "must be at least 1")?;
         src.check((1..=MAX_PREFETCH).contains(&self.data.prefetch), "data.prefetch", &format!("must be between 1 and {MAX_PREFETCH} batches"))?;
-        if let Err((field, message)) = self.model.validate() {
-            return Err(src.error(&format!("model.{field}"), &message));
+        if let Err(e) = self.model.validate() {
+            return Err(src.error(&format!("model.{}", e.field), &e.message));
         }
         self.validate_optim(src)?;
-        if let Err((field, message)) = self.objective.recipe().validate(&self.model, self.data.batch_size) {
-            return Err(src.error(&field, &message));
+        if let Err(e) = self.objective.recipe().validate(&self.model, self.data.batch_size) {
+            return Err(src.error(&e.field, &e.message));
         }
         src.check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
         src.check(self.checkpoint.every_steps >= 1, "checkpoint.every_steps", "must be at least 1")?;
@@ -437,53 +415,4 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), Strin
 /// A recipe or study file's text, or the error naming it (`what`: "recipe", "study").
 pub fn read_text(path: &Path, what: &str) -> Result<String, RecipeError> {
     std::fs::read_to_string(path).map_err(|e| RecipeError { file: path.to_owned(), line: None, field: None, message: format!("cannot read {what}: {e}") })
-}
-
-pub fn line_of_offset(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].matches('\n').count() + 1
-}
-
-/// The 1-based line on which `section.key` is assigned, by scanning table
-/// headers and `key =` lines (recipes are flat two-level TOML).
-pub fn find_key_line(text: &str, field: &str) -> Option<usize> {
-    let (section, key) = field.rsplit_once('.').unwrap_or(("", field));
-    let mut current = String::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if let Some(header) = line.strip_prefix('[').and_then(|l| l.split(']').next()) {
-            current = header.trim().to_owned();
-        } else if current == section {
-            if let Some((k, _)) = line.split_once('=') {
-                if k.trim().trim_matches('"') == key {
-                    return Some(i + 1);
-                }
-            }
-        }
-    }
-    None
-}
-
-/// The 1-based line of `key` in the `index`-th `[[array]]` table (or of that
-/// table's header when the key is not written there).
-pub fn find_line_in_table_array(text: &str, array: &str, index: usize, key: &str) -> Option<usize> {
-    let header = format!("[[{array}]]");
-    let mut seen = 0;
-    let mut header_line = None;
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.starts_with('[') {
-            if header_line.is_some() {
-                return header_line;
-            }
-            if line.replace(' ', "") == header {
-                if seen == index {
-                    header_line = Some(i + 1);
-                }
-                seen += 1;
-            }
-        } else if header_line.is_some() && line.split_once('=').is_some_and(|(k, _)| k.trim().trim_matches('"') == key) {
-            return Some(i + 1);
-        }
-    }
-    header_line
 }

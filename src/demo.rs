@@ -9,8 +9,8 @@ use anyhow::Result;
 /// (resuming a killed run), run the learning check, then the kitchen eval
 /// with the state / blind / privileged controls.
 pub fn run(dir: &Path) -> Result<()> {
-    let manifest = crate::data::demo_dataset(dir, crate::data::Scene::Tabletop)?;
-    let objects = dir.join("raw").join(crate::data::synth::PROBE_OBJECTS);
+    let manifest = crate::synth::demo_dataset(dir, crate::synth::Scene::Tabletop)?;
+    let objects = dir.join("raw").join(crate::synth::tabletop::PROBE_OBJECTS);
     let sheet = dir.join("contact_sheet_dino.png");
     crate::inspect::data_report(&manifest, &crate::objectives::ObjectiveConfig::named("dino")?, Some(&sheet), 6, 0)?;
     let recipe = crate::config::Recipe::load(Path::new("recipes/demo_dino.toml"), &[format!("data.manifest={}", manifest.display())])?;

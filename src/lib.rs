@@ -14,5 +14,7 @@ pub mod objectives;
 pub mod probe;
 pub mod progress;
 pub mod study;
+pub mod synth;
+pub mod toml_lines;
 pub mod train;
 pub mod util;

@@ -14,7 +14,6 @@ use egossl::data::ego4d::NarrationRules;
 use egossl::objectives::ObjectiveConfig;
 use egossl::train::TrainOptions;
 use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
-use egossl::data::synth::{synthesize, write_object_probe, SynthConfig, PROBE_OBJECTS, PROBE_PER_SHAPE};
 use egossl::probe::{ProbeLabel, ProbeSource};
 
 #[derive(Parser)]
@@ -32,8 +31,8 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// tabletop (2-D objects and a hand) or kitchen (egocentric FrankaKitchen video; docs/DATA.md).
-        #[arg(long, value_enum, default_value_t = egossl::data::Scene::Tabletop)]
-        scene: egossl::data::Scene,
+        #[arg(long, value_enum, default_value_t = egossl::synth::Scene::Tabletop)]
+        scene: egossl::synth::Scene,
         #[arg(long, default_value_t = 6)]
         videos: usize,
         #[arg(long, default_value_t = 24.0)]
@@ -212,10 +211,8 @@ enum Command {
         /// (privileged trains its encoder into OUT/privileged first when it is not there).
         #[arg(long, num_args = 1.., value_enum)]
         controls: Vec<egossl::eval::bc::ControlName>,
-        /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 50 test episodes + 20 per shift), r3m (R3M's grid:
-        /// 3 seeds x 5/10/25 demos x left/right) or seed_paper (Burns et al. 2024: 3 seeds x 10 demos x left/right); docs/EVAL.md.
-        #[arg(long, default_value = "quick", value_parser = egossl::eval::protocol::Protocol::by_name)]
-        protocol: egossl::eval::protocol::Protocol,
+        #[command(flatten)]
+        protocol: egossl::eval::protocol::ProtocolArgs,
         /// Results folder (results.json, report.md, figure2.png, cells/).
         #[arg(long, default_value = "eval")]
         out: PathBuf,
@@ -225,40 +222,10 @@ enum Command {
         /// Also evaluate the first encoder's architecture at random init.
         #[arg(long)]
         random_baseline: bool,
-        /// Override the protocol's BC steps / episodes (for short checks).
-        #[arg(long)]
-        bc_steps: Option<usize>,
-        #[arg(long)]
-        episodes: Option<usize>,
-        /// Test episodes per shift and per other view.
-        #[arg(long)]
-        shift_episodes: Option<usize>,
-        /// Validation episodes at each evaluation during BC training.
-        #[arg(long)]
-        val_episodes: Option<usize>,
-        #[arg(long, value_enum, num_args = 1..)]
-        shifts: Option<Vec<egossl::eval::shifts::Shift>>,
-        /// Override the protocol's grid.
-        #[arg(long, num_args = 1..)]
-        seeds: Option<Vec<u64>>,
-        #[arg(long, num_args = 1..)]
-        demo_counts: Option<Vec<usize>>,
-        #[arg(long, value_enum, num_args = 1..)]
-        views: Option<Vec<egossl::eval::kitchen::View>>,
-        /// Viewpoint shift: also evaluate each policy on these other views.
-        #[arg(long, value_enum, num_args = 1..)]
-        viewpoint_views: Option<Vec<egossl::eval::kitchen::View>>,
-        #[arg(long)]
-        eval_every: Option<usize>,
         /// Figure 3: also each ViT with only its door-attending last-block head kept (ranked on the
         /// left view of placement 0), and with one other head kept at random.
         #[arg(long)]
         head_masking: bool,
-        /// Fine-tune the encoder end to end with the BC policy (Adam at --finetune-lr) instead of freezing it.
-        #[arg(long)]
-        finetune: bool,
-        #[arg(long)]
-        finetune_lr: Option<f64>,
     },
     /// Per-head heat maps of a ViT's last-block CLS attention on a frame (an image, or a kitchen view with a shift).
     Attention {
@@ -445,28 +412,9 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Synth { out, scene, videos, seconds, fps, width, height, seed } => {
-            use egossl::data::{synth_kitchen, Scene};
-            let kitchen = scene == Scene::Kitchen;
-            let width = width.unwrap_or(if kitchen { synth_kitchen::KITCHEN_WIDTH } else { 384 });
-            let height = height.unwrap_or(if kitchen { synth_kitchen::KITCHEN_HEIGHT } else { 288 });
-            let cfg = SynthConfig { videos, seconds, fps, width, height, seed };
             let t = std::time::Instant::now();
-            let written = if kitchen {
-                let written = synth_kitchen::synthesize_kitchen(&out, &cfg)?;
-                synth_kitchen::write_kitchen_probes(&out, synth_kitchen::PROBE_KITCHEN_ITEMS, 128, seed)?;
-                written
-            } else {
-                let written = synthesize(&out, &cfg)?;
-                write_object_probe(&out.join(PROBE_OBJECTS), PROBE_PER_SHAPE, 128, seed)?;
-                written
-            };
-            println!(
-                "wrote {} videos ({} clean narrations) to {} in {:.1}s",
-                written.video_uids.len(),
-                written.clean_narrations,
-                out.display(),
-                t.elapsed().as_secs_f64()
-            );
+            let written = egossl::synth::write_raw(&out, scene, videos, seconds, fps, (width, height), seed)?;
+            println!("wrote {} videos ({} clean narrations) to {} in {:.1}s", written.video_uids.len(), written.clean_narrations, out.display(), t.elapsed().as_secs_f64());
         }
         Command::Prepare {
             raw, narrations, out, video_subdir, short_side, fps, min_clip_sec, max_clip_sec, keyframe_interval,
@@ -529,23 +477,8 @@ fn main() -> Result<()> {
             egossl::eval::rollouts::print_rate();
             println!("[study] took {:.0} s", t.elapsed().as_secs_f64());
         }
-        Command::Eval { sources, controls, protocol, out, demos, random_baseline, bc_steps, episodes, shift_episodes, val_episodes, shifts, seeds, demo_counts, views, viewpoint_views, eval_every, head_masking, finetune, finetune_lr } => {
-            let mut p = protocol;
-            p.bc_steps = bc_steps.unwrap_or(p.bc_steps);
-            p.eval_every = eval_every.unwrap_or(p.eval_every).min(p.bc_steps).max(1);
-            p.seeds = seeds.unwrap_or(p.seeds);
-            p.demo_counts = demo_counts.unwrap_or(p.demo_counts);
-            p.views = views.unwrap_or(p.views);
-            p.viewpoint_views = viewpoint_views.unwrap_or(p.viewpoint_views);
-            p.episodes = episodes.unwrap_or(p.episodes);
-            p.shift_episodes = shift_episodes.unwrap_or(p.shift_episodes);
-            p.val_episodes = val_episodes.unwrap_or(p.val_episodes);
-            p.finetune = finetune;
-            p.finetune_lr = finetune_lr.unwrap_or(p.finetune_lr);
-            if let Some(s) = shifts {
-                p.shifts = s;
-            }
-            egossl::eval::command(&sources, &controls, &p, &out, &demos, random_baseline, head_masking)?;
+        Command::Eval { sources, controls, protocol, out, demos, random_baseline, head_masking } => {
+            egossl::eval::command(&sources, &controls, &protocol.protocol()?, &out, &demos, random_baseline, head_masking)?;
         }
         Command::Attention { source, image, view, shift, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => egossl::bench::render(&out, seed, size, shift)?,
@@ -556,7 +489,7 @@ fn main() -> Result<()> {
         Command::Export { run, out, format, network, pooling, results, row } => {
             let ExportFormat::Timm = format;
             let row = row.unwrap_or_else(|| egossl::train::checkpoint::run_of(&run, &[]).map(|(_, recipe)| recipe.run.name).unwrap_or_default());
-            let evaluation = results.map(|file| egossl::encoder::card::Evaluation::from_results(&file, &row)).transpose()?;
+            let evaluation = results.map(|file| egossl::eval::report::card_evaluation(&file, &row)).transpose()?;
             let cfg = egossl::encoder::export(&run, &out, network, pooling, evaluation.as_ref())?;
             println!("wrote {} (timm `{}`, {:?} embedding of {} dims, model card README.md); load it in PyTorch with:", out.display(), cfg.timm_architecture(), cfg.pooling, cfg.embed_dim);
             cfg.pytorch_snippet(&out).iter().for_each(|l| println!("    {l}"));
@@ -591,20 +524,6 @@ fn main() -> Result<()> {
     }
     Ok(())
 }
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 fn indent(text: &str) -> String {
     text.lines().map(|l| format!("  {l}")).collect::<Vec<_>>().join("\n")

@@ -21,7 +21,7 @@ use anyhow::{bail, Context, Result};
 use tch::{Device, Tensor};
 
 use crate::data::prepare::{read_manifest, ClipRecord};
-use crate::data::synth::caption_object;
+use crate::synth::tabletop::caption_object;
 use crate::data::video::{FrameSize, VideoReader};
 use crate::encoder::Encoder;
 

@@ -22,24 +22,32 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
-use crate::config::{find_line_in_table_array, line_of_offset, Recipe, RecipeError};
-use crate::eval::bc::{ControlName, Representation};
-use crate::eval::kitchen::View;
-use crate::eval::protocol::{self, Entry, Protocol};
-use crate::eval::{attention, report};
+use crate::config::{Recipe, RecipeError};
+use crate::toml_lines::{find_key_line, find_line_in_table_array, line_of_offset};
+use crate::eval::bc::ControlName;
+use crate::eval::protocol::Protocol;
+use crate::eval::report;
 use crate::encoder::import::PublicLayout;
-use crate::encoder::Encoder;
 use crate::objectives::Network;
+use crate::util::FieldError;
 
+/// The study file as written; `Study::parse` checks it into a `StudySpec`.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct StudyFile {
+struct StudyFile {
+    study: StudySection,
+    data: DataSection,
+    encoder: Vec<EncoderTable>,
+    /// `protocol = "quick" | "r3m" | "seed_paper"` plus any `Protocol` field to override.
+    eval: toml::Table,
+}
+
+/// A study, checked: its sections and its typed encoders.
+#[derive(Clone, Debug)]
+pub struct StudySpec {
     pub study: StudySection,
     pub data: DataSection,
-    #[serde(rename = "encoder")]
     pub encoders: Vec<EncoderSpec>,
-    /// `protocol = "quick" | "r3m" | "seed_paper"` plus any `Protocol` field to override.
-    pub eval: toml::Table,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -69,48 +77,130 @@ pub struct DataSection {
     pub synthesize: bool,
     /// What `synthesize` renders: `tabletop` (default) or `kitchen` (egocentric FrankaKitchen video, docs/DATA.md).
     #[serde(default)]
-    pub scene: crate::data::Scene,
+    pub scene: crate::synth::Scene,
 }
 
-/// One encoder of the study: exactly one of `recipe`, `path`, `import`, `random_like`, `control`.
+/// One `[[encoder]]` table as written: exactly one of `recipe`, `path`,
+/// `import` (with `file`), `random_like`, `control`; `EncoderTable::checked`
+/// makes it an `EncoderSpec`, naming the key of the first problem.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+struct EncoderTable {
+    name: String,
+    #[serde(default)]
+    recipe: Option<PathBuf>,
+    #[serde(default)]
+    set: Vec<String>,
+    #[serde(default)]
+    path: Option<PathBuf>,
+    #[serde(default)]
+    import: Option<String>,
+    #[serde(default)]
+    file: Option<PathBuf>,
+    #[serde(default)]
+    random_like: Option<String>,
+    #[serde(default)]
+    control: Option<String>,
+    #[serde(default)]
+    optional: bool,
+    #[serde(default)]
+    head_masking: bool,
+    #[serde(default)]
+    student: bool,
+    #[serde(default)]
+    seeds: Option<Vec<u64>>,
+}
+
+/// Where a study encoder's weights come from.
+#[derive(Clone, Debug)]
+pub enum EncoderSource {
+    /// Pretrain with this recipe (the study's data and run folder), with these
+    /// `section.key=value` overrides; once per seed when `seeds` is given (each
+    /// its `run.seed`, run folder `runs/<name>-pre<S>`).
+    Recipe { recipe: PathBuf, set: Vec<String>, seeds: Option<Vec<u64>> },
+    /// An existing run, checkpoint or encoder folder.
+    Path(PathBuf),
+    /// A public checkpoint layout to import from `file` (safetensors) into `encoders/<name>/`.
+    Import { layout: PublicLayout, file: PathBuf },
+    /// The named encoder's architecture at random init: seed 0, or one init per seed.
+    RandomLike { like: String, seeds: Option<Vec<u64>> },
+    /// One of the probe's controls; the row is named after it.
+    Control(ControlName),
+}
+
+/// One encoder of the study.
+#[derive(Clone, Debug)]
 pub struct EncoderSpec {
     pub name: String,
-    /// Pretrain with this recipe (its `data.manifest` becomes the study's).
-    #[serde(default)]
-    pub recipe: Option<PathBuf>,
-    /// Recipe overrides, `section.key=value`.
-    #[serde(default)]
-    pub set: Vec<String>,
-    /// An existing run, checkpoint or encoder folder.
-    #[serde(default)]
-    pub path: Option<PathBuf>,
-    /// A public checkpoint layout (`dino`, `mae`, `r3m`) to import from `file` (safetensors).
-    #[serde(default)]
-    pub import: Option<String>,
-    #[serde(default)]
-    pub file: Option<PathBuf>,
-    /// The named encoder's architecture at random init (seed 0).
-    #[serde(default)]
-    pub random_like: Option<String>,
-    /// One of the probe's controls (`state`, `blind`, `pixels`, `privileged`); `name` must be the control's name.
-    #[serde(default)]
-    pub control: Option<String>,
+    pub source: EncoderSource,
     /// A `path` or `file` that does not exist skips this encoder (with a notice) instead of failing.
-    #[serde(default)]
     pub optional: bool,
     /// Also evaluate Figure 3's head-masked variants (ViT only).
-    #[serde(default)]
     pub head_masking: bool,
     /// DINO: which network to evaluate (teacher, the default, or student).
-    #[serde(default)]
     pub student: bool,
-    /// Several pretraining runs of a `recipe` encoder (each its `run.seed`, run
-    /// folder `runs/<name>-pre<S>`), or init seeds of a `random_like` one; the
-    /// report's row pools them and its intervals resample them first.
-    #[serde(default)]
-    pub seeds: Option<Vec<u64>>,
+}
+
+impl EncoderTable {
+    /// The typed encoder, or the key to blame and what is wrong.
+    fn checked(self) -> Result<EncoderSpec, FieldError> {
+        let Self { name, recipe, set, path, import, file, random_like, control, optional, head_masking, student, seeds } = self;
+        if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+            return Err(FieldError::new("name", format!("`{name}`: names must be unique and use only letters, digits, `_` and `-`")));
+        }
+        if let Some(bad) = set.iter().find(|s| ["run.name", "run.output_dir", "data.manifest"].contains(&set_key(s))) {
+            return Err(FieldError::new("set", format!("`{bad}`: the study decides the run folder and the data")));
+        }
+        let given = [recipe.is_some(), path.is_some(), import.is_some(), random_like.is_some(), control.is_some()];
+        if given.iter().filter(|g| **g).count() != 1 {
+            return Err(FieldError::new("name", "give exactly one of `recipe`, `path`, `import` (with `file`), `random_like` or `control`"));
+        }
+        if let Some(seeds) = &seeds {
+            seeds_problem(seeds, recipe.is_some() || random_like.is_some(), &set).map_err(|m| FieldError::new("seeds", m))?;
+        }
+        if !set.is_empty() && recipe.is_none() {
+            return Err(FieldError::new("set", "`set` overrides a recipe: it is for `recipe` encoders only"));
+        }
+        let source = match (recipe, path, import, random_like, control) {
+            (Some(recipe), ..) => EncoderSource::Recipe { recipe, set, seeds },
+            (_, Some(path), ..) => EncoderSource::Path(path),
+            (_, _, Some(layout), ..) => {
+                let layout = <PublicLayout as clap::ValueEnum>::from_str(&layout, true).map_err(|_| FieldError::new("import", format!("unknown layout `{layout}` (dino, mae, r3m)")))?;
+                EncoderSource::Import { layout, file: file.ok_or_else(|| FieldError::new("import", "`import` needs `file`"))? }
+            }
+            (.., Some(like), _) => EncoderSource::RandomLike { like, seeds },
+            (.., Some(c)) => {
+                let kind = <ControlName as clap::ValueEnum>::from_str(&c, false).map_err(|_| FieldError::new("control", format!("unknown control `{c}` (state, blind, pixels, privileged)")))?;
+                if name != c {
+                    return Err(FieldError::new("name", format!("a control's row is named after it: name = \"{c}\"")));
+                }
+                EncoderSource::Control(kind)
+            }
+            _ => unreachable!("exactly one is given"),
+        };
+        Ok(EncoderSpec { name, source, optional, head_masking, student })
+    }
+}
+
+/// The key of a `section.key=value` override.
+fn set_key(set: &str) -> &str {
+    set.split('=').next().unwrap_or("").trim()
+}
+
+fn seeds_problem(seeds: &[u64], seeded_kind: bool, set: &[String]) -> Result<(), String> {
+    if !seeded_kind {
+        return Err("`seeds` is for `recipe` encoders (pretraining runs) and `random_like` ones (init seeds)".into());
+    }
+    if seeds.is_empty() {
+        return Err("give at least one seed, or leave `seeds` out".into());
+    }
+    if seeds.iter().enumerate().any(|(i, s)| seeds[..i].contains(s)) {
+        return Err(format!("{seeds:?}: each seed once"));
+    }
+    if set.iter().any(|s| set_key(s) == "run.seed") {
+        return Err("`seeds` sets each run's `run.seed`: leave `run.seed` out of `set`".into());
+    }
+    Ok(())
 }
 
 /// One pretraining run (or random init) of a study encoder.
@@ -120,6 +210,23 @@ pub struct RunOf {
     pub seed: Option<u64>,
     /// The run folder's name under `runs/`.
     pub folder: String,
+}
+
+impl EncoderSpec {
+    /// The runs of this encoder: one per seed, or the encoder itself.
+    pub fn runs(&self) -> Vec<RunOf> {
+        match &self.source {
+            EncoderSource::Recipe { seeds: Some(seeds), .. } | EncoderSource::RandomLike { seeds: Some(seeds), .. } => {
+                seeds.iter().map(|&s| RunOf { seed: Some(s), folder: format!("{}-pre{s}", self.name) }).collect()
+            }
+            _ => vec![RunOf { seed: None, folder: self.name.clone() }],
+        }
+    }
+
+    /// Whether the row is pretraining runs or random inits (the rows `seeds` multiplies).
+    pub fn is_seeded_kind(&self) -> bool {
+        matches!(self.source, EncoderSource::Recipe { .. } | EncoderSource::RandomLike { .. })
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -132,70 +239,9 @@ pub enum Stage {
 /// A study file, validated, with its folder.
 pub struct Study {
     pub file: PathBuf,
-    pub spec: StudyFile,
+    pub spec: StudySpec,
     pub protocol: Protocol,
     pub dir: PathBuf,
-}
-
-enum Kind<'a> {
-    Recipe(&'a Path),
-    Path(&'a Path),
-    Import(PublicLayout, &'a Path),
-    RandomLike(&'a str),
-    Control(ControlName),
-}
-
-impl EncoderSpec {
-    fn kind(&self) -> Result<Kind<'_>, String> {
-        let given = [self.recipe.is_some(), self.path.is_some(), self.import.is_some(), self.random_like.is_some(), self.control.is_some()];
-        if given.iter().filter(|g| **g).count() != 1 {
-            return Err("give exactly one of `recipe`, `path`, `import` (with `file`), `random_like` or `control`".into());
-        }
-        if let Some(c) = &self.control {
-            let kind = <ControlName as clap::ValueEnum>::from_str(c, false).map_err(|_| format!("unknown control `{c}` (state, blind, pixels, privileged)"))?;
-            if &self.name != c {
-                return Err(format!("a control's row is named after it: name = \"{c}\""));
-            }
-            return Ok(Kind::Control(kind));
-        }
-        Ok(match (&self.recipe, &self.path, &self.import, &self.random_like) {
-            (Some(r), ..) => Kind::Recipe(r),
-            (_, Some(p), ..) => Kind::Path(p),
-            (_, _, Some(layout), _) => {
-                let layout = <PublicLayout as clap::ValueEnum>::from_str(layout, true).map_err(|_| format!("unknown layout `{layout}` (dino, mae, r3m)"))?;
-                Kind::Import(layout, self.file.as_deref().ok_or("`import` needs `file`")?)
-            }
-            (.., Some(other)) => Kind::RandomLike(other),
-            _ => unreachable!("one is given"),
-        })
-    }
-}
-
-impl EncoderSpec {
-    fn seeds_problem(&self) -> Option<String> {
-        let seeds = self.seeds.as_ref()?;
-        if self.recipe.is_none() && self.random_like.is_none() {
-            return Some("`seeds` is for `recipe` encoders (pretraining runs) and `random_like` ones (init seeds)".into());
-        }
-        if seeds.is_empty() {
-            return Some("give at least one seed, or leave `seeds` out".into());
-        }
-        if seeds.iter().enumerate().any(|(i, s)| seeds[..i].contains(s)) {
-            return Some(format!("{seeds:?}: each seed once"));
-        }
-        if self.set.iter().any(|s| s.split('=').next().unwrap_or("").trim() == "run.seed") {
-            return Some("`seeds` sets each run's `run.seed`: leave `run.seed` out of `set`".into());
-        }
-        None
-    }
-
-    /// The runs of this encoder: one per seed, or the encoder itself.
-    pub fn runs(&self) -> Vec<RunOf> {
-        match &self.seeds {
-            Some(seeds) => seeds.iter().map(|&s| RunOf { seed: Some(s), folder: format!("{}-pre{s}", self.name) }).collect(),
-            None => vec![RunOf { seed: None, folder: self.name.clone() }],
-        }
-    }
 }
 
 impl Study {
@@ -207,33 +253,28 @@ impl Study {
         let error = |line: Option<usize>, field: &str, message: String| RecipeError { file: file.to_owned(), line, field: Some(field.to_owned()), message };
         let spec: StudyFile = toml::from_str(text).map_err(|e| RecipeError { file: file.to_owned(), line: e.span().map(|s| line_of_offset(text, s.start)), field: None, message: e.message().to_owned() })?;
         if !crate::util::is_safe_name(&spec.study.name) {
-            return Err(error(crate::config::find_key_line(text, "study.name"), "study.name", format!("`{}`: a plain folder name (letters, digits, `_`, `-`, `.`; not `.` or `..`)", spec.study.name)));
+            return Err(error(find_key_line(text, "study.name"), "study.name", format!("`{}`: a plain folder name (letters, digits, `_`, `-`, `.`; not `.` or `..`)", spec.study.name)));
         }
-        let mut names: Vec<&str> = Vec::new();
-        for (i, enc) in spec.encoders.iter().enumerate() {
-            let field = |key: &str| format!("encoder[{i}].{key}");
-            let line = |key: &str| find_line_in_table_array(text, "encoder", i, key);
-            if names.contains(&enc.name.as_str()) || !enc.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') || enc.name.is_empty() {
-                return Err(error(line("name"), &field("name"), format!("`{}`: names must be unique and use only letters, digits, `_` and `-`", enc.name)));
+        let mut encoders: Vec<EncoderSpec> = Vec::new();
+        for (i, table) in spec.encoder.into_iter().enumerate() {
+            let blame = |key: &str, m: String| error(find_line_in_table_array(text, "encoder", i, key), &format!("encoder[{i}].{key}"), m);
+            let enc = table.checked().map_err(|e| blame(&e.field, e.message))?;
+            if encoders.iter().any(|e| e.name == enc.name) {
+                return Err(blame("name", format!("`{}`: names must be unique and use only letters, digits, `_` and `-`", enc.name)));
             }
-            names.push(&enc.name);
-            if let Some(bad) = enc.set.iter().find(|s| ["run.name", "run.output_dir", "data.manifest"].contains(&s.split('=').next().unwrap_or("").trim())) {
-                return Err(error(line("set"), &field("set"), format!("`{bad}`: the study decides the run folder and the data")));
-            }
-            if let Some(m) = enc.seeds_problem() {
-                return Err(error(line("seeds"), &field("seeds"), m));
-            }
-            match enc.kind() {
-                Err(m) => return Err(error(line("name"), &field("name"), m)),
-                Ok(Kind::RandomLike(other)) if !spec.encoders.iter().any(|e| e.name == other && e.random_like.is_none()) => {
-                    return Err(error(line("random_like"), &field("random_like"), format!("no encoder named `{other}` (that is not itself random) to copy the architecture of")));
+            encoders.push(enc);
+        }
+        for (i, enc) in encoders.iter().enumerate() {
+            if let EncoderSource::RandomLike { like, .. } = &enc.source {
+                if !encoders.iter().any(|e| &e.name == like && !matches!(e.source, EncoderSource::RandomLike { .. })) {
+                    let m = format!("no encoder named `{like}` (that is not itself random) to copy the architecture of");
+                    return Err(error(find_line_in_table_array(text, "encoder", i, "random_like"), &format!("encoder[{i}].random_like"), m));
                 }
-                Ok(_) => {}
             }
         }
-        let protocol = eval_protocol(&spec.eval).map_err(|(key, m)| error(find_line_in_table(text, "eval", &key), &format!("eval.{key}"), m))?;
+        let protocol = Protocol::overlay(&spec.eval).map_err(|e| error(find_line_in_table(text, "eval", &e.field), &format!("eval.{}", e.field), e.message))?;
         let dir = spec.study.out.clone().unwrap_or_else(|| Path::new("studies").join(&spec.study.name));
-        Ok(Self { file: file.to_owned(), spec, protocol, dir })
+        Ok(Self { file: file.to_owned(), spec: StudySpec { study: spec.study, data: spec.data, encoders }, protocol, dir })
     }
 
     fn runs_dir(&self) -> PathBuf {
@@ -245,14 +286,14 @@ impl Study {
     }
 
     /// The recipe of one pretraining run: its own recipe, the study's data and run folder, the run's seed, then the encoder's overrides.
-    pub fn recipe(&self, enc: &EncoderSpec, run: &RunOf, recipe: &Path) -> Result<Recipe> {
+    pub fn recipe(&self, enc: &EncoderSpec, run: &RunOf, recipe: &Path, overrides: &[String]) -> Result<Recipe> {
         let mut set = vec![
             format!("data.manifest={}", toml_string(&self.spec.data.manifest)),
             format!("run.output_dir={}", toml_string(&self.runs_dir())),
             format!("run.name={}", toml_string(Path::new(&run.folder))),
         ];
         set.extend(run.seed.map(|s| format!("run.seed={s}")));
-        set.extend(enc.set.iter().cloned());
+        set.extend(overrides.iter().cloned());
         Ok(Recipe::load(recipe, &set).with_context(|| format!("study encoder `{}`", enc.name))?)
     }
 
@@ -280,18 +321,18 @@ impl Study {
                 bail!("{}: data.manifest {} does not exist (prepare it with `egossl prepare`, or set data.synthesize = true for the demo data)", self.file.display(), manifest.display());
             }
             let root = manifest.parent().and_then(Path::parent).context("data.manifest must be DIR/clips/manifest.jsonl to synthesise into DIR")?;
-            crate::data::demo_dataset(root, self.spec.data.scene)?;
+            crate::synth::demo_dataset(root, self.spec.data.scene)?;
         }
         for enc in &self.spec.encoders {
-            match enc.kind().map_err(anyhow::Error::msg)? {
-                Kind::Recipe(path) => {
+            match &enc.source {
+                EncoderSource::Recipe { recipe, set, .. } => {
                     for run in enc.runs() {
-                        self.pretrain_one(enc, &run, path)?;
+                        self.pretrain_one(enc, &run, recipe, set)?;
                     }
                 }
-                Kind::Import(layout, file) => self.import_one(enc, layout, file)?,
-                Kind::Control(ControlName::Privileged) => crate::eval::privileged::train_if_missing(&self.privileged_dir(), &self.protocol)?,
-                Kind::Path(_) | Kind::RandomLike(_) | Kind::Control(_) => {}
+                EncoderSource::Import { layout, file } => self.import_one(enc, *layout, file)?,
+                EncoderSource::Control(ControlName::Privileged) => crate::eval::privileged::train_if_missing(&self.privileged_dir(), &self.protocol)?,
+                EncoderSource::Path(_) | EncoderSource::RandomLike { .. } | EncoderSource::Control(_) => {}
             }
         }
         Ok(())
@@ -301,8 +342,8 @@ impl Study {
         self.dir.join("encoders").join("privileged")
     }
 
-    fn pretrain_one(&self, enc: &EncoderSpec, run_of: &RunOf, recipe_path: &Path) -> Result<()> {
-        let recipe = self.recipe(enc, run_of, recipe_path)?;
+    fn pretrain_one(&self, enc: &EncoderSpec, run_of: &RunOf, recipe_path: &Path, overrides: &[String]) -> Result<()> {
+        let recipe = self.recipe(enc, run_of, recipe_path, overrides)?;
         let label = &run_of.folder;
         let dir = crate::train::RunDir::of(&recipe);
         let run = dir.path().to_owned();
@@ -343,8 +384,8 @@ impl Study {
 
     /// Where each run of an encoder has its weights for eval; empty for random-init and skipped optional ones.
     fn encoder_sources(&self, enc: &EncoderSpec) -> Result<Vec<(Option<u64>, PathBuf)>> {
-        let path = match enc.kind().map_err(anyhow::Error::msg)? {
-            Kind::Recipe(_) => {
+        let path = match &enc.source {
+            EncoderSource::Recipe { .. } => {
                 // Not through the recipe: an eval-only job need not have the training data.
                 let mut runs = Vec::new();
                 for run_of in enc.runs() {
@@ -356,7 +397,7 @@ impl Study {
                 }
                 return Ok(runs);
             }
-            Kind::Import(_, file) => {
+            EncoderSource::Import { file, .. } => {
                 let dir = self.dir.join("encoders").join(&enc.name);
                 if !dir.join(crate::encoder::CONFIG).is_file() {
                     if enc.optional && !file.is_file() {
@@ -366,72 +407,58 @@ impl Study {
                 }
                 dir
             }
-            Kind::Path(path) if enc.optional && !path.exists() => {
+            EncoderSource::Path(path) if enc.optional && !path.exists() => {
                 println!("[study] {}: {} not found, skipping this optional encoder", enc.name, path.display());
                 return Ok(Vec::new());
             }
-            Kind::Path(path) => path.to_owned(),
-            Kind::Control(ControlName::Privileged) => {
+            EncoderSource::Path(path) => path.to_owned(),
+            EncoderSource::Control(ControlName::Privileged) => {
                 let dir = self.privileged_dir();
                 if !dir.join(crate::encoder::CONFIG).is_file() {
                     bail!("study control `privileged`: not trained yet; run `egossl study {} --only pretrain`", self.file.display());
                 }
                 dir
             }
-            Kind::RandomLike(_) | Kind::Control(_) => return Ok(Vec::new()),
+            EncoderSource::RandomLike { .. } | EncoderSource::Control(_) => return Ok(Vec::new()),
         };
         Ok(vec![(None, path)])
     }
 
-    /// The encoders to evaluate, in the file's order (each run of each), head-masking variants after them.
-    fn encoders(&self) -> Result<Vec<Entry>> {
-        let device = crate::config::parse_device(&self.spec.study.device).with_context(|| format!("study.device `{}`", self.spec.study.device))?;
-        let mut loaded: Vec<Entry> = Vec::new();
-        let mut variants = Vec::new();
+    /// The rows to evaluate, in the file's order, each run of each encoder.
+    fn rows(&self) -> Result<Vec<crate::eval::Row>> {
+        use crate::eval::Row;
+        let mut rows = Vec::new();
         for enc in &self.spec.encoders {
             let network = if enc.student { Network::Student } else { Network::Teacher };
-            if let Some(other) = &enc.random_like {
-                let Some(idx) = self.spec.encoders.iter().position(|e| &e.name == other) else { unreachable!("validated") };
-                let Some((_, path)) = self.encoder_sources(&self.spec.encoders[idx])?.into_iter().next() else {
-                    println!("[study] {}: `{other}` is skipped, so is its random-init copy", enc.name);
-                    continue;
-                };
-                let like = Encoder::load(&path, device, Network::Teacher, None)?;
-                for run in enc.runs() {
-                    let rep = Representation::Encoder(Encoder::random_like(&like, run.seed.unwrap_or(0) as i64)?);
-                    loaded.push(Entry { row: enc.name.clone(), pretrain_seed: run.seed, rep });
+            match &enc.source {
+                EncoderSource::RandomLike { like, .. } => {
+                    let Some(idx) = self.spec.encoders.iter().position(|e| &e.name == like) else { unreachable!("validated") };
+                    let Some((_, path)) = self.encoder_sources(&self.spec.encoders[idx])?.into_iter().next() else {
+                        println!("[study] {}: `{like}` is skipped, so is its random-init copy", enc.name);
+                        continue;
+                    };
+                    rows.extend(enc.runs().into_iter().map(|run| Row::RandomLike { row: enc.name.clone(), pretrain_seed: run.seed, like: path.clone(), seed: run.seed.unwrap_or(0) as i64 }));
                 }
-                continue;
-            }
-            let fixed_control = match enc.kind() {
-                Ok(Kind::Control(c)) => c.fixed(),
-                _ => None,
-            };
-            if let Some(c) = fixed_control {
-                loaded.push(Entry::single(enc.name.clone(), Representation::Control(c)));
-                continue;
-            }
-            for (seed, path) in self.encoder_sources(enc)? {
-                loaded.push(Entry { row: enc.name.clone(), pretrain_seed: seed, rep: Representation::Encoder(Encoder::load(&path, device, network, None)?) });
-                if enc.head_masking {
-                    let masked = attention::head_masking_variants(&enc.name, || Encoder::load(&path, device, network, None), self.protocol.image_size, View::Left)?;
-                    // Pooled over pretraining runs, a row is "the door head", whichever head that is in each run.
-                    let row = |n: String| if seed.is_some() { n.trim_end_matches(|c: char| c.is_ascii_digit()).to_owned() } else { n };
-                    variants.extend(masked.into_iter().map(|(n, e)| Entry { row: row(n), pretrain_seed: seed, rep: Representation::Encoder(e) }));
+                EncoderSource::Control(c) => rows.push(match c.fixed() {
+                    Some(fixed) => Row::Control(fixed),
+                    None => Row::Privileged { dir: self.encoder_sources(enc)?.remove(0).1 },
+                }),
+                _ => {
+                    let sources = self.encoder_sources(enc)?;
+                    rows.extend(sources.into_iter().map(|(seed, path)| Row::Encoder { row: enc.name.clone(), pretrain_seed: seed, path, network, head_masking: enc.head_masking }));
                 }
             }
         }
-        loaded.extend(variants);
-        Ok(loaded)
+        Ok(rows)
     }
 
     fn eval(&self) -> Result<()> {
-        let encoders = self.encoders()?;
+        let device = crate::config::parse_device(&self.spec.study.device).with_context(|| format!("study.device `{}`", self.spec.study.device))?;
         let p = &self.protocol;
-        let demos = self.dir.join("kitchen_demos").join(format!("size{}", p.image_size));
+        let encoders = crate::eval::entries(&self.rows()?, p, device)?;
         println!("[study] eval: {} encoders, protocol `{}` -> {}", encoders.len(), p.name, self.eval_dir().display());
-        let results = protocol::run(&encoders, p, &demos, &self.eval_dir(), crate::eval::rollouts::default_workers(), true)?;
-        report::save_results(&self.eval_dir().join("results.json"), p, &results)
+        crate::eval::evaluate(&encoders, p, &self.dir.join("kitchen_demos"), &self.eval_dir())?;
+        Ok(())
     }
 
     fn report(&self) -> Result<()> {
@@ -443,33 +470,8 @@ impl Study {
     }
 }
 
-/// `protocol` names the base; every other key overrides that field of it.
-fn eval_protocol(eval: &toml::Table) -> Result<Protocol, (String, String)> {
-    let name = match eval.get("protocol") {
-        Some(toml::Value::String(n)) => n.as_str(),
-        Some(_) => return Err(("protocol".into(), "must be a string: quick, r3m or seed_paper".into())),
-        None => "quick",
-    };
-    let base = Protocol::by_name(name).map_err(|e| ("protocol".to_owned(), e.to_string()))?;
-    let toml::Value::Table(base) = toml::Value::try_from(&base).expect("a protocol serialises") else { unreachable!("a struct is a table") };
-    let mut table = base.clone();
-    for (key, value) in eval.iter().filter(|(k, _)| *k != "protocol") {
-        if key == "name" || !base.contains_key(key) {
-            return Err((key.clone(), format!("not a protocol field (fields: {})", base.keys().filter(|k| *k != "name").cloned().collect::<Vec<_>>().join(", "))));
-        }
-        // Each field is checked alone against the base, so the error names it.
-        let mut alone = base.clone();
-        alone.insert(key.clone(), value.clone());
-        toml::Value::Table(alone).try_into::<Protocol>().map_err(|e| (key.clone(), e.message().to_owned()))?;
-        table.insert(key.clone(), value.clone());
-    }
-    let p: Protocol = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| ("protocol".to_owned(), e.message().to_owned()))?;
-    p.validate()?;
-    Ok(p)
-}
-
 fn find_line_in_table(text: &str, table: &str, key: &str) -> Option<usize> {
-    crate::config::find_key_line(text, &format!("{table}.{key}"))
+    find_key_line(text, &format!("{table}.{key}"))
 }
 
 /// A path as a TOML string literal for `--set`.

@@ -132,3 +132,33 @@ impl Provenance {
         Self { commit, command }
     }
 }
+
+/// A configuration field that does not fit (a recipe's, a model's, an
+/// objective's, a protocol's, a study encoder's): which field, and why.
+/// Callers branch on `field` to point at the line that set it.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("field `{field}`: {message}")]
+pub struct FieldError {
+    pub field: String,
+    pub message: String,
+}
+
+impl FieldError {
+    pub fn new(field: &str, message: impl std::fmt::Display) -> Self {
+        Self { field: field.to_owned(), message: message.to_string() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::cosine;
+
+    #[test]
+    fn cosine_starts_at_start_and_ends_at_end_on_the_last_step() {
+        // len 5: x = t / 4; 0.5 (1 + cos(pi / 4)) = 0.853553390593...
+        let values: Vec<f64> = (0..6).map(|t| cosine(1.0, 0.0, t, 5)).collect();
+        let hand = [1.0, 0.853_553_390_593_273_8, 0.5, 0.146_446_609_406_726_2, 0.0, 0.0];
+        values.iter().zip(hand).for_each(|(v, h)| assert!((v - h).abs() < 1e-12, "{values:?}"));
+        assert_eq!(cosine(3.0, 7.0, 0, 1), 7.0);
+    }
+}

@@ -615,7 +615,7 @@ fn loader_output_matches_normalisation_statistics() {
 
 #[test]
 fn object_probe_renders_carry_every_label_and_an_unknown_label_is_named() {
-    use egossl::data::synth::{write_object_probe, SHAPES, TABLES};
+    use egossl::synth::tabletop::{write_object_probe, SHAPES, TABLES};
     use egossl::probe::ProbeSet;
     let dir = tempfile::tempdir().unwrap();
     assert_eq!(write_object_probe(dir.path(), 3, 32, 1).unwrap(), 15);
@@ -754,8 +754,8 @@ fn labelled_grids_scale_tiles_by_whole_factors_and_draw_their_text() {
 
 // ---------------------------------------------------------------- kitchen corpus
 
-fn kitchen_cfg(seed: u64) -> egossl::data::synth::SynthConfig {
-    egossl::data::synth::SynthConfig { videos: 2, seconds: 9.0, fps: 15, width: 64, height: 48, seed }
+fn kitchen_cfg(seed: u64) -> egossl::synth::tabletop::SynthConfig {
+    egossl::synth::tabletop::SynthConfig { videos: 2, seconds: 9.0, fps: 15, width: 64, height: 48, seed }
 }
 
 /// Every frame of every video under `root`, decoded.
@@ -775,7 +775,7 @@ fn decoded_videos(root: &Path) -> Vec<Vec<RgbImage>> {
 
 #[test]
 fn the_kitchen_corpus_is_deterministic_resumable_and_its_narrations_survive_prepare() {
-    use egossl::data::synth_kitchen::synthesize_kitchen;
+    use egossl::synth::kitchen::synthesize_kitchen;
     let dir = tempfile::tempdir().unwrap();
     let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
     let out = synthesize_kitchen(&a, &kitchen_cfg(0)).unwrap();
@@ -823,7 +823,7 @@ fn the_kitchen_corpus_is_deterministic_resumable_and_its_narrations_survive_prep
 
 #[test]
 fn kitchen_looks_never_take_a_shifts_door_texture_or_lighting() {
-    use egossl::data::synth_kitchen::{angle_deg, look_for, scene_light_dirs, SHIFT_MARGIN_DEG};
+    use egossl::synth::kitchen::{angle_deg, look_for, scene_light_dirs, SHIFT_MARGIN_DEG};
     use egossl::eval::kitchen::Kitchen;
     use egossl::eval::shifts::{apply, Baseline, Shift};
     let mut env = Kitchen::new(16).unwrap();
@@ -869,7 +869,7 @@ fn kitchen_looks_never_take_a_shifts_door_texture_or_lighting() {
             closest = closest.min(angle);
             assert!(angle > SHIFT_MARGIN_DEG, "seed {seed}: light {light} within {angle:.1} deg of {shift:?}");
         }
-        assert!(look.light_dirs.iter().zip(&scene_dirs).all(|(d, s)| angle_deg(*d, *s) <= egossl::data::synth_kitchen::LIGHT_TILT_MAX_DEG + 1e-9));
+        assert!(look.light_dirs.iter().zip(&scene_dirs).all(|(d, s)| angle_deg(*d, *s) <= egossl::synth::kitchen::LIGHT_TILT_MAX_DEG + 1e-9));
     }
     assert!(materials.len() >= 4, "the door pool is not drawn from: {materials:?}");
     // `darker` switches a light off; a kitchen never does.
@@ -885,7 +885,7 @@ fn kitchen_looks_never_take_a_shifts_door_texture_or_lighting() {
 #[test]
 fn kitchen_probe_renders_carry_every_class() {
     let dir = tempfile::tempdir().unwrap();
-    egossl::data::synth_kitchen::write_kitchen_probes(dir.path(), 30, 32, 0).unwrap();
+    egossl::synth::kitchen::write_kitchen_probes(dir.path(), 30, 32, 0).unwrap();
     for (folder, label, classes) in [("probe_kitchen_door", "door", 3), ("probe_kitchen_fixture", "fixture", 4)] {
         let set = egossl::probe::ProbeSet::from_object_renders(&dir.path().join(folder), 1.0, label).unwrap();
         assert_eq!(set.images.len(), 30);

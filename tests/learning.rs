@@ -11,7 +11,7 @@
 use std::path::Path;
 
 use egossl::config::Recipe;
-use egossl::data::synth::PROBE_OBJECTS;
+use egossl::synth::tabletop::PROBE_OBJECTS;
 use egossl::encoder::{Encoder, Pooling};
 use egossl::objectives::Network;
 use egossl::probe::{compare, ProbeRow, ProbeSet};
@@ -30,7 +30,7 @@ fn probe(trained: &Encoder, random: &Encoder, objects: &Path, label: &str) -> Ve
 #[test]
 fn demo_dino_beats_random_init_on_object_colour() {
     let dir = tempfile::tempdir().unwrap();
-    let manifest = egossl::data::demo_dataset(dir.path(), egossl::data::Scene::Tabletop).expect("demo dataset");
+    let manifest = egossl::synth::demo_dataset(dir.path(), egossl::synth::Scene::Tabletop).expect("demo dataset");
     let overrides = [format!("data.manifest={}", manifest.display()), format!("run.output_dir={}", dir.path().join("runs").display()), "run.device=cpu".to_owned()];
     let recipe = Recipe::load(Path::new("recipes/demo_dino.toml"), &overrides).expect("demo recipe");
     let summary = train(&recipe, &TrainOptions { resume: None, progress: false, ..Default::default() }).expect("training");

@@ -320,7 +320,7 @@ fn embed_streams_a_video_in_batches_and_rejects_a_non_positive_fps() {
     let _guard = serial();
     let dir = tempfile::tempdir().unwrap();
     // A real MP4: one of synth's raw videos.
-    let synth = egossl::data::synth::synthesize(&dir.path().join("raw"), &egossl::data::synth::SynthConfig { videos: 1, seconds: 2.0, fps: 10, width: 96, height: 64, seed: 4 }).unwrap();
+    let synth = egossl::synth::tabletop::synthesize(&dir.path().join("raw"), &egossl::synth::tabletop::SynthConfig { videos: 1, seconds: 2.0, fps: 10, width: 96, height: 64, seed: 4 }).unwrap();
     let video = synth.root.join("v2/full_scale").join(format!("{}.mp4", synth.video_uids[0]));
     let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let encoder = Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 0).unwrap();
@@ -356,10 +356,10 @@ fn an_export_carries_a_model_card_with_its_run_and_the_studys_numbers() {
     let protocol = Protocol { shifts: vec![Shift::None, Shift::Wood], ..Protocol::quick() };
     let results_file = dir.path().join("results.json");
     egossl::eval::report::save_results(&results_file, &protocol, &results).unwrap();
-    let missing = egossl::encoder::card::Evaluation::from_results(&results_file, "nope").err().expect("an absent row was accepted");
+    let missing = egossl::eval::report::card_evaluation(&results_file, "nope").err().expect("an absent row was accepted");
     assert!(format!("{missing:#}").contains("random_vit"), "{missing:#}");
 
-    let evaluation = egossl::encoder::card::Evaluation::from_results(&results_file, "run").unwrap();
+    let evaluation = egossl::eval::report::card_evaluation(&results_file, "run").unwrap();
     let folder = dir.path().join("demo_dino");
     encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, Some(&evaluation)).unwrap();
     let card = std::fs::read_to_string(folder.join("README.md")).unwrap();

@@ -3,7 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use egossl::config::{find_key_line, Recipe};
+use egossl::config::Recipe;
+use egossl::toml_lines::find_key_line;
 use egossl::objectives::ObjectiveConfig;
 
 fn write_manifest(dir: &Path) -> PathBuf {

@@ -231,7 +231,7 @@ fn the_shipped_studies_parse_and_the_demo_study_is_sized_to_answer() {
     let p = &demo.protocol;
     assert!(p.episodes >= 50 && p.shift_episodes >= 20 && p.shifts.len() == 8, "{p:?}");
     // Every pretrained objective, and the random-init row set against them, has at least 3 runs.
-    for enc in demo.spec.encoders.iter().filter(|e| e.recipe.is_some() || e.random_like.is_some()) {
+    for enc in demo.spec.encoders.iter().filter(|e| e.is_seeded_kind()) {
         assert!(enc.runs().len() >= 3, "{}: {} runs", enc.name, enc.runs().len());
     }
 }

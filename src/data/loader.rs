@@ -20,6 +20,35 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// A recipe's `[data]` section: what the loader reads and how (the recipe in
+/// `crate::config` composes it and checks its ranges).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// `clips` (a `prepare` manifest.jsonl) or `r3m_frames` (manifest.csv + JPEG folders).
+    #[serde(default = "data_defaults::format")]
+    pub format: DataFormat,
+    /// The manifest file.
+    pub manifest: PathBuf,
+    /// Items per optimiser step per process.
+    pub batch_size: usize,
+    #[serde(default = "data_defaults::workers")]
+    pub workers: usize,
+    /// Batches decoded ahead of the trainer (bounds memory).
+    #[serde(default = "data_defaults::prefetch")]
+    pub prefetch: usize,
+    /// FFmpeg codec threads per decoded clip.
+    #[serde(default = "data_defaults::decode_threads")]
+    pub decode_threads: usize,
+}
+
+mod data_defaults {
+    pub fn format() -> super::DataFormat { super::DataFormat::Clips }
+    pub fn workers() -> usize { 2 }
+    pub fn prefetch() -> usize { 4 }
+    pub fn decode_threads() -> usize { 1 }
+}
 use tch::{Kind, Tensor};
 
 use super::augment::{crop_resize, normalise_into, photometric, sample_crop, CropBox, CropSpec};

@@ -5,35 +5,19 @@
 //! with the Hugging Face hub's YAML header (`library_name: timm`), so the
 //! folder uploads to the hub as it is.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::{bail, Result};
 use serde_json::Value;
 
 use super::EncoderConfig;
-use crate::eval::report;
 
-/// The eval rows a card reports: the encoder's own row of Figure 2 and,
-/// for scale, the random-init rows of the same results file.
+/// The eval rows a card reports, as plain data (`eval::report::card_evaluation`
+/// draws them from a results file): the encoder's own row of Figure 2 and,
+/// for scale, the random-init rows of the same results, as a markdown table.
 pub struct Evaluation {
     pub results_file: PathBuf,
     pub row: String,
-    pub table: report::Table,
-}
-
-impl Evaluation {
-    /// The rows of `results.json` (a study's `eval/results.json` or
-    /// `egossl eval`'s) for `row`, with the random-init rows beside it.
-    pub fn from_results(results_file: &Path, row: &str) -> Result<Self> {
-        let (protocol, results) = report::load_results(results_file)?;
-        let figure2 = report::figure2(&results, &protocol.shifts);
-        if !figure2.iter().any(|(name, _)| name == row) {
-            let rows: Vec<&str> = figure2.iter().map(|(name, _)| name.as_str()).collect();
-            bail!("{} has no row `{row}` (rows: {}); name it with --row", results_file.display(), rows.join(", "));
-        }
-        let table = figure2.into_iter().filter(|(name, _)| name == row || (name.starts_with("random") && name != row)).collect();
-        Ok(Self { results_file: results_file.to_owned(), row: row.to_owned(), table })
-    }
+    pub table_markdown: String,
 }
 
 fn text(source: &std::collections::BTreeMap<String, Value>, key: &str) -> Option<String> {
@@ -77,7 +61,7 @@ fn evaluation_section(evaluation: Option<&Evaluation>) -> String {
          two rows differ only where their intervals (better: the report's paired comparisons) say so.\n\n{}",
         e.row,
         e.results_file.display(),
-        report::markdown_table(&e.table)
+        e.table_markdown
     )
 }
 

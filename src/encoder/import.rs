@@ -69,7 +69,7 @@ pub fn infer_model(weights: &BTreeMap<String, Tensor>) -> Result<ModelConfig> {
         let [_, tokens, _] = pos.size()[..] else { bail!("pos_embed has shape {:?}, expected [1, tokens, width]", pos.size()) };
         let grid = ((tokens - 1).max(0) as f64).sqrt().round() as i64;
         let model = ModelConfig { arch, patch_size, img_size: grid * patch_size, drop_path: 0.0 };
-        model.validate().map_err(|(field, message)| anyhow!("the inferred `{field}`: {message} (patch_embed.proj.weight {:?}, pos_embed {:?})", patch.size(), pos.size()))?;
+        model.validate().map_err(|e| anyhow!("the inferred `{}`: {} (patch_embed.proj.weight {:?}, pos_embed {:?})", e.field, e.message, patch.size(), pos.size()))?;
         return Ok(model);
     }
     if weights.contains_key("conv1.weight") {

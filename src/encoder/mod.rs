@@ -231,7 +231,7 @@ impl Encoder {
         let prefix = recipe.objective.recipe().encoder_prefix(network);
         let loaded = checkpoint::load(ckpt)?;
         let weights: BTreeMap<String, Tensor> =
-            loaded.weights.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
+            loaded.weights.iter().filter_map(|(k, v)| k.strip_prefix(prefix.as_str()).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
         let (vs, backbone) = Self::build(&recipe.model, device)?;
         crate::models::copy_named(vs.variables(), &weights).with_context(|| format!("{}: encoder `{prefix}`", ckpt.display()))?;
         let source = BTreeMap::from([
@@ -251,8 +251,8 @@ impl Encoder {
     pub fn from_folder(dir: &Path, device: Device, pooling: Option<Pooling>) -> Result<Self> {
         let text = std::fs::read_to_string(dir.join(CONFIG)).with_context(|| format!("cannot read {}", dir.join(CONFIG).display()))?;
         let mut config = EncoderConfig::from_json(&text).with_context(|| format!("{}", dir.join(CONFIG).display()))?;
-        if let Err((field, message)) = config.model.validate() {
-            bail!("{}: field `model.{field}`: {message}", dir.join(CONFIG).display());
+        if let Err(e) = config.model.validate() {
+            bail!("{}: field `model.{}`: {}", dir.join(CONFIG).display(), e.field, e.message);
         }
         let weights = read_weights(&dir.join(WEIGHTS))?;
         let (vs, backbone) = Self::build(&config.model, device)?;

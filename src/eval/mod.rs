@@ -40,48 +40,86 @@ pub fn row_names(sources: &[PathBuf]) -> Result<Vec<String>> {
     Ok(names)
 }
 
-/// The one eval path of `eval` and `demo`: encoders from `sources`, their
+/// One row source of an evaluation, as `egossl eval` and a study both
+/// describe what they evaluate.
+pub enum Row {
+    /// An encoder's weights (a run, checkpoint or encoder folder), as row `row`
+    /// (one pretraining run `pretrain_seed` of it when several are pooled),
+    /// with Figure 3's head-masked variants when `head_masking`.
+    Encoder { row: String, pretrain_seed: Option<u64>, path: PathBuf, network: crate::objectives::Network, head_masking: bool },
+    /// The architecture of the encoder at `like`, at random init `seed`.
+    RandomLike { row: String, pretrain_seed: Option<u64>, like: PathBuf, seed: i64 },
+    /// A fixed control (`state`, `blind`, `pixels`).
+    Control(bc::Control),
+    /// The `privileged` control: the encoder egossl trains in `dir` (trained
+    /// here when missing or trained under another configuration).
+    Privileged { dir: PathBuf },
+}
+
+/// The evaluated representations of `rows`, in their order, with every
+/// head-masked variant after them.
+pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device) -> Result<Vec<protocol::Entry>> {
+    use bc::Representation;
+    use crate::encoder::Encoder;
+    use crate::objectives::Network;
+    let mut entries = Vec::new();
+    let mut variants = Vec::new();
+    for row in rows {
+        match row {
+            Row::Encoder { row, pretrain_seed, path, network, head_masking } => {
+                entries.push(protocol::Entry { row: row.clone(), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(Encoder::load(path, device, *network, None)?) });
+                if *head_masking {
+                    let masked = attention::head_masking_variants(row, || Encoder::load(path, device, *network, None), p.image_size, kitchen::View::Left)?;
+                    // Pooled over pretraining runs, a row is "the door head", whichever head that is in each run.
+                    let name = |n: String| if pretrain_seed.is_some() { n.trim_end_matches(|c: char| c.is_ascii_digit()).to_owned() } else { n };
+                    variants.extend(masked.into_iter().map(|(n, e)| protocol::Entry { row: name(n), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(e) }));
+                }
+            }
+            Row::RandomLike { row, pretrain_seed, like, seed } => {
+                let random = Encoder::random_like(&Encoder::load(like, device, Network::Teacher, None)?, *seed)?;
+                entries.push(protocol::Entry { row: row.clone(), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(random) });
+            }
+            Row::Control(c) => entries.push(protocol::Entry::single(c.name(), Representation::Control(*c))),
+            Row::Privileged { dir } => {
+                privileged::train_if_missing(dir, p)?;
+                entries.push(protocol::Entry::single(bc::ControlName::Privileged.name(), Representation::Encoder(Encoder::load(dir, device, Network::Teacher, None)?)));
+            }
+        }
+    }
+    entries.extend(variants);
+    Ok(entries)
+}
+
+/// The grid on `entries` with demos cached under `demos` (per frame size)
+/// and cells under `out`, then `out/results.json`: what `egossl eval` and a
+/// study's eval stage both run.
+pub fn evaluate(entries: &[protocol::Entry], p: &protocol::Protocol, demos: &Path, out: &Path) -> Result<Vec<protocol::RunResult>> {
+    let results = protocol::run(entries, p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers(), true)?;
+    report::save_results(&out.join("results.json"), p, &results)?;
+    Ok(results)
+}
+
+/// `egossl eval` (and the demo's eval): encoders from `sources`, their
 /// head-masked variants, a random-init copy of the first, and the controls;
 /// then the grid, results.json and the report.
-pub fn command(sources: &[PathBuf], controls: &[bc::ControlName], p: &crate::eval::protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
-    use bc::Representation;
-    use kitchen::View;
+pub fn command(sources: &[PathBuf], controls: &[bc::ControlName], p: &protocol::Protocol, out: &Path, demos: &Path, random_baseline: bool, head_masking: bool) -> Result<()> {
     let p = p.clone().validated()?;
     if sources.is_empty() && controls.is_empty() {
         anyhow::bail!("give encoders to evaluate, or --controls");
     }
     let device = crate::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
     let names = row_names(sources)?;
-    let mut reps: Vec<protocol::Entry> = Vec::new();
-    for (s, name) in sources.iter().zip(&names) {
-        reps.push(protocol::Entry::single(name, Representation::Encoder(crate::encoder::Encoder::load(s, device, crate::objectives::Network::Teacher, None)?)));
+    let network = crate::objectives::Network::Teacher;
+    let mut rows: Vec<Row> = sources.iter().zip(&names).map(|(path, row)| Row::Encoder { row: row.clone(), pretrain_seed: None, path: path.clone(), network, head_masking }).collect();
+    if let (true, Some(first), Some(name)) = (random_baseline, sources.first(), names.first()) {
+        rows.push(Row::RandomLike { row: format!("{name}_random_init"), pretrain_seed: None, like: first.clone(), seed: 0 });
     }
-    if head_masking {
-        for (s, name) in sources.iter().zip(&names) {
-            let variants = attention::head_masking_variants(name, || crate::encoder::Encoder::load(s, device, crate::objectives::Network::Teacher, None), p.image_size, View::Left)?;
-            reps.extend(variants.into_iter().map(|(n, e)| protocol::Entry::single(n, Representation::Encoder(e))));
-        }
-    }
-    if random_baseline {
-        if let (Some(first), Some(name)) = (sources.first(), names.first()) {
-            let random = crate::encoder::Encoder::random_like(&crate::encoder::Encoder::load(first, device, crate::objectives::Network::Teacher, None)?, 0)?;
-            reps.push(protocol::Entry::single(format!("{name}_random_init"), Representation::Encoder(random)));
-        }
-    }
-    for c in controls {
-        let rep = match c.fixed() {
-            Some(fixed) => Representation::Control(fixed),
-            None => {
-                let dir = out.join("privileged");
-                privileged::train_if_missing(&dir, &p)?;
-                Representation::Encoder(crate::encoder::Encoder::load(&dir, device, crate::objectives::Network::Teacher, None)?)
-            }
-        };
-        reps.push(protocol::Entry::single(c.name(), rep));
-    }
+    rows.extend(controls.iter().map(|c| match c.fixed() {
+        Some(fixed) => Row::Control(fixed),
+        None => Row::Privileged { dir: out.join("privileged") },
+    }));
     let t = std::time::Instant::now();
-    let results = protocol::run(&reps, &p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers(), true)?;
-    report::save_results(&out.join("results.json"), &p, &results)?;
+    let results = evaluate(&entries(&rows, &p, device)?, &p, demos, out)?;
     let md = report::write(out, "Sliding door eval", &p, &results, Some(&crate::util::Provenance::of_this_process()))?;
     println!("{md}");
     rollouts::print_rate();

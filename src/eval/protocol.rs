@@ -24,6 +24,7 @@ use super::expert::{Demo, Episode};
 use super::kitchen::{Kitchen, View, HORIZON};
 use super::rollouts::{RolloutPool, Task};
 use super::shifts::Shift;
+use crate::util::FieldError;
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -135,9 +136,40 @@ impl Protocol {
         }
     }
 
+    /// The one way a protocol is customised, by a study's `[eval]` table and
+    /// by `egossl eval`'s flags and `--set`: `protocol` names the base (default
+    /// `quick`); every other key overrides that field of it, checked alone so
+    /// the error names it. An `eval_every` left at the base's value is capped at
+    /// `bc_steps` (a short run is evaluated at its end either way).
+    pub fn overlay(table: &toml::Table) -> Result<Self, FieldError> {
+        let name = match table.get("protocol") {
+            Some(toml::Value::String(n)) => n.as_str(),
+            Some(_) => return Err(FieldError::new("protocol", "must be a string: quick, r3m or seed_paper")),
+            None => "quick",
+        };
+        let base = Self::by_name(name).map_err(|e| FieldError::new("protocol", e))?;
+        let toml::Value::Table(base) = toml::Value::try_from(&base).expect("a protocol serialises") else { unreachable!("a struct is a table") };
+        let mut merged = base.clone();
+        for (key, value) in table.iter().filter(|(k, _)| *k != "protocol") {
+            if key == "name" || !base.contains_key(key) {
+                return Err(FieldError::new(key, format!("not a protocol field (fields: {})", base.keys().filter(|k| *k != "name").cloned().collect::<Vec<_>>().join(", "))));
+            }
+            let mut alone = base.clone();
+            alone.insert(key.clone(), value.clone());
+            toml::Value::Table(alone).try_into::<Self>().map_err(|e| FieldError::new(key, e.message()))?;
+            merged.insert(key.clone(), value.clone());
+        }
+        let mut p: Self = toml::Value::Table(merged).try_into().map_err(|e: toml::de::Error| FieldError::new("protocol", e.message()))?;
+        if !table.contains_key("eval_every") {
+            p.eval_every = p.eval_every.min(p.bc_steps).max(1);
+        }
+        p.validate()?;
+        Ok(p)
+    }
+
     /// Every range the grid relies on; the error names the field.
-    pub fn validate(&self) -> Result<(), (String, String)> {
-        let positive = |name: &str, v: usize, max: usize| if v == 0 || v > max { Err((name.to_owned(), format!("must be between 1 and {max} (got {v})"))) } else { Ok(()) };
+    pub fn validate(&self) -> Result<(), FieldError> {
+        let positive = |name: &str, v: usize, max: usize| if v == 0 || v > max { Err(FieldError::new(name, format!("must be between 1 and {max} (got {v})"))) } else { Ok(()) };
         positive("bc_steps", self.bc_steps, usize::MAX)?;
         positive("eval_every", self.eval_every, usize::MAX)?;
         positive("val_episodes", self.val_episodes, MAX_EPISODES)?;
@@ -147,37 +179,118 @@ impl Protocol {
         positive("image_size", self.image_size, MAX_IMAGE_SIZE)?;
         positive("rollout_lanes", self.rollout_lanes, MAX_LANES)?;
         if self.val_demos > MAX_EPISODES {
-            return Err(("val_demos".into(), format!("must be at most {MAX_EPISODES}")));
+            return Err(FieldError::new("val_demos", format!("must be at most {MAX_EPISODES}")));
         }
         if self.batch_size < 1 {
-            return Err(("batch_size".into(), format!("must be at least 1 (got {})", self.batch_size)));
+            return Err(FieldError::new("batch_size", format!("must be at least 1 (got {})", self.batch_size)));
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) || !(self.finetune_lr > 0.0 && self.finetune_lr.is_finite()) {
-            return Err(("lr".into(), "lr and finetune_lr must be positive and finite".into()));
+            return Err(FieldError::new("lr", "lr and finetune_lr must be positive and finite"));
         }
         let nonempty = [("seeds", self.seeds.is_empty()), ("demo_counts", self.demo_counts.is_empty()), ("views", self.views.is_empty()), ("shifts", self.shifts.is_empty())];
         if let Some((name, _)) = nonempty.iter().find(|c| c.1) {
-            return Err((name.to_string(), "must not be empty".into()));
+            return Err(FieldError::new(name, "must not be empty"));
         }
         if self.demo_counts.iter().any(|&d| d == 0 || d > MAX_EPISODES) {
-            return Err(("demo_counts".into(), format!("every demo count must be between 1 and {MAX_EPISODES}")));
+            return Err(FieldError::new("demo_counts", format!("every demo count must be between 1 and {MAX_EPISODES}")));
         }
         if let Some(s) = self.seeds.iter().find(|&&s| s >= MAX_POLICY_SEED) {
-            return Err(("seeds".into(), format!("policy seeds must be below {MAX_POLICY_SEED} (got {s})")));
+            return Err(FieldError::new("seeds", format!("policy seeds must be below {MAX_POLICY_SEED} (got {s})")));
         }
         if !self.shifts.contains(&Shift::None) {
-            return Err(("shifts".into(), "must include `none` (the unshifted test)".into()));
+            return Err(FieldError::new("shifts", "must include `none` (the unshifted test)"));
         }
         Ok(())
     }
 
     /// `validate` as an anyhow error naming the field.
     pub fn validated(self) -> Result<Self> {
-        match self.validate() {
-            Ok(()) => Ok(self),
-            Err((field, message)) => bail!("protocol field `{field}`: {message}"),
-        }
+        self.validate().map_err(|e| anyhow::anyhow!("protocol field `{}`: {}", e.field, e.message))?;
+        Ok(self)
     }
+}
+
+/// `egossl eval`'s protocol flags: a base, `--set` for any field, and the
+/// common fields as flags of their own; all go through `Protocol::overlay`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ProtocolArgs {
+    /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 50 test episodes + 20 per shift), r3m (R3M's grid:
+    /// 3 seeds x 5/10/25 demos x left/right) or seed_paper (Burns et al. 2024: 3 seeds x 10 demos x left/right); docs/EVAL.md.
+    #[arg(long, default_value = "quick")]
+    pub protocol: String,
+    /// Set any protocol field, as a study's `[eval]` table does: `--set rollout_lanes=4`,
+    /// `--set 'views=["left", "right"]'` (TOML values; repeatable; docs/EVAL.md).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    /// Override the protocol's BC steps / episodes (for short checks).
+    #[arg(long)]
+    pub bc_steps: Option<usize>,
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Test episodes per shift and per other view.
+    #[arg(long)]
+    pub shift_episodes: Option<usize>,
+    /// Validation episodes at each evaluation during BC training.
+    #[arg(long)]
+    pub val_episodes: Option<usize>,
+    #[arg(long, value_enum, num_args = 1..)]
+    pub shifts: Option<Vec<Shift>>,
+    /// Override the protocol's grid.
+    #[arg(long, num_args = 1..)]
+    pub seeds: Option<Vec<u64>>,
+    #[arg(long, num_args = 1..)]
+    pub demo_counts: Option<Vec<usize>>,
+    #[arg(long, value_enum, num_args = 1..)]
+    pub views: Option<Vec<View>>,
+    /// Viewpoint shift: also evaluate each policy on these other views.
+    #[arg(long, value_enum, num_args = 1..)]
+    pub viewpoint_views: Option<Vec<View>>,
+    #[arg(long)]
+    pub eval_every: Option<usize>,
+    /// Fine-tune the encoder end to end with the BC policy (Adam at --finetune-lr) instead of freezing it.
+    #[arg(long)]
+    pub finetune: bool,
+    #[arg(long)]
+    pub finetune_lr: Option<f64>,
+}
+
+impl ProtocolArgs {
+    /// The base protocol with `--set`, then the flags given, laid over it.
+    pub fn protocol(&self) -> Result<Protocol> {
+        fn value<T: serde::Serialize>(flag: &Option<T>) -> Option<toml::Value> {
+            flag.as_ref().map(|v| toml::Value::try_from(v).expect("a flag value serialises"))
+        }
+        let mut table = overrides(&self.set)?;
+        let flags = [
+            ("bc_steps", value(&self.bc_steps)),
+            ("eval_every", value(&self.eval_every)),
+            ("seeds", value(&self.seeds)),
+            ("demo_counts", value(&self.demo_counts)),
+            ("views", value(&self.views)),
+            ("viewpoint_views", value(&self.viewpoint_views)),
+            ("episodes", value(&self.episodes)),
+            ("shift_episodes", value(&self.shift_episodes)),
+            ("val_episodes", value(&self.val_episodes)),
+            ("shifts", value(&self.shifts)),
+            ("finetune_lr", value(&self.finetune_lr)),
+            ("finetune", value(&self.finetune.then_some(true))),
+        ];
+        // A flag left out leaves the base's (or --set's) value.
+        table.extend(flags.into_iter().filter_map(|(key, v)| v.map(|v| (key.to_owned(), v))));
+        table.insert("protocol".into(), toml::Value::String(self.protocol.clone()));
+        Protocol::overlay(&table).map_err(|e| anyhow::anyhow!("--protocol / --set: protocol field `{}`: {}", e.field, e.message))
+    }
+}
+
+/// `KEY=VALUE` overrides (TOML values) as a table for `Protocol::overlay`.
+pub fn overrides(set: &[String]) -> Result<toml::Table> {
+    let mut table = toml::Table::new();
+    for item in set {
+        let Some((key, value)) = item.split_once('=') else { bail!("--set `{item}`: give KEY=VALUE") };
+        let parsed: toml::Table = toml::from_str(&format!("v = {}", value.trim())).map_err(|e| anyhow::anyhow!("--set `{item}`: `{}` is not a TOML value ({})", value.trim(), e.message()))?;
+        table.insert(key.trim().to_owned(), parsed["v"].clone());
+    }
+    Ok(table)
 }
 
 /// One test episode at the chosen checkpoint.
@@ -516,4 +629,27 @@ fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[Entry], p: &Protocol, dem
     }
     bar.finish();
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{overrides, Protocol};
+    use crate::eval::kitchen::View;
+
+    #[test]
+    fn one_overlay_sets_any_field_and_names_the_bad_one() {
+        let mut table = overrides(&["rollout_lanes=4".into(), "views=[\"left\", \"right\"]".into(), "bc_steps = 100".into()]).unwrap();
+        table.insert("protocol".into(), toml::Value::String("r3m".into()));
+        let p = Protocol::overlay(&table).unwrap();
+        assert_eq!((p.rollout_lanes, p.views.as_slice(), p.bc_steps, p.name.as_str()), (4, [View::Left, View::Right].as_slice(), 100, "r3m"));
+        // The base's eval_every (1000) is capped at the shorter run's length.
+        assert_eq!(p.eval_every, 100);
+        let bad_key = Protocol::overlay(&overrides(&["bc_stepz=3".into()]).unwrap()).unwrap_err();
+        assert_eq!(bad_key.field, "bc_stepz");
+        let bad_value = Protocol::overlay(&overrides(&["episodes=\"four\"".into()]).unwrap()).unwrap_err();
+        assert_eq!(bad_value.field, "episodes");
+        let out_of_range = Protocol::overlay(&overrides(&["rollout_lanes=0".into()]).unwrap()).unwrap_err();
+        assert_eq!(out_of_range.field, "rollout_lanes");
+        assert!(overrides(&["no_equals_sign".into()]).is_err());
+    }
 }

@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 
 use super::kitchen::View;
 use super::protocol::{Protocol, RunResult};
@@ -487,4 +487,18 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
     md.push_str(&format!("\n## Checkpoint selection\n\n{}", selection_table(results)));
     crate::util::write_atomic(&dir.join("report.md"), md.as_bytes())?;
     Ok(md)
+}
+
+/// What an encoder folder's model card reports from `results.json` (a
+/// study's `eval/results.json` or `egossl eval`'s): `row` of Figure 2 with the
+/// random-init rows beside it.
+pub fn card_evaluation(results_file: &Path, row: &str) -> Result<crate::encoder::card::Evaluation> {
+    let (protocol, results) = load_results(results_file)?;
+    let figure2 = figure2(&results, &protocol.shifts);
+    if !figure2.iter().any(|(name, _)| name == row) {
+        let rows: Vec<&str> = figure2.iter().map(|(name, _)| name.as_str()).collect();
+        bail!("{} has no row `{row}` (rows: {}); name it with --row", results_file.display(), rows.join(", "));
+    }
+    let table: Table = figure2.into_iter().filter(|(name, _)| name == row || (name.starts_with("random") && name != row)).collect();
+    Ok(crate::encoder::card::Evaluation { results_file: results_file.to_owned(), row: row.to_owned(), table_markdown: markdown_table(&table) })
 }

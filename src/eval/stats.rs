@@ -262,3 +262,18 @@ pub fn paired_bootstrap(a: &Nested, b: &Nested, resamples: usize) -> Option<Pair
     let starts = shared.values().map(|t| t.len()).max().unwrap_or(0);
     Some(Paired { diff, lo, hi, starts, seeds: shared.len(), runs: (runs_a.len(), runs_b.len()) })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::wilson;
+
+    #[test]
+    fn wilson_matches_published_intervals() {
+        // Wilson 95% intervals from the closed form, as statsmodels' proportion_confint(method="wilson") gives them.
+        let close = |(lo, hi): (f64, f64), (a, b): (f64, f64)| (lo - a).abs() < 5e-5 && (hi - b).abs() < 5e-5;
+        assert!(close(wilson(19, 20), (0.763_88, 0.991_11)), "{:?}", wilson(19, 20));
+        assert!(close(wilson(0, 10), (0.0, 0.277_53)), "{:?}", wilson(0, 10));
+        assert!(close(wilson(5, 10), (0.236_59, 0.763_41)), "{:?}", wilson(5, 10));
+        assert_eq!(wilson(0, 0), (0.0, 1.0));
+    }
+}

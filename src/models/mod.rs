@@ -125,9 +125,9 @@ pub struct ModelConfig {
 pub const MAX_IMG_SIZE: i64 = 4096;
 
 impl ModelConfig {
-    /// Every range the model code relies on, for recipes, encoder `config.json` and imports alike: (field, message).
-    pub fn validate(&self) -> Result<(), (String, String)> {
-        let fail = |field: &str, message: String| Err((field.to_owned(), message));
+    /// Every range the model code relies on, for recipes, encoder `config.json` and imports alike: the field and why.
+    pub fn validate(&self) -> Result<(), crate::util::FieldError> {
+        let fail = |field: &str, message: String| Err(crate::util::FieldError::new(field, message));
         if ![8, 16].contains(&self.patch_size) {
             return fail("patch_size", format!("allowed: 8, 16 (got {})", self.patch_size));
         }

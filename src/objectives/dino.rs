@@ -23,6 +23,12 @@ use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::heads::DinoHead;
 use crate::models::{Backbone, ModelConfig};
 
+/// The checkpoint prefixes of DINO's two stores and the path of the backbone
+/// in each: the store layout and `encoder_prefix` both read them.
+const STUDENT: &str = "student";
+const TEACHER: &str = "teacher";
+const BACKBONE: &str = "backbone";
+
 /// DINO hyperparameters; defaults are the paper's (docs/OBJECTIVES.md).
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -103,7 +109,7 @@ pub fn sample_spec(cfg: &DinoConfig) -> SampleSpec {
 }
 
 impl ObjectiveRecipe for DinoConfig {
-    fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), (String, String)> {
+    fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), crate::util::FieldError> {
         let d = self;
         let unit_range = |r: [f32; 2]| 0.0 < r[0] && r[0] <= r[1] && r[1] <= 1.0;
         require(d.out_dim >= 2, "objective.out_dim", "must be at least 2")?;
@@ -130,10 +136,10 @@ impl ObjectiveRecipe for DinoConfig {
         sample_spec(self)
     }
 
-    fn encoder_prefix(&self, network: Network) -> &'static str {
+    fn encoder_prefix(&self, network: Network) -> String {
         match network {
-            Network::Teacher => "teacher.backbone.",
-            Network::Student => "student.backbone.",
+            Network::Teacher => format!("{TEACHER}.{BACKBONE}."),
+            Network::Student => format!("{STUDENT}.{BACKBONE}."),
         }
     }
 
@@ -221,7 +227,7 @@ impl Dino {
             let root = vs.root();
             let mut model = model.clone();
             model.drop_path = drop_path;
-            let backbone = Backbone::new(&(&root / "backbone"), &model)?;
+            let backbone = Backbone::new(&(&root / BACKBONE), &model)?;
             let head = DinoHead::new(&(&root / "head"), backbone.embed_dim(), cfg.hidden_dim, cfg.bottleneck_dim, cfg.out_dim, cfg.norm_last_layer);
             Ok(Branch { backbone, head })
         };
@@ -276,16 +282,12 @@ impl Dino {
 }
 
 impl Objective for Dino {
-    fn name(&self) -> &'static str {
-        "dino"
-    }
-
     fn trainable(&self) -> &VarStore {
         &self.student_vs
     }
 
     fn stores(&self) -> Vec<(&'static str, &VarStore)> {
-        vec![("student", &self.student_vs), ("teacher", &self.teacher_vs)]
+        vec![(STUDENT, &self.student_vs), (TEACHER, &self.teacher_vs)]
     }
 
     fn loss(&mut self, batch: &Batch, ctx: &StepContext) -> Result<Losses> {
@@ -350,5 +352,21 @@ impl Objective for Dino {
         let c = state.get("dino.center").ok_or_else(|| anyhow::anyhow!("checkpoint has no dino.center"))?;
         self.center = c.to_device(self.student_vs.device());
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{teacher_temp, DinoConfig};
+
+    #[test]
+    fn the_teacher_temperature_warms_up_linearly_then_holds() {
+        // DINO's defaults: 0.04 -> 0.07 over 30 epochs.
+        let cfg = DinoConfig { warmup_teacher_temp: 0.04, teacher_temp: 0.07, warmup_teacher_temp_epochs: 30, ..DinoConfig::default() };
+        for (epoch, want) in [(0, 0.04), (15, 0.055), (29, 0.069), (30, 0.07), (100, 0.07)] {
+            assert!((teacher_temp(&cfg, epoch) - want).abs() < 1e-12, "epoch {epoch}: {}", teacher_temp(&cfg, epoch));
+        }
+        let none = DinoConfig { warmup_teacher_temp_epochs: 0, teacher_temp: 0.02, ..DinoConfig::default() };
+        assert_eq!(teacher_temp(&none, 0), 0.02);
     }
 }

@@ -29,6 +29,10 @@ use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::vit::{layer_norm, sincos_2d, Block};
 use crate::models::{Backbone, ModelConfig, VisionTransformer};
 
+/// The checkpoint prefix of MAE's store and the path of its encoder in it.
+const STORE: &str = "mae";
+const ENCODER: &str = "encoder";
+
 /// MAE hyperparameters; defaults are the paper's (docs/OBJECTIVES.md).
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -57,7 +61,7 @@ pub fn sample_spec(size: u32) -> SampleSpec {
 }
 
 impl ObjectiveRecipe for MaeConfig {
-    fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), (String, String)> {
+    fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), crate::util::FieldError> {
         let m = self;
         require(model.arch.is_vit(), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;
         let patches = (model.img_size / model.patch_size).pow(2);
@@ -73,8 +77,8 @@ impl ObjectiveRecipe for MaeConfig {
     }
 
     /// The encoder, whichever network is asked for (MAE has one).
-    fn encoder_prefix(&self, _network: Network) -> &'static str {
-        "mae.encoder."
+    fn encoder_prefix(&self, _network: Network) -> String {
+        format!("{STORE}.{ENCODER}.")
     }
 
     fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>> {
@@ -201,7 +205,7 @@ impl Mae {
         let cfg = cfg.clone();
         let vs = VarStore::new(device);
         let root = vs.root();
-        let mut encoder = Backbone::new(&(&root / "encoder"), model)?;
+        let mut encoder = Backbone::new(&(&root / ENCODER), model)?;
         let Backbone::Vit(vit) = &mut encoder else { bail!("MAE needs a ViT backbone, got {}", model.arch) };
         vit.use_fixed_sincos_position_embedding();
         let (dim, grid, patch) = (vit.cfg.embed_dim, vit.cfg.grid(), vit.cfg.patch_size);
@@ -274,16 +278,12 @@ impl Mae {
 }
 
 impl Objective for Mae {
-    fn name(&self) -> &'static str {
-        "mae"
-    }
-
     fn trainable(&self) -> &VarStore {
         &self.vs
     }
 
     fn stores(&self) -> Vec<(&'static str, &VarStore)> {
-        vec![("mae", &self.vs)]
+        vec![(STORE, &self.vs)]
     }
 
     fn loss(&mut self, batch: &Batch, _ctx: &StepContext) -> Result<Losses> {

@@ -76,7 +76,6 @@ impl Reduce for NoReduce {
 }
 
 pub trait Objective {
-    fn name(&self) -> &'static str;
     /// The parameters the optimiser trains.
     fn trainable(&self) -> &VarStore;
     /// Every store to checkpoint, by prefix (e.g. "student", "teacher").
@@ -115,11 +114,12 @@ pub enum Network {
 /// implements it on its config, beside the `Objective` it builds.
 pub trait ObjectiveRecipe {
     /// Range checks on the section, given the model and the batch size: (field path, e.g. `objective.alpha`, message).
-    fn validate(&self, model: &ModelConfig, batch_size: usize) -> Result<(), (String, String)>;
+    fn validate(&self, model: &ModelConfig, batch_size: usize) -> Result<(), crate::util::FieldError>;
     /// What the loader must produce, at the model's input size.
     fn sample_spec(&self, model: &ModelConfig) -> SampleSpec;
-    /// Where `network`'s encoder sits in a checkpoint's weights (e.g. "teacher.backbone.").
-    fn encoder_prefix(&self, network: Network) -> &'static str;
+    /// Where `network`'s encoder sits in a checkpoint's weights (e.g. "teacher.backbone."):
+    /// the store's prefix and the encoder's path in it, from the constants its builder uses.
+    fn encoder_prefix(&self, network: Network) -> String;
     /// The objective and its networks for `model`, on `device`.
     fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>>;
 }
@@ -173,11 +173,11 @@ impl ObjectiveConfig {
     }
 }
 
-/// Ok when `ok`, else (field, message): what `ObjectiveRecipe::validate` returns.
-pub fn require(ok: bool, field: &str, message: impl Into<String>) -> Result<(), (String, String)> {
+/// Ok when `ok`, else the field and its message: what `ObjectiveRecipe::validate` returns.
+pub fn require(ok: bool, field: &str, message: impl Into<String>) -> Result<(), crate::util::FieldError> {
     if ok {
         Ok(())
     } else {
-        Err((field.to_owned(), message.into()))
+        Err(crate::util::FieldError::new(field, message.into()))
     }
 }

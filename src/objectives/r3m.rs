@@ -38,6 +38,10 @@ use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::text::{self, SentenceEncoder};
 use crate::models::{Backbone, ModelConfig};
 
+/// The checkpoint prefix of R3M's store and the path of its encoder in it.
+const STORE: &str = "r3m";
+const ENCODER: &str = "encoder";
+
 const EPS: f64 = 1e-8;
 
 /// R3M hyperparameters; defaults are the paper's (docs/OBJECTIVES.md).
@@ -89,7 +93,7 @@ pub fn sample_spec(cfg: &R3mConfig, size: u32) -> SampleSpec {
 }
 
 impl ObjectiveRecipe for R3mConfig {
-    fn validate(&self, _model: &ModelConfig, batch_size: usize) -> Result<(), (String, String)> {
+    fn validate(&self, _model: &ModelConfig, batch_size: usize) -> Result<(), crate::util::FieldError> {
         let r = self;
         for (w, field) in [(r.tcn_weight, "objective.tcn_weight"), (r.lang_weight, "objective.lang_weight"), (r.l1_weight, "objective.l1_weight"), (r.l2_weight, "objective.l2_weight")] {
             require(w >= 0.0 && w.is_finite(), field, "must be >= 0 (0 switches the term off)")?;
@@ -106,8 +110,8 @@ impl ObjectiveRecipe for R3mConfig {
     }
 
     /// The encoder, whichever network is asked for (R3M has one).
-    fn encoder_prefix(&self, _network: Network) -> &'static str {
-        "r3m.encoder."
+    fn encoder_prefix(&self, _network: Network) -> String {
+        format!("{STORE}.{ENCODER}.")
     }
 
     fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>> {
@@ -209,7 +213,7 @@ impl R3m {
         let cfg = cfg.clone();
         let vs = VarStore::new(device);
         let root = vs.root();
-        let encoder = Backbone::new(&(&root / "encoder"), model)?;
+        let encoder = Backbone::new(&(&root / ENCODER), model)?;
         let sentences = if cfg.lang_weight > 0.0 {
             Some(SentenceEncoder::load(&text::locate(cfg.sentence_encoder.as_deref())?, cfg.max_tokens, device)?)
         } else {
@@ -229,16 +233,12 @@ impl R3m {
 }
 
 impl Objective for R3m {
-    fn name(&self) -> &'static str {
-        "r3m"
-    }
-
     fn trainable(&self) -> &VarStore {
         &self.vs
     }
 
     fn stores(&self) -> Vec<(&'static str, &VarStore)> {
-        vec![("r3m", &self.vs)]
+        vec![(STORE, &self.vs)]
     }
 
     fn loss(&mut self, batch: &Batch, _ctx: &StepContext) -> Result<Losses> {

@@ -17,6 +17,10 @@ use crate::data::augment::CropSpec;
 use crate::data::loader::{Batch, FrameDraw, SampleSpec};
 use crate::models::{Backbone, ModelConfig};
 
+/// The checkpoint prefix of the toy's store and the path of its encoder in it.
+const STORE: &str = "toy";
+const ENCODER: &str = "encoder";
+
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ToyConfig {
@@ -31,7 +35,7 @@ impl Default for ToyConfig {
 }
 
 impl ObjectiveRecipe for ToyConfig {
-    fn validate(&self, _model: &ModelConfig, _batch_size: usize) -> Result<(), (String, String)> {
+    fn validate(&self, _model: &ModelConfig, _batch_size: usize) -> Result<(), crate::util::FieldError> {
         require(self.min_scale > 0.0 && self.min_scale <= 1.0, "objective.min_scale", "must be in (0, 1]")
     }
 
@@ -40,13 +44,13 @@ impl ObjectiveRecipe for ToyConfig {
         SampleSpec { frames: FrameDraw::Single, crops: vec![crop], shared_crop: false, caption: false }
     }
 
-    fn encoder_prefix(&self, _network: Network) -> &'static str {
-        "toy.encoder."
+    fn encoder_prefix(&self, _network: Network) -> String {
+        format!("{STORE}.{ENCODER}.")
     }
 
     fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>> {
         let vs = VarStore::new(device);
-        let encoder = Backbone::new(&(vs.root() / "encoder"), model)?;
+        let encoder = Backbone::new(&(vs.root() / ENCODER), model)?;
         let head = nn::linear(vs.root() / "head", encoder.embed_dim(), 3, Default::default());
         Ok(Box::new(Toy { vs, encoder, head }))
     }
@@ -59,16 +63,12 @@ pub struct Toy {
 }
 
 impl Objective for Toy {
-    fn name(&self) -> &'static str {
-        "toy"
-    }
-
     fn trainable(&self) -> &VarStore {
         &self.vs
     }
 
     fn stores(&self) -> Vec<(&'static str, &VarStore)> {
-        vec![("toy", &self.vs)]
+        vec![(STORE, &self.vs)]
     }
 
     fn loss(&mut self, batch: &Batch, _ctx: &StepContext) -> Result<Losses> {
@@ -102,7 +102,7 @@ mod tests {
     #[test]
     fn a_test_only_objective_parses_trains_checkpoints_and_exports_through_the_shared_code() {
         let dir = tempfile::tempdir().unwrap();
-        crate::data::synth::synthesize(&dir.path().join("raw"), &crate::data::synth::SynthConfig { videos: 2, seconds: 4.0, fps: 10, width: 96, height: 72, seed: 1 }).unwrap();
+        crate::synth::tabletop::synthesize(&dir.path().join("raw"), &crate::synth::tabletop::SynthConfig { videos: 2, seconds: 4.0, fps: 10, width: 96, height: 72, seed: 1 }).unwrap();
         let mut opts = crate::data::prepare::PrepareOptions::new(&dir.path().join("raw"), &dir.path().join("clips"));
         opts.short_side = 48;
         crate::data::prepare::prepare(&opts).unwrap();

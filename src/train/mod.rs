@@ -362,7 +362,7 @@ impl<'a> Trainer<'a> {
             step: self.step,
             loss: self.last_loss,
             samples_seen: self.samples_seen,
-            objective: self.parts.objective.name().to_owned(),
+            objective: self.recipe.objective.name().to_owned(),
             run_name: self.recipe.run.name.clone(),
             files: Default::default(),
         };

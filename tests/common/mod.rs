@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use egossl::data::prepare::{prepare, PrepareOptions, PrepareSummary, MANIFEST};
-use egossl::data::synth::{synthesize, SynthConfig, SynthOutput};
+use egossl::synth::tabletop::{synthesize, SynthConfig, SynthOutput};
 
 pub fn tiny_synth() -> SynthConfig {
     SynthConfig { videos: 2, seconds: 9.0, fps: 10, width: 160, height: 120, seed: 7 }

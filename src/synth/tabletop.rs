@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::video::VideoWriter;
+use crate::data::video::VideoWriter;
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct SynthConfig {

@@ -42,8 +42,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::synth::{narration_passes, uid, video_meta, write_annotations, SynthConfig, SynthOutput};
-use super::video::VideoWriter;
+use super::tabletop::{narration_passes, uid, video_meta, write_annotations, SynthConfig, SynthOutput};
+use crate::data::video::VideoWriter;
 use crate::eval::expert::ik_step;
 use crate::eval::kitchen::{scene_xml, Kitchen, DESK_RANGE_M, START_QPOS};
 use crate::eval::shifts::unit;

@@ -316,11 +316,11 @@ pub const MAX_PREFETCH: usize = 1024;
 /// The device a run asks for, checked against what libtorch sees: asking for
 /// a GPU that is not there is an error here, not a panic inside tch.
 pub fn probe_device(spec: &str) -> anyhow::Result<tch::Device> {
-    let device = parse_device(spec).ok_or_else(|| anyhow::anyhow!("run.device `{spec}`: allowed: cpu, cuda, cuda:N, auto"))?;
+    let device = parse_device(spec).ok_or_else(|| anyhow::anyhow!("device `{spec}`: allowed: cpu, cuda, cuda:N, auto"))?;
     if let tch::Device::Cuda(i) = device {
         let visible = if tch::Cuda::is_available() { tch::Cuda::device_count() as usize } else { 0 };
         if i >= visible {
-            anyhow::bail!("run.device = `{spec}`: CUDA device {i} requested, but libtorch sees {visible} CUDA device(s)");
+            anyhow::bail!("device `{spec}`: CUDA device {i} requested, but libtorch sees {visible} CUDA device(s)");
         }
     }
     Ok(device)

@@ -35,9 +35,9 @@ enum Command {
         scene: egossl::synth::Scene,
         #[arg(long, default_value_t = 6)]
         videos: usize,
-        #[arg(long, default_value_t = 24.0)]
+        #[arg(long, default_value_t = 24.0, value_parser = synth_seconds)]
         seconds: f32,
-        #[arg(long, default_value_t = 15)]
+        #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..=120))]
         fps: u32,
         /// Frame width (default 384 tabletop, 256 kitchen).
         #[arg(long)]
@@ -62,9 +62,9 @@ enum Command {
         /// Video folder relative to --raw.
         #[arg(long, default_value = "v2/full_scale")]
         video_subdir: PathBuf,
-        #[arg(long, default_value_t = 256)]
+        #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=4096))]
         short_side: u32,
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=120))]
         fps: u32,
         #[arg(long, default_value_t = 1.0)]
         min_clip_sec: f64,
@@ -118,7 +118,7 @@ enum Command {
         #[arg(long, conflicts_with = "manifest")]
         objects: Option<PathBuf>,
         /// With --objects: keep the central 1/ZOOM of each render, so the object fills more of the frame.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = zoom)]
         zoom: f32,
         /// Probe on one frame per clip of these prepared synthetic clips (default: the run recipe's data.manifest).
         #[arg(long)]
@@ -155,6 +155,9 @@ enum Command {
         /// The row of --results that is this encoder (default: the run's name).
         #[arg(long, requires = "results")]
         row: Option<String>,
+        /// Replace an existing encoder folder (without it, an existing --out is an error).
+        #[arg(long)]
+        overwrite: bool,
     },
     /// Convert a public checkpoint (converted to safetensors, see docs/EXPORT.md) into an encoder folder.
     Import {
@@ -166,6 +169,9 @@ enum Command {
         /// Encoder folder to write.
         #[arg(long)]
         out: PathBuf,
+        /// Replace an existing encoder folder (without it, an existing --out is an error).
+        #[arg(long)]
+        overwrite: bool,
     },
     /// Embeddings of images or video frames from a run, checkpoint or encoder folder.
     Embed {
@@ -177,7 +183,7 @@ enum Command {
         /// Frames of this video, sampled at --fps.
         #[arg(long)]
         video: Option<PathBuf>,
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = frames_per_second)]
         fps: f64,
         /// Output .safetensors (embeddings [N, D], metadata names).
         #[arg(long)]
@@ -242,7 +248,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Show only the patches holding this fraction of each head's mass (DINO shows 0.6).
-        #[arg(long)]
+        #[arg(long, value_parser = attention_threshold)]
         threshold: Option<f64>,
         #[arg(long)]
         out: PathBuf,
@@ -370,7 +376,7 @@ enum BenchCommand {
         #[arg(long = "set")]
         set: Vec<String>,
         /// Timed steps.
-        #[arg(long, default_value_t = 5)]
+        #[arg(long, default_value_t = 5, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
         steps: usize,
         /// Untimed steps first.
         #[arg(long, default_value_t = 2)]
@@ -486,20 +492,20 @@ fn main() -> Result<()> {
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
         }
-        Command::Export { run, out, format, network, pooling, results, row } => {
+        Command::Export { run, out, format, network, pooling, results, row, overwrite } => {
             let ExportFormat::Timm = format;
             let row = row.unwrap_or_else(|| egossl::train::checkpoint::run_of(&run, &[]).map(|(_, recipe)| recipe.run.name).unwrap_or_default());
             let evaluation = results.map(|file| egossl::eval::report::card_evaluation(&file, &row)).transpose()?;
-            let cfg = egossl::encoder::export(&run, &out, network, pooling, evaluation.as_ref())?;
+            let cfg = egossl::encoder::export(&run, &out, network, pooling, evaluation.as_ref(), overwrite)?;
             println!("wrote {} (timm `{}`, {:?} embedding of {} dims, model card README.md); load it in PyTorch with:", out.display(), cfg.timm_architecture(), cfg.pooling, cfg.embed_dim);
             cfg.pytorch_snippet(&out).iter().for_each(|l| println!("    {l}"));
         }
-        Command::Import { layout, file, out } => {
-            let cfg = egossl::encoder::import::import(layout, &file, &out)?;
+        Command::Import { layout, file, out, overwrite } => {
+            let cfg = egossl::encoder::import::import(layout, &file, &out, overwrite)?;
             println!("wrote {} ({}, {} dims) from {}", out.display(), cfg.model.arch, cfg.embed_dim, file.display());
         }
         Command::Embed { source, images, video, fps, out, pooling, network, batch_size, device } => {
-            let device = egossl::config::parse_device(&device).with_context(|| format!("--device `{device}`"))?;
+            let device = egossl::config::probe_device(&device).context("--device")?;
             let encoder = egossl::encoder::Encoder::load(&source, device, network, pooling)?;
             let input = match (images, video) {
                 (Some(dir), _) => egossl::encoder::embed::EmbedInput::Images(dir),
@@ -523,6 +529,32 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A finite number in [lo, hi] (above lo when `open_lo`): flags are bounded before anything allocates.
+fn finite_in(text: &str, lo: f64, hi: f64, open_lo: bool) -> Result<f64, String> {
+    let v: f64 = text.trim().parse().map_err(|_| format!("`{text}` is not a number"))?;
+    let low_ok = if open_lo { v > lo } else { v >= lo };
+    if !v.is_finite() || !low_ok || v > hi {
+        return Err(format!("{text}: give a finite number {} {lo} and at most {hi}", if open_lo { "above" } else { "of at least" }));
+    }
+    Ok(v)
+}
+
+fn synth_seconds(text: &str) -> Result<f32, String> {
+    finite_in(text, 0.0, 3600.0, true).map(|v| v as f32)
+}
+
+fn zoom(text: &str) -> Result<f32, String> {
+    finite_in(text, 1.0, 16.0, false).map(|v| v as f32)
+}
+
+fn frames_per_second(text: &str) -> Result<f64, String> {
+    finite_in(text, 0.0, 240.0, true)
+}
+
+fn attention_threshold(text: &str) -> Result<f64, String> {
+    finite_in(text, 0.0, 1.0, true)
 }
 
 fn indent(text: &str) -> String {

@@ -377,7 +377,7 @@ impl Study {
             println!("[study] {}: {} not found, skipping this optional encoder", enc.name, file.display());
             return Ok(());
         }
-        let cfg = crate::encoder::import::import(layout, file, &out)?;
+        let cfg = crate::encoder::import::import(layout, file, &out, true)?;
         println!("[study] {}: imported {} ({}) -> {}", enc.name, file.display(), cfg.model.arch, out.display());
         Ok(())
     }
@@ -453,7 +453,7 @@ impl Study {
     }
 
     fn eval(&self) -> Result<()> {
-        let device = crate::config::parse_device(&self.spec.study.device).with_context(|| format!("study.device `{}`", self.spec.study.device))?;
+        let device = crate::config::probe_device(&self.spec.study.device).context("study.device")?;
         let p = &self.protocol;
         let encoders = crate::eval::entries(&self.rows()?, p, device)?;
         println!("[study] eval: {} encoders, protocol `{}` -> {}", encoders.len(), p.name, self.eval_dir().display());

@@ -58,6 +58,40 @@ pub fn replace_dir(tmp: &Path, dest: &Path, aside: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The file in a folder that says who writes it.
+pub const LOCK_FILE: &str = ".egossl.lock";
+
+/// One writer per folder: an advisory lock on `DIR/.egossl.lock` held for as
+/// long as this value lives. The OS releases it when the process dies, so a
+/// requeued job never waits on a dead predecessor; while it lives, a second
+/// process fails at once with the holder's host, pid and start time.
+pub struct FolderLock {
+    _file: std::fs::File,
+}
+
+impl FolderLock {
+    /// Locks `dir` (which must exist) for `what` ("run", "study").
+    pub fn acquire(dir: &Path, what: &str) -> Result<Self> {
+        let path = dir.join(LOCK_FILE);
+        let mut file = std::fs::OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let holder = std::fs::read_to_string(&path).unwrap_or_default();
+                let holder = if holder.trim().is_empty() { "a process that has not written its name yet".to_owned() } else { holder.trim().to_owned() };
+                anyhow::bail!("{what} {}: another process owns it ({holder}); wait for it to end or stop it — a second writer would interleave its checkpoints and log", dir.display());
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(e).with_context(|| format!("cannot lock {}", path.display())),
+        }
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_owned()).unwrap_or_else(|_| "unknown host".into());
+        let holder = format!("host {host}, pid {}, since {}", std::process::id(), chrono::Utc::now().format("%Y-%m-%d %H:%M:%S UTC"));
+        file.set_len(0)?;
+        file.write_all(holder.as_bytes())?;
+        file.sync_all()?;
+        Ok(Self { _file: file })
+    }
+}
+
 /// Crash-test hook: `EGOSSL_FAULT=<point>` aborts the process at that point (as SIGKILL would).
 pub fn fault_point(point: &str) {
     if std::env::var("EGOSSL_FAULT").is_ok_and(|v| v == point) {

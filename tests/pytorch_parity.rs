@@ -213,7 +213,7 @@ fn exported_vit_loads_in_timm_from_local_dir_with_the_same_embeddings() {
     let mut ours = BTreeMap::new();
     for (network, pooling, name) in [(Network::Teacher, Pooling::Cls, "teacher"), (Network::Student, Pooling::Cls, "student"), (Network::Teacher, Pooling::Mean, "mean")] {
         let folder = dir.path().join(name);
-        let cfg = encoder::export(&run, &folder, network, pooling, None).unwrap();
+        let cfg = encoder::export(&run, &folder, network, pooling, None, false).unwrap();
         assert_eq!((cfg.timm_architecture().as_str(), cfg.embed_dim), ("vit_tiny_patch16_224", 192));
         let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
         let from_run = Encoder::load(&run, tch::Device::Cpu, network, Some(pooling)).unwrap().embed(&x);
@@ -234,7 +234,7 @@ fn exported_resnet_loads_in_timm_from_local_dir_with_the_same_embeddings() {
     let r3m = "[objective]\nkind = \"r3m\"\nlang_weight = 0.0\nnegatives = 1";
     let run = fake_run(dir.path(), r3m, "arch = \"resnet18\"\nimg_size = 64");
     let folder = dir.path().join("export");
-    let cfg = encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, None).unwrap();
+    let cfg = encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, None, false).unwrap();
     assert_eq!((cfg.timm_architecture().as_str(), cfg.embed_dim), ("resnet18", 512));
     let x = images(64);
     let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
@@ -268,7 +268,7 @@ fn public_checkpoints_import_with_their_pytorch_embeddings() {
         let file = dir.path().join(format!("{name}.safetensors"));
         convert_pth(&dir.path().join(format!("{name}.pth")), &file);
         let folder = dir.path().join(format!("{name}_encoder"));
-        let cfg = import::import(layout, &file, &folder).unwrap();
+        let cfg = import::import(layout, &file, &folder, false).unwrap();
         assert_eq!((cfg.model.arch.name(), cfg.model.img_size), (arch, if arch == "resnet50" { 224 } else { 64 }));
         let rust = Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
         // egossl's ResNet convolves channels-last (oneDNN's NHWC kernels), PyTorch's here NCHW:
@@ -277,14 +277,14 @@ fn public_checkpoints_import_with_their_pytorch_embeddings() {
         assert!(d <= 1e-5, "{name}: max abs diff to PyTorch {d:.2e} of the largest embedding entry");
     }
     // The wrong layout names what is missing; a stray key is named as unexpected.
-    let err = format!("{:#}", import::import(PublicLayout::R3m, &dir.path().join("mae.safetensors"), &dir.path().join("x")).unwrap_err());
+    let err = format!("{:#}", import::import(PublicLayout::R3m, &dir.path().join("mae.safetensors"), &dir.path().join("x"), false).unwrap_err());
     assert!(err.contains("neither a ViT") || err.contains("missing"), "{err}");
     let mut weights = weights::read_weights(&dir.path().join("mae.safetensors")).unwrap();
     weights.remove("model.blocks.3.mlp.fc2.bias");
     weights.insert("model.blocks.0.attn.extra".into(), Tensor::zeros([2], (Kind::Float, tch::Device::Cpu)));
     let broken = dir.path().join("broken.safetensors");
     Tensor::write_safetensors(&weights.into_iter().collect::<Vec<_>>(), &broken).unwrap();
-    let err = format!("{:#}", import::import(PublicLayout::Mae, &broken, &dir.path().join("y")).unwrap_err());
+    let err = format!("{:#}", import::import(PublicLayout::Mae, &broken, &dir.path().join("y"), false).unwrap_err());
     assert!(err.contains("missing `blocks.3.mlp.fc2.bias`") && err.contains("unexpected: `blocks.0.attn.extra`"), "{err}");
 }
 
@@ -361,7 +361,7 @@ fn an_export_carries_a_model_card_with_its_run_and_the_studys_numbers() {
 
     let evaluation = egossl::eval::report::card_evaluation(&results_file, "run").unwrap();
     let folder = dir.path().join("demo_dino");
-    encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, Some(&evaluation)).unwrap();
+    encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, Some(&evaluation), false).unwrap();
     let card = std::fs::read_to_string(folder.join("README.md")).unwrap();
     assert!(card.starts_with("---\nlibrary_name: timm\n"), "no hub header:\n{card}");
     for needle in ["timm.create_model(\"local-dir:demo_dino\", pretrained=True)", "run `run` at step 1", "| run | 3/5 from 5 starts (60.0%", "| random_vit | 0/5 from 5 starts", "1/4 from 4 starts (25.0%", "kind = \"dino\"", "192 dims"] {
@@ -370,9 +370,29 @@ fn an_export_carries_a_model_card_with_its_run_and_the_studys_numbers() {
     assert!(!card.contains("| state |"), "a control's row is not this encoder's context:\n{card}");
     let names: std::collections::BTreeSet<String> = std::fs::read_dir(&folder).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).collect();
     assert_eq!(names, ["README.md", "config.json", "model.safetensors"].map(String::from).into_iter().collect());
-    // Re-exporting over the folder (now with its card) is allowed.
-    encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, None).unwrap();
+    // Re-exporting over the folder is an error without --overwrite, and leaves it as it was.
+    let refused = format!("{:#}", encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, None, false).unwrap_err());
+    assert!(refused.contains("already exists") && refused.contains("--overwrite"), "{refused}");
+    assert_eq!(std::fs::read_to_string(folder.join("README.md")).unwrap(), card);
+    encoder::export(&run, &folder, Network::Teacher, Pooling::Cls, None, true).unwrap();
     assert!(std::fs::read_to_string(folder.join("README.md")).unwrap().contains("Not evaluated"));
+    // A regular file as --out is an error, not hidden away as `.notes.txt.old`.
+    let notes = dir.path().join("notes.txt");
+    std::fs::write(&notes, "mine").unwrap();
+    let refused = format!("{:#}", encoder::export(&run, &notes, Network::Teacher, Pooling::Cls, None, true).unwrap_err());
+    assert!(refused.contains("is a file"), "{refused}");
+    assert_eq!(std::fs::read_to_string(&notes).unwrap(), "mine");
+    assert!(!dir.path().join(".notes.txt.old").exists());
+    // A kill inside the replacement, after the old folder moved aside, loses nothing: the next
+    // load puts it back and removes the dead writer's temporary folder.
+    let before = std::fs::read(folder.join("model.safetensors")).unwrap();
+    let killed = std::process::Command::new(env!("CARGO_BIN_EXE_egossl")).arg("export").arg(&run).arg("--out").arg(&folder).arg("--overwrite").env("EGOSSL_FAULT", "replace").output().unwrap();
+    assert!(!killed.status.success(), "the fault point did not fire");
+    assert!(!folder.exists() && dir.path().join(".demo_dino.old").is_dir(), "the kill did not land mid-replacement");
+    Encoder::load(&folder, tch::Device::Cpu, Network::Teacher, None).unwrap();
+    assert_eq!(std::fs::read(folder.join("model.safetensors")).unwrap(), before);
+    let left: Vec<String> = std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n.starts_with(".demo_dino")).collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
 }
 
 #[test]

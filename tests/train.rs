@@ -430,6 +430,47 @@ fn a_run_folder_with_checkpoints_needs_resume_or_overwrite() {
 }
 
 #[test]
+fn a_second_writer_of_a_run_fails_at_once_naming_the_owner_and_a_misfit_resume_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "owned", &["run.max_steps=3"]);
+    let first = train(&r, &quiet()).unwrap();
+    let files = |run: &Path| -> Vec<(String, Vec<u8>)> {
+        let mut out: Vec<(String, Vec<u8>)> = walk(run).into_iter().map(|p| (p.strip_prefix(run).unwrap().display().to_string(), std::fs::read(&p).unwrap())).collect();
+        out.sort();
+        out
+    };
+    let before = files(&first.run_dir);
+    // Another process owns the run: here this test holds its lock, as a running trainer would.
+    let owner = egossl::util::FolderLock::acquire(&first.run_dir, "run").unwrap();
+    for opts in [quiet(), TrainOptions { resume: Some(first.run_dir.clone()), ..quiet() }, TrainOptions { overwrite: true, ..quiet() }] {
+        let err = format!("{:#}", train(&r, &opts).unwrap_err());
+        assert!(err.contains("another process owns it") && err.contains(&format!("pid {}", std::process::id())), "{err}");
+    }
+    drop(owner);
+    assert_eq!(files(&first.run_dir), before, "a refused writer changed the run");
+    // A resume whose recipe does not fit the run fails, and leaves recipe.toml as it was.
+    let recipe_before = std::fs::read(first.run_dir.join("recipe.toml")).unwrap();
+    let misfit = recipe(&manifest, &dir.path().join("runs"), "owned", &["run.max_steps=6", "objective.out_dim=32"]);
+    assert!(train(&misfit, &TrainOptions { resume: Some(first.run_dir.clone()), ..quiet() }).is_err());
+    assert_eq!(std::fs::read(first.run_dir.join("recipe.toml")).unwrap(), recipe_before, "the misfit resume rewrote recipe.toml");
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let path = entry.path();
+        if path.is_dir() {
+            out.extend(walk(&path));
+        } else if path.file_name().is_some_and(|n| n != egossl::util::LOCK_FILE) {
+            out.push(path);
+        }
+    }
+    out
+}
+
+#[test]
 fn a_run_killed_at_ten_random_moments_and_resumed_each_time_ends_as_an_uninterrupted_one() {
     use rand::{Rng, SeedableRng};
     let dir = tempfile::tempdir().unwrap();

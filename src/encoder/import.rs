@@ -91,7 +91,8 @@ fn vit_widths() -> String {
 
 /// `egossl import`: a public checkpoint (converted to safetensors) as an encoder folder.
 /// Every key and shape is checked; missing and unexpected keys are named.
-pub fn import(layout: PublicLayout, file: &Path, out: &Path) -> Result<EncoderConfig> {
+pub fn import(layout: PublicLayout, file: &Path, out: &Path, overwrite: bool) -> Result<EncoderConfig> {
+    super::check_target(out, overwrite)?;
     let weights = public_encoder_tensors(layout, read_weights(file)?);
     let model = infer_model(&weights).with_context(|| format!("{}: cannot tell the architecture", file.display()))?;
     let (vs, backbone) = Encoder::build(&model, Device::Cpu)?;

@@ -212,6 +212,9 @@ pub struct Encoder {
 impl Encoder {
     /// From an encoder folder (has config.json), or a run / checkpoint folder.
     pub fn load(path: &Path, device: Device, network: Network, pooling: Option<Pooling>) -> Result<Self> {
+        if !path.exists() {
+            recover_folder(path)?;
+        }
         if path.join(CONFIG).is_file() {
             return Self::from_folder(path, device, pooling);
         }
@@ -367,6 +370,7 @@ impl Encoder {
     /// temporary sibling folder that then replaces `dir`. An existing `dir`
     /// must be an encoder folder (only these files).
     pub fn save(&self, dir: &Path, evaluation: Option<&card::Evaluation>) -> Result<()> {
+        refuse_file(dir)?;
         if let Ok(entries) = std::fs::read_dir(dir) {
             let foreign: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| ![WEIGHTS, CONFIG, MODEL_CARD].contains(&n.as_str())).collect();
             if !foreign.is_empty() {
@@ -395,9 +399,60 @@ impl Encoder {
     }
 }
 
+/// Puts back an encoder folder whose replacement was killed after the old
+/// folder was moved aside (`.NAME.old`) and before the new one landed, drops
+/// the aside copy once the new folder is whole, and removes the temporary
+/// folders (`.NAME.PID.tmp`) of writers that are no longer running.
+pub fn recover_folder(dir: &Path) -> Result<()> {
+    let Some(name) = dir.file_name().map(|n| n.to_string_lossy().to_string()) else { return Ok(()) };
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let aside = parent.join(format!(".{name}.old"));
+    if aside.is_dir() {
+        if dir.exists() {
+            std::fs::remove_dir_all(&aside).with_context(|| format!("cannot remove {}", aside.display()))?;
+        } else {
+            eprintln!("{}: restoring the encoder folder a killed replacement had moved aside ({})", dir.display(), aside.display());
+            // Another reader may have restored it first: then the folder is there.
+            if std::fs::rename(&aside, dir).is_err() && !dir.is_dir() {
+                bail!("cannot restore {} from {}", dir.display(), aside.display());
+            }
+            crate::util::fsync_dir(parent)?;
+        }
+    }
+    let prefix = format!(".{name}.");
+    for entry in std::fs::read_dir(parent).into_iter().flatten().flatten() {
+        let file = entry.file_name().to_string_lossy().to_string();
+        let Some(pid) = file.strip_prefix(&prefix).and_then(|rest| rest.strip_suffix(".tmp")).and_then(|pid| pid.parse::<u32>().ok()) else { continue };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            std::fs::remove_dir_all(entry.path()).with_context(|| format!("cannot remove the stale {}", entry.path().display()))?;
+        }
+    }
+    Ok(())
+}
+
+/// Recovers `dir` (`recover_folder`), then refuses it when it is a regular file.
+fn refuse_file(dir: &Path) -> Result<()> {
+    recover_folder(dir)?;
+    if dir.exists() && !dir.is_dir() {
+        bail!("{} is a file, not an encoder folder: give --out a folder path", dir.display());
+    }
+    Ok(())
+}
+
+/// Refuses to write over an existing encoder folder (or any existing path)
+/// unless `overwrite`, before anything is read or written.
+pub fn check_target(out: &Path, overwrite: bool) -> Result<()> {
+    refuse_file(out)?;
+    if out.exists() && !overwrite {
+        bail!("{} already exists: pass --overwrite to replace it, or give another --out", out.display());
+    }
+    Ok(())
+}
+
 /// `egossl export`: a run's encoder as an encoder folder, its model card
 /// with `evaluation`'s numbers when given.
-pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling, evaluation: Option<&card::Evaluation>) -> Result<EncoderConfig> {
+pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling, evaluation: Option<&card::Evaluation>, overwrite: bool) -> Result<EncoderConfig> {
+    check_target(out, overwrite)?;
     let encoder = Encoder::load(source, Device::Cpu, network, Some(pooling))?;
     encoder.save(out, evaluation)?;
     Ok(encoder.config)

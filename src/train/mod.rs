@@ -131,9 +131,14 @@ fn claim_run_folder(dir: &RunDir, overwrite: bool) -> Result<()> {
 }
 
 /// Collective timeout for multi-process runs (EGOSSL_DIST_TIMEOUT_SEC, default 300 s).
-fn dist_timeout() -> std::time::Duration {
-    let secs = std::env::var("EGOSSL_DIST_TIMEOUT_SEC").ok().and_then(|v| v.parse().ok()).unwrap_or(300);
-    std::time::Duration::from_secs(secs)
+fn dist_timeout() -> Result<std::time::Duration> {
+    match std::env::var("EGOSSL_DIST_TIMEOUT_SEC") {
+        Err(_) => Ok(std::time::Duration::from_secs(300)),
+        Ok(v) => match v.trim().parse::<u64>() {
+            Ok(secs) if (1..=86_400).contains(&secs) => Ok(std::time::Duration::from_secs(secs)),
+            _ => bail!("EGOSSL_DIST_TIMEOUT_SEC=`{v}`: give whole seconds between 1 and 86400"),
+        },
+    }
 }
 
 /// Trains `recipe` (docs/TRAINING.md): `Trainer::new`, then `Trainer::run`.
@@ -148,6 +153,8 @@ pub fn train(recipe: &Recipe, opts: &TrainOptions) -> Result<TrainSummary> {
 pub struct Trainer<'a> {
     recipe: &'a Recipe,
     opts: &'a TrainOptions,
+    /// Rank 0's hold on the run folder (util::FolderLock), released when the trainer is dropped.
+    _lock: Option<crate::util::FolderLock>,
     dir: RunDir,
     rank: usize,
     world: usize,
@@ -193,22 +200,27 @@ struct Timing {
 impl<'a> Trainer<'a> {
     pub fn new(recipe: &'a Recipe, opts: &'a TrainOptions) -> Result<Self> {
         let env = dist::DistEnv::from_env()?;
-        let mut device = crate::config::probe_device(&recipe.run.device)?;
+        let mut device = crate::config::probe_device(&recipe.run.device).context("run.device")?;
         if let (tch::Device::Cuda(_), Some(env)) = (device, &env) {
             device = tch::Device::Cuda(env.local_rank);
         }
-        let group = env.map(|env| dist::ProcessGroup::init(&env, dist_timeout(), dist::Backend::for_device(device))).transpose()?;
+        let group = env.map(|env| dist::ProcessGroup::init(&env, dist_timeout()?, dist::Backend::for_device(device))).transpose()?;
         let (rank, world) = group.as_ref().map(|g| (g.rank, g.world_size)).unwrap_or((0, 1));
         tch::manual_seed(recipe.run.seed as i64);
         let parts = StepParts::new(recipe, device)?;
         let dir = RunDir::of(recipe);
-        if rank == 0 {
+        // Rank 0 is the run's one writer: it owns the folder before it changes anything in it.
+        let lock = if rank == 0 {
+            std::fs::create_dir_all(dir.path()).with_context(|| format!("cannot create {}", dir.path().display()))?;
+            let lock = crate::util::FolderLock::acquire(dir.path(), "run")?;
             if opts.resume.is_none() {
                 claim_run_folder(&dir, opts.overwrite)?;
+                crate::util::write_atomic(&dir.recipe(), recipe.to_toml().as_bytes())?;
             }
-            std::fs::create_dir_all(dir.path()).with_context(|| format!("cannot create {}", dir.path().display()))?;
-            crate::util::write_atomic(&dir.recipe(), recipe.to_toml().as_bytes())?;
-        }
+            Some(lock)
+        } else {
+            None
+        };
         let source = open_source(recipe.data.format, &recipe.data.manifest, recipe.data.decode_threads)?;
         let loader_cfg = LoaderConfig {
             batch_size: recipe.data.batch_size,
@@ -242,6 +254,7 @@ impl<'a> Trainer<'a> {
         let mut trainer = Self {
             recipe,
             opts,
+            _lock: lock,
             dir,
             rank,
             world,
@@ -260,6 +273,10 @@ impl<'a> Trainer<'a> {
         };
         if let Some(resume) = &opts.resume {
             trainer.resume(resume)?;
+            // Written only once the checkpoint has loaded into this recipe's networks: a recipe that does not fit leaves the run as it was.
+            if trainer.is_main() {
+                crate::util::write_atomic(&trainer.dir.recipe(), recipe.to_toml().as_bytes())?;
+            }
         }
         if let Some(g) = &trainer.group {
             // Every rank starts from rank 0's weights and objective state.

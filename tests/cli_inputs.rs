@@ -1,0 +1,58 @@
+//! Bad numeric flags and impossible devices: each is refused before the
+//! command reads or writes anything, with a message naming the flag.
+
+use std::process::Command;
+
+fn egossl(args: &[&str]) -> (i32, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_egossl")).args(args).env("EGOSSL_DIST_TIMEOUT_SEC", "300").output().expect("run egossl");
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("raw");
+    let out = out.to_str().unwrap();
+    let cases: [(&[&str], &str); 9] = [
+        (&["synth", "--out", out, "--seconds", "nan"], "--seconds"),
+        (&["synth", "--out", out, "--seconds", "1e9"], "--seconds"),
+        (&["synth", "--out", out, "--fps", "100000"], "--fps"),
+        (&["prepare", "--raw", out, "--out", out, "--short-side", "100000"], "--short-side"),
+        (&["prepare", "--raw", out, "--out", out, "--fps", "100000"], "--fps"),
+        (&["probe", out, "--zoom", "nan"], "--zoom"),
+        (&["embed", out, "--video", "v.mp4", "--fps", "1e300", "--out", "e.safetensors"], "--fps"),
+        (&["attention", out, "--threshold", "2"], "--threshold"),
+        (&["bench", "step", "r.toml", "--steps", "0"], "--steps"),
+    ];
+    for (args, flag) in cases {
+        let (code, stderr) = egossl(args);
+        assert_eq!(code, 2, "{args:?}: exit {code}, {stderr}");
+        assert!(stderr.contains(flag), "{args:?}: the error does not name {flag}: {stderr}");
+    }
+    assert!(!dir.path().join("raw").exists(), "a refused command wrote its output");
+}
+
+#[test]
+fn a_cuda_request_without_a_gpu_is_an_error_and_a_bad_dist_timeout_is_not_300_s() {
+    if tch::Cuda::is_available() {
+        return; // on a GPU machine `cuda` is a fine request
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (code, stderr) = egossl(&["embed", dir.path().to_str().unwrap(), "--images", dir.path().to_str().unwrap(), "--out", "e.safetensors", "--device", "cuda"]);
+    assert_ne!(code, 0);
+    assert!(stderr.contains("--device") && stderr.contains("libtorch sees 0 CUDA device"), "{stderr}");
+    let manifest = dir.path().join("manifest.jsonl");
+    std::fs::write(&manifest, "").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_egossl"))
+        .args(["train", "recipes/demo_dino.toml", "--set", &format!("data.manifest=\"{}\"", manifest.display()), "--set", &format!("run.output_dir=\"{}\"", dir.path().display())])
+        .env("EGOSSL_DIST_TIMEOUT_SEC", "abc")
+        .env("WORLD_SIZE", "2")
+        .env("RANK", "1")
+        .env("LOCAL_RANK", "1")
+        .env("MASTER_ADDR", "127.0.0.1")
+        .env("MASTER_PORT", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("EGOSSL_DIST_TIMEOUT_SEC=`abc`"), "{stderr}");
+}

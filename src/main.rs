@@ -161,7 +161,7 @@ enum Command {
     },
     /// Convert a public checkpoint (converted to safetensors, see docs/EXPORT.md) into an encoder folder.
     Import {
-        /// Key layout: dino, mae (MAE / MVP) or r3m.
+        /// Key layout: dino, mae, mvp (MAE's layout, MVP's 12-head ViT-S) or r3m.
         #[arg(value_enum)]
         layout: PublicLayout,
         /// The checkpoint as safetensors.

@@ -165,7 +165,7 @@ impl EncoderTable {
             (Some(recipe), ..) => EncoderSource::Recipe { recipe, set, seeds },
             (_, Some(path), ..) => EncoderSource::Path(path),
             (_, _, Some(layout), ..) => {
-                let layout = <PublicLayout as clap::ValueEnum>::from_str(&layout, true).map_err(|_| FieldError::new("import", format!("unknown layout `{layout}` (dino, mae, r3m)")))?;
+                let layout = <PublicLayout as clap::ValueEnum>::from_str(&layout, true).map_err(|_| FieldError::new("import", format!("unknown layout `{layout}` (dino, mae, mvp, r3m)")))?;
                 EncoderSource::Import { layout, file: file.ok_or_else(|| FieldError::new("import", "`import` needs `file`"))? }
             }
             (.., Some(like), _) => EncoderSource::RandomLike { like, seeds },

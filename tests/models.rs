@@ -106,7 +106,7 @@ fn torchvision_resnet_keys(blocks: [i64; 4], bottleneck: bool) -> Vec<(String, V
 }
 
 fn model(arch: &str) -> ModelConfig {
-    ModelConfig { arch: serde_json::from_value(serde_json::json!(arch)).unwrap(), patch_size: 16, img_size: 224, drop_path: 0.0 }
+    ModelConfig { arch: serde_json::from_value(serde_json::json!(arch)).unwrap(), patch_size: 16, img_size: 224, drop_path: 0.0, num_heads: None }
 }
 
 #[test]
@@ -446,7 +446,7 @@ fn exported_vit_configs_name_the_timm_model_registered_for_their_width_and_patch
     use egossl::encoder::{EncoderConfig, Pooling};
     use egossl::models::Arch;
     let config = |arch, patch_size, embed_dim| {
-        let model = ModelConfig { arch, patch_size, img_size: 224, drop_path: 0.0 };
+        let model = ModelConfig { arch, patch_size, img_size: 224, drop_path: 0.0, num_heads: None };
         EncoderConfig::new(&model, embed_dim, Pooling::Cls, Default::default()).unwrap()
     };
     // timm registers vit_small_patch8_224 and vit_base_patch8_224 (DINO's), but no ViT-Tiny/8.

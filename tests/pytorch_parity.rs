@@ -264,7 +264,7 @@ fn public_checkpoints_import_with_their_pytorch_embeddings() {
         .unwrap();
     assert!(status.status.success(), "public_checkpoints.py: {}", String::from_utf8_lossy(&status.stderr));
     let reference: BTreeMap<String, Tensor> = Tensor::read_safetensors(dir.path().join("reference.safetensors")).unwrap().into_iter().collect();
-    for (layout, name, arch) in [(PublicLayout::Dino, "dino", "vit_small"), (PublicLayout::Mae, "mae", "vit_small"), (PublicLayout::R3m, "r3m", "resnet50")] {
+    for (layout, name, arch) in [(PublicLayout::Dino, "dino", "vit_small"), (PublicLayout::Mae, "mae", "vit_small"), (PublicLayout::Mvp, "mvp", "vit_small"), (PublicLayout::R3m, "r3m", "resnet50")] {
         let file = dir.path().join(format!("{name}.safetensors"));
         convert_pth(&dir.path().join(format!("{name}.pth")), &file);
         let folder = dir.path().join(format!("{name}_encoder"));
@@ -276,6 +276,13 @@ fn public_checkpoints_import_with_their_pytorch_embeddings() {
         let d = relative_diff(&rust, &reference[name]);
         assert!(d <= 1e-5, "{name}: max abs diff to PyTorch {d:.2e} of the largest embedding entry");
     }
+    // MVP's ViT-S has 12 heads: its folder says so, and the same weights read with 6 heads (the MAE layout) are another network.
+    let mvp = import::import(PublicLayout::Mvp, &dir.path().join("mvp.safetensors"), &dir.path().join("mvp_again"), false).unwrap();
+    assert_eq!(mvp.model.num_heads, Some(12));
+    assert_eq!(mvp.timm_model_args()["num_heads"], serde_json::json!(12));
+    import::import(PublicLayout::Mae, &dir.path().join("mvp.safetensors"), &dir.path().join("mvp_as_mae"), false).unwrap();
+    let six = Encoder::load(&dir.path().join("mvp_as_mae"), tch::Device::Cpu, Network::Teacher, None).unwrap().embed(&x);
+    assert!(relative_diff(&six, &reference["mvp"]) > 1e-3, "6 and 12 heads gave the same embeddings");
     // The wrong layout names what is missing; a stray key is named as unexpected.
     let err = format!("{:#}", import::import(PublicLayout::R3m, &dir.path().join("mae.safetensors"), &dir.path().join("x"), false).unwrap_err());
     assert!(err.contains("neither a ViT") || err.contains("missing"), "{err}");

@@ -18,8 +18,10 @@ use crate::models::{Arch, Family, ModelConfig};
 pub enum PublicLayout {
     /// DINO: a plain backbone state dict, or a training checkpoint's `teacher` (keys `backbone.*`, head dropped).
     Dino,
-    /// MAE / MVP: `model` holds timm names; decoder and mask token dropped.
+    /// MAE: `model` holds timm names; decoder and mask token dropped.
     Mae,
+    /// MVP (`ir413/mvp`): MAE's layout, but its ViT-S/16 has 12 heads of width 32 (`vit_s16`), not timm's 6 of 64.
+    Mvp,
     /// R3M: `r3m` holds `module.convnet.*` (a torchvision ResNet); language parts dropped.
     R3m,
 }
@@ -46,7 +48,7 @@ pub fn public_encoder_tensors(layout: PublicLayout, all: BTreeMap<String, Tensor
             .map(|(k, v)| (strip(&k, &["module.", "backbone."]), v))
             .filter(|(k, _)| !k.starts_with("head."))
             .collect(),
-        PublicLayout::Mae => subtree(all, "model")
+        PublicLayout::Mae | PublicLayout::Mvp => subtree(all, "model")
             .into_iter()
             .map(|(k, v)| (strip(&k, &["module."]), v))
             .filter(|(k, _)| !k.starts_with("decoder") && k != "mask_token")
@@ -68,7 +70,7 @@ pub fn infer_model(weights: &BTreeMap<String, Tensor>) -> Result<ModelConfig> {
         };
         let [_, tokens, _] = pos.size()[..] else { bail!("pos_embed has shape {:?}, expected [1, tokens, width]", pos.size()) };
         let grid = ((tokens - 1).max(0) as f64).sqrt().round() as i64;
-        let model = ModelConfig { arch, patch_size, img_size: grid * patch_size, drop_path: 0.0 };
+        let model = ModelConfig { arch, patch_size, img_size: grid * patch_size, drop_path: 0.0, num_heads: None };
         model.validate().map_err(|e| anyhow!("the inferred `{}`: {} (patch_embed.proj.weight {:?}, pos_embed {:?})", e.field, e.message, patch.size(), pos.size()))?;
         return Ok(model);
     }
@@ -79,10 +81,13 @@ pub fn infer_model(weights: &BTreeMap<String, Tensor>) -> Result<ModelConfig> {
         let Some(arch) = Arch::find(|f| f.family == Family::ResNet { layer3_blocks: n, bottleneck: b }) else {
             bail!("a ResNet with {n} blocks in layer3 (bottleneck: {b}) is none of 18, 34, 50");
         };
-        return Ok(ModelConfig { arch, patch_size: 16, img_size: 224, drop_path: 0.0 });
+        return Ok(ModelConfig { arch, patch_size: 16, img_size: 224, drop_path: 0.0, num_heads: None });
     }
     bail!("neither a ViT (patch_embed.proj.weight, pos_embed) nor a ResNet (conv1.weight) state dict")
 }
+
+/// MVP's `vit_s16` (mvp/backbones/vit.py): embed 384, depth 12, 12 heads.
+pub const MVP_VIT_S_HEADS: i64 = 12;
 
 /// "tiny (192), small (384), base (768)": the ViT widths, for messages.
 fn vit_widths() -> String {
@@ -94,7 +99,10 @@ fn vit_widths() -> String {
 pub fn import(layout: PublicLayout, file: &Path, out: &Path, overwrite: bool) -> Result<EncoderConfig> {
     super::check_target(out, overwrite)?;
     let weights = public_encoder_tensors(layout, read_weights(file)?);
-    let model = infer_model(&weights).with_context(|| format!("{}: cannot tell the architecture", file.display()))?;
+    let mut model = infer_model(&weights).with_context(|| format!("{}: cannot tell the architecture", file.display()))?;
+    if layout == PublicLayout::Mvp && model.arch == Arch::VitSmall {
+        model.num_heads = Some(MVP_VIT_S_HEADS);
+    }
     let (vs, backbone) = Encoder::build(&model, Device::Cpu)?;
     let expected = vs.variables();
     let unexpected: Vec<&String> = weights.keys().filter(|k| !expected.contains_key(*k) && !k.ends_with(".num_batches_tracked")).collect();

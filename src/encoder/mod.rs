@@ -112,7 +112,7 @@ impl EncoderConfig {
         let facts = self.model.arch.facts();
         let mut args = serde_json::Map::new();
         if self.model.arch.is_vit() {
-            for (k, v) in [("img_size", self.model.img_size), ("patch_size", self.model.patch_size), ("embed_dim", facts.width), ("depth", facts.depth), ("num_heads", facts.heads)] {
+            for (k, v) in [("img_size", self.model.img_size), ("patch_size", self.model.patch_size), ("embed_dim", facts.width), ("depth", facts.depth), ("num_heads", self.model.heads())] {
                 args.insert(k.into(), json!(v));
             }
             if self.pooling == Pooling::Mean {

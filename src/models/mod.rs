@@ -119,12 +119,22 @@ pub struct ModelConfig {
     pub img_size: i64,
     #[serde(default = "model_defaults::drop_path")]
     pub drop_path: f64,
+    /// ViT attention heads when not the architecture's usual count (MVP's
+    /// ViT-S has 12 heads of width 32, not 6 of 64); shapes cannot tell them
+    /// apart, so an import takes it from its layout and config.json carries it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub num_heads: Option<i64>,
 }
 
 /// The largest input side a model description may ask for (beyond it a typo is likelier than a plan).
 pub const MAX_IMG_SIZE: i64 = 4096;
 
 impl ModelConfig {
+    /// The ViT's attention heads: `num_heads`, or the architecture's (0 for a ResNet).
+    pub fn heads(&self) -> i64 {
+        self.num_heads.unwrap_or(self.arch.facts().heads)
+    }
+
     /// Every range the model code relies on, for recipes, encoder `config.json` and imports alike: the field and why.
     pub fn validate(&self) -> Result<(), crate::util::FieldError> {
         let fail = |field: &str, message: String| Err(crate::util::FieldError::new(field, message));
@@ -133,6 +143,12 @@ impl ModelConfig {
         }
         if !(self.img_size > 0 && self.img_size <= MAX_IMG_SIZE && self.img_size % self.patch_size == 0) {
             return fail("img_size", format!("must be a positive multiple of patch_size, at most {MAX_IMG_SIZE} (got {})", self.img_size));
+        }
+        if let Some(h) = self.num_heads {
+            let width = self.arch.facts().width;
+            if !self.arch.is_vit() || h < 1 || width % h != 0 {
+                return fail("num_heads", format!("must divide the ViT's width {width} (got {h}{})", if self.arch.is_vit() { "" } else { " on a ResNet" }));
+            }
         }
         if !(0.0..1.0).contains(&self.drop_path) {
             return fail("drop_path", format!("must be in [0, 1) (got {})", self.drop_path));
@@ -148,6 +164,7 @@ impl Default for ModelConfig {
             patch_size: model_defaults::patch_size(),
             img_size: model_defaults::img_size(),
             drop_path: model_defaults::drop_path(),
+            num_heads: None,
         }
     }
 }
@@ -171,7 +188,7 @@ impl Backbone {
         Ok(match cfg.arch {
             Arch::VitTiny | Arch::VitSmall | Arch::VitBase => {
                 let vit = cfg.arch.vit_config(cfg.patch_size, cfg.img_size).expect("a ViT");
-                Backbone::Vit(VisionTransformer::new(p, VitConfig { drop_path: cfg.drop_path, ..vit }))
+                Backbone::Vit(VisionTransformer::new(p, VitConfig { drop_path: cfg.drop_path, heads: cfg.heads(), ..vit }))
             }
             Arch::Resnet18 => resnet(Box::new(tch::vision::resnet::resnet18_no_final_layer(p))),
             Arch::Resnet34 => resnet(Box::new(tch::vision::resnet::resnet34_no_final_layer(p))),

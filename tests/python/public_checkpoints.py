@@ -4,6 +4,9 @@ models give for a fixed image batch:
 - dino.pth: a DINO training checkpoint (student under `module.`, teacher
   with `backbone.` / `head.` prefixes), ViT-S/16;
 - mae.pth: {"model": timm ViT-S/16 keys + decoder keys + mask_token};
+- mvp.pth: {"model": ...} as MVP saves it, from a ViT-S/16 with MVP's
+  `vit_s16` facts (mvp/backbones/vit.py): 12 heads of width 32, LayerNorm
+  eps 1e-6, the CLS token after the final norm;
 - r3m.pth: {"r3m": {"module.convnet.*" ResNet-50, "module.lang_rew.*"}}.
 """
 import argparse
@@ -39,6 +42,13 @@ with torch.no_grad():
     refs["mae"] = mae(images)
 decoder = {"mask_token": torch.zeros(1, 1, 512), "decoder_embed.weight": torch.randn(512, 384), "decoder_blocks.0.norm1.weight": torch.ones(512), "decoder_pred.weight": torch.randn(768, 512)}
 torch.save({"model": {**mae.state_dict(), **decoder}, "epoch": 7}, f"{out}/mae.pth")
+
+mvp = timm.create_model("vit_small_patch16_224", pretrained=False, num_classes=0, num_heads=12, img_size=images.shape[-1]).eval()
+with torch.no_grad():
+    mvp.pos_embed.normal_(0, 0.5)
+    mvp.cls_token.normal_(0, 0.5)
+    refs["mvp"] = mvp(images)
+torch.save({"model": mvp.state_dict(), "epoch": 2}, f"{out}/mvp.pth")
 
 r3m = torchvision.models.resnet50(weights=None)
 r3m.fc = torch.nn.Identity()

@@ -42,6 +42,18 @@ fn parse(text: &str, overrides: &[&str]) -> Result<Recipe, egossl::config::Recip
 }
 
 #[test]
+fn local_crops_and_crop_sizes_are_bounded_before_the_loader_allocates() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("m.jsonl");
+    std::fs::write(&manifest, "").unwrap();
+    let e = parse(&recipe_text(&manifest, "local_crops = 100000"), &[]).unwrap_err().to_string();
+    assert!(e.contains("objective.local_crops") && e.contains("at most 32"), "{e}");
+    let e = parse(&recipe_text(&manifest, "global_size = 100000"), &[]).unwrap_err().to_string();
+    assert!(e.contains("objective.global_size"), "{e}");
+    assert!(parse(&recipe_text(&manifest, "local_crops = 8"), &[]).is_ok());
+}
+
+#[test]
 fn valid_recipe_gets_documented_defaults() {
     let dir = tempfile::tempdir().unwrap();
     let r = parse(&recipe_text(&write_manifest(dir.path()), ""), &[]).unwrap();
@@ -184,9 +196,9 @@ fn ranges_the_code_relies_on_are_checked_before_any_work() {
         let e = parse(&text, &set).expect_err(&format!("{set:?} was accepted"));
         assert_eq!(e.field.as_deref(), Some(field), "{set:?}: {e}");
     }
-    // A GPU that is not there is an error naming the field when the run starts, not a panic in tch.
+    // A GPU that is not there is an error naming the device asked for (the callers add the field: run.device, --device, study.device), not a panic in tch.
     let err = format!("{:#}", egossl::config::probe_device("cuda:99").unwrap_err());
-    assert!(err.contains("run.device") && err.contains("CUDA device 99"), "{err}");
+    assert!(err.contains("device `cuda:99`") && err.contains("CUDA device 99"), "{err}");
     assert_eq!(egossl::config::probe_device("cpu").unwrap(), tch::Device::Cpu);
 }
 

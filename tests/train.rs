@@ -457,6 +457,27 @@ fn a_second_writer_of_a_run_fails_at_once_naming_the_owner_and_a_misfit_resume_w
     assert_eq!(std::fs::read(first.run_dir.join("recipe.toml")).unwrap(), recipe_before, "the misfit resume rewrote recipe.toml");
 }
 
+#[test]
+fn a_latest_pointer_that_leaves_ckpt_is_not_followed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "pointed", &["run.max_steps=3"]);
+    let run = train(&r, &quiet()).unwrap().run_dir;
+    let own = checkpoint::resolve(&run).unwrap();
+    // An intact checkpoint elsewhere, and a pointer that names it through `..`.
+    let elsewhere = dir.path().join("elsewhere").join(own.file_name().unwrap());
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    for f in std::fs::read_dir(&own).unwrap().flatten() {
+        std::fs::copy(f.path(), elsewhere.join(f.file_name())).unwrap();
+    }
+    let escape = format!("../../../elsewhere/{}", own.file_name().unwrap().to_string_lossy());
+    std::fs::write(run.join("ckpt/latest.json"), format!("{{\"dir\": \"{escape}\", \"step\": 3}}")).unwrap();
+    let resolved = checkpoint::resolve(&run).unwrap();
+    assert_eq!(resolved, own, "followed the pointer out of ckpt/");
+    assert!(checkpoint::pointed(&run.join("ckpt"), "latest").is_none());
+}
+
 fn walk(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for entry in std::fs::read_dir(dir).unwrap().flatten() {

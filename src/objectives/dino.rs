@@ -26,6 +26,8 @@ use crate::models::{Backbone, ModelConfig};
 /// The checkpoint prefixes of DINO's two stores and the path of the backbone
 /// in each: the store layout and `encoder_prefix` both read them.
 const STUDENT: &str = "student";
+/// The most local crops a recipe may ask for.
+pub const MAX_LOCAL_CROPS: usize = 32;
 const TEACHER: &str = "teacher";
 const BACKBONE: &str = "backbone";
 
@@ -123,6 +125,9 @@ impl ObjectiveRecipe for DinoConfig {
         require(unit_range(d.global_scale), "objective.global_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
         require(unit_range(d.local_scale), "objective.local_scale", "must be [lo, hi] with 0 < lo <= hi <= 1")?;
         require(d.global_size > 0 && d.local_size > 0, "objective.global_size", "crop sizes must be > 0")?;
+        // DINO uses 2-10 local crops; each is a forward of the student per item, so a typo here would exhaust memory in the loader.
+        require(d.local_crops <= MAX_LOCAL_CROPS, "objective.local_crops", format!("must be at most {MAX_LOCAL_CROPS} (got {})", d.local_crops))?;
+        require(d.global_size <= 1024 && d.local_size <= 1024, "objective.global_size", "crop sizes must be at most 1024 px")?;
         let vit = model.arch.is_vit();
         require(!vit || d.global_size as i64 >= model.patch_size, "objective.global_size", format!("must be at least model.patch_size ({})", model.patch_size))?;
         require(

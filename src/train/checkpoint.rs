@@ -169,8 +169,15 @@ pub fn set_pointer(ckpt_root: &Path, pointer: &str, dir: &str, step: u64) -> Res
 pub fn pointed(ckpt_root: &Path, pointer: &str) -> Option<PathBuf> {
     let text = std::fs::read_to_string(ckpt_root.join(format!("{pointer}.json"))).ok()?;
     let p: Pointer = serde_json::from_str(&text).ok()?;
-    let dir = ckpt_root.join(p.dir);
+    let dir = ckpt_root.join(step_folder(&p.dir)?);
     dir.join("meta.json").is_file().then_some(dir)
+}
+
+/// A pointer's `dir` when it names a step folder of this `ckpt/` (`step-N`):
+/// never a path that leaves it (`../elsewhere`, an absolute path).
+fn step_folder(dir: &str) -> Option<&str> {
+    let plain = dir.strip_prefix("step-").is_some_and(|n| !n.is_empty() && n.chars().all(|c| c.is_ascii_digit()));
+    plain.then_some(dir)
 }
 
 /// Deletes step folders beyond the newest `keep`, sparing pointed-at ones,
@@ -211,12 +218,14 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
 
 fn newest_intact(root: &Path) -> Option<PathBuf> {
     let pointer = root.join("latest.json");
-    let named = std::fs::read_to_string(&pointer).ok().and_then(|t| serde_json::from_str::<Pointer>(&t).ok()).map(|p| root.join(p.dir));
+    let parsed = std::fs::read_to_string(&pointer).ok().and_then(|t| serde_json::from_str::<Pointer>(&t).ok());
+    let named = parsed.as_ref().and_then(|p| step_folder(&p.dir)).map(|d| root.join(d));
     let problem = match &named {
         Some(dir) => match verify(dir) {
             Ok(_) => return Some(dir.clone()),
             Err(e) => format!("{} names {}, which is not intact ({e:#})", pointer.display(), dir.display()),
         },
+        None if parsed.is_some() => format!("{} names `{}`, which is not a step folder of {} (ignored)", pointer.display(), parsed.as_ref().map(|p| p.dir.as_str()).unwrap_or_default(), root.display()),
         None if pointer.exists() => format!("{} is unreadable", pointer.display()),
         None => format!("{} is missing", pointer.display()),
     };

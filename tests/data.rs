@@ -180,7 +180,7 @@ fn narrations_are_cleaned_as_documented() {
     let narration = format!(
         r#"{{"v1": {{"status": "complete",
             "narration_pass_1": {{"narrations": [{}, {}, {}, {}], "summaries": [{{"summary_text": "x"}}]}},
-            "narration_pass_2": {{"narrations": [{}, {}, {}]}} }}}}"#,
+            "narration_pass_2": {{"narrations": [{}, {}, {}, {}]}} }}}}"#,
         n(1.0, "#C C picks up a cup", "a"),
         n(5.0, "#C C looks around #unsure", "b"),
         n(9.0, "#O man Y waves", "c"),
@@ -188,6 +188,7 @@ fn narrations_are_cleaned_as_documented() {
         n(1.4, "#C C picks up a cup", "e"),  // duplicate of a (0.4 s later)
         n(3.0, "#C C picks up a cup", "f"),  // same text, 2 s later: kept
         n(20.0, "#C C puts the cup down", "g"),
+        n(25.0, "#C C opens the drawer", "a"), // a slip: a's uid again, at another time
     );
     write_annotations(dir.path(), EGO4D, &narration);
     let ann = load_annotations(dir.path(), &NarrationRules::default()).unwrap();
@@ -198,6 +199,7 @@ fn narrations_are_cleaned_as_documented() {
     assert_eq!(ann.dropped.counts["unsure"], 1);
     assert_eq!(ann.dropped.counts["empty"], 1);
     assert_eq!(ann.dropped.counts["duplicate"], 1);
+    assert_eq!(ann.dropped.counts["repeated annotation_uid"], 1, "one clip per uid: the repeat would take a's frames");
     assert_eq!(ann.videos["v1"].video_metadata.as_ref().unwrap().fps, Some(30.0));
 
     let rules = NarrationRules { keep_unsure: true, keep_other: false, dedup_window_sec: 0.0 };
@@ -696,11 +698,19 @@ fn uids_that_would_leave_their_folders_are_skipped_and_counted() {
 }
 
 #[test]
-fn manifest_records_with_no_frames_or_no_frame_rate_are_errors_naming_line_and_field() {
+fn manifest_records_with_no_frames_too_many_no_frame_rate_or_an_escaping_path_are_errors_naming_line_and_field() {
     let dir = tempfile::tempdir().unwrap();
     let (manifest, _, _) = common::prepared(dir.path());
     let text = std::fs::read_to_string(&manifest).unwrap();
-    for (field, value) in [("frames", serde_json::json!(0)), ("fps", serde_json::json!(-1.0)), ("fps", serde_json::json!(0.0))] {
+    let cases = [
+        ("frames", serde_json::json!(0)),
+        ("frames", serde_json::json!(1_000_000_000_000u64)),
+        ("fps", serde_json::json!(-1.0)),
+        ("fps", serde_json::json!(0.0)),
+        ("clip", serde_json::json!("../../outside.mp4")),
+        ("clip", serde_json::json!("/etc/passwd")),
+    ];
+    for (field, value) in cases {
         let mut lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
         lines[1][field] = value.clone();
         let bad = dir.path().join("bad.jsonl");

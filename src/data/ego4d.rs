@@ -227,6 +227,12 @@ fn clean_narrations(
             dropped.add("duplicate", example);
             continue;
         }
+        // A clip is named after its narration's annotation_uid: a second narration with the same
+        // uid would share the first one's clip, one caption on another's frames.
+        if kept.iter().any(|k| k.annotation_uid == r.annotation_uid) {
+            dropped.add("repeated annotation_uid", format!("{example}: {:?}", r.annotation_uid));
+            continue;
+        }
         kept.push(Narration {
             video_uid: video_uid.to_owned(),
             annotation_uid: r.annotation_uid,

@@ -86,6 +86,10 @@ pub struct PrepareSummary {
 
 pub const MANIFEST: &str = "manifest.jsonl";
 
+/// The most frames a manifest's clip may claim (an hour at 60 fps): a larger
+/// count is a damaged record, not a clip.
+pub const MAX_CLIP_FRAMES: usize = 216_000;
+
 pub fn read_manifest(path: &Path) -> Result<Vec<ClipRecord>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read manifest {}", path.display()))?;
     text.lines()
@@ -94,8 +98,13 @@ pub fn read_manifest(path: &Path) -> Result<Vec<ClipRecord>> {
         .map(|(i, l)| {
             let at = || format!("{}:{}", path.display(), i + 1);
             let record: ClipRecord = serde_json::from_str(l).with_context(|| format!("{}: malformed clip record", at()))?;
-            if record.frames == 0 {
-                bail!("{}: field `frames`: must be at least 1 (got 0)", at());
+            if record.frames == 0 || record.frames > MAX_CLIP_FRAMES {
+                bail!("{}: field `frames`: must be between 1 and {MAX_CLIP_FRAMES} (got {})", at(), record.frames);
+            }
+            // The clip is read relative to the manifest's folder: a path that leaves it is refused, not followed.
+            let clip = Path::new(&record.clip);
+            if clip.is_absolute() || clip.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
+                bail!("{}: field `clip`: `{}` leaves the dataset folder (absolute or with `..`)", at(), record.clip);
             }
             if !(record.fps > 0.0 && record.fps.is_finite()) {
                 bail!("{}: field `fps`: must be positive (got {})", at(), record.fps);

@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// A recipe's `[data]` section: what the loader reads and how (the recipe in
-/// `crate::config` composes it and checks its ranges).
+/// the config module composes it and checks its ranges).
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {

@@ -89,7 +89,7 @@ fn run_reference<T: serde::de::DeserializeOwned>(script: &str, spec: &serde_json
 pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: usize, horizon: usize, episodes: usize, workers: usize, lanes: usize) -> Result<()> {
     use crate::eval::bc::Policy;
     use crate::eval::kitchen::View;
-    use crate::eval::rollouts::{RolloutPool, Task};
+    use crate::eval::rollouts::{Rollout, RolloutPool};
     use crate::eval::shifts::Shift;
     // The policy's input width: the representation's features of one rendered frame, plus proprioception.
     let mut env = crate::eval::kitchen::Kitchen::new(image_size)?;
@@ -98,7 +98,8 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
     let frame = env.render(View::Left)?;
     let width = rep.features(std::slice::from_ref(&frame), &[env.task_state()]).size()[1] + 9;
     let policy = Policy::new(width, 0);
-    let tasks: Vec<Task> = (0..episodes as u64).map(|e| Task { shift: Shift::None, view: View::Left, seed: 90_000 + e }).collect();
+    let task = crate::eval::task::Task::SdoorOpen;
+    let tasks: Vec<Rollout> = (0..episodes as u64).map(|e| Rollout { task, shift: Shift::None, view: View::Left, seed: 90_000 + e }).collect();
     let (steps, secs) = std::thread::scope(|scope| -> Result<(usize, f64)> {
         let pool = RolloutPool::start(scope, workers, lanes, image_size)?;
         let t = Instant::now();
@@ -110,16 +111,23 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
 }
 
 /// `egossl kitchen render`: the three views as PNG files, and the render rate.
-pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::shifts::Shift) -> Result<()> {
+pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::shifts::Shift, task: Option<crate::eval::task::Task>) -> Result<()> {
     use crate::eval::kitchen::{Kitchen, Placement, View};
     let mut env = Kitchen::new(size)?;
+    let baseline = crate::eval::shifts::Baseline::of(&env);
+    crate::eval::shifts::apply(&mut env, &baseline, shift)?;
+    if let Some(task) = task {
+        env.set_task(task)?;
+    }
     let placement = match seed {
         Some(seed) => env.placement(seed)?,
         None => Placement::nominal(),
     };
     env.reset(&placement);
-    let baseline = crate::eval::shifts::Baseline::of(&env);
-    crate::eval::shifts::apply(&mut env, &baseline, shift)?;
+    if let Some(task) = task {
+        let episode = crate::eval::expert::run_expert(&mut env, &placement, crate::eval::kitchen::HORIZON, |_, _| Ok(()))?;
+        println!("{task}: the expert {} after {} steps ({} at {:.3})", if episode.success { "succeeded" } else { "failed" }, episode.steps, task.joint(), env.task_joint());
+    }
     let t = std::time::Instant::now();
     let mut frames = 0;
     for view in View::ALL {

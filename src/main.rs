@@ -244,6 +244,9 @@ enum Command {
         view: egossl::eval::kitchen::View,
         #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
         shift: egossl::eval::shifts::Shift,
+        /// The task whose fixture the heads are ranked on (and outlined).
+        #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
+        task: egossl::eval::task::Task,
         /// Placement seed of the kitchen frame.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -302,9 +305,14 @@ enum KitchenCommand {
         /// A visual shift to apply first.
         #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
         shift: egossl::eval::shifts::Shift,
+        /// Run this task's expert first and render where it ends (the fixture opened / switched on).
+        #[arg(long, value_enum)]
+        task: Option<egossl::eval::task::Task>,
     },
     /// The scripted expert's success rate over randomised starts.
     Expert {
+        #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
+        task: egossl::eval::task::Task,
         #[arg(long, default_value_t = 100)]
         episodes: u64,
         #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON)]
@@ -486,9 +494,9 @@ fn main() -> Result<()> {
         Command::Eval { sources, controls, protocol, out, demos, random_baseline, head_masking } => {
             egossl::eval::command(&sources, &controls, &protocol.protocol()?, &out, &demos, random_baseline, head_masking)?;
         }
-        Command::Attention { source, image, view, shift, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), view, shift, seed, threshold, &out)?,
-        Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift } } => egossl::bench::render(&out, seed, size, shift)?,
-        Command::Kitchen { command: KitchenCommand::Expert { episodes, horizon } } => egossl::eval::expert::statistics(episodes, horizon)?,
+        Command::Attention { source, image, view, shift, task, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), task, view, shift, seed, threshold, &out)?,
+        Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift, task } } => egossl::bench::render(&out, seed, size, shift, task)?,
+        Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon } } => egossl::eval::expert::statistics(task, episodes, horizon)?,
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
         }

@@ -331,7 +331,11 @@ impl Study {
                     }
                 }
                 EncoderSource::Import { layout, file } => self.import_one(enc, *layout, file)?,
-                EncoderSource::Control(ControlName::Privileged) => crate::eval::privileged::train_if_missing(&self.privileged_dir(), &self.protocol)?,
+                EncoderSource::Control(ControlName::Privileged) => {
+                    for &task in &self.protocol.tasks {
+                        crate::eval::privileged::train_if_missing(&self.privileged_dir().join(task.name()), &self.protocol, task)?;
+                    }
+                }
                 EncoderSource::Path(_) | EncoderSource::RandomLike { .. } | EncoderSource::Control(_) => {}
             }
         }
@@ -414,7 +418,7 @@ impl Study {
             EncoderSource::Path(path) => path.to_owned(),
             EncoderSource::Control(ControlName::Privileged) => {
                 let dir = self.privileged_dir();
-                if !dir.join(crate::encoder::CONFIG).is_file() {
+                if !self.protocol.tasks.iter().all(|t| dir.join(t.name()).join(crate::encoder::CONFIG).is_file()) {
                     bail!("study control `privileged`: not trained yet; run `egossl study {} --only pretrain`", self.file.display());
                 }
                 dir

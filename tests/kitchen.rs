@@ -14,7 +14,7 @@ use tch::Tensor;
 fn the_expert_succeeds_within_the_50_step_horizon_and_its_replay_fails_elsewhere() {
     let mut env = Kitchen::new(64).unwrap();
     assert_eq!(HORIZON, 50);
-    assert!(env.door_opening().abs() < 1e-6, "door starts closed");
+    assert!(env.task_joint().abs() < 1e-6, "door starts closed");
     let mut wins = 0;
     for seed in 0..100 {
         let placement = env.placement(seed).unwrap();
@@ -37,7 +37,7 @@ fn the_expert_succeeds_within_the_50_step_horizon_and_its_replay_fails_elsewhere
     for act in &actions {
         env.step(act);
     }
-    assert!(!env.success(), "replay succeeded at {:.3} m", env.door_opening());
+    assert!(!env.success(), "replay succeeded at {:.3} m", env.task_joint());
 }
 
 /// The command `step` executed from joint positions `q`, read back from the position targets it set
@@ -136,7 +136,7 @@ fn shifts_change_the_pixels_they_should() {
     let view = View::Left;
     let plain = env.render(view).unwrap();
     // The door's pixels, found independently of the shifts: paint the door geom magenta.
-    let door_mask = egossl::eval::attention::door_mask(&mut env, view).unwrap();
+    let door_mask = egossl::eval::attention::fixture_mask(&mut env, view).unwrap();
     let n = door_mask.len();
     let door_pixels = door_mask.iter().filter(|&&m| m).count();
     assert!(door_pixels > n / 50, "the door covers only {door_pixels} of {n} pixels");
@@ -223,9 +223,9 @@ fn bc_fine_tuning_trains_a_copy_of_the_encoder_with_the_policy() {
 fn run(enc: &str, seed: u64, shift: Shift, eval_view: Option<View>, outcomes: &[bool]) -> RunResult {
     // Each episode's maximum opening depends on the condition, as a real shift's frames would make it.
     let opening = |i: usize| i as f64 * 1e-3 + shift.name().len() as f64 * 1e-2 + eval_view.map_or(0.0, |v| v.name().len() as f64 * 0.1);
-    let episodes = outcomes.iter().enumerate().map(|(i, &success)| EpisodeRecord { start: 20_000 + i as u64, success, steps: 50, success_step: None, max_opening: opening(i) }).collect();
+    let episodes = outcomes.iter().enumerate().map(|(i, &success)| EpisodeRecord { start: 20_000 + i as u64, success, steps: 50, success_step: None, max_progress: opening(i) }).collect();
     let evaluations = vec![Evaluation { step: 1000, train_loss: 0.1, val_action_error: 0.1, val_successes: 3, val_episodes: 4 }];
-    RunResult { encoder: enc.into(), pretrain_seed: None, random_init: enc.contains("random"), seed, demos: 5, view: View::Left, shift, eval_view, chosen_step: 1000, episodes, evaluations }
+    RunResult { encoder: enc.into(), pretrain_seed: None, random_init: enc.contains("random"), task: egossl::eval::task::Task::SdoorOpen, seed, demos: 5, view: View::Left, shift, eval_view, chosen_step: 1000, episodes, evaluations }
 }
 
 fn outcomes(k: usize, n: usize) -> Vec<bool> {
@@ -268,8 +268,8 @@ fn figure3_and_the_viewpoint_table_pool_their_conditions() {
         run("dino", 0, Shift::Wood, None, &outcomes(1, 4)),
         run("dino", 0, Shift::None, Some(View::Front), &outcomes(1, 4)),
         run("dino", 0, Shift::None, Some(View::Right), &outcomes(2, 4)),
-        run("dino_door_head1", 0, Shift::None, None, &outcomes(4, 4)),
-        run("dino_door_head1", 0, Shift::Wood, None, &outcomes(2, 4)),
+        run("dino_fixture_head1", 0, Shift::None, None, &outcomes(4, 4)),
+        run("dino_fixture_head1", 0, Shift::Wood, None, &outcomes(2, 4)),
         run("dino_random_head2", 0, Shift::None, None, &outcomes(0, 4)),
         run("dino_random_head2", 0, Shift::Wood, None, &outcomes(1, 4)),
         run("mae", 0, Shift::None, None, &outcomes(4, 4)),
@@ -277,7 +277,7 @@ fn figure3_and_the_viewpoint_table_pool_their_conditions() {
     ];
     let fig3 = figure3(&results, &[Shift::None, Shift::Wood]);
     let rows: Vec<(&str, Vec<usize>)> = fig3.iter().map(|(e, c)| (e.as_str(), c.iter().map(|c| c.1.unwrap().k).collect())).collect();
-    assert_eq!(rows, vec![("dino", vec![3, 1]), ("dino_door_head1", vec![4, 2]), ("dino_random_head2", vec![0, 1])]);
+    assert_eq!(rows, vec![("dino", vec![3, 1]), ("dino_fixture_head1", vec![4, 2]), ("dino_random_head2", vec![0, 1])]);
     assert_eq!(fig3[0].1.iter().map(|c| c.0.as_str()).collect::<Vec<_>>(), ["none", "all_shifts"]);
     let views = viewpoint(&results);
     assert_eq!(views.len(), 1, "only dino has viewpoint runs");
@@ -590,7 +590,7 @@ fn clustered_visual_meshes_keep_their_shape_with_far_fewer_triangles() {
 
 /// Every task's episode from one run of the pool (all tasks sharing lock-step
 /// forwards) and from runs of one task each (the task alone in its worker).
-fn lock_step_and_alone(rep: &egossl::eval::bc::Representation, policy: &Policy, tasks: &[egossl::eval::rollouts::Task], horizon: usize, image_size: usize) -> (Vec<egossl::eval::expert::Episode>, Vec<egossl::eval::expert::Episode>) {
+fn lock_step_and_alone(rep: &egossl::eval::bc::Representation, policy: &Policy, tasks: &[egossl::eval::rollouts::Rollout], horizon: usize, image_size: usize) -> (Vec<egossl::eval::expert::Episode>, Vec<egossl::eval::expert::Episode>) {
     use egossl::eval::rollouts::RolloutPool;
     std::thread::scope(|scope| {
         let shared = RolloutPool::start(scope, 2, 3, image_size).unwrap();
@@ -604,7 +604,7 @@ fn lock_step_and_alone(rep: &egossl::eval::bc::Representation, policy: &Policy, 
 fn assert_same_episodes(together: &[egossl::eval::expert::Episode], alone: &[egossl::eval::expert::Episode]) {
     for (i, (a, b)) in together.iter().zip(alone).enumerate() {
         assert_eq!((a.success, a.steps, a.success_step), (b.success, b.steps, b.success_step), "task {i}: lock-step {a:?} vs alone {b:?}");
-        assert_eq!(a.max_opening.to_bits(), b.max_opening.to_bits(), "task {i}: the door moved differently in lock-step ({} vs {})", a.max_opening, b.max_opening);
+        assert_eq!(a.max_progress.to_bits(), b.max_progress.to_bits(), "task {i}: the door moved differently in lock-step ({} vs {})", a.max_progress, b.max_progress);
     }
 }
 
@@ -612,7 +612,8 @@ fn assert_same_episodes(together: &[egossl::eval::expert::Episode], alone: &[ego
 fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
     use egossl::eval::bc::{training_rows, Control, Representation};
     use egossl::eval::protocol::DemoSet;
-    use egossl::eval::rollouts::Task;
+    use egossl::eval::rollouts::Rollout;
+    const SDOOR: egossl::eval::task::Task = egossl::eval::task::Task::SdoorOpen;
     let dir = tempfile::tempdir().unwrap();
     let mut env = Kitchen::new(64).unwrap();
     let demos = DemoSet::collect(&mut env, dir.path(), &[View::Left], HORIZON, 30, 0).unwrap();
@@ -622,12 +623,12 @@ fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
         policy.fit(&Inputs::Frozen(x), &y, 3000, 32, 1e-3, 0, |_, _, _| Ok(())).unwrap();
         policy
     };
-    let distinct = |episodes: &[egossl::eval::expert::Episode]| episodes.iter().map(|e| (e.steps, e.max_opening.to_bits())).collect::<std::collections::BTreeSet<_>>().len();
+    let distinct = |episodes: &[egossl::eval::expert::Episode]| episodes.iter().map(|e| (e.steps, e.max_progress.to_bits())).collect::<std::collections::BTreeSet<_>>().len();
     // Briefly trained policies succeed at different steps, so lanes finish and take new tasks
     // mid-run (2 workers x 3 lanes); with `pixels` the lanes render, and neighbouring lanes hold
     // other shifts and views, which a lane's next task must not inherit.
     let state = Representation::Control(Control::State);
-    let tasks: Vec<Task> = (0..10).map(|e| Task { shift: Shift::None, view: View::Left, seed: 30_000 + e }).collect();
+    let tasks: Vec<Rollout> = (0..10).map(|e| Rollout { task: SDOOR, shift: Shift::None, view: View::Left, seed: 30_000 + e }).collect();
     let (together, alone) = lock_step_and_alone(&state, &trained(&state), &tasks, HORIZON, 64);
     let ends: std::collections::BTreeSet<usize> = together.iter().map(|e| e.steps).collect();
     assert!(ends.len() >= 3, "episodes ended at steps {ends:?}: too few distinct ends to exercise lanes refilling mid-run");
@@ -635,8 +636,8 @@ fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
 
     let pixels = Representation::Control(Control::Pixels);
     let scenes = [Shift::None, Shift::Darker, Shift::None, Shift::Tile, Shift::None, Shift::Brighter, Shift::None, Shift::Wood];
-    let mut tasks: Vec<Task> = scenes.iter().enumerate().map(|(e, &shift)| Task { shift, view: View::Left, seed: 31_000 + e as u64 }).collect();
-    tasks.insert(3, Task { shift: Shift::None, view: View::Right, seed: 31_100 });
+    let mut tasks: Vec<Rollout> = scenes.iter().enumerate().map(|(e, &shift)| Rollout { task: SDOOR, shift, view: View::Left, seed: 31_000 + e as u64 }).collect();
+    tasks.insert(3, Rollout { task: SDOOR, shift: Shift::None, view: View::Right, seed: 31_100 });
     let (together, alone) = lock_step_and_alone(&pixels, &trained(&pixels), &tasks, HORIZON, 64);
     assert!(distinct(&together) >= 4, "{together:?}: episodes too alike for the test to see a mix-up");
     assert_same_episodes(&together, &alone);
@@ -742,4 +743,69 @@ fn two_sources_of_one_run_get_distinct_rows_and_a_true_collision_is_an_error() {
     assert_eq!(names, ["demo@step-250", "demo@step-500", "other"]);
     let e = row_names(&[PathBuf::from("a/demo"), PathBuf::from("b/demo")]).unwrap_err().to_string();
     assert!(e.contains("a/demo") && e.contains("b/demo") && e.contains("`demo@latest`"), "{e}");
+}
+
+/// The five tasks' rules on hand-made trajectories: each task's joint set step
+/// by step, `solved` read from the simulator, the episode judged by the
+/// more-than-5 rule. Bands are computed here from robohive's goals and the
+/// scene's joint ranges written out by hand (not read from egossl).
+#[test]
+fn every_task_succeeds_inside_its_band_for_six_steps_and_fails_for_four_or_past_it() {
+    use egossl::eval::task::Task;
+    // (task, goal, joint range, a value past the band inside the range where the goal is not at its end)
+    let cases = [
+        (Task::SdoorOpen, 0.44, 0.44, None),
+        (Task::LdoorOpen, -1.25, 1.57, Some(-1.55)),
+        (Task::LightOn, -0.7, 0.7, None),
+        (Task::Knob1On, -1.57, 1.57, None),
+        (Task::MicroOpen, -1.25, 2.094, Some(-1.9)),
+    ];
+    let mut env = Kitchen::new(64).unwrap();
+    for (task, goal, range, past) in cases {
+        env.set_task(task).unwrap();
+        assert_eq!(task.goal(), goal, "{task}: robohive's goal");
+        let band_edge = goal - goal.signum() * 0.15 * range;
+        let inside = goal - goal.signum() * 0.05 * range;
+        let before = goal - goal.signum() * 0.3 * range;
+        let judge = |env: &mut Kitchen, values: &[f64]| {
+            env.reset(&Placement::nominal());
+            let flags: Vec<bool> = values.iter().map(|&v| { env.set_task_joint(v); env.solved() }).collect();
+            episode_success(flags)
+        };
+        assert!(!judge(&mut env, &[before; 10]), "{task}: {before} is short of the band");
+        assert!(judge(&mut env, &[0.0, before, inside, inside, inside, inside, inside, inside]), "{task}: 6 steps at {inside} succeed");
+        assert!(!judge(&mut env, &[0.0, before, inside, inside, inside, inside, before]), "{task}: 4 steps are not enough");
+        assert!(judge(&mut env, &[goal; 6]), "{task}: the goal itself is solved (reachable inside the joint's range)");
+        let just_inside = band_edge + goal.signum() * 0.01 * range;
+        let just_outside = band_edge - goal.signum() * 0.01 * range;
+        assert!(judge(&mut env, &[just_inside; 6]) && !judge(&mut env, &[just_outside; 6]), "{task}: the band ends at {band_edge}");
+        if let Some(past) = past {
+            assert!(!judge(&mut env, &[past; 8]), "{task}: opened past the band ({past}) is not solved");
+        }
+        // The state control reads this task's joint.
+        env.set_task_joint(inside);
+        assert_eq!(env.task_state()[3], inside, "{task}: task_state carries the task's joint");
+    }
+    // Solving one task with another object disturbed is not solved: the light on, the sliding door moved 0.1 m.
+    env.set_task(Task::LightOn).unwrap();
+    env.reset(&Placement::nominal());
+    env.set_task_joint(-0.7);
+    assert!(env.solved());
+    let slide = env.joint_qpos("slide_cabinet").unwrap();
+    env.data.qpos_mut()[slide] = 0.1;
+    env.data.forward();
+    assert!(!env.solved(), "the sliding door moved 0.1 m (> 15% of 0.44) while turning on the light");
+}
+
+/// The light switch's expert on a small seeded sample (docs/EVAL.md has the 100-start table for every task).
+#[test]
+fn the_light_expert_switches_the_light_on_from_seeded_starts() {
+    let mut env = Kitchen::new(64).unwrap();
+    env.set_task(egossl::eval::task::Task::LightOn).unwrap();
+    let mut wins = 0;
+    for seed in 0..10 {
+        let placement = env.placement(seed).unwrap();
+        wins += run_expert(&mut env, &placement, HORIZON, |_, _| Ok(())).unwrap().success as usize;
+    }
+    assert!(wins >= 9, "the light expert succeeded on {wins} of 10 starts");
 }

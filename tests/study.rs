@@ -141,7 +141,7 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     for name in ["dino", "mae", "random_vit", "blind"] {
         assert!(encoders.contains(&name), "{name} missing from {encoders:?}");
     }
-    assert!(encoders.iter().any(|e| e.starts_with("dino_door_head")) && encoders.iter().any(|e| e.starts_with("dino_random_head")), "{encoders:?}");
+    assert!(encoders.iter().any(|e| e.starts_with("dino_fixture_head")) && encoders.iter().any(|e| e.starts_with("dino_random_head")), "{encoders:?}");
     // 7 representations (mae twice: two pretraining runs in one row) x (2 shifts + 1 other view),
     // each with evaluations at BC steps 10 and 20, one test episode each.
     assert_eq!(results.len(), 7 * 3);

@@ -1,14 +1,16 @@
 //! Attention of a ViT's last block: per-head heat maps of the CLS token's
 //! attention over the patches (bilinear upsampling to the frame, optionally
 //! only the patches holding the top 60% of the mass, as DINO shows them),
-//! and a ranking of heads by how much of their mass falls on the sliding
-//! door, whose pixels are found by painting the door geom in the renderer
-//! (what the seed paper picked by eye).
+//! and a ranking of heads by how much of their mass falls on the task's
+//! fixture (the sliding door, the microwave, ...: `Task::fixture_body`),
+//! whose pixels are found by painting its geoms in the renderer (what the
+//! seed paper picked by eye).
 
 use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 
 use super::kitchen::{Kitchen, View};
+use super::task::Task;
 use crate::encoder::Encoder;
 
 /// CLS attention per head over the frame, upsampled: [heads, S, S], each head summing to 1.
@@ -52,19 +54,23 @@ pub fn mass_on(maps: &Tensor, mask: &[bool]) -> Vec<f64> {
     Vec::<f32>::try_from(on).unwrap_or_default().into_iter().map(|v| v as f64).collect()
 }
 
-/// The door's pixels in `view` (at the env's frame size): where painting
-/// the door geom magenta changes the frame.
-pub fn door_mask(env: &mut Kitchen, view: View) -> Result<Vec<bool>> {
-    let door = env.door_geom;
-    let (matid, rgba) = (env.model().geom_matid()[door], env.model().geom_rgba()[door]);
+/// The task fixture's pixels in `view` (at the env's frame size): where
+/// painting the fixture's geoms magenta changes the frame.
+pub fn fixture_mask(env: &mut Kitchen, view: View) -> Result<Vec<bool>> {
+    let geoms = env.fixture_geoms()?;
+    let saved: Vec<(i32, [f32; 4])> = geoms.iter().map(|&g| (env.model().geom_matid()[g], env.model().geom_rgba()[g])).collect();
     let plain = env.render(view)?;
-    // SAFETY: -1 (no material) and the saved id are valid material indices.
-    unsafe { env.model_mut().geom_matid_mut()[door] = -1 };
-    env.model_mut().geom_rgba_mut()[door] = [1.0, 0.0, 1.0, 1.0];
-    let painted = env.render(view)?;
-    unsafe { env.model_mut().geom_matid_mut()[door] = matid };
-    env.model_mut().geom_rgba_mut()[door] = rgba;
-    Ok(plain.pixels().zip(painted.pixels()).map(|(a, b)| (0..3).map(|c| (a[c] as i32 - b[c] as i32).abs()).sum::<i32>() > 24).collect())
+    for &g in &geoms {
+        // SAFETY: -1 (no material) and the saved ids are valid material indices.
+        unsafe { env.model_mut().geom_matid_mut()[g] = -1 };
+        env.model_mut().geom_rgba_mut()[g] = [1.0, 0.0, 1.0, 1.0];
+    }
+    let painted = env.render(view);
+    for (&g, &(matid, rgba)) in geoms.iter().zip(&saved) {
+        unsafe { env.model_mut().geom_matid_mut()[g] = matid };
+        env.model_mut().geom_rgba_mut()[g] = rgba;
+    }
+    Ok(plain.pixels().zip(painted?.pixels()).map(|(a, b)| (0..3).map(|c| (a[c] as i32 - b[c] as i32).abs()).sum::<i32>() > 24).collect())
 }
 
 /// The frame (eval crop; the door outlined in cyan when `door` is given)
@@ -114,10 +120,10 @@ pub fn heatmap_grid(title: &str, frame: &image::RgbImage, maps: &Tensor, thresho
     Grid { title: title.to_owned(), headings, rows: vec![Row { label: String::new(), tiles }], min_cell: 160 }
 }
 
-/// Heads ranked by attention mass on the door in `view` of the current scene, best first.
-pub fn rank_heads_on_door(encoder: &Encoder, env: &mut Kitchen, view: View) -> Result<Vec<(usize, f64)>> {
+/// Heads ranked by attention mass on the task's fixture in `view` of the current scene, best first.
+pub fn rank_heads_on_fixture(encoder: &Encoder, env: &mut Kitchen, view: View) -> Result<Vec<(usize, f64)>> {
     let size = encoder.config.model.img_size as u32;
-    let mask = mask_to_input(&door_mask(env, view)?, env.image_size as u32, size);
+    let mask = mask_to_input(&fixture_mask(env, view)?, env.image_size as u32, size);
     Ok(rank_by_mass(&cls_attention(encoder, &env.render(view)?)?, &mask))
 }
 
@@ -128,24 +134,25 @@ pub fn rank_by_mass(maps: &Tensor, mask: &[bool]) -> Vec<(usize, f64)> {
     ranked
 }
 
-/// Figure 3's masked variants of a ViT: only its door-attending last-block
+/// Figure 3's masked variants of a ViT: only its fixture-attending last-block
 /// head kept (ranked on `view` of placement 0), and only one other head kept
-/// at random (seeded). Named with `report::DOOR_HEAD` / `RANDOM_HEAD` and the
+/// at random (seeded). Named with `report::FIXTURE_HEAD` / `RANDOM_HEAD` and the
 /// head; empty for a ResNet. `load` gives a fresh copy of the encoder.
-pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, image_size: usize, view: View) -> Result<Vec<(String, Encoder)>> {
+pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, image_size: usize, view: View, task: Task) -> Result<Vec<(String, Encoder)>> {
     use rand::{Rng, SeedableRng};
     let encoder = load()?;
     let Some(heads) = encoder.heads() else { return Ok(Vec::new()) };
     let mut env = Kitchen::new(image_size)?;
+    env.set_task(task)?;
     let placement = env.placement(0)?;
     env.reset(&placement);
-    let ranked = rank_heads_on_door(&encoder, &mut env, view)?;
+    let ranked = rank_heads_on_fixture(&encoder, &mut env, view)?;
     let best = ranked[0].0 as i64;
     let others: Vec<i64> = (0..heads).filter(|h| *h != best).collect();
     let other = others[rand_chacha::ChaCha8Rng::seed_from_u64(0).gen_range(0..others.len())];
-    println!("[eval] {name}: door-attending head {best} ({:.1}% of its mass on the door), random other head {other}", 100.0 * ranked[0].1);
+    println!("[eval] {name} on {task}: fixture-attending head {best} ({:.1}% of its mass on {}), random other head {other}", 100.0 * ranked[0].1, task.fixture_body());
     let mut variants = Vec::new();
-    for (keep, label) in [(best, super::report::DOOR_HEAD), (other, super::report::RANDOM_HEAD)] {
+    for (keep, label) in [(best, super::report::FIXTURE_HEAD), (other, super::report::RANDOM_HEAD)] {
         let mut masked = load()?;
         masked.keep_last_block_heads(&[keep])?;
         variants.push((format!("{name}{label}{keep}"), masked));
@@ -153,8 +160,9 @@ pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, ima
     Ok(variants)
 }
 
-/// `egossl attention`: per-head CLS attention over a frame (a file, or a kitchen render), and the heads ranked by their mass on the door.
-pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, view: View, shift: super::shifts::Shift, seed: u64, threshold: Option<f64>, out: &std::path::Path) -> Result<()> {
+/// `egossl attention`: per-head CLS attention over a frame (a file, or a kitchen render), and the heads ranked by their mass on the task's fixture.
+#[allow(clippy::too_many_arguments)]
+pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, task: Task, view: View, shift: super::shifts::Shift, seed: u64, threshold: Option<f64>, out: &std::path::Path) -> Result<()> {
     use super::{kitchen, shifts};
     let encoder = crate::encoder::Encoder::load(source, tch::Device::Cpu, crate::objectives::Network::Teacher, None)?;
     let size = encoder.config.model.img_size as u32;
@@ -162,12 +170,13 @@ pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, view: 
         Some(path) => (image::open(path).with_context(|| path.display().to_string())?.to_rgb8(), None, path.display().to_string()),
         None => {
             let mut env = kitchen::Kitchen::new(224)?;
+            env.set_task(task)?;
             let placement = env.placement(seed)?;
             env.reset(&placement);
             let baseline = shifts::Baseline::of(&env);
             shifts::apply(&mut env, &baseline, shift)?;
-            let mask = door_mask(&mut env, view)?;
-            (env.render(view)?, Some(mask_to_input(&mask, 224, size)), format!("kitchen, {} view, placement {seed}, shift {}", view.name(), shift.name()))
+            let mask = fixture_mask(&mut env, view)?;
+            (env.render(view)?, Some(mask_to_input(&mask, 224, size)), format!("kitchen, {} view, placement {seed}, shift {}, {task}'s fixture outlined", view.name(), shift.name()))
         }
     };
     let maps = cls_attention(&encoder, &frame)?;
@@ -178,7 +187,7 @@ pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, view: 
     if let Some(mask) = door {
         let ranked = rank_by_mass(&maps, &mask);
         let door_share = mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
-        println!("heads by attention mass on the door ({:.1}% of the pixels):", 100.0 * door_share);
+        println!("heads by attention mass on {} ({:.1}% of the pixels):", task.fixture_body(), 100.0 * door_share);
         ranked.iter().for_each(|(h, m)| println!("  head {h}: {:.1}%", 100.0 * m));
     }
     Ok(())

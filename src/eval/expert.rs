@@ -27,6 +27,7 @@ use anyhow::{Context, Result};
 use tch::Tensor;
 
 use super::kitchen::{Kitchen, Placement, View, DT, MAX_JOINT_VELOCITY};
+use super::task::{Motion, Task};
 
 const LAMBDA: f64 = 0.05;
 /// Cartesian error handed to the IK per step (the joints' force limits, 87 N m against damping 100, cap what is reached).
@@ -38,6 +39,8 @@ const COMMAND_GAIN: f64 = 2.0;
 /// The first waypoint's distance in front of the handle (-y).
 const APPROACH_FRONT: f64 = 0.08;
 const WAYPOINT_TOLERANCE: f64 = 0.015;
+/// The hand's height error is added to its height target again: position actuators sag under gravity (2-4 cm), enough to pass under the light switch.
+const SAG_GAIN: f64 = 1.0;
 
 /// Solves A x = b for a small dense system (Gaussian elimination, partial pivoting).
 fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
@@ -81,23 +84,157 @@ enum Phase {
     Approach,
     Align,
     Push,
+    /// Fingers open, into the handle.
+    Insert,
+    /// Fingers closing on the handle, for this many more steps.
+    Grip(u8),
+    /// Pulling along the arc or turning the wrist.
+    Work,
+}
+
+/// The first grasping waypoint's distance in front of the handle.
+const GRASP_APPROACH: f64 = 0.10;
+/// Cartesian error handed to the IK per step while the open fingers go into the handle.
+const INSERT_STEP: f64 = 0.03;
+/// Cartesian error handed to the IK per step on a grasping expert's way to the handle and while it pulls.
+const GRASP_STEP: f64 = 0.12;
+/// How much of the sideways error is added to the insertion target.
+const LATERAL_GAIN: f64 = 1.0;
+/// Steps the fingers get to close on the handle before it is worked.
+const GRIP_STEPS: u8 = 2;
+/// The angle the pull's target leads the fixture by, per step (rad).
+const PULL_LEAD: f64 = 0.25;
+/// The angle the lever push's target leads the knob by (rad).
+const LEVER_LEAD: f64 = 0.5;
+/// Finger opening when open (each finger's joint range is 0 to 0.04 m).
+const FINGER_OPEN: f64 = 0.04;
+
+/// `v` rotated by `angle` about the unit `axis` (Rodrigues).
+fn rotate(v: [f64; 3], axis: [f64; 3], angle: f64) -> [f64; 3] {
+    let (s, c) = angle.sin_cos();
+    let cross = [axis[1] * v[2] - axis[2] * v[1], axis[2] * v[0] - axis[0] * v[2], axis[0] * v[1] - axis[1] * v[0]];
+    let dot: f64 = (0..3).map(|i| axis[i] * v[i]).sum();
+    std::array::from_fn(|i| v[i] * c + cross[i] * s + axis[i] * dot * (1.0 - c))
+}
+
+/// The horizontal unit vector from the handle into its fixture: for a
+/// hinge, against the handle's motion as the joint turns the goal's way;
+/// for a knob, against its axis (which points out of the oven).
+fn into_fixture(env: &Kitchen) -> [f64; 3] {
+    let (anchor, axis) = env.task_joint_frame();
+    let handle = env.site_pos(env.handle_site);
+    let n = match env.task.motion() {
+        Motion::Lever { .. } => [-axis[0], -axis[1], 0.0],
+        _ => {
+            let r = [handle[0] - anchor[0], handle[1] - anchor[1], handle[2] - anchor[2]];
+            let s = -env.task.direction();
+            [s * (axis[1] * r[2] - axis[2] * r[1]), s * (axis[2] * r[0] - axis[0] * r[2]), 0.0]
+        }
+    };
+    let norm = (n[0] * n[0] + n[1] * n[1]).sqrt().max(1e-9);
+    [n[0] / norm, n[1] / norm, 0.0]
 }
 
 pub struct Expert {
     phase: Phase,
     orientation: [f64; 9],
+    motion: Motion,
+    /// How deep past the handle site the open fingers go before closing (m, into the fixture).
+    depth: f64,
 }
 
 impl Expert {
-    /// Starts holding the hand's current orientation.
+    /// Starts holding the hand's current orientation, for the env's task.
     pub fn new(env: &Kitchen) -> Self {
-        Self { phase: Phase::Approach, orientation: env.data.site_xmat()[env.hand_site] }
+        Self { phase: Phase::Approach, orientation: env.data.site_xmat()[env.hand_site], motion: env.task.motion(), depth: env.task.grasp_depth() }
     }
 
     fn target(&mut self, env: &Kitchen) -> [f64; 3] {
+        match self.motion {
+            Motion::Push { sign } => self.push_target(env, sign as f64),
+            Motion::Pull => self.grasp_target(env),
+            Motion::Lever { beside, up } => self.lever_target(env, beside, up),
+        }
+    }
+
+    /// Waypoints of a grasp: 10 cm in front of the handle, then `depth`
+    /// into it with the fingers open; close them; then, for a pull, lead
+    /// the handle along its arc by `PULL_LEAD` (until the goal angle), and
+    /// for a turn, hold the hand where it grasped while the wrist turns.
+    fn grasp_target(&mut self, env: &Kitchen) -> [f64; 3] {
         let hand = env.site_pos(env.hand_site);
         let handle = env.site_pos(env.handle_site);
-        let offset = |dx: f64, dy: f64| [handle[0] + dx, handle[1] + dy, handle[2]];
+        let n = into_fixture(env);
+        let z = handle[2] + SAG_GAIN * (handle[2] - hand[2]);
+        let along = |d: f64| [handle[0] + d * n[0], handle[1] + d * n[1], z];
+        let reached = |t: [f64; 3]| ((hand[0] - t[0]).powi(2) + (hand[1] - t[1]).powi(2)).sqrt() < WAYPOINT_TOLERANCE;
+        self.phase = match self.phase {
+            Phase::Approach if reached(along(-GRASP_APPROACH)) => Phase::Insert,
+            Phase::Insert if reached(along(self.depth)) => Phase::Grip(GRIP_STEPS),
+            Phase::Grip(0) => Phase::Work,
+            Phase::Grip(k) => Phase::Grip(k - 1),
+            phase => phase,
+        };
+        match (self.phase, self.motion) {
+            (Phase::Approach, _) => along(-GRASP_APPROACH),
+            (Phase::Work, Motion::Pull) => {
+                let (anchor, axis) = env.task_joint_frame();
+                let lead = (env.task.goal() - env.task_joint()).clamp(-PULL_LEAD, PULL_LEAD);
+                let grip = along(self.depth);
+                let r = rotate([grip[0] - anchor[0], grip[1] - anchor[1], grip[2] - anchor[2]], axis, lead);
+                // Keep the hand centred on the bar sideways: its swing while pulling slides the bar out between the fingers.
+                let l = [-n[1], n[0]];
+                let off = (grip[0] - hand[0]) * l[0] + (grip[1] - hand[1]) * l[1];
+                [anchor[0] + r[0] + LATERAL_GAIN * off * l[0], anchor[1] + r[1] + LATERAL_GAIN * off * l[1], anchor[2] + r[2]]
+            }
+            _ => {
+                // The hand lags sideways on its way in: aim past the waypoint by the lateral error, as for sag.
+                let t = along(self.depth);
+                let l = [-n[1], n[0]];
+                let off = (t[0] - hand[0]) * l[0] + (t[1] - hand[1]) * l[1];
+                [t[0] + LATERAL_GAIN * off * l[0], t[1] + LATERAL_GAIN * off * l[1], t[2]]
+            }
+        }
+    }
+
+    /// Waypoints of a lever push (the knob): the closed fingertips beside
+    /// the end of the knob's bar (`beside` x and `up` z of its centre,
+    /// `depth` into it), first 10 cm in front of that point, then at it;
+    /// then the point carried round the knob's axis by the turn so far plus
+    /// `PULL_LEAD`, until the goal angle.
+    fn lever_target(&mut self, env: &Kitchen, beside: f64, up: f64) -> [f64; 3] {
+        let hand = env.site_pos(env.hand_site);
+        let centre = env.site_pos(env.handle_site);
+        let n = into_fixture(env);
+        let (anchor, axis) = env.task_joint_frame();
+        let closed = [centre[0] + beside + self.depth * n[0], centre[1] + self.depth * n[1], centre[2] + up];
+        let turned = env.task_joint() + if self.phase == Phase::Work { (env.task.goal() - env.task_joint()).clamp(-LEVER_LEAD, LEVER_LEAD) } else { 0.0 };
+        let r = rotate([closed[0] - anchor[0], closed[1] - anchor[1], closed[2] - anchor[2]], axis, turned);
+        let contact = [anchor[0] + r[0], anchor[1] + r[1], anchor[2] + r[2] + SAG_GAIN * (anchor[2] + r[2] - hand[2])];
+        let front = [contact[0] - GRASP_APPROACH * n[0], contact[1] - GRASP_APPROACH * n[1], contact[2]];
+        let reached = |t: [f64; 3]| ((hand[0] - t[0]).powi(2) + (hand[1] - t[1]).powi(2)).sqrt() < WAYPOINT_TOLERANCE;
+        self.phase = match self.phase {
+            Phase::Approach if reached(front) => Phase::Insert,
+            // The contact point may be inside the bar once it turns: at the bar's depth is enough.
+            Phase::Insert if (contact[0] - hand[0]) * n[0] + (contact[1] - hand[1]) * n[1] < WAYPOINT_TOLERANCE => Phase::Work,
+            phase => phase,
+        };
+        if self.phase == Phase::Approach { front } else { contact }
+    }
+
+    /// Fingers open on the way into a bar they grasp, closed otherwise.
+    fn fingers_open(&self) -> bool {
+        self.motion == Motion::Pull && matches!(self.phase, Phase::Approach | Phase::Insert)
+    }
+
+    /// Waypoints relative to the handle, for a push along `sign` x: 8 cm
+    /// behind it and 8 cm in front (-y), 6 cm behind it at its depth, then
+    /// along the push.
+    fn push_target(&mut self, env: &Kitchen, sign: f64) -> [f64; 3] {
+        let hand = env.site_pos(env.hand_site);
+        let handle = env.site_pos(env.handle_site);
+        let z = handle[2] + SAG_GAIN * (handle[2] - hand[2]);
+        let offset = |dx: f64, dy: f64| [handle[0] + sign * dx, handle[1] + dy, z];
         let reached = |t: [f64; 3]| ((hand[0] - t[0]).powi(2) + (hand[1] - t[1]).powi(2)).sqrt() < WAYPOINT_TOLERANCE;
         if self.phase == Phase::Approach && reached(offset(-0.08, -APPROACH_FRONT)) {
             self.phase = Phase::Align;
@@ -108,19 +245,32 @@ impl Expert {
         match self.phase {
             Phase::Approach => offset(-0.08, -APPROACH_FRONT),
             Phase::Align => offset(-0.06, 0.0),
-            Phase::Push => [hand[0] + MAX_CARTESIAN_STEP, handle[1], handle[2]],
+            _ => [hand[0] + sign * MAX_CARTESIAN_STEP, handle[1], z],
         }
+    }
+
+    /// The current phase, for traces.
+    pub fn phase(&self) -> String {
+        format!("{:?}", self.phase)
     }
 
     /// The action for the current state: 9 joint velocities in [-1, 1].
     pub fn act(&mut self, env: &Kitchen) -> [f64; 9] {
         let target = self.target(env);
-        let dq = ik_step(env, target, &self.orientation);
+        // Into the handle slowly: the commanded step's overshoot would knock the open fingers against it.
+        let cap = match (self.phase, self.motion) {
+            (Phase::Insert | Phase::Grip(_), _) => INSERT_STEP,
+            (_, Motion::Push { .. }) => MAX_CARTESIAN_STEP,
+            _ => GRASP_STEP,
+        };
+        let dq = ik_step_capped(env, target, &self.orientation, cap);
         let q = env.proprio();
-        std::array::from_fn(|k| {
-            let v = if k < 7 { COMMAND_GAIN * dq[k] / (MAX_JOINT_VELOCITY * DT) } else { -q[k] / (MAX_JOINT_VELOCITY * DT) };
+        let finger = if self.fingers_open() { FINGER_OPEN } else { 0.0 };
+        let action: [f64; 9] = std::array::from_fn(|k| {
+            let v = if k < 7 { COMMAND_GAIN * dq[k] / (MAX_JOINT_VELOCITY * DT) } else { (finger - q[k]) / (MAX_JOINT_VELOCITY * DT) };
             v.clamp(-1.0, 1.0)
-        })
+        });
+        action
     }
 }
 
@@ -129,10 +279,15 @@ impl Expert {
 /// `MAX_CARTESIAN_STEP`) while holding `orientation` loosely (weight 0.01):
 /// dq = J^T (J J^T + lambda^2 I)^-1 e.
 pub fn ik_step(env: &Kitchen, target: [f64; 3], orientation: &[f64; 9]) -> [f64; 7] {
+    ik_step_capped(env, target, orientation, MAX_CARTESIAN_STEP)
+}
+
+/// `ik_step` with the Cartesian error capped at `cap` (m).
+pub fn ik_step_capped(env: &Kitchen, target: [f64; 3], orientation: &[f64; 9], cap: f64) -> [f64; 7] {
     let hand = env.site_pos(env.hand_site);
     let mut err = [0.0; 6];
     let dist = ((0..3).map(|i| (target[i] - hand[i]).powi(2)).sum::<f64>()).sqrt();
-    let scale = if dist > MAX_CARTESIAN_STEP { MAX_CARTESIAN_STEP / dist } else { 1.0 };
+    let scale = if dist > cap { cap / dist } else { 1.0 };
     for i in 0..3 {
         err[i] = (target[i] - hand[i]) * scale;
     }
@@ -160,8 +315,9 @@ pub struct Episode {
     pub success: bool,
     /// Steps taken (the episode stops at success).
     pub steps: usize,
-    /// The largest door opening reached (m).
-    pub max_opening: f64,
+    /// The furthest the task joint moved towards its goal (`Kitchen::progress`: the sliding door's opening in m, a hinge's angle in rad).
+    #[serde(alias = "max_opening")]
+    pub max_progress: f64,
     /// The step at which the episode became a success.
     #[serde(default)]
     pub success_step: Option<usize>,
@@ -169,8 +325,8 @@ pub struct Episode {
 
 impl Episode {
     /// The outcome of the episode `env` has just run.
-    pub fn of(env: &Kitchen, max_opening: f64) -> Self {
-        Self { success: env.success(), steps: env.steps, max_opening, success_step: env.success_step }
+    pub fn of(env: &Kitchen, max_progress: f64) -> Self {
+        Self { success: env.success(), steps: env.steps, max_progress, success_step: env.success_step }
     }
 }
 
@@ -200,7 +356,7 @@ pub fn run_expert_perturbed(env: &mut Kitchen, placement: &Placement, horizon: u
     use rand_distr::Distribution;
     env.reset(placement);
     let mut expert = Expert::new(env);
-    let mut max_opening = env.door_opening();
+    let mut max_progress = env.progress();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(perturbation.map_or(0, |p| p.seed) ^ 0x6461_7274);
     let normal = rand_distr::Normal::new(0.0, perturbation.map_or(0.0, |p| p.sigma))?;
     for _ in 0..horizon {
@@ -208,12 +364,12 @@ pub fn run_expert_perturbed(env: &mut Kitchen, placement: &Placement, horizon: u
         record(env, &action)?;
         let executed: [f64; 9] = std::array::from_fn(|k| if k < 7 && perturbation.is_some() { (action[k] + normal.sample(&mut rng)).clamp(-1.0, 1.0) } else { action[k] });
         env.step(&executed);
-        max_opening = max_opening.max(env.door_opening());
+        max_progress = max_progress.max(env.progress());
         if env.success() {
             break;
         }
     }
-    Ok(Episode::of(env, max_opening))
+    Ok(Episode::of(env, max_progress))
 }
 
 /// Rows of `N` values (joint positions, actions, task states) as a float tensor [T, N].
@@ -225,6 +381,7 @@ pub fn rows<const N: usize>(v: &[[f64; N]]) -> Tensor {
 /// One recorded demonstration.
 pub struct Demo {
     pub seed: u64,
+    pub task: Task,
     pub placement: Placement,
     /// Per view, one frame per step.
     pub frames: Vec<(View, Vec<image::RgbImage>)>,
@@ -244,6 +401,9 @@ struct DemoMeta {
     episode: Episode,
     views: Vec<View>,
     image_size: usize,
+    /// The task it demonstrates (older demos: the sliding door).
+    #[serde(default = "super::task::sliding_door")]
+    task: Task,
     /// The environment code it was recorded with (`fingerprint::environment`); a demo of other code is recorded again.
     #[serde(default)]
     env: String,
@@ -256,7 +416,7 @@ pub fn demo_dir(root: &Path, seed: u64) -> PathBuf {
     root.join(format!("demo_{seed:05}"))
 }
 
-/// Records the expert from placement `seed`, rendering `views`, with `DEMO_NOISE_SIGMA` on the executed arm commands (seeded by `seed`).
+/// Records the expert on the env's task from placement `seed`, rendering `views`, with `DEMO_NOISE_SIGMA` on the executed arm commands (seeded by `seed`).
 pub fn record(env: &mut Kitchen, seed: u64, views: &[View], horizon: usize) -> Result<Demo> {
     let placement = env.placement(seed)?;
     let mut frames: Vec<(View, Vec<image::RgbImage>)> = views.iter().map(|v| (*v, Vec::new())).collect();
@@ -271,7 +431,7 @@ pub fn record(env: &mut Kitchen, seed: u64, views: &[View], horizon: usize) -> R
         actions.push(*action);
         Ok(())
     })?;
-    Ok(Demo { seed, placement, frames, proprio, states, actions, episode, horizon })
+    Ok(Demo { seed, task: env.task, placement, frames, proprio, states, actions, episode, horizon })
 }
 
 fn unrows<const N: usize>(t: &Tensor) -> Result<Vec<[f64; N]>> {
@@ -299,7 +459,7 @@ impl Demo {
             }
         }
         Tensor::write_safetensors(&[("proprio", rows(&self.proprio)), ("state", rows(&self.states)), ("actions", rows(&self.actions))], tmp.join("steps.safetensors"))?;
-        let meta = DemoMeta { seed: self.seed, placement: self.placement, episode: self.episode.clone(), views: self.frames.iter().map(|(v, _)| *v).collect(), image_size: size as usize, env: super::fingerprint::environment(), horizon: self.horizon };
+        let meta = DemoMeta { seed: self.seed, task: self.task, placement: self.placement, episode: self.episode.clone(), views: self.frames.iter().map(|(v, _)| *v).collect(), image_size: size as usize, env: super::fingerprint::environment(), horizon: self.horizon };
         crate::util::write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
         let _ = std::fs::remove_dir_all(&dest);
         std::fs::rename(&tmp, &dest)?;
@@ -330,15 +490,17 @@ impl Demo {
                 .collect::<Result<Vec<_>>>()?;
             frames.push((*view, list));
         }
-        Ok(Self { seed: meta.seed, placement: meta.placement, frames, proprio, states, actions, episode: meta.episode, horizon: meta.horizon })
+        Ok(Self { seed: meta.seed, task: meta.task, placement: meta.placement, frames, proprio, states, actions, episode: meta.episode, horizon: meta.horizon })
     }
 
-    /// The demo from the cache, recorded first when missing, lacking a view, of another horizon or environment code, or unreadable (the cache folder is per image size).
+    /// The demo of the env's task from the cache, recorded first when
+    /// missing, lacking a view, of another task, horizon or environment code,
+    /// or unreadable (the cache folder is per image size and task).
     pub fn cached(env: &mut Kitchen, root: &Path, seed: u64, views: &[View], horizon: usize) -> Result<Self> {
         let dir = demo_dir(root, seed);
         if dir.join("meta.json").is_file() {
             match Self::load(&dir) {
-                Ok(demo) if demo.horizon == horizon && views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok(demo),
+                Ok(demo) if demo.task == env.task && demo.horizon == horizon && views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok(demo),
                 Ok(_) => {}
                 Err(e) => eprintln!("[eval] cached demo {} is unusable ({e:#}); recording it again", dir.display()),
             }
@@ -350,9 +512,10 @@ impl Demo {
     }
 }
 
-/// `egossl kitchen expert`: the scripted expert over seeded starts: successes, steps to success, speed.
-pub fn statistics(episodes: u64, horizon: usize) -> Result<()> {
+/// `egossl kitchen expert`: the scripted expert on `task` over seeded starts: successes, steps to success, speed.
+pub fn statistics(task: Task, episodes: u64, horizon: usize) -> Result<()> {
     let mut env = Kitchen::new(64)?;
+    env.set_task(task)?;
     let bar = crate::progress::Progress::new(episodes, "expert", "episodes");
     let (mut wins, mut steps, mut win_steps) = (0, 0, Vec::new());
     let t = std::time::Instant::now();
@@ -361,11 +524,11 @@ pub fn statistics(episodes: u64, horizon: usize) -> Result<()> {
         let placement = env.placement(seed)?;
         let ep = run_expert(&mut env, &placement, horizon, |_, _| Ok(()))?;
         steps += ep.steps;
-        if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: door {:.3} m", ep.max_opening)) }
+        if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: {} joint reached {:.3} of goal {}", task.joint(), ep.max_progress * task.direction(), task.goal())) }
         bar.inc(1);
     }
     bar.finish();
-    println!("expert: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
+    println!("expert on {task}: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
     win_steps.sort();
     if let (Some(lo), Some(hi)) = (win_steps.first(), win_steps.last()) {
         println!("steps to success: median {}, range {lo}..{hi} (horizon {horizon})", win_steps[win_steps.len() / 2]);

@@ -1,8 +1,8 @@
-//! The FrankaKitchen sliding-door task on real MuJoCo (mujoco-rs, libmujoco
-//! of PyPI `mujoco==3.17.0`), with the scene of PyPI
-//! `gymnasium-robotics==1.4.2` located by the bootstrap (`.deps/kitchen`),
-//! set up as R3M's `kitchen_sdoor_open-v3` (robohive v0.0.5,
-//! `KitchenFrankaRandomDesk`); docs/EVAL.md lists what still differs.
+//! The FrankaKitchen tasks on real MuJoCo (mujoco-rs, libmujoco of PyPI
+//! `mujoco==3.17.0`), with the scene of PyPI `gymnasium-robotics==1.4.2`
+//! located by the bootstrap (`.deps/kitchen`), set up as R3M's
+//! `kitchen_{task}-v3` (robohive v0.0.5, `KitchenFrankaRandomDesk`; the
+//! tasks are `task::Task`); docs/EVAL.md lists what still differs.
 //!
 //! - Control: an action in [-1, 1]^9 is a joint velocity x 2 pi rad/s (the
 //!   `vel_range` of every Franka actuator in robohive's config); each position
@@ -12,12 +12,12 @@
 //!   plus 0.05 x (U(0,1) - 0.5) x joint range on each of the 9 robot joints;
 //!   the `desk` body at its nominal (-0.1, 0.75, 0) + U(-0.1, 0.1)^3,
 //!   resampled until the reset state has at most 4 contacts.
-//! - Task: goal `slide_cabinet` = 0.44 m; every other object keeps its reset
-//!   value as its goal. A step is `solved` when every object joint is within
-//!   15% of its range of its goal (door past 0.374 m, nothing else
-//!   disturbed); an episode succeeds when more than 5 steps are solved,
-//!   within `HORIZON` = 50 steps. Episodes stop at that point: the outcome
-//!   cannot change after it.
+//! - Task: the task's joint has robohive's goal (the sliding door 0.44 m);
+//!   every other object keeps its reset value as its goal. A step is
+//!   `solved` when every object joint is within 15% of its range of its goal
+//!   (door past 0.374 m, nothing else disturbed); an episode succeeds when
+//!   more than 5 steps are solved, within `HORIZON` = 50 steps. Episodes stop
+//!   at that point: the outcome cannot change after it.
 //! - Cameras as R3M's eval: `left` = `left_cap2` at (-1.4, -1.0, 1.8) aimed
 //!   at body `knob 1`, `right` = `right_cap2` at (1.3, -0.7, 3.4) aimed at
 //!   body `microwave` (both targets move with the desk), `front` = R3M's
@@ -37,7 +37,9 @@ use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-pub const SLIDE_GOAL: f64 = 0.44;
+use super::task::Task;
+
+pub const SLIDE_GOAL: f64 = Task::SdoorOpen.goal();
 /// A step is solved when each object joint is within this fraction of its range of its goal.
 pub const SOLVED_TOLERANCE: f64 = 0.15;
 /// The door opening past which the door is within tolerance of its goal: 0.44 - 0.15 x 0.44 = 0.374 m.
@@ -51,10 +53,37 @@ pub const DT: f64 = 0.08;
 /// The checker material the `tile` shift puts on the sliding door panel (added to the scene at load).
 pub const TILE_MATERIAL: &str = "egossl_tile";
 
+/// The distractor objects egossl adds to the desk at load, hidden until a
+/// distractor shift shows them (`shifts`): visual only (no contacts), so
+/// physics and experts are the same with and without them. Each is (level
+/// that first shows it, MuJoCo geom type, size, world position at the
+/// nominal desk, material). Level 1 is the seed paper's `cracker_box` (one
+/// box of a YCB cracker box's size on the cooktop), 2 adds a can and a
+/// block (`medium`), 3 adds three more next to the knobs, the light
+/// switch and the microwave (`hard`). None is within reach of the arm's
+/// reset pose or inside a fixture's swing (tested).
+pub const DISTRACTORS: [(u8, GeomShape, [f64; 3], [f64; 3], &str); 6] = [
+    (1, GeomShape::Box, [0.03, 0.08, 0.105], [0.25, 0.45, 1.723], "egossl_cracker"),
+    (2, GeomShape::Cylinder, [0.033, 0.06, 0.0], [-0.05, 0.30, 1.678], "egossl_can"),
+    (2, GeomShape::Box, [0.05, 0.05, 0.04], [-0.70, 0.05, 1.64], "egossl_block"),
+    (3, GeomShape::Sphere, [0.04, 0.0, 0.0], [0.05, 0.50, 1.658], "egossl_can"),
+    (3, GeomShape::Cylinder, [0.04, 0.025, 0.0], [-0.42, 0.52, 1.643], "egossl_cracker"),
+    (3, GeomShape::Box, [0.04, 0.06, 0.08], [-0.56, 0.36, 1.68], "egossl_block"),
+];
+/// Geom groups: a distractor is drawn in group 1 (the scene's visual geoms) and hidden in group 3 (not rendered by default).
+pub const SHOWN_GROUP: i32 = 1;
+pub const HIDDEN_GROUP: i32 = 3;
+
+/// The primitive shapes distractors are made of.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GeomShape {
+    Box,
+    Cylinder,
+    Sphere,
+}
+
 /// robohive's `vel_range` for every Franka actuator: (-2 pi, 2 pi) rad/s.
 pub const MAX_JOINT_VELOCITY: f64 = 2.0 * std::f64::consts::PI;
-/// Joint index of `slide_cabinet` in qpos.
-const SLIDE_QPOS: usize = 19;
 /// The arm (7 joints) and fingers (2) of robohive's keyframe 1, where R3M's env starts.
 pub const START_QPOS: [f64; 9] = [0.101020992, -1.76349747, 1.88974607, -2.4766171, 0.325189114, 0.82909441, 1.62463629, 0.039976038, 0.0399791002];
 /// Each robot joint's start noise is this times (U(0,1) - 0.5) times its range.
@@ -170,10 +199,17 @@ pub struct Kitchen {
     target_bodies: [usize; 2],
     default_camera: ([f64; 3], f64),
     pub hand_site: usize,
+    /// The task's handle site (`Task::site`).
     pub handle_site: usize,
+    /// The task, and its joint's qpos address.
+    pub task: Task,
+    task_qpos: usize,
+    task_joint_id: usize,
     /// The door panel geom (retextured by the texture shifts).
     pub door_geom: usize,
     pub door_material: i32,
+    /// The geoms of `DISTRACTORS`, in its order.
+    pub distractor_geoms: Vec<usize>,
     pub steps: usize,
     /// Steps of this episode on which the task was solved.
     pub solved_steps: usize,
@@ -214,13 +250,17 @@ impl Kitchen {
         let desk_body = id(&model, MjtObjBase::mjOBJ_BODY, "desk")?;
         let desk_pos = model.body_pos()[desk_body];
         let hand_site = id(&model, MjtObjBase::mjOBJ_SITE, "end_effector")?;
-        let handle_site = id(&model, MjtObjBase::mjOBJ_SITE, "slide_site")?;
+        let task = Task::SdoorOpen;
+        let handle_site = id(&model, MjtObjBase::mjOBJ_SITE, task.site())?;
+        let task_joint_id = id(&model, MjtObjBase::mjOBJ_JOINT, task.joint())?;
+        let task_qpos = model.jnt_qposadr()[task_joint_id] as usize;
         let slidelink = id(&model, MjtObjBase::mjOBJ_BODY, "slidelink")?;
         let blue = id(&model, MjtObjBase::mjOBJ_MATERIAL, "M_slide_blue")? as i32;
         let door_geom = (0..model.ffi().ngeom as usize)
             .find(|&g| model.geom_bodyid()[g] as usize == slidelink && model.geom_matid()[g] == blue && model.geom_type()[g] == mujoco_rs::wrappers::mj_model::MjtGeomBase::mjGEOM_BOX)
             .ok_or_else(|| anyhow!("no door panel geom (box with M_slide_blue on slidelink)"))?;
         let robot_ranges = std::array::from_fn(|j| model.jnt_range()[j]);
+        let distractor_geoms = (0..DISTRACTORS.len()).map(|i| id(&model, MjtObjBase::mjOBJ_GEOM, &distractor_name(i))).collect::<Result<Vec<_>>>()?;
         let objects = OBJECT_JOINTS
             .iter()
             .map(|name| {
@@ -253,8 +293,12 @@ impl Kitchen {
             default_camera: ([0.0; 3], 0.0),
             hand_site,
             handle_site,
+            task,
+            task_qpos,
+            task_joint_id,
             door_geom,
             door_material: blue,
+            distractor_geoms,
             steps: 0,
             solved_steps: 0,
             success_step: None,
@@ -265,11 +309,11 @@ impl Kitchen {
         Ok(kitchen)
     }
 
-    /// mujoco-py's free camera (R3M's `default` view): lookat the median of the geom positions, distance the model's extent.
+    /// mujoco-py's free camera (R3M's `default` view): lookat the median of the scene's geom positions (not egossl's distractors), distance the model's extent.
     fn mujoco_py_default_camera(&self) -> ([f64; 3], f64) {
         let geoms = self.data.geom_xpos();
         let lookat = std::array::from_fn(|axis| {
-            let mut v: Vec<f64> = geoms.iter().map(|g| g[axis]).collect();
+            let mut v: Vec<f64> = geoms.iter().enumerate().filter(|(g, _)| !self.distractor_geoms.contains(g)).map(|(_, g)| g[axis]).collect();
             v.sort_by(f64::total_cmp);
             let n = v.len();
             if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
@@ -321,6 +365,16 @@ impl Kitchen {
         bail!("no desk placement with at most {MAX_RESET_CONTACTS} contacts in 1000 draws (seed {seed})")
     }
 
+    /// Switches to `task` (its goal, handle and state from the next reset on) and resets to the nominal placement.
+    pub fn set_task(&mut self, task: Task) -> Result<()> {
+        self.handle_site = id(self.model(), MjtObjBase::mjOBJ_SITE, task.site())?;
+        self.task_joint_id = id(self.model(), MjtObjBase::mjOBJ_JOINT, task.joint())?;
+        self.task_qpos = self.model().jnt_qposadr()[self.task_joint_id] as usize;
+        self.task = task;
+        self.reset(&Placement::nominal());
+        Ok(())
+    }
+
     /// New episode: desk moved, arm at its start pose plus noise, objects at rest, door closed.
     pub fn reset(&mut self, placement: &Placement) {
         self.data.reset();
@@ -334,7 +388,8 @@ impl Kitchen {
         let start: Vec<f64> = self.data.qpos()[..9].to_vec();
         self.data.ctrl_mut()[..9].copy_from_slice(&start);
         let qpos = self.data.qpos();
-        self.goals = self.objects.iter().map(|o| if o.qpos == SLIDE_QPOS { SLIDE_GOAL } else { qpos[o.qpos] }).collect();
+        let (task_qpos, goal) = (self.task_qpos, self.task.goal());
+        self.goals = self.objects.iter().map(|o| if o.qpos == task_qpos { goal } else { qpos[o.qpos] }).collect();
         self.kettle_start = std::array::from_fn(|i| qpos[self.kettle_qpos + i]);
         self.steps = 0;
         self.solved_steps = 0;
@@ -377,15 +432,38 @@ impl Kitchen {
         std::array::from_fn(|i| self.data.qpos()[i])
     }
 
-    /// The ground truth a `state` policy reads beside proprioception: the desk offset (3) and the door opening.
+    /// The ground truth a `state` policy reads beside proprioception: the desk offset (3) and the task joint's value.
     pub fn task_state(&self) -> [f64; 4] {
         let d = self.placement.desk_offset;
-        [d[0], d[1], d[2], self.door_opening()]
+        [d[0], d[1], d[2], self.task_joint()]
     }
 
-    /// How far the sliding door is open (m).
-    pub fn door_opening(&self) -> f64 {
-        self.data.qpos()[SLIDE_QPOS]
+    /// The task joint's value (the sliding door's opening in m, a hinge's angle in rad).
+    pub fn task_joint(&self) -> f64 {
+        self.data.qpos()[self.task_qpos]
+    }
+
+    /// How far the task joint has moved towards its goal (the sliding door's opening; a hinge's angle turned the goal's way).
+    pub fn progress(&self) -> f64 {
+        self.task_joint() * self.task.direction()
+    }
+
+    /// The task joint's anchor and axis in the world (a hinge turns about them; a slide moves along the axis).
+    pub fn task_joint_frame(&self) -> ([f64; 3], [f64; 3]) {
+        (self.data.xanchor()[self.task_joint_id], self.data.xaxis()[self.task_joint_id])
+    }
+
+    /// Sets the task joint to `value` and recomputes kinematics (hand-made trajectories in tests).
+    pub fn set_task_joint(&mut self, value: f64) {
+        let q = self.task_qpos;
+        self.data.qpos_mut()[q] = value;
+        self.data.forward();
+    }
+
+    /// The geoms of the task's fixture body (attention masks, segmentation).
+    pub fn fixture_geoms(&self) -> Result<Vec<usize>> {
+        let body = id(self.model(), MjtObjBase::mjOBJ_BODY, self.task.fixture_body())?;
+        Ok((0..self.model().ffi().ngeom as usize).filter(|&g| self.model().geom_bodyid()[g] as usize == body).collect())
     }
 
     /// The episode is a success: more than 5 solved steps so far.
@@ -460,22 +538,40 @@ impl Kitchen {
     }
 }
 
-/// Compiles the scene with egossl's tile material added (for the `tile` shift).
+/// The name of distractor `i`'s geom.
+pub fn distractor_name(i: usize) -> String {
+    format!("egossl_distractor_{i}")
+}
+
+/// Compiles the scene with egossl's tile material (for the `tile` shift) and its hidden distractors added.
 fn load_scene(xml: &Path) -> Result<MjModel> {
     use mujoco_rs::wrappers::mj_editing::MjtBuiltin;
-    use mujoco_rs::wrappers::mj_model::{MjtTexture, MjtTextureRoleBase};
+    use mujoco_rs::wrappers::mj_model::{MjtGeomBase, MjtTexture, MjtTextureRoleBase};
     let mut spec = MjSpec::from_xml(xml).map_err(|e| anyhow!("{}: {e}", xml.display()))?;
     let meshdir = xml.parent().unwrap_or(Path::new(".")).join("../franka_assets/meshes");
     super::meshes::simplify_visual_meshes(&mut spec, &meshdir)?;
-    spec.add_texture()
-        .with_name(TILE_MATERIAL)
-        .with_type(MjtTexture::mjTEXTURE_CUBE)
-        .with_builtin(MjtBuiltin::mjBUILTIN_CHECKER)
-        .with_rgb1([0.93, 0.92, 0.88])
-        .with_rgb2([0.45, 0.5, 0.55])
-        .with_width(64)
-        .with_height(64);
-    let material = spec.add_material().with_name(TILE_MATERIAL).with_texrepeat([3.0, 3.0]);
-    material.set_texture(MjtTextureRoleBase::mjTEXROLE_RGB, TILE_MATERIAL);
+    let textures: [(&str, MjtBuiltin, [f64; 3], [f64; 3], f32); 4] = [
+        (TILE_MATERIAL, MjtBuiltin::mjBUILTIN_CHECKER, [0.93, 0.92, 0.88], [0.45, 0.5, 0.55], 3.0),
+        ("egossl_cracker", MjtBuiltin::mjBUILTIN_CHECKER, [0.85, 0.12, 0.1], [0.95, 0.8, 0.2], 2.0),
+        ("egossl_can", MjtBuiltin::mjBUILTIN_GRADIENT, [0.2, 0.35, 0.85], [0.9, 0.9, 0.95], 1.0),
+        ("egossl_block", MjtBuiltin::mjBUILTIN_CHECKER, [0.15, 0.6, 0.2], [0.95, 0.95, 0.9], 2.0),
+    ];
+    for (name, builtin, rgb1, rgb2, repeat) in textures {
+        spec.add_texture().with_name(name).with_type(MjtTexture::mjTEXTURE_CUBE).with_builtin(builtin).with_rgb1(rgb1).with_rgb2(rgb2).with_width(64).with_height(64);
+        let material = spec.add_material().with_name(name).with_texrepeat([repeat, repeat]);
+        material.set_texture(MjtTextureRoleBase::mjTEXROLE_RGB, name);
+    }
+    let desk = spec.world_body_mut().child_mut("desk").ok_or_else(|| anyhow!("{}: no `desk` body under the world", xml.display()))?;
+    let desk_pos = *desk.pos();
+    for (i, (_, shape, size, world, material)) in DISTRACTORS.iter().enumerate() {
+        let kind = match shape {
+            GeomShape::Box => MjtGeomBase::mjGEOM_BOX,
+            GeomShape::Cylinder => MjtGeomBase::mjGEOM_CYLINDER,
+            GeomShape::Sphere => MjtGeomBase::mjGEOM_SPHERE,
+        };
+        let geom = desk.add_geom().with_type(kind).with_size(*size).with_pos(std::array::from_fn(|k| world[k] - desk_pos[k])).with_group(HIDDEN_GROUP).with_contype(0).with_conaffinity(0).with_mass(0.0);
+        geom.set_name(&distractor_name(i)).map_err(|e| anyhow!("{e:?}"))?;
+        geom.set_material(material);
+    }
     spec.compile().map_err(|e| anyhow!("{}: {e}", xml.display()))
 }

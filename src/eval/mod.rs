@@ -12,6 +12,7 @@ pub mod report;
 pub mod rollouts;
 pub mod shifts;
 pub mod stats;
+pub mod task;
 pub mod privileged;
 pub mod meshes;
 
@@ -67,22 +68,32 @@ pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device) -> Res
     for row in rows {
         match row {
             Row::Encoder { row, pretrain_seed, path, network, head_masking } => {
-                entries.push(protocol::Entry { row: row.clone(), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(Encoder::load(path, device, *network, None)?) });
-                if *head_masking {
-                    let masked = attention::head_masking_variants(row, || Encoder::load(path, device, *network, None), p.image_size, kitchen::View::Left)?;
-                    // Pooled over pretraining runs, a row is "the door head", whichever head that is in each run.
-                    let name = |n: String| if pretrain_seed.is_some() { n.trim_end_matches(|c: char| c.is_ascii_digit()).to_owned() } else { n };
-                    variants.extend(masked.into_iter().map(|(n, e)| protocol::Entry { row: name(n), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(e) }));
+                entries.push(protocol::Entry { row: row.clone(), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(Encoder::load(path, device, *network, None)?), only_task: None });
+                if !*head_masking {
+                    continue;
+                }
+                // Each task's variants keep the head most on that task's fixture; one set per task.
+                for &task in &p.tasks {
+                    let masked = attention::head_masking_variants(row, || Encoder::load(path, device, *network, None), p.image_size, kitchen::View::Left, task)?;
+                    // Pooled over pretraining runs (or tasks), a row is "the fixture head", whichever head that is in each run.
+                    let pooled = pretrain_seed.is_some() || p.tasks.len() > 1;
+                    let name = |n: String| if pooled { n.trim_end_matches(|c: char| c.is_ascii_digit()).to_owned() } else { n };
+                    variants.extend(masked.into_iter().map(|(n, e)| protocol::Entry { row: name(n), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(e), only_task: Some(task) }));
                 }
             }
             Row::RandomLike { row, pretrain_seed, like, seed } => {
                 let random = Encoder::random_like(&Encoder::load(like, device, Network::Teacher, None)?, *seed)?;
-                entries.push(protocol::Entry { row: row.clone(), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(random) });
+                entries.push(protocol::Entry { row: row.clone(), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(random), only_task: None });
             }
             Row::Control(c) => entries.push(protocol::Entry::single(c.name(), Representation::Control(*c))),
             Row::Privileged { dir } => {
-                privileged::train_if_missing(dir, p)?;
-                entries.push(protocol::Entry::single(bc::ControlName::Privileged.name(), Representation::Encoder(Encoder::load(dir, device, Network::Teacher, None)?)));
+                // The privileged control regresses each task's own fixture: one encoder per task.
+                for &task in &p.tasks {
+                    let dir = dir.join(task.name());
+                    privileged::train_if_missing(&dir, p, task)?;
+                    let rep = Representation::Encoder(Encoder::load(&dir, device, Network::Teacher, None)?);
+                    entries.push(protocol::Entry { only_task: Some(task), ..protocol::Entry::single(bc::ControlName::Privileged.name(), rep) });
+                }
             }
         }
     }

@@ -5,7 +5,7 @@
 //! commands; every 2nd step), so arm poses and door openings are those BC
 //! trains on and rollouts visit, rendered from the protocol's views;
 //! the encoder (ResNet-18 at 64 px, random init) with a linear head
-//! regresses the standardised desk offset (3) and door-handle position (3)
+//! regresses the standardised desk offset (3) and the task's handle position (3)
 //! with MSE (Adam) until the validation error (the last 10% of frames, whole
 //! episodes) stops falling. The result is an ordinary encoder folder
 //! (`config.json` + `model.safetensors`), so `eval`, `probe`, `embed` and
@@ -21,6 +21,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::expert::{run_expert_perturbed, Perturbation, DEMO_NOISE_SIGMA};
 use super::kitchen::{Kitchen, View};
+use super::task::Task;
 use crate::models::{Arch, ModelConfig};
 use crate::encoder::{Encoder, Pooling};
 
@@ -68,17 +69,17 @@ fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> R
     Ok((frames, labels))
 }
 
-/// What the privileged encoder is a function of: its settings, the protocol's views, image size and horizon, and the evaluation code.
-fn training_key(views: &[View], image_size: usize, horizon: usize, s: &Settings) -> serde_json::Value {
-    serde_json::json!({"settings": s, "views": views, "render_size": image_size, "horizon": horizon, "code": super::fingerprint::cells()})
+/// What the privileged encoder is a function of: its task and settings, the protocol's views, image size and horizon, and the evaluation code.
+fn training_key(task: Task, views: &[View], image_size: usize, horizon: usize, s: &Settings) -> serde_json::Value {
+    serde_json::json!({"task": task, "settings": s, "views": views, "render_size": image_size, "horizon": horizon, "code": super::fingerprint::cells()})
 }
 
 /// The privileged encoder for protocol `p` in `dir`, trained there first
 /// (default settings) when it is missing or was trained for another
 /// configuration (views, image size, horizon, settings or evaluation code).
-pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol) -> Result<()> {
+pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol, task: Task) -> Result<()> {
     let s = Settings::default();
-    let key = training_key(&p.views, p.image_size, p.horizon, &s);
+    let key = training_key(task, &p.views, p.image_size, p.horizon, &s);
     if dir.join(crate::encoder::CONFIG).is_file() {
         let saved = std::fs::read_to_string(dir.join(crate::encoder::CONFIG)).ok().and_then(|t| crate::encoder::EncoderConfig::from_json(&t).ok()).and_then(|c| c.source.get("training_key").cloned());
         if saved.as_ref() == Some(&key) {
@@ -87,14 +88,15 @@ pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol) -> Result<()>
         }
         println!("[privileged] encoder at {} was trained for another configuration; training it again", dir.display());
     }
-    train(dir, &p.views, p.image_size, p.horizon, &s)?;
+    train(dir, task, &p.views, p.image_size, p.horizon, &s)?;
     Ok(())
 }
 
-/// Trains the privileged encoder on renders at `image_size` from `views` and writes it to `out`; returns the final validation MSE (standardised units).
-pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &Settings) -> Result<f64> {
+/// Trains the privileged encoder for `task` on renders at `image_size` from `views` and writes it to `out`; returns the final validation MSE (standardised units).
+pub fn train(out: &Path, task: Task, views: &[View], image_size: usize, horizon: usize, s: &Settings) -> Result<f64> {
     let mut env = Kitchen::new(image_size)?;
-    println!("[privileged] rendering {} expert episodes from views {:?}", s.episodes, views.iter().map(|v| v.name()).collect::<Vec<_>>());
+    env.set_task(task)?;
+    println!("[privileged] rendering {} expert episodes of {task} from views {:?}", s.episodes, views.iter().map(|v| v.name()).collect::<Vec<_>>());
     let (frames, labels) = dataset(&mut env, views, horizon, s)?;
     let model = ModelConfig { arch: s.arch, img_size: s.img_size, ..ModelConfig::default() };
     let encoder = Encoder::random(&model, Device::Cpu, Pooling::Cls, 0)?;
@@ -144,14 +146,15 @@ pub fn train(out: &Path, views: &[View], image_size: usize, horizon: usize, s: &
     let val_mse = val_mse(&encoder);
     let source = [
         ("control".to_owned(), serde_json::json!("privileged")),
-        ("labels".to_owned(), serde_json::json!("desk offset (3) + door-handle position (3), standardised")),
+        ("task".to_owned(), serde_json::json!(task)),
+        ("labels".to_owned(), serde_json::json!(format!("desk offset (3) + {} position (3), standardised", task.site()))),
         ("settings".to_owned(), serde_json::to_value(s)?),
         ("views".to_owned(), serde_json::to_value(views)?),
         ("render_size".to_owned(), serde_json::json!(image_size)),
         ("frames".to_owned(), serde_json::json!(n)),
         ("val_mse".to_owned(), serde_json::json!(val_mse)),
         ("steps".to_owned(), serde_json::json!(steps)),
-        ("training_key".to_owned(), training_key(views, image_size, horizon, s)),
+        ("training_key".to_owned(), training_key(task, views, image_size, horizon, s)),
     ];
     let mut encoder = encoder;
     encoder.config.source = source.into_iter().collect();

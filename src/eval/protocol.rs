@@ -1,4 +1,4 @@
-//! The evaluation grid: representations x seeds x demo counts x views. Each
+//! The evaluation grid: tasks x representations x seeds x demo counts x views. Each
 //! cell trains a BC policy, evaluates it every `eval_every` steps on
 //! unshifted *validation* episodes (their own start seeds) and on held-out
 //! demos' actions, keeps the checkpoint with the best validation success
@@ -22,7 +22,8 @@ use anyhow::{bail, Result};
 use super::bc::{demo_rows, training_rows, Inputs, Policy, Representation};
 use super::expert::{Demo, Episode};
 use super::kitchen::{Kitchen, View, HORIZON};
-use super::rollouts::{RolloutPool, Task};
+use super::rollouts::{Rollout, RolloutPool};
+use super::task::Task;
 use super::shifts::Shift;
 use crate::util::FieldError;
 
@@ -30,6 +31,9 @@ use crate::util::FieldError;
 #[serde(deny_unknown_fields)]
 pub struct Protocol {
     pub name: String,
+    /// The tasks every representation is evaluated on (default: the sliding door alone).
+    #[serde(default = "super::task::default_tasks")]
+    pub tasks: Vec<Task>,
     pub seeds: Vec<u64>,
     pub demo_counts: Vec<usize>,
     pub views: Vec<View>,
@@ -88,6 +92,7 @@ impl Protocol {
     pub fn r3m() -> Self {
         Self {
             name: "r3m".into(),
+            tasks: super::task::default_tasks(),
             seeds: vec![0, 1, 2],
             demo_counts: vec![5, 10, 25],
             views: vec![View::Left, View::Right],
@@ -120,9 +125,25 @@ impl Protocol {
     /// evaluated every 2500 on 10 validation episodes, 50 unshifted test
     /// episodes and 20 per shift, frames at 128. 100 demos and 10000 steps,
     /// not R3M's 25 and 20000: with 25 demos the `state` control stays near
-    /// 80% (docs/EVAL.md), below the calibration ceiling.
+    /// 80% (docs/EVAL.md), below the calibration ceiling. Lighting and
+    /// texture shifts only (add distractors with `shifts`), so its cost stays
+    /// what it was before distractors existed.
     pub fn quick() -> Self {
-        Self { name: "quick".into(), seeds: vec![0], demo_counts: vec![100], views: vec![View::Left], bc_steps: 10000, eval_every: 2500, val_episodes: 10, episodes: 50, shift_episodes: 20, image_size: 128, viewpoint_views: vec![], ..Self::r3m() }
+        Self {
+            name: "quick".into(),
+            seeds: vec![0],
+            demo_counts: vec![100],
+            views: vec![View::Left],
+            bc_steps: 10000,
+            eval_every: 2500,
+            val_episodes: 10,
+            episodes: 50,
+            shift_episodes: 20,
+            shifts: Shift::LIGHTING_AND_TEXTURE.to_vec(),
+            image_size: 128,
+            viewpoint_views: vec![],
+            ..Self::r3m()
+        }
     }
 
     pub const NAMES: [&'static str; 3] = ["quick", "r3m", "seed_paper"];
@@ -187,7 +208,7 @@ impl Protocol {
         if !(self.lr > 0.0 && self.lr.is_finite()) || !(self.finetune_lr > 0.0 && self.finetune_lr.is_finite()) {
             return Err(FieldError::new("lr", "lr and finetune_lr must be positive and finite"));
         }
-        let nonempty = [("seeds", self.seeds.is_empty()), ("demo_counts", self.demo_counts.is_empty()), ("views", self.views.is_empty()), ("shifts", self.shifts.is_empty())];
+        let nonempty = [("tasks", self.tasks.is_empty()), ("seeds", self.seeds.is_empty()), ("demo_counts", self.demo_counts.is_empty()), ("views", self.views.is_empty()), ("shifts", self.shifts.is_empty())];
         if let Some((name, _)) = nonempty.iter().find(|c| c.1) {
             return Err(FieldError::new(name, "must not be empty"));
         }
@@ -302,12 +323,14 @@ pub struct EpisodeRecord {
     pub steps: usize,
     #[serde(default)]
     pub success_step: Option<usize>,
-    pub max_opening: f64,
+    /// The furthest the task joint moved towards its goal (`Kitchen::progress`).
+    #[serde(alias = "max_opening")]
+    pub max_progress: f64,
 }
 
 impl EpisodeRecord {
     fn of(start: u64, e: &Episode) -> Self {
-        Self { start, success: e.success, steps: e.steps, success_step: e.success_step, max_opening: e.max_opening }
+        Self { start, success: e.success, steps: e.steps, success_step: e.success_step, max_progress: e.max_progress }
     }
 }
 
@@ -339,6 +362,9 @@ pub struct RunResult {
     /// The encoder was evaluated at random initialisation (the instrument check sets `privileged` against it).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub random_init: bool,
+    /// The task (results written before tasks existed: the sliding door).
+    #[serde(default = "super::task::sliding_door")]
+    pub task: Task,
     pub seed: u64,
     pub demos: usize,
     /// The view the policy was trained on.
@@ -407,17 +433,26 @@ pub fn start_seed(purpose: Purpose, policy_seed: u64, index: u64) -> u64 {
     (purpose as u64) << 56 | policy_seed << 32 | index
 }
 
-/// One representation of the grid: the report row it belongs to, the pretraining run it is (when the row pools several), and itself.
+/// One representation of the grid: the report row it belongs to, the
+/// pretraining run it is (when the row pools several), itself, and the one
+/// task it is for when it is made for a task (the privileged control, a
+/// head-masked variant).
 pub struct Entry {
     pub row: String,
     pub pretrain_seed: Option<u64>,
     pub rep: Representation,
+    pub only_task: Option<Task>,
 }
 
 impl Entry {
-    /// A row that is one representation.
+    /// A row that is one representation, for every task.
     pub fn single(row: impl Into<String>, rep: Representation) -> Self {
-        Self { row: row.into(), pretrain_seed: None, rep }
+        Self { row: row.into(), pretrain_seed: None, rep, only_task: None }
+    }
+
+    /// Whether the grid evaluates it on `task`.
+    pub fn applies_to(&self, task: Task) -> bool {
+        self.only_task.map_or(true, |t| t == task)
     }
 
     /// The row and pretraining run, as cell files and logs name them: `dino` or `dino-pre1`.
@@ -429,8 +464,10 @@ impl Entry {
     }
 }
 
-fn cell_name(encoder: &str, seed: u64, demos: usize, view: View) -> String {
-    format!("{encoder}__seed{seed}__demos{demos}__{}", view.name())
+/// A cell's file and log name; the sliding door's cells keep the names they had before tasks existed.
+fn cell_name(task: Task, encoder: &str, seed: u64, demos: usize, view: View) -> String {
+    let prefix = if task == Task::SdoorOpen { String::new() } else { format!("{task}__") };
+    format!("{prefix}{encoder}__seed{seed}__demos{demos}__{}", view.name())
 }
 
 /// The conditions a cell is tested under: every shift on its view, then each other view unshifted.
@@ -438,8 +475,9 @@ fn conditions(p: &Protocol, view: View) -> Vec<(Shift, Option<View>)> {
     p.shifts.iter().map(|&s| (s, None)).chain(p.viewpoint_views.iter().filter(|&&v| v != view).map(|&v| (Shift::None, Some(v)))).collect()
 }
 
-/// The demos a cell trains and validates on.
+/// The demos a cell trains and validates on, of one task.
 pub struct DemoSet {
+    pub task: Task,
     pub train: Vec<Demo>,
     pub held_out: Vec<Demo>,
     /// Expert episodes that failed and were left out (their seeds).
@@ -447,7 +485,7 @@ pub struct DemoSet {
 }
 
 impl DemoSet {
-    /// `train` successful demos from the demo stream and `held_out` from the held-out stream, skipping (and counting) failed ones.
+    /// `train` successful demos of the env's task from the demo stream and `held_out` from the held-out stream, skipping (and counting) failed ones.
     pub fn collect(env: &mut Kitchen, root: &Path, views: &[View], horizon: usize, train: usize, held_out: usize) -> Result<Self> {
         let mut failed = Vec::new();
         let mut take = |purpose: Purpose, n: usize, failed: &mut Vec<u64>| -> Result<Vec<Demo>> {
@@ -471,9 +509,9 @@ impl DemoSet {
         let train = take(Purpose::Demo, train, &mut failed)?;
         let held_out = take(Purpose::HeldOutDemo, held_out, &mut failed)?;
         if !failed.is_empty() {
-            println!("[eval] left out {} failed expert demos (seeds {:?})", failed.len(), failed);
+            println!("[eval] {}: left out {} failed expert demos (seeds {:?})", env.task, failed.len(), failed);
         }
-        Ok(Self { train, held_out, failed })
+        Ok(Self { task: env.task, train, held_out, failed })
     }
 }
 
@@ -481,7 +519,8 @@ impl DemoSet {
 /// `status` hears where the cell is (BC step, validation, test episodes), for progress lines.
 #[allow(clippy::too_many_arguments)]
 pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path, status: &dyn Fn(String)) -> Result<Vec<RunResult>> {
-    let (rep, name) = (&entry.rep, &entry.run_name());
+    let (rep, task) = (&entry.rep, demos.task);
+    let label = cell_name(task, &entry.run_name(), seed, n, view);
     let train = &demos.train[..n];
     // A fine-tuned copy per cell: every cell starts from the same pretrained encoder.
     let tuned;
@@ -499,15 +538,15 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
     };
     let held_out = (!demos.held_out.is_empty()).then(|| training_rows(rep, &demos.held_out, view));
     let policy = Policy::new(inputs.width(), seed);
-    let val_tasks: Vec<Task> = (0..p.val_episodes as u64).map(|e| Task { shift: Shift::None, view, seed: start_seed(Purpose::Validation, seed, e) }).collect();
-    let mut log = crate::train::log::RunLog::open(&log_dir.join(cell_name(name, seed, n, view)))?;
+    let val_tasks: Vec<Rollout> = (0..p.val_episodes as u64).map(|e| Rollout { task, shift: Shift::None, view, seed: start_seed(Purpose::Validation, seed, e) }).collect();
+    let mut log = crate::train::log::RunLog::open(&log_dir.join(&label))?;
     let mut evaluations = Vec::new();
     let mut best: Option<(usize, f64, Policy, Option<Representation>)> = None;
     let mut loss_sum = (0.0, 0usize);
     policy.fit(&inputs, &y, p.bc_steps, p.batch_size, p.lr, seed, |step, loss, policy| {
         loss_sum = (loss_sum.0 + loss, loss_sum.1 + 1);
         if step % 250 == 0 {
-            status(format!("{}: BC step {step}/{}", cell_name(name, seed, n, view), p.bc_steps));
+            status(format!("{label}: BC step {step}/{}", p.bc_steps));
         }
         let evaluate = step % p.eval_every == 0 || step == p.bc_steps;
         if !evaluate {
@@ -517,7 +556,7 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
             return Ok(());
         }
         let val_action_error = held_out.as_ref().map(|(x, y)| policy.action_error(x, y)).unwrap_or(f64::NAN);
-        status(format!("{}: BC step {step}/{}, {} validation episodes", cell_name(name, seed, n, view), p.bc_steps, val_tasks.len()));
+        status(format!("{label}: BC step {step}/{}, {} validation episodes", p.bc_steps, val_tasks.len()));
         let episodes = pool.run(rep, policy, val_tasks.clone(), p.horizon)?;
         let val_successes = episodes.iter().filter(|e| e.success).count();
         let evaluation = Evaluation { step, train_loss: loss_sum.0 / loss_sum.1.max(1) as f64, val_action_error, val_successes, val_episodes: p.val_episodes };
@@ -541,14 +580,14 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
     let Some((chosen_step, _, chosen, tuned_copy)) = best else { bail!("no evaluation ran (bc_steps 0?)") };
     let rep = tuned_copy.as_ref().unwrap_or(rep);
     let conditions = conditions(p, view);
-    let tasks: Vec<Task> = conditions
+    let tasks: Vec<Rollout> = conditions
         .iter()
         .flat_map(|&(shift, eval_view)| {
             let count = if shift == Shift::None && eval_view.is_none() { p.episodes } else { p.shift_episodes };
-            (0..count as u64).map(move |e| Task { shift, view: eval_view.unwrap_or(view), seed: start_seed(Purpose::Test, 0, e) })
+            (0..count as u64).map(move |e| Rollout { task, shift, view: eval_view.unwrap_or(view), seed: start_seed(Purpose::Test, 0, e) })
         })
         .collect();
-    status(format!("{}: testing BC step {chosen_step} on {} episodes", cell_name(name, seed, n, view), tasks.len()));
+    status(format!("{label}: testing BC step {chosen_step} on {} episodes", tasks.len()));
     let episodes = pool.run(rep, &chosen, tasks.clone(), p.horizon)?;
     let mut by_condition: BTreeMap<(Shift, Option<View>), Vec<EpisodeRecord>> = BTreeMap::new();
     for (task, episode) in tasks.iter().zip(&episodes) {
@@ -561,6 +600,7 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
             encoder: entry.row.clone(),
             pretrain_seed: entry.pretrain_seed,
             random_init: rep.is_random_init(),
+            task,
             seed,
             demos: n,
             view,
@@ -601,25 +641,33 @@ fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[Entry], p: &Protocol, dem
     let max_demos = p.demo_counts.iter().copied().max().unwrap_or(0);
     // Demos render the views only when some representation reads frames.
     let views: &[View] = if reps.iter().any(|e| e.rep.needs_frames()) { &p.views } else { &[] };
-    let demos = DemoSet::collect(env, demo_root, views, p.horizon, max_demos, p.val_demos)?;
-    let cells: Vec<(usize, u64, usize, View)> = (0..reps.len())
-        .flat_map(|e| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (e, s, d, v)))))
+    let cells: Vec<(Task, usize, u64, usize, View)> = p
+        .tasks
+        .iter()
+        .flat_map(|&t| (0..reps.len()).filter(move |&e| reps[e].applies_to(t)).map(move |e| (t, e)))
+        .flat_map(|(t, e)| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (t, e, s, d, v)))))
         .collect();
     let bar = crate::progress::Progress::new_if(progress, cells.len() as u64, "eval", "cells");
     let mut results = Vec::new();
-    for (e, seed, n, view) in cells {
+    let mut demos: Option<DemoSet> = None;
+    for (task, e, seed, n, view) in cells {
         let entry = &reps[e];
         let rep = &entry.rep;
-        let cell = cell_name(&entry.run_name(), seed, n, view);
+        let cell = cell_name(task, &entry.run_name(), seed, n, view);
         bar.set_message(cell.clone());
         let file = cell_file(out, &cell);
-        // A cell is reused only for the same representation, protocol and evaluation code.
-        let key = serde_json::json!({"representation": rep.key(), "protocol": p, "code": code});
+        // A cell is reused only for the same representation, task, protocol and evaluation code.
+        let key = serde_json::json!({"representation": rep.key(), "protocol": Protocol { tasks: vec![task], ..p.clone() }, "code": code});
         let saved: Option<Cell> = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str(&t).ok());
         let cell = match saved.filter(|c| c.key == key) {
             Some(c) => c,
             None => {
-                let cell = Cell { key, runs: run_cell(pool, entry, &demos, n, seed, view, p, &out.join("logs"), &|status| bar.note(status))? };
+                if demos.as_ref().map(|d| d.task) != Some(task) {
+                    env.set_task(task)?;
+                    demos = Some(DemoSet::collect(env, &demo_root.join(task.name()), views, p.horizon, max_demos, p.val_demos)?);
+                }
+                let demos = demos.as_ref().expect("collected above");
+                let cell = Cell { key, runs: run_cell(pool, entry, demos, n, seed, view, p, &out.join("logs"), &|status| bar.note(status))? };
                 crate::util::write_atomic(&file, serde_json::to_string_pretty(&cell)?.as_bytes())?;
                 cell
             }

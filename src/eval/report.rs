@@ -25,8 +25,9 @@ use crate::util::Provenance;
 /// Rows (representation, columns (name, rate; None where the row has no such episodes)).
 pub type Table = Vec<(String, Vec<(String, Option<Rate>)>)>;
 
-/// Head-masking rows are named `{encoder}{DOOR_HEAD}{h}` and `{encoder}{RANDOM_HEAD}{h}`.
-pub const DOOR_HEAD: &str = "_door_head";
+/// Head-masking rows are named `{encoder}{FIXTURE_HEAD}{h}` and `{encoder}{RANDOM_HEAD}{h}`:
+/// the head most on the task's fixture, and one other at random.
+pub const FIXTURE_HEAD: &str = "_fixture_head";
 pub const RANDOM_HEAD: &str = "_random_head";
 
 /// Rows with these names are the probe's controls (a control's row carries its name).
@@ -59,7 +60,7 @@ fn names_in_order(results: &[RunResult]) -> Vec<String> {
 }
 
 fn is_masked(name: &str) -> bool {
-    name.contains(DOOR_HEAD) || name.contains(RANDOM_HEAD)
+    name.contains(FIXTURE_HEAD) || name.contains(RANDOM_HEAD)
 }
 
 /// The test episodes of `encoder`'s runs that `select` keeps, nested as the evaluation drew them (pretraining run, policy seed, start).
@@ -111,7 +112,7 @@ pub fn figure2(results: &[RunResult], shifts: &[Shift]) -> Table {
 
 /// The encoders that have head-masking rows.
 pub fn head_masked(results: &[RunResult]) -> Vec<String> {
-    names_in_order(results).iter().filter_map(|n| n.split_once(DOOR_HEAD).map(|(base, _)| base.to_owned())).collect()
+    names_in_order(results).iter().filter_map(|n| n.split_once(FIXTURE_HEAD).map(|(base, _)| base.to_owned())).collect()
 }
 
 /// Figure 3: for each head-masked encoder, all heads vs its door head vs a random head; unshifted and all shifts.
@@ -120,7 +121,7 @@ pub fn figure3(results: &[RunResult], shifts: &[Shift]) -> Table {
     let rows: Vec<String> = head_masked(results)
         .into_iter()
         .flat_map(|base| {
-            let masked: Vec<String> = all.iter().filter(|n| n.starts_with(&format!("{base}{DOOR_HEAD}")) || n.starts_with(&format!("{base}{RANDOM_HEAD}"))).cloned().collect();
+            let masked: Vec<String> = all.iter().filter(|n| n.starts_with(&format!("{base}{FIXTURE_HEAD}")) || n.starts_with(&format!("{base}{RANDOM_HEAD}"))).cloned().collect();
             std::iter::once(base).chain(masked)
         })
         .collect();
@@ -194,7 +195,7 @@ pub fn shifts_that_change_nothing(results: &[RunResult]) -> Vec<Shift> {
             let same = results.iter().filter(|r| reads_frames(&r.encoder) && r.shift == shift && r.eval_view.is_none()).flat_map(|r| r.episodes.iter().map(move |e| (key(r, e.start), e))).all(|(k, e)| match unshifted.get(&k) {
                 Some(u) => {
                     compared += 1;
-                    u.success == e.success && u.steps == e.steps && u.max_opening == e.max_opening
+                    u.success == e.success && u.steps == e.steps && u.max_progress == e.max_progress
                 }
                 None => true,
             });

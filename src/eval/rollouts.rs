@@ -30,6 +30,7 @@ use super::bc::{rows, Policy, Representation};
 use super::expert::Episode;
 use super::kitchen::{Kitchen, View};
 use super::shifts::{self, Shift};
+use super::task::Task;
 
 /// Closed-loop env steps taken, and wall nanoseconds of the evaluations that took them (all workers), process-wide.
 pub static ROLLOUT_STEPS: AtomicU64 = AtomicU64::new(0);
@@ -38,9 +39,10 @@ pub static ROLLOUT_NANOS: AtomicU64 = AtomicU64::new(0);
 /// Environments each worker steps in lock-step (the rows of every forward).
 pub const DEFAULT_LANES: usize = 4;
 
-/// One episode to run: the scene shift, the rendered view, the start.
+/// One episode to run: the task, the scene shift, the rendered view, the start.
 #[derive(Clone, Copy, Debug)]
-pub struct Task {
+pub struct Rollout {
+    pub task: Task,
     pub shift: Shift,
     pub view: View,
     /// The episode's placement seed.
@@ -50,7 +52,7 @@ pub struct Task {
 struct Batch {
     rep: Representation,
     policy: Policy,
-    tasks: Arc<Vec<Task>>,
+    tasks: Arc<Vec<Rollout>>,
     next: Arc<AtomicUsize>,
     horizon: usize,
     results: mpsc::Sender<(usize, Result<Episode>)>,
@@ -70,7 +72,7 @@ pub fn default_workers() -> usize {
 struct Lane {
     env: Kitchen,
     baseline: shifts::Baseline,
-    /// The task index and the largest door opening so far, while an episode runs.
+    /// The rollout's index and its furthest progress so far, while an episode runs.
     episode: Option<(usize, f64)>,
 }
 
@@ -116,7 +118,7 @@ impl RolloutPool {
     }
 
     /// The episode of each task, in task order.
-    pub fn run(&self, rep: &Representation, policy: &Policy, tasks: Vec<Task>, horizon: usize) -> Result<Vec<Episode>> {
+    pub fn run(&self, rep: &Representation, policy: &Policy, tasks: Vec<Rollout>, horizon: usize) -> Result<Vec<Episode>> {
         let started = std::time::Instant::now();
         let n = tasks.len();
         let tasks = Arc::new(tasks);
@@ -141,10 +143,13 @@ impl RolloutPool {
 fn start_episode(lane: &mut Lane, batch: &Batch) -> Result<()> {
     let i = batch.next.fetch_add(1, Ordering::SeqCst);
     let Some(task) = batch.tasks.get(i) else { return Ok(()) };
+    if lane.env.task != task.task {
+        lane.env.set_task(task.task)?;
+    }
     shifts::apply(&mut lane.env, &lane.baseline, task.shift)?;
     let placement = lane.env.placement(task.seed)?;
     lane.env.reset(&placement);
-    lane.episode = Some((i, lane.env.door_opening()));
+    lane.episode = Some((i, lane.env.progress()));
     Ok(())
 }
 
@@ -162,11 +167,11 @@ fn work(lanes: &mut [Lane], batch: &Batch) -> Result<()> {
         for (&l, action) in live.iter().zip(actions) {
             let lane = &mut lanes[l];
             lane.env.step(&action);
-            let (i, max_opening) = lane.episode.as_mut().expect("a live lane");
-            *max_opening = max_opening.max(lane.env.door_opening());
+            let (i, max_progress) = lane.episode.as_mut().expect("a live lane");
+            *max_progress = max_progress.max(lane.env.progress());
             if lane.env.success() || lane.env.steps >= batch.horizon {
                 ROLLOUT_STEPS.fetch_add(lane.env.steps as u64, Ordering::Relaxed);
-                let episode = Episode::of(&lane.env, *max_opening);
+                let episode = Episode::of(&lane.env, *max_progress);
                 if batch.results.send((*i, Ok(episode))).is_err() {
                     return Ok(());
                 }

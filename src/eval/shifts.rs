@@ -7,14 +7,21 @@
 //! - `cast_left`: light 0 direction (1, -1, -1); `cast_right`: light 1 direction (-1, 0, -1).
 //!
 //! Door texture (the panel geom of `slidelink` only, not the cabinet frame
-//! that shares its material): `wood` (the scene's `M_hinge_wood`), `metal`
-//! (`M_slide_metal`), `tile` (`egossl_tile`, a checker cube texture egossl
-//! adds to the scene when it loads it, texrepeat 3 3).
+//! that shares its material), whatever the task, as the seed paper's
+//! texture XMLs retexture the sliding cabinet: `wood` (the scene's
+//! `M_hinge_wood`), `metal` (`M_slide_metal`), `tile` (`egossl_tile`, a
+//! checker cube texture egossl adds to the scene when it loads it,
+//! texrepeat 3 3).
+//!
+//! Distractors (`kitchen::DISTRACTORS`, hidden otherwise): `cracker_box`
+//! (one box), `medium` (three objects), `hard` (six, near the fixtures), as
+//! the seed paper's three levels; visual only.
 
 use super::kitchen::Kitchen;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum Shift {
     None,
     Darker,
@@ -24,10 +31,16 @@ pub enum Shift {
     Wood,
     Metal,
     Tile,
+    CrackerBox,
+    Medium,
+    Hard,
 }
 
 impl Shift {
-    pub const ALL: [Shift; 8] = [Shift::None, Shift::Darker, Shift::Brighter, Shift::CastLeft, Shift::CastRight, Shift::Wood, Shift::Metal, Shift::Tile];
+    /// No shift and the seed paper's ten (4 lightings, 3 textures, 3 distractor levels).
+    pub const ALL: [Shift; 11] = [Shift::None, Shift::Darker, Shift::Brighter, Shift::CastLeft, Shift::CastRight, Shift::Wood, Shift::Metal, Shift::Tile, Shift::CrackerBox, Shift::Medium, Shift::Hard];
+    /// The lighting and texture shifts alone (the quick protocol's suite, as before distractors existed).
+    pub const LIGHTING_AND_TEXTURE: [Shift; 8] = [Shift::None, Shift::Darker, Shift::Brighter, Shift::CastLeft, Shift::CastRight, Shift::Wood, Shift::Metal, Shift::Tile];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -39,6 +52,19 @@ impl Shift {
             Shift::Wood => "wood",
             Shift::Metal => "metal",
             Shift::Tile => "tile",
+            Shift::CrackerBox => "cracker_box",
+            Shift::Medium => "medium",
+            Shift::Hard => "hard",
+        }
+    }
+
+    /// The distractor level it shows (0: none): every distractor of `kitchen::DISTRACTORS` at or below it.
+    pub fn distractor_level(self) -> u8 {
+        match self {
+            Shift::CrackerBox => 1,
+            Shift::Medium => 2,
+            Shift::Hard => 3,
+            _ => 0,
         }
     }
 
@@ -81,6 +107,7 @@ impl Baseline {
 /// Sets the scene to `shift` (from the baseline: shifts do not stack).
 pub fn apply(env: &mut Kitchen, baseline: &Baseline, shift: Shift) -> anyhow::Result<()> {
     let door = env.door_geom;
+    let env_distractors = env.distractor_geoms.clone();
     let material = match shift.door_material() {
         Some(name) => env
             .model()
@@ -93,6 +120,10 @@ pub fn apply(env: &mut Kitchen, baseline: &Baseline, shift: Shift) -> anyhow::Re
     m.light_active_mut().copy_from_slice(&baseline.light_active);
     // SAFETY: a material index that exists in this model.
     unsafe { m.geom_matid_mut()[door] = material };
+    let level = shift.distractor_level();
+    for (&g, spec) in env_distractors.iter().zip(super::kitchen::DISTRACTORS.iter()) {
+        m.geom_group_mut()[g] = if spec.0 <= level { super::kitchen::SHOWN_GROUP } else { super::kitchen::HIDDEN_GROUP };
+    }
     let dirs = m.light_dir_mut();
     match shift {
         Shift::Darker => {

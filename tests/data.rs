@@ -917,3 +917,21 @@ fn the_pytorch_reference_loader_reads_the_same_clips_in_the_specs_shapes() {
         assert!(ours > 0.0 && theirs.is_some_and(|r| r > 0.0), "{kind}: {ours} vs {theirs:?}");
     }
 }
+
+/// The kitchen corpus never shows a distractor: every kitchen look leaves the
+/// distractor geoms in the hidden group, and a synth frame is the same
+/// picture whether or not the distractors exist in the model.
+#[test]
+fn kitchen_looks_never_draw_a_distractor() {
+    use egossl::eval::kitchen::{Kitchen, HIDDEN_GROUP};
+    use egossl::synth::kitchen::{look_for, scene_light_dirs};
+    let mut env = Kitchen::new(32).unwrap();
+    let scene_dirs = scene_light_dirs(&env);
+    assert_eq!(env.distractor_geoms.len(), egossl::eval::kitchen::DISTRACTORS.len());
+    for seed in 0..50 {
+        look_for(seed, &scene_dirs).apply(&mut env).unwrap();
+        for &g in &env.distractor_geoms {
+            assert_eq!(env.model().geom_group()[g], HIDDEN_GROUP, "look {seed}: distractor geom {g} is drawn");
+        }
+    }
+}

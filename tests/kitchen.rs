@@ -809,3 +809,68 @@ fn the_light_expert_switches_the_light_on_from_seeded_starts() {
     }
     assert!(wins >= 9, "the light expert succeeded on {wins} of 10 starts");
 }
+
+/// Distractors: hidden unless a distractor shift shows them, each level adds
+/// objects, none overlaps the arm at its reset poses or a task's fixture, and
+/// they are visual only (an expert's episode is the same with and without).
+#[test]
+fn distractors_show_by_level_stay_clear_of_the_arm_and_fixtures_and_change_no_physics() {
+    use egossl::eval::kitchen::{DISTRACTORS, HIDDEN_GROUP, SHOWN_GROUP};
+    use egossl::eval::task::Task;
+    let mut env = Kitchen::new(64).unwrap();
+    let base = Baseline::of(&env);
+    let shown = |env: &Kitchen| env.distractor_geoms.iter().filter(|&&g| env.model().geom_group()[g] == SHOWN_GROUP).count();
+    assert!(env.distractor_geoms.iter().all(|&g| env.model().geom_group()[g] == HIDDEN_GROUP), "hidden at load");
+    let counts: Vec<usize> = [Shift::CrackerBox, Shift::Medium, Shift::Hard].iter().map(|&s| { shifts::apply(&mut env, &base, s).unwrap(); shown(&env) }).collect();
+    assert_eq!(counts, vec![1, 3, 6]);
+    shifts::apply(&mut env, &base, Shift::Hard).unwrap();
+    let hard = env.render(View::Left).unwrap();
+    shifts::apply(&mut env, &base, Shift::None).unwrap();
+    assert_eq!(shown(&env), 0);
+    let plain = env.render(View::Left).unwrap();
+    let changed = hard.pixels().zip(plain.pixels()).filter(|(a, b)| a != b).count();
+    assert!(changed > 100, "the hard distractors change only {changed} pixels of the left view");
+    // Clear of the arm (every robot geom at 20 reset poses) and of every task's fixture: their world-aligned bounding boxes do not meet.
+    let m = env.model();
+    let robot_bodies: Vec<usize> = (0..m.ffi().nbody as usize).filter(|&b| m.id_to_name(mujoco_rs::wrappers::mj_model::MjtObjBase::mjOBJ_BODY, b).is_some_and(|n| n.starts_with("panda0"))).collect();
+    let mut fixtures = Vec::new();
+    for task in Task::ALL {
+        env.set_task(task).unwrap();
+        fixtures.extend(env.fixture_geoms().unwrap());
+    }
+    // Each task's joint at 0 (the reset), half way and at its goal: the doors' swings included.
+    let swings: Vec<(Task, f64)> = Task::ALL.iter().flat_map(|&t| [(t, 0.0), (t, 0.5), (t, 1.0)]).collect();
+    for (seed, (task, fraction)) in (0..20).zip(swings.iter().cycle()) {
+        env.set_task(*task).unwrap();
+        env.placement(seed).unwrap();
+        env.set_task_joint(task.goal() * fraction);
+        let m = env.model();
+        let (pos, mat, aabb) = (env.data.geom_xpos(), env.data.geom_xmat(), m.geom_aabb());
+        // World-aligned box of geom g: centre and half extents from its local box (MuJoCo's geom_aabb) and orientation.
+        let world_box = |g: usize| -> ([f64; 3], [f64; 3]) {
+            let r = &mat[g];
+            let centre = std::array::from_fn(|i| pos[g][i] + (0..3).map(|j| r[3 * i + j] * aabb[g][j]).sum::<f64>());
+            let half = std::array::from_fn(|i| (0..3).map(|j| r[3 * i + j].abs() * aabb[g][3 + j]).sum::<f64>());
+            (centre, half)
+        };
+        let robot: Vec<usize> = (0..m.ffi().ngeom as usize).filter(|&g| robot_bodies.contains(&(m.geom_bodyid()[g] as usize))).collect();
+        for (&d, spec) in env.distractor_geoms.iter().zip(DISTRACTORS.iter()) {
+            let (dc, dh) = world_box(d);
+            for &g in robot.iter().chain(&fixtures) {
+                let (gc, gh) = world_box(g);
+                let apart = (0..3).any(|k| (dc[k] - gc[k]).abs() > dh[k] + gh[k]);
+                assert!(apart, "seed {seed}, {task} at {fraction} of its goal: distractor {spec:?} overlaps geom {g}");
+            }
+        }
+    }
+    // Visual only: the sliding door's expert moves exactly as without them.
+    env.set_task(Task::SdoorOpen).unwrap();
+    let run = |env: &mut Kitchen, shift: Shift| {
+        shifts::apply(env, &base, shift).unwrap();
+        let placement = env.placement(3).unwrap();
+        let mut q = Vec::new();
+        run_expert(env, &placement, HORIZON, |env, _| { q.push(env.proprio()); Ok(()) }).unwrap();
+        q
+    };
+    assert_eq!(run(&mut env, Shift::None), run(&mut env, Shift::Hard), "distractors changed the physics");
+}

@@ -194,6 +194,10 @@ fn a_bad_study_file_names_the_field_and_line() {
     assert!(e.contains("s.toml:2") && e.contains("study.name"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"floor\"\ncontrol = \"blind\"\n\n[eval]\n"));
     assert!(e.contains("s.toml:8") && e.contains("encoder[0].name") && e.contains("named after it"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\ntasks = [\"sdoor_open\", \"sdoor\"]\n"));
+    assert!(e.contains("s.toml:12") && e.contains("eval.tasks") && e.contains("sdoor") && e.contains("micro_open"), "{e}");
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nshifts = [\"none\", \"crowded\"]\n"));
+    assert!(e.contains("s.toml:12") && e.contains("eval.shifts") && e.contains("cracker_box"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\ncontrol = \"oracle\"\n\n[eval]\n"));
     assert!(e.contains("unknown control `oracle`"), "{e}");
     for (field, value) in [("image_size", "0"), ("batch_size", "-5"), ("horizon", "99999999"), ("episodes", "0"), ("shift_episodes", "0")] {
@@ -234,4 +238,66 @@ fn the_shipped_studies_parse_and_the_demo_study_is_sized_to_answer() {
     for enc in demo.spec.encoders.iter().filter(|e| e.is_seeded_kind()) {
         assert!(enc.runs().len() >= 3, "{}: {} runs", enc.name, enc.runs().len());
     }
+}
+
+/// Two tasks in one study: cells, results and the report are per task, and a rerun reuses every cell.
+#[test]
+fn a_two_task_study_reports_each_task_and_their_mean_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(data.path());
+    let text = format!(
+        r#"[study]
+name = "tasks"
+out = "{out}"
+device = "cpu"
+
+[data]
+manifest = "{manifest}"
+
+[[encoder]]
+name = "state"
+control = "state"
+
+[[encoder]]
+name = "blind"
+control = "blind"
+
+[eval]
+tasks = ["sdoor_open", "light_on"]
+demo_counts = [2]
+val_demos = 1
+bc_steps = 20
+eval_every = 10
+val_episodes = 1
+episodes = 2
+shift_episodes = 1
+image_size = 64
+shifts = ["none", "hard"]
+"#,
+        out = dir.path().join("study").display(),
+        manifest = manifest.display(),
+    );
+    let file = dir.path().join("tasks.toml");
+    std::fs::write(&file, text).unwrap();
+    run_study(&file);
+    let study = dir.path().join("study");
+    let names: Vec<String> = cells(&study).iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    assert_eq!(names.len(), 4, "{names:?}");
+    assert!(names.contains(&"light_on__state__seed0__demos2__left.json".to_owned()) && names.contains(&"state__seed0__demos2__left.json".to_owned()), "{names:?}");
+    let (_, results) = report::load_results(&study.join("eval/results.json")).unwrap();
+    let tasks: std::collections::BTreeSet<_> = results.iter().map(|r| r.task).collect();
+    assert_eq!(tasks.len(), 2);
+    // 2 representations x 2 tasks x 2 conditions.
+    assert_eq!(results.len(), 8);
+    assert!(study.join("kitchen_demos/size64/light_on").is_dir() && study.join("kitchen_demos/size64/sdoor_open").is_dir(), "demos are cached per task");
+    let md = std::fs::read_to_string(study.join("report.md")).unwrap();
+    assert!(md.contains("## Mean over the 2 tasks") && md.contains("## Task `light_on`") && md.contains("**light_on**: **Instrument check"), "{md}");
+    assert!(study.join("figure2_light_on.png").is_file() && study.join("figure2.png").is_file());
+    let before = episodes_of(&study.join("eval/results.json"));
+    let first = cells(&study)[0].clone();
+    let mtime = std::fs::metadata(&first).unwrap().modified().unwrap();
+    run_study(&file);
+    assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), mtime, "a finished cell was recomputed");
+    assert_eq!(episodes_of(&study.join("eval/results.json")), before);
 }

@@ -131,7 +131,7 @@ pub fn command(sources: &[PathBuf], controls: &[bc::ControlName], p: &protocol::
     }));
     let t = std::time::Instant::now();
     let results = evaluate(&entries(&rows, &p, device)?, &p, demos, out)?;
-    let md = report::write(out, "Sliding door eval", &p, &results, Some(&crate::util::Provenance::of_this_process()))?;
+    let md = report::write(out, "Kitchen eval", &p, &results, Some(&crate::util::Provenance::of_this_process()))?;
     println!("{md}");
     rollouts::print_rate();
     println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());

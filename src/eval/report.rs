@@ -19,6 +19,7 @@ use anyhow::{bail, Context, Result};
 use super::kitchen::View;
 use super::protocol::{Protocol, RunResult};
 use super::shifts::Shift;
+use super::task::Task;
 use super::stats::{self, Nested, Paired, Rate};
 use crate::util::Provenance;
 
@@ -434,65 +435,85 @@ fn selection_table(results: &[RunResult]) -> String {
 /// `provenance` is the eval's (from results.json); the report adds the command that drew it.
 pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], provenance: Option<&Provenance>) -> Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let fig2 = figure2(results, &p.shifts);
-    let controls: Table = fig2.iter().filter(|(n, _)| CONTROLS.contains(&n.as_str())).cloned().collect();
+    let tasks: Vec<Task> = results.iter().map(|r| r.task).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     let now = Provenance::of_this_process();
     let measured = match provenance {
         Some(e) => format!("Episodes measured at commit `{}` by `{}`; report drawn at commit `{}` by `{}`.", e.commit, e.command, now.commit, now.command),
         None => format!("Episodes from a results file that does not record its commit; report drawn at commit `{}` by `{}`.", now.commit, now.command),
     };
-    let mut md = format!(
-        "# {title}\n\n{}\n\n{measured}\n\nSliding door (R3M's `kitchen_sdoor_open-v3` rules, horizon {}), protocol `{}`: {} BC steps; every {} steps the policy is evaluated on {} unshifted validation episodes, and the best is tested once on {} unshifted episodes and {} per shift and per other view (start seeds of their own, the same for every representation). Each cell is `k/n` test episodes `from` the independent draws behind them (distinct start seeds, policy seeds {:?}, pretraining runs), pooled over demo counts {:?} and views {:?}, with a 95% interval: Wilson for one run, one policy seed and one condition; otherwise a cluster bootstrap that resamples pretraining runs, then policy seeds, then starts with all their episodes (docs/EVAL.md, \"Statistics\").\n",
-        summary(results),
-        p.horizon,
-        p.name,
-        p.bc_steps,
-        p.eval_every,
-        p.val_episodes,
-        p.episodes,
-        p.shift_episodes,
-        p.seeds,
-        p.demo_counts,
-        view_names(&p.views),
+    let protocol = format!(
+        "Protocol `{}` (R3M's `kitchen_{{task}}-v3` rules, horizon {}): {} BC steps; every {} steps the policy is evaluated on {} unshifted validation episodes, and the best is tested once on {} unshifted episodes and {} per shift and per other view (start seeds of their own, the same for every representation and task). Each cell is `k/n` test episodes `from` the independent draws behind them (distinct start seeds, policy seeds {:?}, pretraining runs), pooled over demo counts {:?} and views {:?}, with a 95% interval: Wilson for one run, one policy seed and one condition; otherwise a cluster bootstrap that resamples pretraining runs, then policy seeds, then starts with all their episodes (docs/EVAL.md, \"Statistics\").\n",
+        p.name, p.horizon, p.bc_steps, p.eval_every, p.val_episodes, p.episodes, p.shift_episodes, p.seeds, p.demo_counts, view_names(&p.views),
     );
-    if !controls.is_empty() {
-        md.push_str(&format!("\n## Instrument check: the controls\n\n`state`: proprioception + desk offset + door opening (no rendering, the ceiling). `blind`: proprioception only (the floor). `pixels`: the frame at 16 x 16. `privileged`: an encoder trained by egossl to regress the desk offset and the handle position from frames.\n\n{}", markdown_table(&controls)));
-    }
-    md.push_str(&format!("\n## Figure 2: visual shifts\n\n{}\n![figure 2](figure2.png)\n", markdown_table(&fig2)));
-    let spread = run_spread(results);
-    if !spread.is_empty() {
-        md.push_str(&format!("\n## Between pretraining runs\n\nEach pretraining run's own rate beside its row's pooled one: the spread between runs of one recipe is part of every pooled interval above.\n\n{spread}"));
-    }
-    bar_plot(&fig2, "sliding door under visual shift: test success (%)", &dir.join("figure2.png"))?;
-    let pairs = comparisons(results);
-    if !pairs.is_empty() {
-        md.push_str(&format!("\n## Paired comparisons\n\nDifference in success over the test starts both rows ran; 95% bootstrap interval resampling each row's pretraining runs on its own, then policy seeds and starts (with all their episodes) for both.\n\n{pairs}"));
-    }
-    let fig3 = figure3(results, &p.shifts);
-    if !fig3.is_empty() {
-        md.push_str(&format!(
-            "\n## Figure 3: head masking\n\nLast block: all heads, only the head whose attention mass is most on the door, only one other head at random. Test success at the chosen checkpoint.\n\n{}\n![figure 3](figure3.png)\n",
-            markdown_table(&fig3)
-        ));
-        bar_plot(&fig3, "head masking: test success (%)", &dir.join("figure3.png"))?;
-    }
-    let views = viewpoint(results);
-    if !views.is_empty() {
-        md.push_str(&format!(
-            "\n## Viewpoint shift\n\nPolicies trained on views {:?}, tested (no scene shift) on the training view and on each other view.\n\n{}\n![viewpoint](viewpoint.png)\n",
-            view_names(&p.views),
-            markdown_table(&views)
-        ));
-        bar_plot(&views, "viewpoint shift: test success (%)", &dir.join("viewpoint.png"))?;
-    }
-    md.push_str(&format!("\n## Checkpoint selection\n\n{}", selection_table(results)));
+    let md = match tasks.as_slice() {
+        [] | [_] => {
+            let task = tasks.first().copied().unwrap_or(Task::SdoorOpen);
+            format!("# {title}\n\n{}\n\n{measured}\n\nTask `{task}`. {protocol}{}", summary(results), task_body(dir, task, p, results, "", "##")?)
+        }
+        _ => {
+            let mut md = format!("# {title}\n\n{measured}\n\nTasks {}. {protocol}", tasks.iter().map(|t| format!("`{t}`")).collect::<Vec<_>>().join(", "));
+            for &task in &tasks {
+                let of_task: Vec<RunResult> = results.iter().filter(|r| r.task == task).cloned().collect();
+                md.push_str(&format!("\n**{task}**: {}\n", summary(&of_task)));
+            }
+            let mean = figure2(results, &p.shifts);
+            md.push_str(&format!(
+                "\n## Mean over the {} tasks\n\nEvery task has the same test starts, so pooling their episodes is the mean of the tasks' rates; the interval's bootstrap resamples a start with all its episodes in every task.\n\n{}\n![mean over tasks](figure2.png)\n",
+                tasks.len(),
+                markdown_table(&mean)
+            ));
+            bar_plot(&mean, "mean over tasks under visual shift: test success (%)", &dir.join("figure2.png"))?;
+            for &task in &tasks {
+                let of_task: Vec<RunResult> = results.iter().filter(|r| r.task == task).cloned().collect();
+                md.push_str(&format!("\n## Task `{task}`\n{}", task_body(dir, task, p, &of_task, &format!("_{task}"), "###")?));
+            }
+            md
+        }
+    };
     crate::util::write_atomic(&dir.join("report.md"), md.as_bytes())?;
     Ok(md)
 }
 
-/// What an encoder folder's model card reports from `results.json` (a
-/// study's `eval/results.json` or `egossl eval`'s): `row` of Figure 2 with the
-/// random-init rows beside it.
+/// One task's sections (`results` of that task alone), headed at `level`; figures are named with `suffix`.
+fn task_body(dir: &Path, task: Task, p: &Protocol, results: &[RunResult], suffix: &str, level: &str) -> Result<String> {
+    let fig2 = figure2(results, &p.shifts);
+    let controls: Table = fig2.iter().filter(|(n, _)| CONTROLS.contains(&n.as_str())).cloned().collect();
+    let mut md = String::new();
+    if !controls.is_empty() {
+        md.push_str(&format!("\n{level} Instrument check: the controls\n\n`state`: proprioception + desk offset + the task joint (no rendering, the ceiling). `blind`: proprioception only (the floor). `pixels`: the frame at 16 x 16. `privileged`: an encoder trained by egossl to regress the desk offset and the `{}` handle position from frames.\n\n{}", task.site(), markdown_table(&controls)));
+    }
+    md.push_str(&format!("\n{level} Figure 2: visual shifts\n\n{}\n![figure 2](figure2{suffix}.png)\n", markdown_table(&fig2)));
+    let spread = run_spread(results);
+    if !spread.is_empty() {
+        md.push_str(&format!("\n{level} Between pretraining runs\n\nEach pretraining run's own rate beside its row's pooled one: the spread between runs of one recipe is part of every pooled interval above.\n\n{spread}"));
+    }
+    bar_plot(&fig2, &format!("{task} under visual shift: test success (%)"), &dir.join(format!("figure2{suffix}.png")))?;
+    let pairs = comparisons(results);
+    if !pairs.is_empty() {
+        md.push_str(&format!("\n{level} Paired comparisons\n\nDifference in success over the test starts both rows ran; 95% bootstrap interval resampling each row's pretraining runs on its own, then policy seeds and starts (with all their episodes) for both.\n\n{pairs}"));
+    }
+    let fig3 = figure3(results, &p.shifts);
+    if !fig3.is_empty() {
+        md.push_str(&format!(
+            "\n{level} Figure 3: head masking\n\nLast block: all heads, only the head whose attention mass is most on the task's fixture (`{}`), only one other head at random. Test success at the chosen checkpoint.\n\n{}\n![figure 3](figure3{suffix}.png)\n",
+            task.fixture_body(),
+            markdown_table(&fig3)
+        ));
+        bar_plot(&fig3, "head masking: test success (%)", &dir.join(format!("figure3{suffix}.png")))?;
+    }
+    let views = viewpoint(results);
+    if !views.is_empty() {
+        md.push_str(&format!(
+            "\n{level} Viewpoint shift\n\nPolicies trained on views {:?}, tested (no scene shift) on the training view and on each other view.\n\n{}\n![viewpoint](viewpoint{suffix}.png)\n",
+            view_names(&p.views),
+            markdown_table(&views)
+        ));
+        bar_plot(&views, "viewpoint shift: test success (%)", &dir.join(format!("viewpoint{suffix}.png")))?;
+    }
+    md.push_str(&format!("\n{level} Checkpoint selection\n\n{}", selection_table(results)));
+    Ok(md)
+}
+
 pub fn card_evaluation(results_file: &Path, row: &str) -> Result<crate::encoder::card::Evaluation> {
     let (protocol, results) = load_results(results_file)?;
     let figure2 = figure2(&results, &protocol.shifts);

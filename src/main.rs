@@ -313,6 +313,9 @@ enum KitchenCommand {
     Expert {
         #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
         task: egossl::eval::task::Task,
+        /// Execute the commands with this much Gaussian noise, as demos are recorded (their sigma is 0.1).
+        #[arg(long, value_parser = attention_threshold)]
+        noise: Option<f64>,
         #[arg(long, default_value_t = 100)]
         episodes: u64,
         #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON)]
@@ -496,7 +499,7 @@ fn main() -> Result<()> {
         }
         Command::Attention { source, image, view, shift, task, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), task, view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift, task } } => egossl::bench::render(&out, seed, size, shift, task)?,
-        Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon } } => egossl::eval::expert::statistics(task, episodes, horizon)?,
+        Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon, noise } } => egossl::eval::expert::statistics(task, episodes, horizon, noise)?,
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
         }

@@ -11,7 +11,7 @@
 //! only (position actuators sag ~2 cm in z). Over 100 randomised starts it
 //! succeeds 100 times within the 50-step horizon (median 38 steps).
 //!
-//! Demos are recorded with Gaussian noise (`DEMO_NOISE_SIGMA`) on the
+//! Demos are recorded with Gaussian noise (`Task::demo_noise`) on the
 //! executed arm commands and the clean expert action as the label, so BC
 //! sees how the expert recovers from states off its own path.
 //!
@@ -103,7 +103,7 @@ const LATERAL_GAIN: f64 = 1.0;
 /// Steps the fingers get to close on the handle before it is worked.
 const GRIP_STEPS: u8 = 2;
 /// The angle the pull's target leads the fixture by, per step (rad).
-const PULL_LEAD: f64 = 0.25;
+const PULL_LEAD: f64 = 0.18;
 /// The angle the lever push's target leads the knob by (rad).
 const LEVER_LEAD: f64 = 0.5;
 /// Finger opening when open (each finger's joint range is 0 to 0.04 m).
@@ -341,7 +341,8 @@ pub fn run_expert(env: &mut Kitchen, placement: &Placement, horizon: usize, reco
 /// noiseless scripted expert visits a thin tube of states, and BC drifts out
 /// of it; with this noise the `state` control went from 227/250 to 247/250
 /// (5 seeds, quick protocol), and 1 demo in 101 fails (0.2: 31 in 131).
-pub const DEMO_NOISE_SIGMA: f64 = 0.1;
+/// The sliding door's; each task has its own (`Task::demo_noise`).
+pub const DEMO_NOISE_SIGMA: f64 = Task::SdoorOpen.demo_noise();
 
 /// Gaussian noise added to the arm's executed commands while the clean expert action is what gets recorded.
 #[derive(Clone, Copy, Debug)]
@@ -416,12 +417,12 @@ pub fn demo_dir(root: &Path, seed: u64) -> PathBuf {
     root.join(format!("demo_{seed:05}"))
 }
 
-/// Records the expert on the env's task from placement `seed`, rendering `views`, with `DEMO_NOISE_SIGMA` on the executed arm commands (seeded by `seed`).
+/// Records the expert on the env's task from placement `seed`, rendering `views`, with the task's `demo_noise` on the executed arm commands (seeded by `seed`).
 pub fn record(env: &mut Kitchen, seed: u64, views: &[View], horizon: usize) -> Result<Demo> {
     let placement = env.placement(seed)?;
     let mut frames: Vec<(View, Vec<image::RgbImage>)> = views.iter().map(|v| (*v, Vec::new())).collect();
     let (mut proprio, mut states, mut actions) = (Vec::new(), Vec::new(), Vec::new());
-    let perturbation = Perturbation { sigma: DEMO_NOISE_SIGMA, seed };
+    let perturbation = Perturbation { sigma: env.task.demo_noise(), seed };
     let episode = run_expert_perturbed(env, &placement, horizon, Some(perturbation), |env, action| {
         for (view, list) in frames.iter_mut() {
             list.push(env.render(*view)?);
@@ -512,8 +513,9 @@ impl Demo {
     }
 }
 
-/// `egossl kitchen expert`: the scripted expert on `task` over seeded starts: successes, steps to success, speed.
-pub fn statistics(task: Task, episodes: u64, horizon: usize) -> Result<()> {
+/// `egossl kitchen expert`: the scripted expert on `task` over seeded starts: successes, steps to success, speed;
+/// with `noise`, executing its commands with that much Gaussian noise as demos are recorded (`Task::demo_noise`).
+pub fn statistics(task: Task, episodes: u64, horizon: usize, noise: Option<f64>) -> Result<()> {
     let mut env = Kitchen::new(64)?;
     env.set_task(task)?;
     let bar = crate::progress::Progress::new(episodes, "expert", "episodes");
@@ -522,13 +524,15 @@ pub fn statistics(task: Task, episodes: u64, horizon: usize) -> Result<()> {
     let mut failures = Vec::new();
     for seed in 0..episodes {
         let placement = env.placement(seed)?;
-        let ep = run_expert(&mut env, &placement, horizon, |_, _| Ok(()))?;
+        let perturbation = noise.map(|sigma| Perturbation { sigma, seed });
+        let ep = run_expert_perturbed(&mut env, &placement, horizon, perturbation, |_, _| Ok(()))?;
         steps += ep.steps;
         if ep.success { wins += 1; win_steps.push(ep.steps) } else { failures.push(format!("seed {seed}: {} joint reached {:.3} of goal {}", task.joint(), ep.max_progress * task.direction(), task.goal())) }
         bar.inc(1);
     }
     bar.finish();
-    println!("expert on {task}: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
+    let noise = noise.map(|s| format!(" with noise {s} on its commands")).unwrap_or_default();
+    println!("expert on {task}{noise}: {wins}/{episodes} successes ({:.1}%), {:.0} env steps/s without rendering", 100.0 * wins as f64 / episodes as f64, steps as f64 / t.elapsed().as_secs_f64());
     win_steps.sort();
     if let (Some(lo), Some(hi)) = (win_steps.first(), win_steps.last()) {
         println!("steps to success: median {}, range {lo}..{hi} (horizon {horizon})", win_steps[win_steps.len() / 2]);

@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use super::expert::{run_expert_perturbed, Perturbation, DEMO_NOISE_SIGMA};
+use super::expert::{run_expert_perturbed, Perturbation};
 use super::kitchen::{Kitchen, View};
 use super::task::Task;
 use crate::models::{Arch, ModelConfig};
@@ -48,7 +48,7 @@ impl Default for Settings {
 }
 
 /// Frames and labels [N, 6] (desk offset, handle position) from `s.episodes`
-/// expert episodes recorded as the demos are (with `DEMO_NOISE_SIGMA` on the
+/// expert episodes recorded as the demos are (with the task's `demo_noise` on the
 /// executed commands), so the frames are those BC trains on and visits.
 fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> Result<(Vec<image::RgbImage>, Vec<[f64; 6]>)> {
     let (mut frames, mut labels) = (Vec::new(), Vec::new());
@@ -56,7 +56,7 @@ fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> R
         let seed = super::protocol::start_seed(super::protocol::Purpose::Privileged, 0, e);
         let placement = env.placement(seed)?;
         let view = views[e as usize % views.len()];
-        let noise = Perturbation { sigma: DEMO_NOISE_SIGMA, seed };
+        let noise = Perturbation { sigma: env.task.demo_noise(), seed };
         run_expert_perturbed(env, &placement, horizon, Some(noise), |env, _| {
             if env.steps % s.frame_every == 0 {
                 frames.push(env.render(view)?);

@@ -136,6 +136,20 @@ impl Task {
         }
     }
 
+    /// The standard deviation of the noise on the executed arm commands while
+    /// its demos are recorded (`expert::Perturbation`). The sliding door's
+    /// 0.1 (`expert::DEMO_NOISE_SIGMA`) was chosen on its `state` control;
+    /// the others' experts fail too often under it (light 38/50, knob 11/50,
+    /// microwave 0/50 at commit `1331584`), so theirs are the largest of
+    /// 0.1, 0.05, 0.03 that keeps most demos.
+    pub const fn demo_noise(self) -> f64 {
+        match self {
+            Task::SdoorOpen => 0.1,
+            Task::LightOn => 0.05,
+            Task::Knob1On | Task::MicroOpen | Task::LdoorOpen => 0.03,
+        }
+    }
+
     /// The sign of the goal: progress is the joint value times this (the sliding door's opening in m, a hinge's angle in rad).
     pub fn direction(self) -> f64 {
         self.goal().signum()

@@ -160,6 +160,10 @@ fn shifts_change_the_pixels_they_should() {
             let inside = diff.iter().zip(&door_mask).filter(|(d, m)| **d && **m).count();
             assert!(inside > door_pixels / 4, "{shift:?}: only {inside} of {door_pixels} door pixels changed");
             assert!(outside < n / 200, "{shift:?}: {outside} pixels changed outside the door");
+        } else if shift.distractor_level() > 0 {
+            // Objects appear: some pixels, not the lighting's whole frame, and not on the door.
+            let on_door = diff.iter().zip(&door_mask).filter(|(d, m)| **d && **m).count();
+            assert!(total > 50 && total < n / 5 && on_door < door_pixels / 50, "{shift:?}: {total} pixels changed, {on_door} on the door");
         } else {
             assert!(total > n / 5, "{shift:?}: only {total} of {n} pixels changed");
         }

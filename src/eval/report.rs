@@ -463,6 +463,7 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
                 markdown_table(&mean)
             ));
             bar_plot(&mean, "mean over tasks under visual shift: test success (%)", &dir.join("figure2.png"))?;
+            md.push_str(&domain_section(results, "mean over tasks", dir, "domain.png", "##")?);
             for &task in &tasks {
                 let of_task: Vec<RunResult> = results.iter().filter(|r| r.task == task).cloned().collect();
                 md.push_str(&format!("\n## Task `{task}`\n{}", task_body(dir, task, p, &of_task, &format!("_{task}"), "###")?));
@@ -472,6 +473,72 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
     };
     crate::util::write_atomic(&dir.join("report.md"), md.as_bytes())?;
     Ok(md)
+}
+
+/// The seed paper's in-domain vs out-of-domain plot: one point per row
+/// (head-masked variants left out), x its unshifted success, y its success
+/// over all shifts, each with its 95% interval as whiskers; the diagonal is
+/// "no loss under shift". Returns the rows plotted.
+pub fn domain_plot(results: &[RunResult], title: &str, path: &Path) -> Result<Vec<(String, Rate, Rate)>> {
+    use plotters::prelude::*;
+    let points: Vec<(String, Rate, Rate)> = names_in_order(results)
+        .into_iter()
+        .filter(|n| !is_masked(n))
+        .filter_map(|n| Some((n.clone(), rate(results, &n, &unshifted)?, rate(results, &n, &shifted)?)))
+        .collect();
+    if points.is_empty() {
+        return Ok(points);
+    }
+    let root = BitMapBackend::new(path, (560 + 190, 560)).into_drawing_area();
+    root.fill(&WHITE)?;
+    // The legend gets its own strip on the right, so it never covers a point.
+    let (plot, legend) = root.split_horizontally(560);
+    let mut chart = ChartBuilder::on(&plot)
+        .caption(title, ("sans-serif", 18))
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(52)
+        .build_cartesian_2d(0f64..100f64, 0f64..100f64)?;
+    chart
+        .configure_mesh()
+        .x_labels(6)
+        .y_labels(6)
+        .max_light_lines(0)
+        .bold_line_style(BLACK.mix(0.12))
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .x_desc("in-domain success % (no shift)")
+        .y_desc("out-of-domain success % (all shifts)")
+        .label_style(("sans-serif", 14))
+        .axis_desc_style(("sans-serif", 14))
+        .draw()?;
+    chart.draw_series(std::iter::once(PathElement::new(vec![(0.0, 0.0), (100.0, 100.0)], BLACK.mix(0.25).stroke_width(1))))?;
+    for (i, (name, x, y)) in points.iter().enumerate() {
+        let (r, g, b) = BAR_COLOURS[i % BAR_COLOURS.len()];
+        let colour = RGBColor(r, g, b);
+        let (px, py) = (100.0 * x.rate(), 100.0 * y.rate());
+        let whisker = colour.stroke_width(1);
+        chart.draw_series([((100.0 * x.lo, py), (100.0 * x.hi, py)), ((px, 100.0 * y.lo), (px, 100.0 * y.hi))].map(|(a, b)| PathElement::new(vec![a, b], whisker)))?;
+        chart.draw_series(std::iter::once(Circle::new((px, py), 5, colour.filled())))?;
+        let label = if CONTROLS.contains(&name.as_str()) { format!("{name} (control)") } else { name.clone() };
+        let y = 50 + 24 * i as i32;
+        legend.draw(&Circle::new((15, y), 5, colour.filled()))?;
+        legend.draw(&Text::new(label, (28, y - 8), ("sans-serif", 14)))?;
+    }
+    root.present()?;
+    Ok(points)
+}
+
+/// The in-domain vs out-of-domain section: the plot and its numbers.
+fn domain_section(results: &[RunResult], what: &str, dir: &Path, file: &str, level: &str) -> Result<String> {
+    let points = domain_plot(results, &format!("{what}: in-domain vs out-of-domain"), &dir.join(file))?;
+    if points.is_empty() {
+        return Ok(String::new());
+    }
+    let rows: String = points.iter().map(|(n, x, y)| format!("| {n} | {} | {} |\n", x.format(), y.format())).collect();
+    Ok(format!(
+        "\n{level} In-domain vs out-of-domain ({what})\n\nThe seed paper's plot: one point per representation, x its success with no shift, y over all shifts pooled (95% intervals as whiskers); the diagonal is no loss under shift.\n\n| representation | in-domain | out-of-domain |\n|---|---|---|\n{rows}\n![in-domain vs out-of-domain]({file})\n"
+    ))
 }
 
 /// One task's sections (`results` of that task alone), headed at `level`; figures are named with `suffix`.
@@ -488,6 +555,7 @@ fn task_body(dir: &Path, task: Task, p: &Protocol, results: &[RunResult], suffix
         md.push_str(&format!("\n{level} Between pretraining runs\n\nEach pretraining run's own rate beside its row's pooled one: the spread between runs of one recipe is part of every pooled interval above.\n\n{spread}"));
     }
     bar_plot(&fig2, &format!("{task} under visual shift: test success (%)"), &dir.join(format!("figure2{suffix}.png")))?;
+    md.push_str(&domain_section(results, task.name(), dir, &format!("domain{suffix}.png"), level)?);
     let pairs = comparisons(results);
     if !pairs.is_empty() {
         md.push_str(&format!("\n{level} Paired comparisons\n\nDifference in success over the test starts both rows ran; 95% bootstrap interval resampling each row's pretraining runs on its own, then policy seeds and starts (with all their episodes) for both.\n\n{pairs}"));

@@ -1,6 +1,7 @@
 //! egossl: self-supervised visual pretraining on egocentric video (DINO,
 //! MAE, R3M) and its evaluation on FrankaKitchen under visual shift.
 pub mod bench;
+pub mod claim;
 pub mod config;
 pub mod data;
 pub mod demo;

@@ -282,6 +282,15 @@ enum Command {
         /// Run one stage only (each reads the previous one's outputs from the study folder).
         #[arg(long, value_enum)]
         only: Option<egossl::study::Stage>,
+        /// Seconds a worker's claim outlives its last heartbeat before another worker takes it over (default `EGOSSL_LEASE_SECS`, else 600).
+        #[arg(long, value_parser = parse_lease)]
+        lease: Option<std::time::Duration>,
+        /// Print the eval grid's progress (cells done, claimed by whom, left; cost per cell; ETA) from the study folder and exit.
+        #[arg(long, conflicts_with_all = ["only", "plan"])]
+        status: bool,
+        /// Print the eval grid, the work it implies and its time per worker on this machine (a short calibration), and exit.
+        #[arg(long, conflicts_with = "only")]
+        plan: bool,
     },
     /// The main job: synthesise a small Ego4D-layout dataset, prepare it, inspect it.
     Demo {
@@ -418,6 +427,14 @@ enum BenchCommand {
     },
 }
 
+/// A lease in seconds: a positive, finite number.
+fn parse_lease(text: &str) -> Result<std::time::Duration, String> {
+    match text.trim().parse::<f64>() {
+        Ok(s) if s.is_finite() && s > 0.0 => Ok(std::time::Duration::from_secs_f64(s)),
+        _ => Err(format!("`{text}`: give the lease in seconds (a positive number)")),
+    }
+}
+
 fn main() -> Result<()> {
     // Mesa llvmpipe rasterises on the calling thread: rollouts run one
     // renderer per core, so extra rasteriser threads would only contend.
@@ -488,9 +505,22 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size, reference)?;
         }
         Command::Demo { dir } => egossl::demo::run(&dir)?,
-        Command::Study { study, only } => {
+        Command::Study { study, only, lease, status, plan } => {
             let t = std::time::Instant::now();
-            egossl::study::Study::load(&study)?.run(only)?;
+            let lease = match lease {
+                Some(lease) => lease,
+                None => egossl::eval::lease_from_env()?,
+            };
+            let study = egossl::study::Study::load(&study)?;
+            if status {
+                println!("{}", study.status(lease)?);
+                return Ok(());
+            }
+            if plan {
+                println!("{}", study.plan()?);
+                return Ok(());
+            }
+            study.run(only, lease)?;
             egossl::eval::rollouts::print_rate();
             println!("[study] took {:.0} s", t.elapsed().as_secs_f64());
         }

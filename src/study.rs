@@ -18,6 +18,7 @@
 //! atomically and reused only when what made them matches.
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
@@ -297,16 +298,25 @@ impl Study {
         Ok(Recipe::load(recipe, &set).with_context(|| format!("study encoder `{}`", enc.name))?)
     }
 
-    /// Runs the stages (all when `only` is None).
-    pub fn run(&self, only: Option<Stage>) -> Result<()> {
+    /// Runs the stages (all when `only` is None); `lease` governs the claims
+    /// of workers sharing the study folder (docs/STUDY.md, "Workers").
+    pub fn run(&self, only: Option<Stage>, lease: Duration) -> Result<()> {
         std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create {}", self.dir.display()))?;
+        // The folder keeps the study file it was made from; an eval worker records it only once it has
+        // joined the folder's grid (a worker of another study file stops without touching anything).
         let text = std::fs::read(&self.file)?;
-        crate::util::write_atomic(&self.dir.join("study.toml"), &text)?;
+        let record = || crate::util::write_atomic(&self.dir.join("study.toml"), &text);
+        if only != Some(Stage::Eval) {
+            record()?;
+        }
         if only.is_none() || only == Some(Stage::Pretrain) {
-            self.pretrain()?;
+            self.pretrain(lease)?;
         }
         if only.is_none() || only == Some(Stage::Eval) {
-            self.eval()?;
+            self.eval(lease)?;
+        }
+        if only == Some(Stage::Eval) {
+            record()?;
         }
         if only.is_none() || only == Some(Stage::Report) {
             self.report()?;
@@ -314,7 +324,7 @@ impl Study {
         Ok(())
     }
 
-    fn pretrain(&self) -> Result<()> {
+    fn pretrain(&self, lease: Duration) -> Result<()> {
         let manifest = &self.spec.data.manifest;
         if !manifest.is_file() {
             if !self.spec.data.synthesize {
@@ -333,7 +343,7 @@ impl Study {
                 EncoderSource::Import { layout, file } => self.import_one(enc, *layout, file)?,
                 EncoderSource::Control(ControlName::Privileged) => {
                     for &task in &self.protocol.tasks {
-                        crate::eval::privileged::train_if_missing(&self.privileged_dir().join(task.name()), &self.protocol, task)?;
+                        crate::eval::privileged::train_if_missing(&self.privileged_dir().join(task.name()), &self.protocol, task, lease)?;
                     }
                 }
                 EncoderSource::Path(_) | EncoderSource::RandomLike { .. } | EncoderSource::Control(_) => {}
@@ -456,13 +466,69 @@ impl Study {
         Ok(rows)
     }
 
-    fn eval(&self) -> Result<()> {
+    fn eval(&self, lease: Duration) -> Result<()> {
         let device = crate::config::probe_device(&self.spec.study.device).context("study.device")?;
         let p = &self.protocol;
-        let encoders = crate::eval::entries(&self.rows()?, p, device)?;
-        println!("[study] eval: {} encoders, protocol `{}` -> {}", encoders.len(), p.name, self.eval_dir().display());
-        crate::eval::evaluate(&encoders, p, &self.dir.join("kitchen_demos"), &self.eval_dir())?;
+        let encoders = crate::eval::entries(&self.rows()?, p, device, lease)?;
+        println!("[study] eval: {} encoders, protocol `{}` -> {} (host {}, pid {}, lease {} s)", encoders.len(), p.name, self.eval_dir().display(), crate::claim::host(), std::process::id(), lease.as_secs_f64());
+        crate::eval::evaluate(&encoders, p, &self.dir.join("kitchen_demos"), &self.eval_dir(), lease)?;
         Ok(())
+    }
+
+    /// `--plan`: the eval grid, the work it implies and its time per worker here (a short calibration).
+    pub fn plan(&self) -> Result<String> {
+        let device = crate::config::probe_device(&self.spec.study.device).context("study.device")?;
+        let rows = self.spec.encoders.iter().map(|enc| self.plan_row(enc)).collect::<Result<Vec<_>>>()?;
+        let text = crate::eval::plan::render(&rows, &self.protocol, device, crate::eval::rollouts::default_workers())?;
+        Ok(format!("plan of study `{}` (protocol `{}`, {})\n{text}", self.spec.study.name, self.protocol.name, self.file.display()))
+    }
+
+    /// One encoder as the plan counts it: its representations per task and the architecture it calibrates.
+    fn plan_row(&self, enc: &EncoderSpec) -> Result<crate::eval::plan::PlanRow> {
+        use crate::eval::plan::{PlanRep, PlanRow};
+        let runs = enc.runs().len();
+        let row = |representations: usize, what: String, rep: Option<PlanRep>| PlanRow { name: enc.name.clone(), representations, what, rep };
+        let model = match &enc.source {
+            EncoderSource::Control(c) => {
+                return Ok(match c.fixed() {
+                    Some(fixed) => row(1, format!("control {}", c.name()), Some(PlanRep::Control(fixed))),
+                    None => {
+                        let s = crate::eval::privileged::Settings::default();
+                        let model = crate::models::ModelConfig { arch: s.arch, img_size: s.img_size, ..Default::default() };
+                        row(1, format!("control privileged (one {} per task)", model.arch), Some(PlanRep::Encoder(model)))
+                    }
+                });
+            }
+            EncoderSource::RandomLike { like, .. } => {
+                let Some(like) = self.spec.encoders.iter().find(|e| &e.name == like) else { unreachable!("validated") };
+                let mut base = self.plan_row(like)?;
+                base.name = enc.name.clone();
+                base.representations = runs;
+                base.what = format!("{runs} random init(s) of {}", base.rep.as_ref().map_or("?".into(), |r| r.label()));
+                return Ok(base);
+            }
+            EncoderSource::Recipe { recipe, set, .. } => crate::config::Recipe::load_without_data(recipe, set).with_context(|| format!("study encoder `{}`", enc.name))?.model,
+            EncoderSource::Path(path) | EncoderSource::Import { file: path, .. } => {
+                let path = match &enc.source {
+                    EncoderSource::Import { .. } => self.dir.join("encoders").join(&enc.name),
+                    _ => path.clone(),
+                };
+                match crate::encoder::Encoder::load(&path, tch::Device::Cpu, Network::Teacher, None) {
+                    Ok(e) => e.config.model.clone(),
+                    Err(_) if enc.optional => return Ok(row(0, format!("skipped: {} absent (optional)", path.display()), None)),
+                    Err(e) => return Err(e).with_context(|| format!("study encoder `{}`: cannot plan without its weights (run `--only pretrain` first)", enc.name)),
+                }
+            }
+        };
+        let masked = if enc.head_masking && model.arch.is_vit() { 2 } else { 0 };
+        let what = format!("{runs} run(s){}", if masked > 0 { " + 2 head-masked variants each" } else { "" });
+        Ok(row(runs * (1 + masked), what, Some(PlanRep::Encoder(model))))
+    }
+
+    /// `--status`: the eval grid's progress as the study folder shows it.
+    pub fn status(&self, lease: Duration) -> Result<String> {
+        let status = crate::eval::workers::Status::read(&self.eval_dir(), lease).with_context(|| format!("study `{}` ({})", self.spec.study.name, self.eval_dir().display()))?;
+        Ok(format!("study `{}`, eval folder {}\n{}", self.spec.study.name, self.eval_dir().display(), status.render()))
     }
 
     fn report(&self) -> Result<()> {

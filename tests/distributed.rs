@@ -229,3 +229,55 @@ fn nccl_is_compiled_when_the_wheel_carries_its_headers_and_fails_clearly_without
     let text = format!("{err:#}");
     assert!(text.contains("process group") && (text.to_lowercase().contains("gpu") || text.contains("NCCL") || text.to_lowercase().contains("cuda")), "{text}");
 }
+
+/// scripts/slurm_study_eval.sbatch, run by bash as SLURM would run it, with
+/// `sbatch`, `srun` and `scontrol` stand-ins that record their arguments: an
+/// array of workers of `--only eval` on the default study, its CPUs the
+/// rollout threads egossl reads, `--submit N` chaining the report on the
+/// array with `afterok`, and a requeue only when a worker is killed.
+#[test]
+fn the_study_eval_array_runs_workers_then_the_report() {
+    let path = Path::new("scripts/slurm_study_eval.sbatch");
+    let script = std::fs::read_to_string(path).unwrap();
+    let syntax = Command::new("bash").arg("-n").arg(path).output().unwrap();
+    assert!(syntax.status.success(), "bash -n: {}", String::from_utf8_lossy(&syntax.stderr));
+    let sbatch: BTreeMap<&str, &str> = script.lines().filter_map(|l| l.strip_prefix("#SBATCH --")).filter_map(|o| o.split_once('=')).collect();
+    assert!(sbatch.get("array").is_some_and(|a| a.starts_with("0-")), "a job array");
+    assert!(script.contains("#SBATCH --requeue"), "requeues");
+    let cpus: usize = sbatch["cpus-per-task"].parse().unwrap();
+    assert_eq!(egossl::eval::rollouts::workers_from(|k| (k == "SLURM_CPUS_PER_TASK").then(|| cpus.to_string())), cpus, "one rollout thread per CPU SLURM gives the task");
+    let study = script_default(&script, "STUDY").expect("a default study");
+    egossl::study::Study::load(Path::new(&study)).unwrap();
+
+    // Stand-ins for SLURM's commands: each appends its arguments to calls.txt.
+    let bin = tempfile::tempdir().unwrap();
+    let calls = bin.path().join("calls.txt");
+    let stub = |name: &str, body: &str| {
+        let file = bin.path().join(name);
+        std::fs::write(&file, format!("#!/usr/bin/env bash\necho \"{name} $*\" >> {}\n{body}\n", calls.display())).unwrap();
+        Command::new("chmod").arg("+x").arg(&file).status().unwrap();
+    };
+    let run = |args: &[&str], srun_exit: i32| -> (bool, String) {
+        let _ = std::fs::remove_file(&calls);
+        stub("sbatch", "case \"$*\" in *--array*) echo 4242;; *) echo 4343;; esac");
+        stub("srun", &format!("exit {srun_exit}"));
+        stub("scontrol", "exit 0");
+        let path_var = format!("{}:{}", bin.path().display(), std::env::var("PATH").unwrap());
+        let out = Command::new("bash").arg(path).args(args).env("PATH", path_var).env("SLURM_JOB_ID", "4242_3").env("SLURM_ARRAY_TASK_ID", "3").output().unwrap();
+        (out.status.success(), std::fs::read_to_string(&calls).unwrap_or_default())
+    };
+    let (ok, calls_made) = run(&[], 0);
+    assert!(ok, "{calls_made}");
+    assert_eq!(calls_made.trim(), format!("srun --kill-on-bad-exit=1 target/release/egossl study {study} --only eval"));
+    // Killed (SIGTERM: 128 + 15): requeued. An error: not.
+    let (_, calls_made) = run(&[], 143);
+    assert!(calls_made.contains("scontrol requeue 4242_3"), "{calls_made}");
+    let (ok, calls_made) = run(&[], 1);
+    assert!(!ok && !calls_made.contains("scontrol"), "{calls_made}");
+    // --submit 16: the array, then the report after it.
+    let (ok, calls_made) = run(&["--submit", "16"], 0);
+    assert!(ok, "{calls_made}");
+    let lines: Vec<&str> = calls_made.lines().collect();
+    assert!(lines[0].starts_with("sbatch --parsable --array=0-15 ") && lines[0].ends_with("slurm_study_eval.sbatch"), "{calls_made}");
+    assert!(lines[1].contains("--dependency=afterok:4242") && lines[1].contains(&format!("study {study} --only report")), "{calls_made}");
+}

@@ -559,7 +559,7 @@ fn the_state_control_gets_near_the_calibration_ceiling_on_a_small_grid() {
     let p = Protocol { shifts: vec![Shift::None], ..Protocol::quick() };
     let dir = tempfile::tempdir().unwrap();
     let reps = vec![egossl::eval::protocol::Entry::single("state", Representation::Control(Control::State))];
-    let results = run(&reps, &p, &dir.path().join("demos"), &dir.path().join("eval"), 2, false).unwrap();
+    let results = run(&reps, &p, &dir.path().join("demos"), &dir.path().join("eval"), 2, false, egossl::eval::DEFAULT_LEASE).unwrap();
     let k: usize = results.iter().map(|r| r.successes()).sum();
     let n: usize = results.iter().map(|r| r.episodes.len()).sum();
     assert_eq!(n, 50);
@@ -723,7 +723,7 @@ fn a_cell_is_reused_only_for_the_same_code_and_protocol() {
     let reps = [Entry::single("state", Representation::Control(Control::State))];
     let (demos, out) = (dir.path().join("demos"), dir.path().join("eval"));
     let cell = out.join("cells/state__seed0__demos2__left.json");
-    let run = |p: &Protocol, code: &str| run_keyed(&reps, p, &demos, &out, 1, false, code).unwrap();
+    let run = |p: &Protocol, code: &str| run_keyed(&reps, p, &demos, &out, 1, false, egossl::eval::DEFAULT_LEASE, code).unwrap();
     // Marks the saved cell, so a reuse shows as the mark in the results.
     let mark = || {
         let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cell).unwrap()).unwrap();
@@ -877,4 +877,23 @@ fn distractors_show_by_level_stay_clear_of_the_arm_and_fixtures_and_change_no_ph
         q
     };
     assert_eq!(run(&mut env, Shift::None), run(&mut env, Shift::Hard), "distractors changed the physics");
+}
+
+/// Two workers needing the same privileged encoder: one trains it, the other waits and finds it.
+#[test]
+fn the_privileged_encoder_is_trained_once_by_workers_sharing_its_folder() {
+    use egossl::eval::privileged::{train_if_missing_with, Settings};
+    use egossl::eval::protocol::Protocol;
+    let dir = tempfile::tempdir().unwrap();
+    let target = dir.path().join("privileged/sdoor_open");
+    let p = Protocol { image_size: 32, horizon: 20, ..Protocol::quick() };
+    let s = Settings { episodes: 2, max_steps: 20, check_every: 10, patience: 1, batch: 8, img_size: 32, ..Settings::default() };
+    let lease = std::time::Duration::from_secs(60);
+    let trained: Vec<bool> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..2).map(|_| scope.spawn(|| train_if_missing_with(&target, &p, egossl::eval::task::Task::SdoorOpen, lease, &s).unwrap())).collect();
+        workers.into_iter().map(|w| w.join().unwrap()).collect()
+    });
+    assert_eq!(trained.iter().filter(|t| **t).count(), 1, "trained {trained:?}");
+    assert!(target.join(egossl::encoder::CONFIG).is_file());
+    assert!(!train_if_missing_with(&target, &p, egossl::eval::task::Task::SdoorOpen, lease, &s).unwrap(), "present: not trained again");
 }

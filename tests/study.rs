@@ -303,3 +303,152 @@ shifts = ["none", "hard"]
     assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), mtime, "a finished cell was recomputed");
     assert_eq!(episodes_of(&study.join("eval/results.json")), before);
 }
+
+/// A study of controls only (no rendering but the pixels control's), nine short cells.
+fn workers_study(dir: &Path) -> PathBuf {
+    let text = format!(
+        r#"[study]
+name = "workers"
+out = "{out}"
+device = "cpu"
+
+[data]
+manifest = "{out}/absent.jsonl"
+
+[[encoder]]
+name = "state"
+control = "state"
+
+[[encoder]]
+name = "blind"
+control = "blind"
+
+[[encoder]]
+name = "pixels"
+control = "pixels"
+
+[eval]
+seeds = [0, 1, 2]
+demo_counts = [2]
+val_demos = 1
+bc_steps = 200
+eval_every = 100
+val_episodes = 2
+episodes = 4
+shift_episodes = 2
+image_size = 32
+shifts = ["none", "wood"]
+"#,
+        out = dir.join("study").display(),
+    );
+    let file = dir.join("workers.toml");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+/// Demos recorded, as a worker's log says.
+fn demos_recorded(log: &str) -> usize {
+    log.lines().filter_map(|l| l.split("recorded ").nth(1)?.split(' ').next()?.parse::<usize>().ok()).sum()
+}
+
+/// The cell a worker is inside: its claim is held by `pid`, its log has begun, its result is not written.
+fn cell_in_progress(eval: &Path, pids: &[u32]) -> Option<(String, u32)> {
+    for entry in std::fs::read_dir(eval.join("cells")).ok()?.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some((cell, _)) = name.split_once(".claim.") else { continue };
+        let Ok(holder) = serde_json::from_str::<egossl::claim::Holder>(&std::fs::read_to_string(entry.path()).unwrap_or_default()) else { continue };
+        if pids.contains(&holder.pid) && eval.join("logs").join(cell).is_dir() && !eval.join("cells").join(format!("{cell}.json")).exists() {
+            return Some((cell.to_owned(), holder.pid));
+        }
+    }
+    None
+}
+
+/// Three workers on one study folder, one SIGKILLed inside a cell: the
+/// others take its claim over and finish, the demos are recorded once, and
+/// results.json is byte for byte a single worker's.
+#[test]
+fn three_workers_one_killed_in_a_cell_give_one_workers_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = workers_study(dir.path());
+    let study = dir.path().join("study");
+    let args = ["study", file.to_str().unwrap(), "--only", "eval", "--lease", "3"];
+    let single = Command::new(env!("CARGO_BIN_EXE_egossl")).args(args).output().unwrap();
+    assert!(single.status.success(), "{}", String::from_utf8_lossy(&single.stderr));
+    let single_log = String::from_utf8_lossy(&single.stdout).into_owned();
+    let expected = std::fs::read(study.join("eval/results.json")).unwrap();
+    let needed = demos_recorded(&single_log);
+    assert!(needed >= 3, "2 demos + 1 held out: {single_log}");
+    std::fs::rename(&study, dir.path().join("single")).unwrap();
+
+    let mut workers: Vec<std::process::Child> = (0..3).map(|_| Command::new(env!("CARGO_BIN_EXE_egossl")).args(args).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap()).collect();
+    let pids: Vec<u32> = workers.iter().map(|w| w.id()).collect();
+    let started = Instant::now();
+    let (cell, pid) = loop {
+        if let Some(found) = cell_in_progress(&study.join("eval"), &pids) {
+            break found;
+        }
+        assert!(workers.iter_mut().all(|w| w.try_wait().unwrap().is_none()), "a worker ended before any was seen inside a cell");
+        assert!(started.elapsed() < Duration::from_secs(300), "no worker inside a cell after 5 minutes");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let victim = pids.iter().position(|&p| p == pid).unwrap();
+    workers[victim].kill().unwrap();
+    let killed = workers[victim].wait_with_output_after_kill();
+    assert!(!study.join("eval/cells").join(format!("{cell}.json")).exists(), "killed after its cell was written: the test proves nothing");
+    let mut logs = vec![killed];
+    for (i, w) in workers.into_iter().enumerate().filter(|(i, _)| *i != victim) {
+        let out = w.wait_with_output().unwrap();
+        assert!(out.status.success(), "worker {i}: {}", String::from_utf8_lossy(&out.stderr));
+        logs.push(String::from_utf8_lossy(&out.stdout).into_owned());
+    }
+    assert_eq!(std::fs::read(study.join("eval/results.json")).unwrap(), expected, "three workers' results.json differs from one worker's");
+    assert!(logs[1..].iter().any(|l| l.contains("took over") && l.contains(&cell) && l.contains(&format!("pid {pid}"))), "no survivor took over {cell} from pid {pid}:\n{}", logs.join("\n---\n"));
+    assert_eq!(logs.iter().map(|l| demos_recorded(l)).sum::<usize>(), needed, "the demos were recorded more than once:\n{}", logs.join("\n---\n"));
+    let status = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--status"]).output().unwrap();
+    let status = String::from_utf8_lossy(&status.stdout);
+    assert!(status.contains("cells: 9 done, 0 claimed, 0 left of 9; 0 live worker(s)") && status.contains("cost per cell: mean"), "{status}");
+    assert!(std::fs::read_dir(study.join("eval/cells")).unwrap().flatten().all(|e| !e.file_name().to_string_lossy().contains(".claim.")), "claims left behind");
+}
+
+/// `wait_with_output` for a child killed on purpose: its stdout so far.
+trait KilledOutput {
+    fn wait_with_output_after_kill(&mut self) -> String;
+}
+
+impl KilledOutput for std::process::Child {
+    fn wait_with_output_after_kill(&mut self) -> String {
+        use std::io::Read;
+        self.wait().unwrap();
+        let mut text = String::new();
+        if let Some(mut out) = self.stdout.take() {
+            out.read_to_string(&mut text).unwrap();
+        }
+        text
+    }
+}
+
+/// A worker of another study file on a folder where a worker is live stops
+/// with what differs, and writes nothing there.
+#[test]
+fn a_worker_of_another_grid_stops_naming_the_difference() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = workers_study(dir.path());
+    let study = dir.path().join("study");
+    let mut first = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--only", "eval"]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let started = Instant::now();
+    while !study.join("eval/grid.json").exists() {
+        assert!(first.try_wait().unwrap().is_none() && started.elapsed() < Duration::from_secs(120), "the first worker never wrote its grid");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let grid = std::fs::read(study.join("eval/grid.json")).unwrap();
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, std::fs::read_to_string(&file).unwrap().replace("episodes = 4", "episodes = 5")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", other.to_str().unwrap(), "--only", "eval"]).output().unwrap();
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("a live worker runs another grid") && stderr.contains("protocol field(s) episodes"), "{stderr}");
+    assert_eq!(std::fs::read(study.join("eval/grid.json")).unwrap(), grid, "the live grid was replaced");
+    assert!(!study.join("study.toml").exists() || std::fs::read_to_string(study.join("study.toml")).unwrap().contains("episodes = 4"), "the other study file was recorded in the folder");
+}

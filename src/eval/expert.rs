@@ -498,10 +498,15 @@ impl Demo {
     /// missing, lacking a view, of another task, horizon or environment code,
     /// or unreadable (the cache folder is per image size and task).
     pub fn cached(env: &mut Kitchen, root: &Path, seed: u64, views: &[View], horizon: usize) -> Result<Self> {
+        Ok(Self::fetch(env, root, seed, views, horizon)?.0)
+    }
+
+    /// `cached`, and whether the demo was recorded now (not read from the cache).
+    pub fn fetch(env: &mut Kitchen, root: &Path, seed: u64, views: &[View], horizon: usize) -> Result<(Self, bool)> {
         let dir = demo_dir(root, seed);
         if dir.join("meta.json").is_file() {
             match Self::load(&dir) {
-                Ok(demo) if demo.task == env.task && demo.horizon == horizon && views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok(demo),
+                Ok(demo) if demo.task == env.task && demo.horizon == horizon && views.iter().all(|v| demo.frames.iter().any(|(w, _)| w == v)) => return Ok((demo, false)),
                 Ok(_) => {}
                 Err(e) => eprintln!("[eval] cached demo {} is unusable ({e:#}); recording it again", dir.display()),
             }
@@ -509,7 +514,7 @@ impl Demo {
         let demo = record(env, seed, views, horizon)?;
         std::fs::create_dir_all(root)?;
         demo.save(root)?;
-        Ok(demo)
+        Ok((demo, true))
     }
 }
 

@@ -48,6 +48,8 @@ pub const NOT_FINGERPRINTED: &[&str] = &[
     "eval/report.rs",
     "eval/stats.rs",
     "eval/fingerprint.rs",
+    "eval/workers.rs",
+    "eval/plan.rs",
     "encoder/card.rs",
     "encoder/embed.rs",
     "encoder/import.rs",

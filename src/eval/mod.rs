@@ -15,10 +15,30 @@ pub mod stats;
 pub mod task;
 pub mod privileged;
 pub mod meshes;
+pub mod workers;
+pub mod plan;
 
 use std::path::{Path, PathBuf};
 
+use std::time::Duration;
+
 use anyhow::Result;
+
+/// How long a worker's claim on a cell, a demo set or a privileged encoder
+/// outlives its last heartbeat before another worker takes it over
+/// (`egossl study --lease`, `EGOSSL_LEASE_SECS`).
+pub const DEFAULT_LEASE: Duration = Duration::from_secs(600);
+
+/// The lease: `EGOSSL_LEASE_SECS` when set (and a positive number), else `DEFAULT_LEASE`.
+pub fn lease_from_env() -> Result<Duration> {
+    match std::env::var("EGOSSL_LEASE_SECS") {
+        Err(_) => Ok(DEFAULT_LEASE),
+        Ok(v) => match v.trim().parse::<f64>() {
+            Ok(s) if s.is_finite() && s > 0.0 => Ok(Duration::from_secs_f64(s)),
+            _ => anyhow::bail!("EGOSSL_LEASE_SECS={v}: give the lease in seconds (a positive number)"),
+        },
+    }
+}
 
 /// A short, file-safe name for an encoder source: the run folder's name, not `ckpt` or `step-N`.
 pub fn encoder_name(path: &Path) -> String {
@@ -59,7 +79,8 @@ pub enum Row {
 
 /// The evaluated representations of `rows`, in their order, with every
 /// head-masked variant after them.
-pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device) -> Result<Vec<protocol::Entry>> {
+/// Privileged encoders are trained under a claim (`lease`), so workers sharing a folder train each once.
+pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device, lease: Duration) -> Result<Vec<protocol::Entry>> {
     use bc::Representation;
     use crate::encoder::Encoder;
     use crate::objectives::Network;
@@ -90,7 +111,7 @@ pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device) -> Res
                 // The privileged control regresses each task's own fixture: one encoder per task.
                 for &task in &p.tasks {
                     let dir = dir.join(task.name());
-                    privileged::train_if_missing(&dir, p, task)?;
+                    privileged::train_if_missing(&dir, p, task, lease)?;
                     let rep = Representation::Encoder(Encoder::load(&dir, device, Network::Teacher, None)?);
                     entries.push(protocol::Entry { only_task: Some(task), ..protocol::Entry::single(bc::ControlName::Privileged.name(), rep) });
                 }
@@ -104,8 +125,8 @@ pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device) -> Res
 /// The grid on `entries` with demos cached under `demos` (per frame size)
 /// and cells under `out`, then `out/results.json`: what `egossl eval` and a
 /// study's eval stage both run.
-pub fn evaluate(entries: &[protocol::Entry], p: &protocol::Protocol, demos: &Path, out: &Path) -> Result<Vec<protocol::RunResult>> {
-    let results = protocol::run(entries, p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers(), true)?;
+pub fn evaluate(entries: &[protocol::Entry], p: &protocol::Protocol, demos: &Path, out: &Path, lease: Duration) -> Result<Vec<protocol::RunResult>> {
+    let results = protocol::run(entries, p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers(), true, lease)?;
     report::save_results(&out.join("results.json"), p, &results)?;
     Ok(results)
 }
@@ -130,7 +151,8 @@ pub fn command(sources: &[PathBuf], controls: &[bc::ControlName], p: &protocol::
         None => Row::Privileged { dir: out.join("privileged") },
     }));
     let t = std::time::Instant::now();
-    let results = evaluate(&entries(&rows, &p, device)?, &p, demos, out)?;
+    let lease = lease_from_env()?;
+    let results = evaluate(&entries(&rows, &p, device, lease)?, &p, demos, out, lease)?;
     let md = report::write(out, "Kitchen eval", &p, &results, Some(&crate::util::Provenance::of_this_process()))?;
     println!("{md}");
     rollouts::print_rate();

@@ -77,19 +77,25 @@ fn training_key(task: Task, views: &[View], image_size: usize, horizon: usize, s
 /// The privileged encoder for protocol `p` in `dir`, trained there first
 /// (default settings) when it is missing or was trained for another
 /// configuration (views, image size, horizon, settings or evaluation code).
-pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol, task: Task) -> Result<()> {
-    let s = Settings::default();
-    let key = training_key(task, &p.views, p.image_size, p.horizon, &s);
+pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol, task: Task, lease: std::time::Duration) -> Result<()> {
+    train_if_missing_with(dir, p, task, lease, &Settings::default()).map(|_| ())
+}
+
+/// `train_if_missing` with `s`; true when it trained (false: the encoder was there, or another worker made it meanwhile).
+pub fn train_if_missing_with(dir: &Path, p: &super::protocol::Protocol, task: Task, lease: std::time::Duration, s: &Settings) -> Result<bool> {
+    // One trainer per folder: workers sharing a study wait for it, then find it present.
+    let _claim = crate::claim::Claims::new(lease, "privileged").wait(dir, &format!("the {task} privileged encoder another worker is training"))?;
+    let key = training_key(task, &p.views, p.image_size, p.horizon, s);
     if dir.join(crate::encoder::CONFIG).is_file() {
         let saved = std::fs::read_to_string(dir.join(crate::encoder::CONFIG)).ok().and_then(|t| crate::encoder::EncoderConfig::from_json(&t).ok()).and_then(|c| c.source.get("training_key").cloned());
         if saved.as_ref() == Some(&key) {
             println!("[privileged] encoder present at {}, trained for this configuration", dir.display());
-            return Ok(());
+            return Ok(false);
         }
         println!("[privileged] encoder at {} was trained for another configuration; training it again", dir.display());
     }
-    train(dir, task, &p.views, p.image_size, p.horizon, &s)?;
-    Ok(())
+    train(dir, task, &p.views, p.image_size, p.horizon, s)?;
+    Ok(true)
 }
 
 /// Trains the privileged encoder for `task` on renders at `image_size` from `views` and writes it to `out`; returns the final validation MSE (standardised units).

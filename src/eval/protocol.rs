@@ -25,7 +25,10 @@ use super::kitchen::{Kitchen, View, HORIZON};
 use super::rollouts::{Rollout, RolloutPool};
 use super::task::Task;
 use super::shifts::Shift;
+use crate::claim::{Attempt, Claims};
 use crate::util::FieldError;
+use super::workers::Manifest;
+use std::time::Duration;
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -401,6 +404,9 @@ impl RunResult {
 struct Cell {
     key: serde_json::Value,
     runs: Vec<RunResult>,
+    /// Wall time the cell took (`egossl study --status` reports the cost per cell); not part of results.json.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    seconds: Option<f64>,
 }
 
 /// What a start (placement) seed is drawn for. Each purpose has its own
@@ -475,6 +481,15 @@ fn conditions(p: &Protocol, view: View) -> Vec<(Shift, Option<View>)> {
     p.shifts.iter().map(|&s| (s, None)).chain(p.viewpoint_views.iter().filter(|&&v| v != view).map(|&v| (Shift::None, Some(v)))).collect()
 }
 
+/// Test episodes of a cell trained on `view`: the unshifted ones, then `shift_episodes` per other condition.
+pub fn test_episodes(p: &Protocol, view: View) -> usize {
+    conditions(p, view).iter().map(|&(shift, other)| condition_episodes(p, shift, other)).sum()
+}
+
+fn condition_episodes(p: &Protocol, shift: Shift, other_view: Option<View>) -> usize {
+    if shift == Shift::None && other_view.is_none() { p.episodes } else { p.shift_episodes }
+}
+
 /// The demos a cell trains and validates on, of one task.
 pub struct DemoSet {
     pub task: Task,
@@ -487,7 +502,7 @@ pub struct DemoSet {
 impl DemoSet {
     /// `train` successful demos of the env's task from the demo stream and `held_out` from the held-out stream, skipping (and counting) failed ones.
     pub fn collect(env: &mut Kitchen, root: &Path, views: &[View], horizon: usize, train: usize, held_out: usize) -> Result<Self> {
-        let mut failed = Vec::new();
+        let (mut failed, mut recorded) = (Vec::new(), 0);
         let mut take = |purpose: Purpose, n: usize, failed: &mut Vec<u64>| -> Result<Vec<Demo>> {
             let mut demos = Vec::new();
             let mut index = 0;
@@ -496,7 +511,8 @@ impl DemoSet {
                     bail!("the expert failed {} of {index} {purpose:?} demos: the environment or the expert is broken", failed.len());
                 }
                 let seed = start_seed(purpose, 0, index);
-                let demo = Demo::cached(env, root, seed, views, horizon)?;
+                let (demo, new) = Demo::fetch(env, root, seed, views, horizon)?;
+                recorded += usize::from(new);
                 if demo.episode.success {
                     demos.push(demo);
                 } else {
@@ -508,6 +524,7 @@ impl DemoSet {
         };
         let train = take(Purpose::Demo, train, &mut failed)?;
         let held_out = take(Purpose::HeldOutDemo, held_out, &mut failed)?;
+        println!("[eval] {}: recorded {recorded} demos, read {} from the cache", env.task, train.len() + held_out.len() + failed.len() - recorded);
         if !failed.is_empty() {
             println!("[eval] {}: left out {} failed expert demos (seeds {:?})", env.task, failed.len(), failed);
         }
@@ -583,7 +600,7 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
     let tasks: Vec<Rollout> = conditions
         .iter()
         .flat_map(|&(shift, eval_view)| {
-            let count = if shift == Shift::None && eval_view.is_none() { p.episodes } else { p.shift_episodes };
+            let count = condition_episodes(p, shift, eval_view);
             (0..count as u64).map(move |e| Rollout { task, shift, view: eval_view.unwrap_or(view), seed: start_seed(Purpose::Test, 0, e) })
         })
         .collect();
@@ -614,69 +631,158 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
 }
 
 /// The whole grid for named representations, rollouts on `workers` threads;
-/// cells already in `out/cells` are read, not rerun.
-pub fn run(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool) -> Result<Vec<RunResult>> {
-    run_keyed(reps, p, demo_root, out, workers, progress, &super::fingerprint::cells())
+/// cells already in `out/cells` are read, not rerun. Any number of processes
+/// may run it on the same `out` at once (`super::workers`): each claims the
+/// cells it runs, and every one of them ends with the same results.
+pub fn run(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, lease: Duration) -> Result<Vec<RunResult>> {
+    run_keyed(reps, p, demo_root, out, workers, progress, lease, &super::fingerprint::cells())
 }
 
 /// `run` with the evaluation code's fingerprint given: a saved cell is
 /// reused only when its representation, the protocol and `code` all match
 /// (tests pass another `code` to see a change of code re-run cells).
-pub fn run_keyed(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, code: &str) -> Result<Vec<RunResult>> {
+#[allow(clippy::too_many_arguments)]
+pub fn run_keyed(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, lease: Duration, code: &str) -> Result<Vec<RunResult>> {
     let p = p.clone().validated()?;
     std::fs::create_dir_all(out.join("cells"))?;
+    let cells = grid_cells(reps, &p, code);
+    let manifest = Manifest::of(code, &p, cells.iter().map(|c| (c.name.clone(), &c.key)));
+    let claims = Claims::new(lease, manifest.id());
+    let _registered = manifest.join(out, &claims)?;
     let mut env = Kitchen::new(p.image_size)?;
     std::thread::scope(|scope| {
         let pool = RolloutPool::start(scope, workers, p.rollout_lanes, p.image_size)?;
-        grid(&pool, &mut env, reps, &p, demo_root, out, progress, code)
-    })
+        let shared = Shared { pool: &pool, reps, p: &p, demo_root, out, claims: &claims, manifest: &manifest };
+        shared.work(&mut env, &cells, progress)
+    })?;
+    let mut results = Vec::new();
+    for cell in &cells {
+        let Some(saved) = saved_cell(out, cell) else { bail!("cell {} was rewritten under another key as this worker finished (a worker of another grid on {}?)", cell.name, out.display()) };
+        results.extend(saved.runs);
+    }
+    Ok(results)
+}
+
+/// One cell of the grid: which task, representation, seed, demo count and view, its file name and key.
+struct GridCell {
+    task: Task,
+    entry: usize,
+    seed: u64,
+    demos: usize,
+    view: View,
+    name: String,
+    /// A saved cell is reused only for the same representation, task, protocol and evaluation code.
+    key: serde_json::Value,
+}
+
+/// The grid in its one order (tasks, representations, seeds, demo counts, views): the order of results.json.
+fn grid_cells(reps: &[Entry], p: &Protocol, code: &str) -> Vec<GridCell> {
+    let mut cells = Vec::new();
+    for &task in &p.tasks {
+        let protocol = Protocol { tasks: vec![task], ..p.clone() };
+        for (e, entry) in reps.iter().enumerate().filter(|(_, e)| e.applies_to(task)) {
+            let key = serde_json::json!({"representation": entry.rep.key(), "protocol": protocol, "code": code});
+            for &seed in &p.seeds {
+                for &demos in &p.demo_counts {
+                    for &view in &p.views {
+                        let name = cell_name(task, &entry.run_name(), seed, demos, view);
+                        cells.push(GridCell { task, entry: e, seed, demos, view, name, key: key.clone() });
+                    }
+                }
+            }
+        }
+    }
+    cells
+}
+
+/// The saved cell when it was made from this cell's key.
+fn saved_cell(out: &Path, cell: &GridCell) -> Option<Cell> {
+    let text = std::fs::read_to_string(cell_file(out, &cell.name)).ok()?;
+    serde_json::from_str::<Cell>(&text).ok().filter(|c| c.key == cell.key)
 }
 
 fn cell_file(out: &Path, name: &str) -> PathBuf {
     out.join("cells").join(format!("{name}.json"))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn grid(pool: &RolloutPool, env: &mut Kitchen, reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, progress: bool, code: &str) -> Result<Vec<RunResult>> {
-    let max_demos = p.demo_counts.iter().copied().max().unwrap_or(0);
-    // Demos render the views only when some representation reads frames.
-    let views: &[View] = if reps.iter().any(|e| e.rep.needs_frames()) { &p.views } else { &[] };
-    let cells: Vec<(Task, usize, u64, usize, View)> = p
-        .tasks
-        .iter()
-        .flat_map(|&t| (0..reps.len()).filter(move |&e| reps[e].applies_to(t)).map(move |e| (t, e)))
-        .flat_map(|(t, e)| p.seeds.iter().flat_map(move |&s| p.demo_counts.iter().flat_map(move |&d| p.views.iter().map(move |&v| (t, e, s, d, v)))))
-        .collect();
-    let bar = crate::progress::Progress::new_if(progress, cells.len() as u64, "eval", "cells");
-    let mut results = Vec::new();
-    let mut demos: Option<DemoSet> = None;
-    for (task, e, seed, n, view) in cells {
-        let entry = &reps[e];
-        let rep = &entry.rep;
-        let cell = cell_name(task, &entry.run_name(), seed, n, view);
-        bar.set_message(cell.clone());
-        let file = cell_file(out, &cell);
-        // A cell is reused only for the same representation, task, protocol and evaluation code.
-        let key = serde_json::json!({"representation": rep.key(), "protocol": Protocol { tasks: vec![task], ..p.clone() }, "code": code});
-        let saved: Option<Cell> = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str(&t).ok());
-        let cell = match saved.filter(|c| c.key == key) {
-            Some(c) => c,
-            None => {
-                if demos.as_ref().map(|d| d.task) != Some(task) {
-                    env.set_task(task)?;
-                    demos = Some(DemoSet::collect(env, &demo_root.join(task.name()), views, p.horizon, max_demos, p.val_demos)?);
+/// What one worker shares with the others: the folder, the claims, and its own rollout pool.
+struct Shared<'a> {
+    pool: &'a RolloutPool,
+    reps: &'a [Entry],
+    p: &'a Protocol,
+    demo_root: &'a Path,
+    out: &'a Path,
+    claims: &'a Claims,
+    manifest: &'a Manifest,
+}
+
+impl Shared<'_> {
+    /// Runs every cell not yet saved that no live worker holds, in grid order,
+    /// then waits for (or takes over) the cells others hold until all are saved.
+    fn work(&self, env: &mut Kitchen, cells: &[GridCell], progress: bool) -> Result<()> {
+        let bar = crate::progress::Progress::new_if(progress, cells.len() as u64, "eval", "cells");
+        let mut demos: Option<DemoSet> = None;
+        let mut pending: Vec<&GridCell> = cells.iter().collect();
+        while !pending.is_empty() {
+            let mut held_elsewhere = Vec::new();
+            for cell in pending {
+                bar.set_message(cell.name.clone());
+                if saved_cell(self.out, cell).is_none() && !self.run_claimed(env, cell, &mut demos, &bar)? {
+                    held_elsewhere.push(cell);
+                    continue;
                 }
-                let demos = demos.as_ref().expect("collected above");
-                let cell = Cell { key, runs: run_cell(pool, entry, demos, n, seed, view, p, &out.join("logs"), &|status| bar.note(status))? };
-                crate::util::write_atomic(&file, serde_json::to_string_pretty(&cell)?.as_bytes())?;
-                cell
+                bar.inc(1);
+            }
+            if !held_elsewhere.is_empty() {
+                bar.note(format!("waiting for {} cells other workers hold", held_elsewhere.len()));
+                std::thread::sleep(self.claims.interval());
+            }
+            pending = held_elsewhere;
+        }
+        bar.finish();
+        Ok(())
+    }
+
+    /// Claims the cell and runs it (true), or says another live worker holds it (false).
+    fn run_claimed(&self, env: &mut Kitchen, cell: &GridCell, demos: &mut Option<DemoSet>, bar: &crate::progress::Progress) -> Result<bool> {
+        let claim = match self.claims.try_claim(&self.out.join("cells").join(&cell.name))? {
+            Attempt::Held(claim) => claim,
+            Attempt::Busy(seen) => {
+                if let Some(h) = seen.holder.as_ref().filter(|h| h.tag != self.claims.tag) {
+                    let theirs = Manifest::read(self.out).ok().filter(|m| m.id() == h.tag);
+                    let what = theirs.map(|m| m.differences(self.manifest).join("; ")).unwrap_or_else(|| "its manifest is not in the folder".into());
+                    bail!("{}: cell {} is held by a worker of another grid (host {}, pid {}, grid {}; this worker's grid is {}): {what}", self.out.display(), cell.name, h.host, h.pid, h.tag, self.claims.tag);
+                }
+                return Ok(false);
             }
         };
-        results.extend(cell.runs);
-        bar.inc(1);
+        // Finished by another worker between the look and the claim.
+        if saved_cell(self.out, cell).is_some() {
+            return Ok(true);
+        }
+        if demos.as_ref().map(|d| d.task) != Some(cell.task) {
+            *demos = None;
+            *demos = Some(self.collect_demos(env, cell.task)?);
+        }
+        let demos = demos.as_ref().expect("collected above");
+        let started = std::time::Instant::now();
+        let runs = run_cell(self.pool, &self.reps[cell.entry], demos, cell.demos, cell.seed, cell.view, self.p, &self.out.join("logs"), &|status| bar.note(status))?;
+        let saved = Cell { key: cell.key.clone(), runs, seconds: Some(started.elapsed().as_secs_f64()) };
+        crate::util::write_atomic(&cell_file(self.out, &cell.name), serde_json::to_string_pretty(&saved)?.as_bytes())?;
+        drop(claim);
+        Ok(true)
     }
-    bar.finish();
-    Ok(results)
+
+    /// The task's demos, recorded by one worker at a time (the others read them from the cache after it).
+    fn collect_demos(&self, env: &mut Kitchen, task: Task) -> Result<DemoSet> {
+        let max_demos = self.p.demo_counts.iter().copied().max().unwrap_or(0);
+        // Demos render the views only when some representation reads frames.
+        let views: &[View] = if self.reps.iter().any(|e| e.rep.needs_frames()) { &self.p.views } else { &[] };
+        let root = self.demo_root.join(task.name());
+        let _claim = self.claims.wait(&root, &format!("the {task} demos another worker is recording"))?;
+        env.set_task(task)?;
+        DemoSet::collect(env, &root, views, self.p.horizon, max_demos, self.p.val_demos)
+    }
 }
 
 #[cfg(test)]

@@ -63,9 +63,16 @@ pub struct RolloutPool {
     workers: Vec<mpsc::Sender<Batch>>,
 }
 
-/// Workers to use: `EGOSSL_ROLLOUT_WORKERS`, else the machine's cores.
+/// Workers to use: `EGOSSL_ROLLOUT_WORKERS`, else the cores SLURM gave the
+/// task (`SLURM_CPUS_PER_TASK`), else the cores this process may run on.
 pub fn default_workers() -> usize {
-    std::env::var("EGOSSL_ROLLOUT_WORKERS").ok().and_then(|v| v.parse().ok()).filter(|n| *n > 0).unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+    workers_from(|k| std::env::var(k).ok())
+}
+
+/// `default_workers` reading the environment through `var`.
+pub fn workers_from(var: impl Fn(&str) -> Option<String>) -> usize {
+    let count = |k: &str| var(k).and_then(|v| v.trim().parse::<usize>().ok()).filter(|n| *n > 0);
+    count("EGOSSL_ROLLOUT_WORKERS").or_else(|| count("SLURM_CPUS_PER_TASK")).unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }
 
 /// One environment of a worker, with the episode it is running.
@@ -115,6 +122,11 @@ impl RolloutPool {
         // torch's thread count is also a process-wide setting: give the calling thread (BC training) its own back.
         tch::set_num_threads(main_threads);
         Ok(Self { workers: senders })
+    }
+
+    /// The worker threads.
+    pub fn workers(&self) -> usize {
+        self.workers.len()
     }
 
     /// The episode of each task, in task order.

@@ -124,9 +124,14 @@ impl Claims {
         Self { lease, tag: tag.into() }
     }
 
-    /// How often a waiting worker looks again, and a holder beats: a quarter lease, within 0.25..30 s.
+    /// How often a holder beats: a quarter lease, within 0.25..30 s.
     pub fn interval(&self) -> Duration {
         (self.lease / 4).clamp(Duration::from_millis(250), Duration::from_secs(30))
+    }
+
+    /// How often a waiting worker looks again: the heartbeat interval, at most 5 s.
+    pub fn poll(&self) -> Duration {
+        self.interval().min(Duration::from_secs(5))
     }
 
     fn holder(&self) -> Holder {
@@ -176,7 +181,7 @@ impl Claims {
                         println!("[claim] waiting for {what}: {}", describe(&seen));
                         said = true;
                     }
-                    std::thread::sleep(self.interval());
+                    std::thread::sleep(self.poll());
                 }
             }
         }

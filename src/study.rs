@@ -306,6 +306,11 @@ impl Study {
         // joined the folder's grid (a worker of another study file stops without touching anything).
         let text = std::fs::read(&self.file)?;
         let record = || crate::util::write_atomic(&self.dir.join("study.toml"), &text);
+        // One study process at a time owns the folder, except eval-only workers, which share it by design.
+        let _owner = match only {
+            Some(Stage::Eval) => None,
+            _ => Some(crate::util::FolderLock::acquire(&self.dir, "study")?),
+        };
         if only != Some(Stage::Eval) {
             record()?;
         }

@@ -452,3 +452,24 @@ fn a_worker_of_another_grid_stops_naming_the_difference() {
     assert_eq!(std::fs::read(study.join("eval/grid.json")).unwrap(), grid, "the live grid was replaced");
     assert!(!study.join("study.toml").exists() || std::fs::read_to_string(study.join("study.toml")).unwrap().contains("episodes = 4"), "the other study file was recorded in the folder");
 }
+
+/// One study process owns its folder (pretrain, report, a whole study); eval-only workers share it by design.
+#[test]
+fn a_second_study_process_fails_naming_the_owner_while_status_still_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = workers_study(dir.path());
+    let study = dir.path().join("study");
+    std::fs::create_dir_all(&study).unwrap();
+    let _owner = egossl::util::FolderLock::acquire(&study, "study").unwrap();
+    for stage in [None, Some("report"), Some("pretrain")] {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_egossl"));
+        cmd.args(["study", file.to_str().unwrap()]);
+        cmd.args(stage.map(|s| vec!["--only", s]).unwrap_or_default());
+        let out = cmd.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains("another process owns it") && stderr.contains(&format!("pid {}", std::process::id())), "{stage:?}: {stderr}");
+    }
+    assert!(!study.join("study.toml").exists(), "the refused process wrote into the folder");
+    let status = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--status"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&status.stderr).contains("no worker has started this eval yet"), "{}", String::from_utf8_lossy(&status.stderr));
+}

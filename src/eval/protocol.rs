@@ -16,6 +16,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use anyhow::{bail, Result};
 
@@ -25,10 +26,9 @@ use super::kitchen::{Kitchen, View, HORIZON};
 use super::rollouts::{Rollout, RolloutPool};
 use super::task::Task;
 use super::shifts::Shift;
+use super::workers::Manifest;
 use crate::claim::{Attempt, Claims};
 use crate::util::FieldError;
-use super::workers::Manifest;
-use std::time::Duration;
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -735,7 +735,7 @@ impl Shared<'_> {
             }
             if !held_elsewhere.is_empty() {
                 bar.note(format!("waiting for {} cells other workers hold", held_elsewhere.len()));
-                std::thread::sleep(self.claims.interval());
+                std::thread::sleep(self.claims.poll());
             }
             pending = held_elsewhere;
         }

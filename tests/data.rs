@@ -935,3 +935,51 @@ fn kitchen_looks_never_draw_a_distractor() {
         }
     }
 }
+
+/// Links planted under `--out` are never written through: a linked `clips/`
+/// is an error, a linked video folder is skipped and counted, a link in a
+/// partial clip's place is replaced; nothing lands in the link targets.
+#[test]
+fn links_planted_under_the_output_folder_are_not_written_through() {
+    let dir = tempfile::tempdir().unwrap();
+    let synth = common::synth_raw(dir.path());
+    let opts = common::prepare_opts(dir.path());
+    let elsewhere = dir.path().join("elsewhere");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    std::fs::create_dir_all(&opts.out_dir).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, opts.out_dir.join("clips")).unwrap();
+    let err = format!("{:#}", prepare(&opts).unwrap_err());
+    assert!(err.contains("symbolic link") && err.contains("clips"), "{err}");
+    std::fs::remove_file(opts.out_dir.join("clips")).unwrap();
+    std::fs::create_dir_all(opts.out_dir.join("clips")).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, opts.out_dir.join("clips").join(&synth.video_uids[0])).unwrap();
+    let summary = prepare(&opts).unwrap();
+    assert!(summary.skipped.counts.get("clip folder is a symbolic link (refused: it leaves --out)").is_some_and(|&n| n > 0), "{:?}", summary.skipped.counts);
+    assert!(summary.clips > 0, "the other video is still prepared");
+    assert_eq!(std::fs::read_dir(&elsewhere).unwrap().count(), 0, "a clip was written through the link");
+    // A link in place of a clip's partial file: removed, the clip written in the dataset.
+    let second = opts.out_dir.join("clips").join(&synth.video_uids[1]);
+    let first_clip = std::fs::read_dir(&second).unwrap().flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "mp4")).unwrap();
+    std::fs::remove_file(&first_clip).unwrap();
+    let target = elsewhere.join("victim.txt");
+    std::fs::write(&target, b"keep").unwrap();
+    std::os::unix::fs::symlink(&target, first_clip.with_extension("partial.mp4")).unwrap();
+    prepare(&opts).unwrap();
+    assert_eq!(std::fs::read(&target).unwrap(), b"keep", "the link's target was written");
+    assert!(std::fs::symlink_metadata(&first_clip).unwrap().is_file(), "the clip is a real file in the dataset");
+}
+
+/// A non-UTF-8 output folder (Linux allows any bytes but `/` and NUL) is prepared, not a panic.
+#[test]
+fn a_non_utf8_output_folder_is_handled_as_bytes() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    common::synth_raw(dir.path());
+    let mut opts = common::prepare_opts(dir.path());
+    opts.out_dir = dir.path().join(std::ffi::OsStr::from_bytes(b"clips-\xff\xfe"));
+    let summary = prepare(&opts).unwrap();
+    assert!(summary.clips > 0);
+    let records = egossl::data::prepare::read_manifest(&opts.out_dir.join(egossl::data::prepare::MANIFEST)).unwrap();
+    let reader = egossl::data::video::VideoReader::open(&opts.out_dir.join(&records[0].clip), 1).unwrap();
+    assert_eq!(reader.info().frames as usize, records[0].frames);
+}

@@ -120,6 +120,9 @@ pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
     }
     let ann = load_annotations_at(&opts.raw_root, opts.narrations.as_deref(), &opts.rules)?;
     std::fs::create_dir_all(opts.out_dir.join("clips"))?;
+    if let Some(link) = symlink_in(&opts.out_dir, "clips") {
+        bail!("{}: a symbolic link; prepare writes only inside --out {} (remove the link, or give the real folder as --out)", link.display(), opts.out_dir.display());
+    }
 
     let mut by_video: Vec<(String, Vec<Narration>)> = Vec::new();
     for n in ann.narrations {
@@ -151,7 +154,12 @@ pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
     write_atomic(&opts.out_dir.join(MANIFEST), manifest.as_bytes())?;
     let reused = reused.into_inner();
     let summary = PrepareSummary { clips: records.len(), written: records.len() - reused, reused, skipped, dropped: ann.dropped };
-    let record = serde_json::json!({ "options": opts, "summary": &summary });
+    // JSON holds text: a path that is not UTF-8 is recorded lossily (the clips themselves were written under its bytes).
+    let options = serde_json::to_value(opts).or_else(|_| {
+        let lossy = |p: &Path| PathBuf::from(p.to_string_lossy().into_owned());
+        serde_json::to_value(PrepareOptions { raw_root: lossy(&opts.raw_root), out_dir: lossy(&opts.out_dir), video_subdir: lossy(&opts.video_subdir), narrations: opts.narrations.as_deref().map(lossy), ..opts.clone() })
+    })?;
+    let record = serde_json::json!({ "options": options, "summary": &summary });
     write_atomic(&opts.out_dir.join("prepare.json"), serde_json::to_string_pretty(&record)?.as_bytes())?;
     Ok(summary)
 }
@@ -177,6 +185,10 @@ fn prepare_video(
         return skip_all(&mut skips, "unsafe video_uid (not [A-Za-z0-9_.-]+)");
     }
     let Some(meta) = meta else { return skip_all(&mut skips, "video not in ego4d.json") };
+    // A link planted where the video's clip folder goes would make its clips land outside --out.
+    if symlink_in(&opts.out_dir.join("clips"), uid).is_some() {
+        return skip_all(&mut skips, "clip folder is a symbolic link (refused: it leaves --out)");
+    }
     let path = opts.raw_root.join(&opts.video_subdir).join(format!("{uid}.mp4"));
     if !path.is_file() {
         return skip_all(&mut skips, "video file missing");
@@ -250,6 +262,10 @@ fn prepare_clip(
     let images = reader.frames_at(&times, FrameSize::Exact(width, height))?;
     std::fs::create_dir_all(path.parent().expect("clip has a parent"))?;
     let tmp = path.with_extension("partial.mp4");
+    // A leftover partial file, or a link planted in its place, is removed, never written through.
+    if std::fs::symlink_metadata(&tmp).is_ok() {
+        std::fs::remove_file(&tmp)?;
+    }
     let mut writer = VideoWriter::create(&tmp, width, height, opts.fps, opts.keyframe_interval)?;
     for image in &images {
         writer.push(image)?;
@@ -260,8 +276,14 @@ fn prepare_clip(
     Ok((record, false))
 }
 
+/// `dir/name` when it is a symbolic link.
+fn symlink_in(dir: &Path, name: &str) -> Option<std::path::PathBuf> {
+    let path = dir.join(name);
+    std::fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()).then_some(path)
+}
+
 /// A clip from an earlier run counts as done when it opens and holds the
 /// expected number of frames.
 fn is_complete_clip(path: &Path, frames: usize) -> bool {
-    path.is_file() && VideoReader::open(path, 1).map(|r| r.info().frames as usize == frames).unwrap_or(false)
+    std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) && VideoReader::open(path, 1).map(|r| r.info().frames as usize == frames).unwrap_or(false)
 }

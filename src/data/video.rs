@@ -298,6 +298,28 @@ fn open_input(path: &Path) -> Result<ffmpeg::format::context::Input> {
     }
 }
 
+/// An output container for `path`, its format guessed from the extension.
+/// The path goes to FFmpeg as bytes: ffmpeg-next's `format::output` takes it
+/// as UTF-8 and panics on any other name.
+fn open_output(path: &Path) -> Result<ffmpeg::format::context::Output> {
+    use std::os::unix::ffi::OsStrExt;
+    let c_path = std::ffi::CString::new(path.as_os_str().as_bytes())?;
+    let mut ctx = std::ptr::null_mut();
+    // SAFETY: FFmpeg's allocate-then-open protocol on a context pointer we own until `wrap` takes it.
+    unsafe {
+        let allocated = ffmpeg::ffi::avformat_alloc_output_context2(&mut ctx, std::ptr::null_mut(), std::ptr::null(), c_path.as_ptr());
+        if allocated < 0 {
+            return Err(ffmpeg::Error::from(allocated).into());
+        }
+        let opened = ffmpeg::ffi::avio_open(&mut (*ctx).pb, c_path.as_ptr(), ffmpeg::ffi::AVIO_FLAG_WRITE);
+        if opened < 0 {
+            ffmpeg::ffi::avformat_free_context(ctx);
+            return Err(ffmpeg::Error::from(opened).into());
+        }
+        Ok(ffmpeg::format::context::Output::wrap(ctx))
+    }
+}
+
 /// Whether the container's header alone gives a video stream with its size,
 /// frame rate and decoder configuration (extradata).
 ///
@@ -347,8 +369,7 @@ impl VideoWriter {
         if width % 2 != 0 || height % 2 != 0 {
             bail!("video size {width}x{height} must be even for yuv420p");
         }
-        let mut output = ffmpeg::format::output(&path)
-            .with_context(|| format!("cannot create {}", path.display()))?;
+        let mut output = open_output(path).with_context(|| format!("cannot create {}", path.display()))?;
         let codec = ffmpeg::encoder::find(ffmpeg::codec::Id::H264)
             .or_else(|| ffmpeg::encoder::find(ffmpeg::codec::Id::MPEG4))
             .ok_or_else(|| anyhow!("FFmpeg has neither an H.264 nor an MPEG-4 encoder"))?;

@@ -31,7 +31,8 @@ pub enum PlanRep {
 impl PlanRep {
     pub fn label(&self) -> String {
         match self {
-            PlanRep::Encoder(m) => format!("{}/{} at {} px", m.arch, m.patch_size, m.img_size),
+            PlanRep::Encoder(m) if m.arch.is_vit() => format!("{}/{} at {} px", m.arch, m.patch_size, m.img_size),
+            PlanRep::Encoder(m) => format!("{} at {} px", m.arch, m.img_size),
             PlanRep::Control(c) => format!("control {}", c.name()),
         }
     }

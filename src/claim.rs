@@ -67,6 +67,7 @@ pub struct Claims {
 }
 
 /// A held claim: its heartbeat runs on a thread until it is dropped, which releases it.
+#[derive(Debug)]
 pub struct Claim {
     base: PathBuf,
     generation: u32,

@@ -256,6 +256,23 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The seed paper's segmentation score: how well each ViT's last-block heads segment the labelled objects (Jaccard, best head per object; docs/EVAL.md).
+    Segscore {
+        /// Runs, checkpoints or encoder folders with a ViT.
+        #[arg(required = true)]
+        encoders: Vec<PathBuf>,
+        /// Folder of images (.jpg / .png), e.g. VOC2012's JPEGImages.
+        #[arg(long)]
+        images: PathBuf,
+        /// Folder of 8-bit indexed or grayscale label PNGs with the images' stems (ids; 0 background, 255 void), e.g. VOC2012's SegmentationObject.
+        #[arg(long)]
+        labels: PathBuf,
+        /// Each head's mask holds this fraction of its attention mass (the paper: 0.9).
+        #[arg(long, default_value_t = 0.9, value_parser = attention_threshold)]
+        threshold: f64,
+        #[arg(long, default_value = "segscore")]
+        out: PathBuf,
+    },
     /// FrankaKitchen: render views, run the scripted expert (docs/EVAL.md).
     Kitchen {
         #[command(subcommand)]
@@ -527,6 +544,7 @@ fn main() -> Result<()> {
         Command::Eval { sources, controls, protocol, out, demos, random_baseline, head_masking } => {
             egossl::eval::command(&sources, &controls, &protocol.protocol()?, &out, &demos, random_baseline, head_masking)?;
         }
+        Command::Segscore { encoders, images, labels, threshold, out } => egossl::eval::segscore::command(&encoders, &images, &labels, threshold, &out)?,
         Command::Attention { source, image, view, shift, task, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), task, view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift, task } } => egossl::bench::render(&out, seed, size, shift, task)?,
         Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon, noise } } => egossl::eval::expert::statistics(task, episodes, horizon, noise)?,

@@ -559,3 +559,69 @@ fn a_resnet_fed_channels_last_gives_the_default_layouts_embeddings_and_gradients
     assert!(rel_l2(&g_last, &g_default) < 1e-4, "conv1 gradient differs by {:.2e} (relative L2)", rel_l2(&g_last, &g_default));
     assert!(g_default.abs().max().double_value(&[]) > 0.0);
 }
+
+/// `egossl segscore` on a tiny folder of images and label maps it makes: the
+/// JSON's numbers hold together (the best head per object is at least any one
+/// head; the score is the mean of the per-image scores, inside its interval),
+/// an image whose object covers the whole frame scores each head's mask area,
+/// the picture is written, and bad folders and encoders are named errors.
+#[test]
+fn segscore_scores_a_folder_and_names_bad_inputs() {
+    use egossl::encoder::{Encoder, Pooling};
+    let dir = tempfile::tempdir().unwrap();
+    let (images, labels) = (dir.path().join("images"), dir.path().join("labels"));
+    std::fs::create_dir_all(&images).unwrap();
+    std::fs::create_dir_all(&labels).unwrap();
+    for i in 0..3u32 {
+        let img = image::RgbImage::from_fn(40, 32, |x, y| image::Rgb([(x * 6 + i * 40) as u8, (y * 7) as u8, ((x + y) * 3) as u8]));
+        img.save(images.join(format!("im{i}.png"))).unwrap();
+        // A square object 1, a stripe object 2 (image 1 only), a void border.
+        let map = image::GrayImage::from_fn(40, 32, |x, y| image::Luma([if x == 0 || y == 0 { 255 } else if (8..24).contains(&x) && (8..24).contains(&y) { 1 } else if i == 1 && y > 26 { 2 } else { 0 }]));
+        map.save(labels.join(format!("im{i}.png"))).unwrap();
+    }
+    // Image 3: one object everywhere (no void): each head's Jaccard is its mask's share of the frame.
+    image::RgbImage::from_pixel(32, 32, image::Rgb([90, 120, 30])).save(images.join("im3.png")).unwrap();
+    image::GrayImage::from_pixel(32, 32, image::Luma([7])).save(labels.join("im3.png")).unwrap();
+    let vit = dir.path().join("vit");
+    let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, patch_size: 8, ..Default::default() };
+    let encoder = Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap();
+    encoder.save(&vit, None).unwrap();
+    let out = dir.path().join("out");
+    let run = |args: &[&str]| std::process::Command::new(env!("CARGO_BIN_EXE_egossl")).arg("segscore").args(args).output().unwrap();
+    let ok = run(&[vit.to_str().unwrap(), "--images", images.to_str().unwrap(), "--labels", labels.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("segscore.json")).unwrap()).unwrap();
+    let s = &json["encoders"][0];
+    let f = |v: &serde_json::Value| v.as_f64().unwrap();
+    assert_eq!(s["images"], 4);
+    assert_eq!(s["heads"].as_array().unwrap().len(), 3, "ViT-Tiny has 3 heads");
+    let per_image: Vec<f64> = s["per_image"].as_array().unwrap().iter().map(|p| f(&p[1])).collect();
+    assert!((f(&s["score"]) - per_image.iter().sum::<f64>() / 4.0).abs() < 1e-9);
+    assert!(f(&s["interval"][0]) <= f(&s["score"]) && f(&s["score"]) <= f(&s["interval"][1]));
+    assert!(s["heads"].as_array().unwrap().iter().all(|h| f(&h["score"]) <= f(&s["score"]) + 1e-9), "a single head beat the best head per object");
+    // Image 3, by hand: the share of the 16 patches (8 px each) in each head's 90% set, best head.
+    let attention = egossl::eval::attention::cls_patch_attention(&encoder, &image::RgbImage::from_pixel(32, 32, image::Rgb([90, 120, 30]))).unwrap();
+    let best_share = (0..3).map(|h| {
+        let mut v: Vec<f64> = Vec::<f32>::try_from(attention.get(h).flatten(0, -1)).unwrap().into_iter().map(f64::from).collect();
+        let total: f64 = v.iter().sum();
+        v.sort_by(|a, b| b.total_cmp(a));
+        let (mut before, mut kept) = (0.0, 0);
+        for x in v {
+            if before / total < 0.9 { kept += 1; }
+            before += x;
+        }
+        kept as f64 / 16.0
+    }).fold(0.0, f64::max);
+    assert!((per_image[3] - best_share).abs() < 1e-9, "image 3: {} vs {best_share} by hand", per_image[3]);
+    assert!(out.join("segscore_vit.png").is_file());
+    // Bad inputs.
+    std::fs::remove_file(labels.join("im2.png")).unwrap();
+    let err = run(&[vit.to_str().unwrap(), "--images", images.to_str().unwrap(), "--labels", labels.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!err.status.success() && String::from_utf8_lossy(&err.stderr).contains("no label map"), "{}", String::from_utf8_lossy(&err.stderr));
+    let resnet = dir.path().join("resnet");
+    Encoder::random(&ModelConfig { arch: egossl::models::Arch::Resnet18, img_size: 32, ..Default::default() }, Device::Cpu, Pooling::Cls, 0).unwrap().save(&resnet, None).unwrap();
+    let err = run(&[resnet.to_str().unwrap(), "--images", images.to_str().unwrap(), "--labels", labels.to_str().unwrap()]);
+    assert!(!err.status.success() && String::from_utf8_lossy(&err.stderr).contains("give a ViT"), "{}", String::from_utf8_lossy(&err.stderr));
+    let err = run(&[vit.to_str().unwrap(), "--images", "x", "--labels", "y", "--threshold", "1.5"]);
+    assert_eq!(err.status.code(), Some(2));
+}

@@ -28,11 +28,16 @@ pub fn resize_short_side(size: u32) -> u32 {
 /// The geometric part of eval preprocessing: resize the short side to
 /// `resize_short_side(size)`, centre-crop size x size.
 pub fn eval_crop(img: &image::RgbImage, size: u32) -> image::RgbImage {
+    eval_crop_with(img, size, FilterType::CatmullRom)
+}
+
+/// `eval_crop`'s geometry for any image, resampled with `filter` (`Nearest` for label maps, so ids stay ids).
+pub fn eval_crop_with<P: image::Pixel + 'static>(img: &image::ImageBuffer<P, Vec<P::Subpixel>>, size: u32, filter: FilterType) -> image::ImageBuffer<P, Vec<P::Subpixel>> {
     let short = resize_short_side(size);
     let (w, h) = img.dimensions();
     let scale = short as f32 / w.min(h) as f32;
     let (rw, rh) = (((w as f32 * scale).round() as u32).max(size), ((h as f32 * scale).round() as u32).max(size));
-    let resized = imageops::resize(img, rw, rh, FilterType::CatmullRom);
+    let resized = imageops::resize(img, rw, rh, filter);
     imageops::crop_imm(&resized, (rw - size) / 2, (rh - size) / 2, size, size).to_image()
 }
 

@@ -13,8 +13,8 @@ use super::kitchen::{Kitchen, View};
 use super::task::Task;
 use crate::encoder::Encoder;
 
-/// CLS attention per head over the frame, upsampled: [heads, S, S], each head summing to 1.
-pub fn cls_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tensor> {
+/// The last block's CLS-to-patch attention per head: [heads, grid, grid], as the softmax gives it.
+pub fn cls_patch_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tensor> {
     let Some(vit) = encoder.backbone.vit() else { bail!("attention maps need a ViT encoder") };
     let size = encoder.config.model.img_size;
     let input = crate::encoder::preprocess::batch(std::slice::from_ref(frame), size as u32).to_device(encoder.device());
@@ -22,8 +22,13 @@ pub fn cls_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tenso
     let attn = out.last_attention.expect("asked for attention").to(Device::Cpu); // [1, H, 1+N, 1+N]
     let heads = attn.size()[1];
     let grid = ((attn.size()[2] - 1) as f64).sqrt() as i64;
-    let cls = attn.select(0, 0).select(1, 0).narrow(1, 1, grid * grid); // [H, N]
-    let maps = cls.view([1, heads, grid, grid]).upsample_bilinear2d([size, size], false, None, None).squeeze_dim(0);
+    Ok(attn.select(0, 0).select(1, 0).narrow(1, 1, grid * grid).view([heads, grid, grid]))
+}
+
+/// CLS attention per head over the frame, upsampled: [heads, S, S], each head summing to 1.
+pub fn cls_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tensor> {
+    let size = encoder.config.model.img_size;
+    let maps = cls_patch_attention(encoder, frame)?.unsqueeze(0).upsample_bilinear2d([size, size], false, None, None).squeeze_dim(0);
     let sums = maps.sum_dim_intlist([1i64, 2].as_slice(), true, Kind::Float);
     Ok(maps / sums)
 }

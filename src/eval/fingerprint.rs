@@ -50,6 +50,7 @@ pub const NOT_FINGERPRINTED: &[&str] = &[
     "eval/fingerprint.rs",
     "eval/workers.rs",
     "eval/plan.rs",
+    "eval/segscore.rs",
     "encoder/card.rs",
     "encoder/embed.rs",
     "encoder/import.rs",

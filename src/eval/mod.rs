@@ -17,6 +17,7 @@ pub mod privileged;
 pub mod meshes;
 pub mod workers;
 pub mod plan;
+pub mod segscore;
 
 use std::path::{Path, PathBuf};
 

@@ -1,0 +1,318 @@
+//! The segmentation score of the full seed paper (docs/EVAL.md, "Segmentation
+//! score"): how well a ViT's last-block attention heads segment objects, the
+//! predictor of out-of-domain success it found. Per image and head, the
+//! smallest set of patches holding `threshold` (0.9) of the head's CLS
+//! attention mass (normalised over the patches) is the head's mask, upsampled
+//! to pixels by nearest neighbour. For every ground-truth object (label ids
+//! other than 0, background, and 255, void), the Jaccard index of the best
+//! head, void pixels excluded from intersection and union; an image scores
+//! the mean over its objects, a dataset the mean over its images, with a
+//! percentile bootstrap interval over images. Each head's own score is the
+//! same mean with that head alone.
+//!
+//! Images and labels come as a folder pair (VOC's `JPEGImages` and
+//! `SegmentationObject`: each label PNG 8-bit indexed or grayscale, its values
+//! the ids, same file stem as its image); both go through the encoder's eval
+//! crop (labels resampled by nearest neighbour).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use tch::{Kind, Tensor};
+
+use crate::encoder::Encoder;
+
+/// The void label: excluded from intersection and union.
+pub const VOID: u8 = 255;
+/// The background label: not an object.
+pub const BACKGROUND: u8 = 0;
+/// Bootstrap resamples of the interval over images.
+const RESAMPLES: usize = 2000;
+
+/// Per head, the smallest set of patches holding `threshold` of its mass, nearest-upsampled to `size`: [H, size, size] in {0, 1}.
+pub fn head_masks(patch_attention: &Tensor, size: i64, threshold: f64) -> Tensor {
+    let (heads, grid) = (patch_attention.size()[0], patch_attention.size()[1]);
+    let flat = patch_attention.view([heads, grid * grid]).to_kind(Kind::Double);
+    let flat = &flat / flat.sum_dim_intlist([1i64].as_slice(), true, Kind::Double);
+    let (sorted, order) = flat.sort(1, true);
+    // A patch is kept while the mass ranked above it is below the threshold.
+    let keep_sorted = (sorted.cumsum(1, Kind::Double) - &sorted).lt(threshold).to_kind(Kind::Float);
+    let keep = Tensor::zeros([heads, grid * grid], (Kind::Float, tch::Device::Cpu)).scatter(1, &order, &keep_sorted);
+    keep.view([1, heads, grid, grid]).upsample_nearest2d([size, size], None, None).squeeze_dim(0)
+}
+
+/// Jaccard index of `predicted` (true: in the mask) against the pixels labelled `object`, `VOID` pixels left out; None when both are empty.
+pub fn jaccard(predicted: &[bool], labels: &[u8], object: u8) -> Option<f64> {
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (&p, &l) in predicted.iter().zip(labels) {
+        if l == VOID {
+            continue;
+        }
+        let g = l == object;
+        inter += usize::from(p && g);
+        union += usize::from(p || g);
+    }
+    (union > 0).then(|| inter as f64 / union as f64)
+}
+
+/// The objects of a label map: its ids other than background and void, ascending.
+pub fn objects(labels: &[u8]) -> Vec<u8> {
+    let mut seen = [false; 256];
+    labels.iter().for_each(|&l| seen[l as usize] = true);
+    (1..255u8).filter(|&l| seen[l as usize]).collect()
+}
+
+/// One image's scores: per head, the mean Jaccard over objects; and the mean over objects of the best head's. None without objects.
+pub fn image_scores(masks: &[Vec<bool>], labels: &[u8]) -> Option<(Vec<f64>, f64)> {
+    let objects = objects(labels);
+    if objects.is_empty() {
+        return None;
+    }
+    let per: Vec<Vec<f64>> = objects.iter().map(|&o| masks.iter().map(|m| jaccard(m, labels, o).unwrap_or(0.0)).collect()).collect();
+    let heads = (0..masks.len()).map(|h| per.iter().map(|j| j[h]).sum::<f64>() / per.len() as f64).collect();
+    let best = per.iter().map(|j| j.iter().copied().fold(0.0, f64::max)).sum::<f64>() / per.len() as f64;
+    Some((heads, best))
+}
+
+/// The mean of `values` and its 95% percentile bootstrap interval (resampling them, seeded).
+pub fn mean_with_interval(values: &[f64]) -> (f64, (f64, f64)) {
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n.max(1) as f64;
+    if n < 2 {
+        return (mean, (mean, mean));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5e95);
+    let mut means: Vec<f64> = (0..RESAMPLES).map(|_| (0..n).map(|_| values[rng.gen_range(0..n)]).sum::<f64>() / n as f64).collect();
+    means.sort_by(f64::total_cmp);
+    (mean, (means[RESAMPLES * 25 / 1000], means[RESAMPLES * 975 / 1000 - 1]))
+}
+
+/// An image and its label map, both at the encoder's input geometry.
+pub struct Sample {
+    pub name: String,
+    pub image: image::RgbImage,
+    pub labels: Vec<u8>,
+}
+
+/// Reads an 8-bit label PNG (indexed: the palette indices; grayscale: the values) as ids.
+pub fn read_labels(path: &Path) -> Result<image::GrayImage> {
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file)).read_info().with_context(|| format!("{}: not a PNG", path.display()))?;
+    let (color, depth) = reader.output_color_type();
+    if depth != png::BitDepth::Eight || !matches!(color, png::ColorType::Indexed | png::ColorType::Grayscale) {
+        bail!("{}: a label map must be an 8-bit indexed or grayscale PNG (this one is {color:?}, {depth:?})", path.display());
+    }
+    let mut buf = vec![0; reader.output_buffer_size().context("label map too large")?];
+    let info = reader.next_frame(&mut buf).with_context(|| format!("{}: cannot decode", path.display()))?;
+    buf.truncate(info.buffer_size());
+    image::GrayImage::from_raw(info.width, info.height, buf).context("label map size")
+}
+
+/// The image / label pairs of two folders (same stems), at input size `size`; images without a label map are an error.
+pub fn read_folder(images: &Path, labels: &Path, size: u32) -> Result<Vec<Sample>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(images).with_context(|| format!("cannot read {}", images.display()))?.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| ["jpg", "jpeg", "png"].contains(&e.to_string_lossy().to_lowercase().as_str()))).collect();
+    files.sort();
+    if files.is_empty() {
+        bail!("{}: no .jpg or .png images", images.display());
+    }
+    let mut samples = Vec::new();
+    for file in files {
+        let stem = file.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+        let label_path = labels.join(format!("{stem}.png"));
+        if !label_path.is_file() {
+            bail!("{}: no label map {} for it", file.display(), label_path.display());
+        }
+        let image = image::open(&file).with_context(|| format!("cannot read {}", file.display()))?.to_rgb8();
+        let map = read_labels(&label_path)?;
+        if map.dimensions() != image.dimensions() {
+            bail!("{}: label map {:?} is not the size of its image {:?}", label_path.display(), map.dimensions(), image.dimensions());
+        }
+        let image = crate::encoder::preprocess::eval_crop(&image, size);
+        let labels = crate::encoder::preprocess::eval_crop_with(&map, size, image::imageops::FilterType::Nearest).into_raw();
+        samples.push(Sample { name: stem, image, labels });
+    }
+    Ok(samples)
+}
+
+/// One encoder's score on a set of samples.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Score {
+    pub encoder: String,
+    pub threshold: f64,
+    /// Images with at least one object (the others do not count).
+    pub images: usize,
+    /// Mean over images of the best head's Jaccard per object, in [0, 1], and its 95% bootstrap interval.
+    pub score: f64,
+    pub interval: (f64, f64),
+    /// Per head: its own mean Jaccard and interval.
+    pub heads: Vec<HeadScore>,
+    /// Per image (in sample order, images without objects left out): its name and best-head score.
+    pub per_image: Vec<(String, f64)>,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct HeadScore {
+    pub head: usize,
+    pub score: f64,
+    pub interval: (f64, f64),
+}
+
+/// The masks of every head on one sample: [H][size * size].
+pub fn sample_masks(encoder: &Encoder, sample: &Sample, threshold: f64) -> Result<Vec<Vec<bool>>> {
+    let size = encoder.config.model.img_size;
+    let masks = head_masks(&super::attention::cls_patch_attention(encoder, &sample.image)?, size, threshold);
+    (0..masks.size()[0]).map(|h| Ok(Vec::<f32>::try_from(masks.get(h).flatten(0, -1))?.into_iter().map(|v| v > 0.5).collect())).collect()
+}
+
+/// The score of `encoder` (named `name`) on `samples`.
+pub fn score(name: &str, encoder: &Encoder, samples: &[Sample], threshold: f64) -> Result<Score> {
+    let mut per_head: Vec<Vec<f64>> = Vec::new();
+    let mut per_image = Vec::new();
+    for sample in samples {
+        let masks = sample_masks(encoder, sample, threshold)?;
+        let Some((heads, best)) = image_scores(&masks, &sample.labels) else { continue };
+        per_head.resize(heads.len(), Vec::new());
+        heads.iter().zip(per_head.iter_mut()).for_each(|(&s, all)| all.push(s));
+        per_image.push((sample.name.clone(), best));
+    }
+    if per_image.is_empty() {
+        bail!("no image has an object (label ids other than {BACKGROUND} and {VOID})");
+    }
+    let (score, interval) = mean_with_interval(&per_image.iter().map(|(_, s)| *s).collect::<Vec<_>>());
+    let heads = per_head.iter().enumerate().map(|(head, all)| {
+        let (score, interval) = mean_with_interval(all);
+        HeadScore { head, score, interval }
+    });
+    Ok(Score { encoder: name.to_owned(), threshold, images: per_image.len(), score, interval, heads: heads.collect(), per_image })
+}
+
+/// A sample with each head's mask over it (tinted) and the objects outlined: one figure row.
+fn figure_row(encoder: &Encoder, sample: &Sample, threshold: f64) -> Result<crate::figure::Row> {
+    let size = encoder.config.model.img_size as u32;
+    let masks = sample_masks(encoder, sample, threshold)?;
+    let at = |x: u32, y: u32| sample.labels[(y * size + x) as usize];
+    let edge = |x: u32, y: u32| {
+        let l = at(x, y);
+        l != BACKGROUND && l != VOID && [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)].iter().any(|(dx, dy)| {
+            let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+            nx < 0 || ny < 0 || nx >= size as i64 || ny >= size as i64 || at(nx as u32, ny as u32) != l
+        })
+    };
+    let mut outlined = sample.image.clone();
+    for (x, y, p) in outlined.enumerate_pixels_mut() {
+        if edge(x, y) {
+            *p = image::Rgb([0, 255, 255]);
+        }
+    }
+    let mut tiles = vec![outlined.clone()];
+    for mask in &masks {
+        tiles.push(image::RgbImage::from_fn(size, size, |x, y| {
+            let p = outlined.get_pixel(x, y);
+            let on = mask[(y * size + x) as usize];
+            let mix = |c: u8, t: f64| (if on { 0.45 * c as f64 + 0.55 * t } else { 0.35 * c as f64 }).round() as u8;
+            image::Rgb([mix(p[0], 255.0), mix(p[1], 170.0), mix(p[2], 0.0)])
+        }));
+    }
+    Ok(crate::figure::Row { label: sample.name.clone(), tiles })
+}
+
+/// `egossl segscore`: each encoder's score on the folder pair, `OUT/segscore.json` and one picture per encoder.
+pub fn command(sources: &[PathBuf], images: &Path, labels: &Path, threshold: f64, out: &Path) -> Result<()> {
+    if sources.is_empty() {
+        bail!("give the encoders to score");
+    }
+    let names = super::row_names(sources)?;
+    let mut encoders = Vec::new();
+    for source in sources {
+        let encoder = Encoder::load(source, crate::config::parse_device("auto").unwrap_or(tch::Device::Cpu), crate::objectives::Network::Teacher, None)?;
+        if encoder.heads().is_none() {
+            bail!("{}: the segmentation score reads attention heads: give a ViT", source.display());
+        }
+        encoders.push(encoder);
+    }
+    let mut scores = Vec::new();
+    let mut figures = Vec::new();
+    for (name, encoder) in names.iter().zip(&encoders) {
+        let samples = read_folder(images, labels, encoder.config.model.img_size as u32)?;
+        let s = score(name, encoder, &samples, threshold)?;
+        println!("{name}: segmentation score {:.1} [{:.1}, {:.1}] (Jaccard x 100, best head per object, {} images, threshold {threshold})", 100.0 * s.score, 100.0 * s.interval.0, 100.0 * s.interval.1, s.images);
+        for h in &s.heads {
+            println!("  head {}: {:.1} [{:.1}, {:.1}]", h.head, 100.0 * h.score, 100.0 * h.interval.0, 100.0 * h.interval.1);
+        }
+        let rows = samples.iter().take(4).map(|sample| figure_row(encoder, sample, threshold)).collect::<Result<Vec<_>>>()?;
+        let mut headings = vec!["image, objects outlined".to_owned()];
+        headings.extend(s.heads.iter().map(|h| format!("head {}: {:.1}", h.head, 100.0 * h.score)));
+        figures.push((name.clone(), crate::figure::Grid { title: format!("{name}: head masks ({}% of the attention mass); score {:.1}", (100.0 * threshold).round(), 100.0 * s.score), headings, rows, min_cell: 96 }));
+        scores.push(s);
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::util::write_atomic(&out.join("segscore.json"), serde_json::to_string_pretty(&serde_json::json!({"images": images, "labels": labels, "threshold": threshold, "encoders": scores}))?.as_bytes())?;
+    for (name, grid) in figures {
+        let path = out.join(format!("segscore_{name}.png"));
+        grid.save(&path)?;
+    }
+    println!("wrote {}/segscore.json and one segscore_<encoder>.png per encoder", out.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn head_masks_keep_the_smallest_set_of_patches_reaching_the_mass_and_upsample_by_nearest() {
+        // One head on a 2 x 2 grid (unnormalised: the mask normalises over patches).
+        let attention = Tensor::from_slice(&[5.0f32, 3.0, 1.5, 0.5]).view([1, 2, 2]);
+        let mask = |t: f64| Vec::<f32>::try_from(head_masks(&attention, 4, t).flatten(0, -1)).unwrap();
+        // 0.9: 0.5 + 0.3 = 0.8 < 0.9, so the third patch (0.15) is kept too; the last is not.
+        #[rustfmt::skip]
+        let expected = [1., 1., 1., 1.,  1., 1., 1., 1.,  1., 1., 0., 0.,  1., 1., 0., 0.];
+        assert_eq!(mask(0.9), expected);
+        // 0.5: the first patch alone holds it.
+        #[rustfmt::skip]
+        let expected = [1., 1., 0., 0.,  1., 1., 0., 0.,  0., 0., 0., 0.,  0., 0., 0., 0.];
+        assert_eq!(mask(0.5), expected);
+    }
+
+    #[test]
+    fn jaccard_leaves_void_out_and_the_best_head_wins_per_object() {
+        // Pixels 0..4: labels object 1, void, object 1, background.
+        let labels = [1, VOID, 1, BACKGROUND];
+        // Non-void pixels 0, 2, 3: predicted {0}, object {0, 2}: I = 1, U = 2.
+        assert_eq!(jaccard(&[true, true, false, false], &labels, 1), Some(0.5));
+        assert_eq!(jaccard(&[false; 4], &[0, 0, 0, VOID], 1), None);
+        // Two objects (1 on pixels 0-1, 2 on pixels 2-3), two heads.
+        let labels = [1, 1, 2, 2, 0, 0];
+        let head_a = vec![true, true, false, false, false, false]; // object 1: 1; object 2: 0
+        let head_b = vec![true, false, true, true, true, false]; // object 1: 1/5; object 2: 2/4
+        let (heads, best) = image_scores(&[head_a, head_b], &labels).unwrap();
+        assert!((heads[0] - 0.5).abs() < 1e-12 && (heads[1] - (0.2 + 0.5) / 2.0).abs() < 1e-12, "{heads:?}");
+        assert!((best - (1.0 + 0.5) / 2.0).abs() < 1e-12);
+        assert!(image_scores(&[vec![true; 3]], &[0, 0, VOID]).is_none(), "no objects: the image does not count");
+        assert_eq!(objects(&[0, 3, 255, 1, 3]), [1, 3]);
+    }
+
+    #[test]
+    fn the_interval_brackets_the_mean_and_collapses_for_constant_values() {
+        let (mean, (lo, hi)) = mean_with_interval(&[0.2, 0.4, 0.6, 0.8]);
+        assert!((mean - 0.5).abs() < 1e-12 && lo < mean && mean < hi && lo >= 0.2 && hi <= 0.8, "{lo} {mean} {hi}");
+        assert_eq!(mean_with_interval(&[0.3; 5]), (0.3, (0.3, 0.3)));
+    }
+
+    #[test]
+    fn indexed_label_pngs_read_as_their_indices() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("l.png");
+        let mut encoder = png::Encoder::new(std::io::BufWriter::new(std::fs::File::create(&path).unwrap()), 3, 1);
+        encoder.set_color(png::ColorType::Indexed);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut palette = vec![0u8; 256 * 3];
+        palette[3..6].copy_from_slice(&[128, 0, 0]);
+        encoder.set_palette(palette);
+        encoder.write_header().unwrap().write_image_data(&[0, 1, 255]).unwrap();
+        assert_eq!(read_labels(&path).unwrap().into_raw(), [0, 1, 255]);
+        image::RgbImage::new(3, 1).save(dir.path().join("rgb.png")).unwrap();
+        assert!(read_labels(&dir.path().join("rgb.png")).unwrap_err().to_string().contains("8-bit indexed or grayscale"));
+    }
+}

@@ -262,11 +262,26 @@ enum Command {
         #[arg(required = true)]
         encoders: Vec<PathBuf>,
         /// Folder of images (.jpg / .png), e.g. VOC2012's JPEGImages.
-        #[arg(long)]
-        images: PathBuf,
+        #[arg(long, requires = "labels", required_unless_present = "kitchen")]
+        images: Option<PathBuf>,
         /// Folder of 8-bit indexed or grayscale label PNGs with the images' stems (ids; 0 background, 255 void), e.g. VOC2012's SegmentationObject.
-        #[arg(long)]
-        labels: PathBuf,
+        #[arg(long, requires = "images")]
+        labels: Option<PathBuf>,
+        /// Score on FrankaKitchen frames instead, each object (arm, kettle, the five fixtures, shown distractors) labelled by painting it in the renderer.
+        #[arg(long, conflicts_with = "images")]
+        kitchen: bool,
+        /// Kitchen: the views.
+        #[arg(long, value_enum, num_args = 1.., default_values_t = [egossl::eval::kitchen::View::Left, egossl::eval::kitchen::View::Right])]
+        views: Vec<egossl::eval::kitchen::View>,
+        /// Kitchen: the shifts (each scored apart and pooled).
+        #[arg(long, value_enum, num_args = 1.., default_values_t = [egossl::eval::shifts::Shift::None])]
+        shifts: Vec<egossl::eval::shifts::Shift>,
+        /// Kitchen: start placements per view and shift.
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=1000))]
+        frames: u64,
+        /// Kitchen: the rendered frame side (the encoder resizes to its input).
+        #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u64).range(16..=1024))]
+        render_size: u64,
         /// Each head's mask holds this fraction of its attention mass (the paper: 0.9).
         #[arg(long, default_value_t = 0.9, value_parser = attention_threshold)]
         threshold: f64,
@@ -544,7 +559,15 @@ fn main() -> Result<()> {
         Command::Eval { sources, controls, protocol, out, demos, random_baseline, head_masking } => {
             egossl::eval::command(&sources, &controls, &protocol.protocol()?, &out, &demos, random_baseline, head_masking)?;
         }
-        Command::Segscore { encoders, images, labels, threshold, out } => egossl::eval::segscore::command(&encoders, &images, &labels, threshold, &out)?,
+        Command::Segscore { encoders, images, labels, kitchen, views, shifts, frames, render_size, threshold, out } => {
+            use egossl::eval::segscore::Images;
+            let source = match (kitchen, images, labels) {
+                (true, ..) => Images::Kitchen { views, shifts, frames, render_size: render_size as usize },
+                (false, Some(images), Some(labels)) => Images::Folder { images, labels },
+                _ => anyhow::bail!("give --images and --labels, or --kitchen"),
+            };
+            egossl::eval::segscore::command(&encoders, &source, threshold, &out)?
+        }
         Command::Attention { source, image, view, shift, task, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), task, view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift, task } } => egossl::bench::render(&out, seed, size, shift, task)?,
         Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon, noise } } => egossl::eval::expert::statistics(task, episodes, horizon, noise)?,

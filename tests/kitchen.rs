@@ -897,3 +897,30 @@ fn the_privileged_encoder_is_trained_once_by_workers_sharing_its_folder() {
     assert!(target.join(egossl::encoder::CONFIG).is_file());
     assert!(!train_if_missing_with(&target, &p, egossl::eval::task::Task::SdoorOpen, lease, &s).unwrap(), "present: not trained again");
 }
+
+/// The kitchen's label maps for the segmentation score: the arm and the
+/// sliding door are where painting them changes the frame (the door's label
+/// is the door's painted mask), distractors are objects only when a shift
+/// shows them, and every label is a listed object.
+#[test]
+fn kitchen_label_maps_name_each_visible_object_and_shown_distractors() {
+    use egossl::eval::segscore::{kitchen_labels, objects, FIRST_DISTRACTOR_LABEL, KITCHEN_OBJECTS};
+    let mut env = Kitchen::new(64).unwrap();
+    let baseline = Baseline::of(&env);
+    let placement = env.placement(3).unwrap();
+    env.reset(&placement);
+    let (_, labels) = kitchen_labels(&mut env, View::Left).unwrap();
+    let present = objects(&labels);
+    assert!(present.contains(&1) && present.contains(&3), "arm and sliding door visible from the left: {present:?}");
+    assert!(present.iter().all(|&l| KITCHEN_OBJECTS.iter().any(|o| o.0 == l)), "{present:?}");
+    let door = egossl::eval::attention::fixture_mask(&mut env, View::Left).unwrap();
+    let labelled: Vec<bool> = labels.iter().map(|&l| l == 3).collect();
+    let agree = door.iter().zip(&labelled).filter(|(a, b)| a == b).count();
+    assert!(agree as f64 >= 0.99 * door.len() as f64, "{agree} of {} pixels agree with the door's painted mask", door.len());
+    shifts::apply(&mut env, &baseline, Shift::Hard).unwrap();
+    let (_, labels) = kitchen_labels(&mut env, View::Left).unwrap();
+    assert!(objects(&labels).iter().any(|&l| l >= FIRST_DISTRACTOR_LABEL), "the hard shift's distractors are objects");
+    shifts::apply(&mut env, &baseline, Shift::None).unwrap();
+    let (_, labels) = kitchen_labels(&mut env, View::Left).unwrap();
+    assert!(objects(&labels).iter().all(|&l| l < FIRST_DISTRACTOR_LABEL), "hidden distractors are not");
+}

@@ -63,9 +63,19 @@ pub fn mass_on(maps: &Tensor, mask: &[bool]) -> Vec<f64> {
 /// painting the fixture's geoms magenta changes the frame.
 pub fn fixture_mask(env: &mut Kitchen, view: View) -> Result<Vec<bool>> {
     let geoms = env.fixture_geoms()?;
-    let saved: Vec<(i32, [f32; 4])> = geoms.iter().map(|&g| (env.model().geom_matid()[g], env.model().geom_rgba()[g])).collect();
+    geoms_mask(env, view, &geoms)
+}
+
+/// The pixels of `geoms` in `view`: where painting them magenta (no material) changes the frame.
+pub fn geoms_mask(env: &mut Kitchen, view: View, geoms: &[usize]) -> Result<Vec<bool>> {
     let plain = env.render(view)?;
-    for &g in &geoms {
+    painted_mask(env, view, geoms, &plain)
+}
+
+/// `geoms_mask` against `plain`, the frame of `view` as it is rendered now.
+pub fn painted_mask(env: &mut Kitchen, view: View, geoms: &[usize], plain: &image::RgbImage) -> Result<Vec<bool>> {
+    let saved: Vec<(i32, [f32; 4])> = geoms.iter().map(|&g| (env.model().geom_matid()[g], env.model().geom_rgba()[g])).collect();
+    for &g in geoms {
         // SAFETY: -1 (no material) and the saved ids are valid material indices.
         unsafe { env.model_mut().geom_matid_mut()[g] = -1 };
         env.model_mut().geom_rgba_mut()[g] = [1.0, 0.0, 1.0, 1.0];

@@ -466,6 +466,22 @@ impl Kitchen {
         Ok((0..self.model().ffi().ngeom as usize).filter(|&g| self.model().geom_bodyid()[g] as usize == body).collect())
     }
 
+    /// The geoms of body `name` and every body below it (an object of the scene: the arm, the kettle, a fixture).
+    pub fn subtree_geoms(&self, name: &str) -> Result<Vec<usize>> {
+        let root = id(self.model(), MjtObjBase::mjOBJ_BODY, name)?;
+        let parents = self.model().body_parentid();
+        let below = |mut b: usize| loop {
+            if b == root {
+                return true;
+            }
+            if b == 0 {
+                return false;
+            }
+            b = parents[b] as usize;
+        };
+        Ok((0..self.model().ffi().ngeom as usize).filter(|&g| below(self.model().geom_bodyid()[g] as usize)).collect())
+    }
+
     /// The episode is a success: more than 5 solved steps so far.
     pub fn success(&self) -> bool {
         self.success_step.is_some()

@@ -21,6 +21,8 @@ use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use tch::{Kind, Tensor};
 
+use super::kitchen::{Kitchen, View};
+use super::shifts::Shift;
 use crate::encoder::Encoder;
 
 /// The void label: excluded from intersection and union.
@@ -135,6 +137,62 @@ pub fn read_folder(images: &Path, labels: &Path, size: u32) -> Result<Vec<Sample
     Ok(samples)
 }
 
+/// The kitchen's objects as segmentation labels: (label id, name, the body whose subtree it is).
+pub const KITCHEN_OBJECTS: [(u8, &str, &str); 7] = [
+    (1, "arm", "panda0_link0"),
+    (2, "kettle", "kettle"),
+    (3, "sliding door", "slidelink"),
+    (4, "hinge door", "hingeleftdoor"),
+    (5, "light switch", "lightswitchroot"),
+    (6, "knob 1", "knob 1"),
+    (7, "microwave door", "microdoorroot"),
+];
+/// A distractor a shift shows is object `FIRST_DISTRACTOR_LABEL + i`.
+pub const FIRST_DISTRACTOR_LABEL: u8 = 8;
+
+/// `view` as rendered now and its label map: each pixel the object whose
+/// geoms, painted, change it (the first such object), background elsewhere.
+pub fn kitchen_labels(env: &mut Kitchen, view: View) -> Result<(image::RgbImage, Vec<u8>)> {
+    let plain = env.render(view)?;
+    let mut objects: Vec<(u8, Vec<usize>)> = KITCHEN_OBJECTS.iter().map(|&(label, _, body)| Ok((label, env.subtree_geoms(body)?))).collect::<Result<_>>()?;
+    let shown = env.distractor_geoms.iter().enumerate().filter(|(_, &g)| env.model().geom_group()[g] == super::kitchen::SHOWN_GROUP);
+    objects.extend(shown.map(|(i, &g)| (FIRST_DISTRACTOR_LABEL + i as u8, vec![g])).collect::<Vec<_>>());
+    let mut labels = vec![BACKGROUND; (plain.width() * plain.height()) as usize];
+    for (label, geoms) in objects {
+        let mask = super::attention::painted_mask(env, view, &geoms, &plain)?;
+        labels.iter_mut().zip(mask).filter(|(l, m)| *m && **l == BACKGROUND).for_each(|(l, _)| *l = label);
+    }
+    Ok((plain, labels))
+}
+
+/// Kitchen frames for the score: `frames` start placements (the test stream's
+/// seeds) per view and shift, rendered at `render_size`, at input size `size`;
+/// one list per (view, shift) condition.
+pub fn kitchen_samples(views: &[View], shifts: &[Shift], frames: u64, render_size: usize, size: u32) -> Result<Vec<((View, Shift), Vec<Sample>)>> {
+    let mut env = Kitchen::new(render_size)?;
+    let baseline = super::shifts::Baseline::of(&env);
+    let mut out = Vec::new();
+    for &view in views {
+        for &shift in shifts {
+            super::shifts::apply(&mut env, &baseline, shift)?;
+            let mut samples = Vec::new();
+            for e in 0..frames {
+                let seed = super::protocol::start_seed(super::protocol::Purpose::Test, 0, e);
+                let placement = env.placement(seed)?;
+                env.reset(&placement);
+                let (frame, labels) = kitchen_labels(&mut env, view)?;
+                let map = image::GrayImage::from_raw(frame.width(), frame.height(), labels).context("label map size")?;
+                let image = crate::encoder::preprocess::eval_crop(&frame, size);
+                let labels = crate::encoder::preprocess::eval_crop_with(&map, size, image::imageops::FilterType::Nearest).into_raw();
+                samples.push(Sample { name: format!("{}/{}/{e}", view.name(), shift.name()), image, labels });
+            }
+            out.push(((view, shift), samples));
+        }
+    }
+    super::shifts::apply(&mut env, &baseline, Shift::None)?;
+    Ok(out)
+}
+
 /// One encoder's score on a set of samples.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Score {
@@ -217,8 +275,34 @@ fn figure_row(encoder: &Encoder, sample: &Sample, threshold: f64) -> Result<crat
     Ok(crate::figure::Row { label: sample.name.clone(), tiles })
 }
 
-/// `egossl segscore`: each encoder's score on the folder pair, `OUT/segscore.json` and one picture per encoder.
-pub fn command(sources: &[PathBuf], images: &Path, labels: &Path, threshold: f64, out: &Path) -> Result<()> {
+/// Where `egossl segscore` takes its labelled images from.
+pub enum Images {
+    /// A folder of images and one of label maps (VOC's layout).
+    Folder { images: PathBuf, labels: PathBuf },
+    /// FrankaKitchen frames labelled by painting each object (`KITCHEN_OBJECTS`, shown distractors).
+    Kitchen { views: Vec<View>, shifts: Vec<Shift>, frames: u64, render_size: usize },
+}
+
+impl Images {
+    /// The samples at input size `size`, by condition (one unnamed condition for a folder).
+    fn samples(&self, size: u32) -> Result<Vec<(String, Vec<Sample>)>> {
+        Ok(match self {
+            Images::Folder { images, labels } => vec![(String::new(), read_folder(images, labels, size)?)],
+            Images::Kitchen { views, shifts, frames, render_size } => kitchen_samples(views, shifts, *frames, *render_size, size)?.into_iter().map(|((v, s), samples)| (format!("{}/{}", v.name(), s.name()), samples)).collect(),
+        })
+    }
+
+    fn describe(&self) -> serde_json::Value {
+        match self {
+            Images::Folder { images, labels } => serde_json::json!({"images": images, "labels": labels}),
+            Images::Kitchen { views, shifts, frames, render_size } => serde_json::json!({"kitchen": {"views": views, "shifts": shifts, "frames_per_condition": frames, "render_size": render_size, "objects": KITCHEN_OBJECTS.iter().map(|(l, n, _)| (l, n)).collect::<Vec<_>>()}}),
+        }
+    }
+}
+
+/// `egossl segscore`: each encoder's score (over all samples, and per kitchen
+/// condition), `OUT/segscore.json` and one picture per encoder.
+pub fn command(sources: &[PathBuf], images: &Images, threshold: f64, out: &Path) -> Result<()> {
     if sources.is_empty() {
         bail!("give the encoders to score");
     }
@@ -231,26 +315,35 @@ pub fn command(sources: &[PathBuf], images: &Path, labels: &Path, threshold: f64
         }
         encoders.push(encoder);
     }
-    let mut scores = Vec::new();
+    let mut results = Vec::new();
     let mut figures = Vec::new();
     for (name, encoder) in names.iter().zip(&encoders) {
-        let samples = read_folder(images, labels, encoder.config.model.img_size as u32)?;
-        let s = score(name, encoder, &samples, threshold)?;
+        let conditions = images.samples(encoder.config.model.img_size as u32)?;
+        let all: Vec<Sample> = conditions.iter().flat_map(|(_, s)| s.iter().map(|x| Sample { name: x.name.clone(), image: x.image.clone(), labels: x.labels.clone() })).collect();
+        let s = score(name, encoder, &all, threshold)?;
         println!("{name}: segmentation score {:.1} [{:.1}, {:.1}] (Jaccard x 100, best head per object, {} images, threshold {threshold})", 100.0 * s.score, 100.0 * s.interval.0, 100.0 * s.interval.1, s.images);
         for h in &s.heads {
             println!("  head {}: {:.1} [{:.1}, {:.1}]", h.head, 100.0 * h.score, 100.0 * h.interval.0, 100.0 * h.interval.1);
         }
-        let rows = samples.iter().take(4).map(|sample| figure_row(encoder, sample, threshold)).collect::<Result<Vec<_>>>()?;
+        let mut per_condition = Vec::new();
+        for (condition, samples) in conditions.iter().filter(|(c, _)| !c.is_empty()) {
+            let c = score(name, encoder, samples, threshold)?;
+            println!("  {condition}: {:.1} [{:.1}, {:.1}]", 100.0 * c.score, 100.0 * c.interval.0, 100.0 * c.interval.1);
+            per_condition.push(serde_json::json!({"condition": condition, "score": c.score, "interval": c.interval, "images": c.images}));
+        }
+        let rows = all.iter().take(4).map(|sample| figure_row(encoder, sample, threshold)).collect::<Result<Vec<_>>>()?;
         let mut headings = vec!["image, objects outlined".to_owned()];
         headings.extend(s.heads.iter().map(|h| format!("head {}: {:.1}", h.head, 100.0 * h.score)));
         figures.push((name.clone(), crate::figure::Grid { title: format!("{name}: head masks ({}% of the attention mass); score {:.1}", (100.0 * threshold).round(), 100.0 * s.score), headings, rows, min_cell: 96 }));
-        scores.push(s);
+        let mut value = serde_json::to_value(&s)?;
+        value["conditions"] = serde_json::Value::Array(per_condition);
+        results.push(value);
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    crate::util::write_atomic(&out.join("segscore.json"), serde_json::to_string_pretty(&serde_json::json!({"images": images, "labels": labels, "threshold": threshold, "encoders": scores}))?.as_bytes())?;
+    let json = serde_json::json!({"source": images.describe(), "threshold": threshold, "encoders": results});
+    crate::util::write_atomic(&out.join("segscore.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
     for (name, grid) in figures {
-        let path = out.join(format!("segscore_{name}.png"));
-        grid.save(&path)?;
+        grid.save(&out.join(format!("segscore_{name}.png")))?;
     }
     println!("wrote {}/segscore.json and one segscore_<encoder>.png per encoder", out.display());
     Ok(())

@@ -155,11 +155,16 @@ pub struct LogConfig {
     pub every_steps: u64,
     /// Write a few augmented input crops to TensorBoard this often (0: never).
     pub images_every_steps: u64,
+    /// The seed paper's segmentation score of the ViT being trained, on fixed
+    /// held-out kitchen frames, this often (0: never; docs/TRAINING.md).
+    pub segscore_every_steps: u64,
+    /// Kitchen start placements per view (left and right) the score reads.
+    pub segscore_frames: u64,
 }
 
 impl Default for LogConfig {
     fn default() -> Self {
-        Self { every_steps: 10, images_every_steps: 500 }
+        Self { every_steps: 10, images_every_steps: 500, segscore_every_steps: 0, segscore_frames: 4 }
     }
 }
 
@@ -292,6 +297,8 @@ impl Recipe {
         src.check(self.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be at least 1")?;
         src.check(self.checkpoint.every_steps >= 1, "checkpoint.every_steps", "must be at least 1")?;
         src.check(self.log.every_steps >= 1, "log.every_steps", "must be at least 1")?;
+        src.check((1..=100).contains(&self.log.segscore_frames), "log.segscore_frames", "must be between 1 and 100")?;
+        src.check(self.log.segscore_every_steps == 0 || self.model.arch.is_vit(), "log.segscore_every_steps", "the segmentation score reads attention heads: a ViT only (set 0)")?;
         Ok(())
     }
 

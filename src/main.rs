@@ -607,7 +607,7 @@ fn main() -> Result<()> {
         }
         Command::Train { recipe, set, resume, overwrite } => {
             let r = Recipe::load(&recipe, &set)?;
-            egossl::train::train_and_report(&r, TrainOptions { resume, progress: true, stop_after: None, overwrite })?;
+            egossl::train::train_and_report(&r, TrainOptions { resume, progress: true, stop_after: None, overwrite, probe: egossl::eval::segscore::KitchenProbe::for_recipe(&r)? })?;
         }
     }
     Ok(())

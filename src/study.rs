@@ -377,7 +377,7 @@ impl Study {
         }
         let resume = crate::train::checkpoint::resolve(&run).ok().map(|_| run.clone());
         println!("[study] {label}: {} {} -> {}", if resume.is_some() { "resuming" } else { "pretraining" }, recipe_path.display(), run.display());
-        let summary = crate::train::train(&recipe, &crate::train::TrainOptions { resume, progress: true, ..Default::default() })?;
+        let summary = crate::train::train(&recipe, &crate::train::TrainOptions { resume, progress: true, probe: crate::eval::segscore::KitchenProbe::for_recipe(&recipe)?, ..Default::default() })?;
         if summary.interrupted {
             bail!("study interrupted while pretraining `{label}` (step {}); run the study again to resume", summary.steps);
         }

@@ -66,7 +66,7 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 }
 
 fn quiet() -> TrainOptions {
-    TrainOptions { resume: None, progress: false, stop_after: None, overwrite: false }
+    TrainOptions { resume: None, progress: false, stop_after: None, overwrite: false, probe: None }
 }
 
 fn losses(run: &Path) -> Vec<(u64, f64)> {
@@ -583,4 +583,34 @@ fn a_training_step_reads_device_values_once_not_per_tensor() {
         }
         assert_eq!(step_reads() - before, 2, "{objective}: one transfer per step");
     }
+}
+
+/// `log.segscore_every_steps`: the kitchen segmentation score of the network
+/// being trained goes to the JSONL log and TensorBoard every N steps and at
+/// the last, and the last value is what scoring the final checkpoint's
+/// teacher on the same frames gives; a ResNet recipe asking for it is refused.
+#[test]
+fn the_segmentation_score_is_logged_while_pretraining_and_matches_the_final_checkpoint() {
+    use egossl::eval::kitchen::View;
+    use egossl::eval::segscore::{kitchen_samples, score, KitchenProbe};
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let _serial = serial();
+    let r = recipe(&manifest, &dir.path().join("runs"), "seg", &["run.max_steps=3", "log.segscore_every_steps=2", "log.segscore_frames=1", "log.images_every_steps=0"]);
+    let probe = KitchenProbe::for_recipe(&r).unwrap();
+    assert!(probe.is_some());
+    let summary = train(&r, &TrainOptions { probe, ..quiet() }).unwrap();
+    let log = read_log(&summary.run_dir).unwrap();
+    let logged: Vec<(u64, f64)> = log.iter().filter_map(|(s, v)| v.get("segscore/kitchen").map(|x| (*s, *x))).collect();
+    assert_eq!(logged.iter().map(|(s, _)| *s).collect::<Vec<_>>(), [2, 3], "every 2 steps and at the last");
+    assert!(logged.iter().all(|(_, x)| (0.0..=1.0).contains(x)));
+    let events: Vec<u8> = std::fs::read_dir(summary.run_dir.join("tb")).unwrap().flatten().flat_map(|e| std::fs::read(e.path()).unwrap()).collect();
+    assert!(events.windows(16).any(|w| w == b"segscore/kitchen"), "no segscore/kitchen in the TensorBoard events");
+    let encoder = egossl::encoder::Encoder::load(&summary.run_dir, tch::Device::Cpu, egossl::objectives::Network::Teacher, None).unwrap();
+    let samples: Vec<_> = kitchen_samples(&[View::Left, View::Right], &[egossl::eval::shifts::Shift::None], 1, 128, 32).unwrap().into_iter().flat_map(|(_, s)| s).collect();
+    let offline = score("seg", &encoder, &samples, 0.9).unwrap().score;
+    assert!((offline - logged[1].1).abs() < 1e-9, "logged {} at the last step, the final checkpoint scores {offline}", logged[1].1);
+    let resnet = Recipe::parse(Path::new("t.toml"), &std::fs::read_to_string("recipes/demo_r3m.toml").unwrap(), &["log.segscore_every_steps=10".into()]);
+    let err = format!("{}", resnet.err().expect("a ResNet recipe with the segmentation score"));
+    assert!(err.contains("log.segscore_every_steps"), "{err}");
 }

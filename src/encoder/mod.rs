@@ -233,10 +233,7 @@ impl Encoder {
         let kind = recipe.objective.name();
         let prefix = recipe.objective.recipe().encoder_prefix(network);
         let loaded = checkpoint::load(ckpt)?;
-        let weights: BTreeMap<String, Tensor> =
-            loaded.weights.iter().filter_map(|(k, v)| k.strip_prefix(prefix.as_str()).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
-        let (vs, backbone) = Self::build(&recipe.model, device)?;
-        crate::models::copy_named(vs.variables(), &weights).with_context(|| format!("{}: encoder `{prefix}`", ckpt.display()))?;
+        let (vs, backbone) = Self::encoder_of(loaded.weights.iter(), recipe, device, network).with_context(|| format!("{}: encoder `{prefix}`", ckpt.display()))?;
         let source = BTreeMap::from([
             ("run".to_owned(), json!(recipe.run.name)),
             ("checkpoint".to_owned(), json!(ckpt.display().to_string())),
@@ -248,6 +245,24 @@ impl Encoder {
             ("network".to_owned(), json!(if recipe.objective.has_two_networks() { format!("{network:?}").to_lowercase() } else { "encoder".into() })),
         ]);
         let config = EncoderConfig::new(&recipe.model, backbone.embed_dim(), pooling, source)?;
+        Ok(Self { backbone, config, vs })
+    }
+
+    /// The network `network` of an objective's named weights (a checkpoint's, or a live run's: `train::StepProbe`).
+    fn encoder_of<'a>(named: impl Iterator<Item = (&'a String, &'a Tensor)>, recipe: &Recipe, device: Device, network: Network) -> Result<(VarStore, Backbone)> {
+        let prefix = recipe.objective.recipe().encoder_prefix(network);
+        let weights: BTreeMap<String, Tensor> = named.filter_map(|(k, v)| k.strip_prefix(prefix.as_str()).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
+        let (vs, backbone) = Self::build(&recipe.model, device)?;
+        crate::models::copy_named(vs.variables(), &weights)?;
+        Ok((vs, backbone))
+    }
+
+    /// The encoder of a run in progress, from its objective's named weights, for measuring it (source: the run and step).
+    pub fn of_live_run(named: &[(String, Tensor)], recipe: &Recipe, step: u64, network: Network) -> Result<Self> {
+        let device = named.first().map_or(Device::Cpu, |(_, t)| t.device());
+        let (vs, backbone) = Self::encoder_of(named.iter().map(|(k, v)| (k, v)), recipe, device, network)?;
+        let source = BTreeMap::from([("run".to_owned(), json!(recipe.run.name)), ("step".to_owned(), json!(step))]);
+        let config = EncoderConfig::new(&recipe.model, backbone.embed_dim(), Pooling::Cls, source)?;
         Ok(Self { backbone, config, vs })
     }
 

@@ -275,6 +275,46 @@ fn figure_row(encoder: &Encoder, sample: &Sample, threshold: f64) -> Result<crat
     Ok(crate::figure::Row { label: sample.name.clone(), tiles })
 }
 
+/// The kitchen segmentation score while pretraining (`log.segscore_every_steps`):
+/// fixed held-out frames (the test stream's first `log.segscore_frames`
+/// placements, left and right views, no shift), rendered once, scored on the
+/// run's evaluated network (DINO's teacher) at every measurement.
+pub struct KitchenProbe {
+    recipe: crate::config::Recipe,
+    samples: Vec<Sample>,
+}
+
+impl KitchenProbe {
+    /// The probe `recipe` asks for, or None (off, or not a ViT: the recipe check refuses that).
+    pub fn for_recipe(recipe: &crate::config::Recipe) -> Result<Option<std::sync::Arc<dyn crate::train::StepProbe>>> {
+        if recipe.log.segscore_every_steps == 0 {
+            return Ok(None);
+        }
+        let conditions = kitchen_samples(&[View::Left, View::Right], &[Shift::None], recipe.log.segscore_frames, PROBE_RENDER_SIZE, recipe.model.img_size as u32)?;
+        let samples = conditions.into_iter().flat_map(|(_, s)| s).collect();
+        Ok(Some(std::sync::Arc::new(Self { recipe: recipe.clone(), samples })))
+    }
+}
+
+/// The frame side the pretraining probe renders at (the encoder resizes to its input).
+const PROBE_RENDER_SIZE: usize = 128;
+
+impl crate::train::StepProbe for KitchenProbe {
+    fn measure(&self, step: u64, weights: &[(String, Tensor)]) -> Result<std::collections::BTreeMap<String, f64>> {
+        let started = std::time::Instant::now();
+        let encoder = Encoder::of_live_run(weights, &self.recipe, step, crate::objectives::Network::Teacher)?;
+        let s = score(&self.recipe.run.name, &encoder, &self.samples, 0.9)?;
+        let best = s.heads.iter().map(|h| h.score).fold(0.0, f64::max);
+        Ok(std::collections::BTreeMap::from([
+            ("segscore/kitchen".to_owned(), s.score),
+            ("segscore/kitchen_low".to_owned(), s.interval.0),
+            ("segscore/kitchen_high".to_owned(), s.interval.1),
+            ("segscore/best_single_head".to_owned(), best),
+            ("segscore/seconds".to_owned(), started.elapsed().as_secs_f64()),
+        ]))
+    }
+}
+
 /// Where `egossl segscore` takes its labelled images from.
 pub enum Images {
     /// A folder of images and one of label maps (VOC's layout).

@@ -47,7 +47,16 @@ fn install_interrupt_handler() {
     });
 }
 
-#[derive(Clone, Debug, Default)]
+/// Something measured on the network being trained, every `log.segscore_every_steps`
+/// steps, and logged beside the loss (TensorBoard and JSONL). The trainer
+/// holds only this seam; the segmentation score that fills it lives above
+/// (`eval::segscore::KitchenProbe`), and the caller passes it in.
+pub trait StepProbe: Send + Sync {
+    /// Scalars for `step`, from the objective's named weights (as a checkpoint stores them).
+    fn measure(&self, step: u64, weights: &[(String, tch::Tensor)]) -> Result<std::collections::BTreeMap<String, f64>>;
+}
+
+#[derive(Clone, Default)]
 pub struct TrainOptions {
     /// A checkpoint folder or a run folder (its latest checkpoint).
     pub resume: Option<PathBuf>,
@@ -56,6 +65,14 @@ pub struct TrainOptions {
     pub stop_after: Option<u64>,
     /// Delete the run folder's checkpoints and log first (without it, a folder that holds checkpoints needs `resume`).
     pub overwrite: bool,
+    /// Measured every `log.segscore_every_steps` steps on rank 0 (nothing when None or 0).
+    pub probe: Option<std::sync::Arc<dyn StepProbe>>,
+}
+
+impl std::fmt::Debug for TrainOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrainOptions").field("resume", &self.resume).field("progress", &self.progress).field("stop_after", &self.stop_after).field("overwrite", &self.overwrite).field("probe", &self.probe.is_some()).finish()
+    }
 }
 
 #[derive(Debug)]
@@ -359,6 +376,18 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
+    /// The step probe's scalars into the log, every `log.segscore_every_steps` steps and at the last.
+    fn probe(&mut self) -> Result<()> {
+        let every = self.recipe.log.segscore_every_steps;
+        let (Some(probe), Some(log)) = (self.opts.probe.clone(), self.log.as_mut()) else { return Ok(()) };
+        if every == 0 || (self.step % every != 0 && self.step != self.total_steps) {
+            return Ok(());
+        }
+        let weights = checkpoint::store_tensors(&self.parts.objective.stores());
+        let values = probe.measure(self.step, &weights)?;
+        log.scalars(self.step, &values)
+    }
+
     /// What a progress line says about the latest step: loss, lr, step time, the loader's share of wall time, peak memory.
     fn progress_message(&self, outcome: &StepOutcome, timing: &Timing) -> String {
         let elapsed = timing.started.elapsed().as_secs_f64().max(1e-9);
@@ -423,6 +452,7 @@ impl<'a> Trainer<'a> {
                 bar.set_message(self.progress_message(&outcome, &timing));
                 bar.set_position(self.step);
                 self.log(&outcome, &timing)?;
+                self.probe()?;
                 if self.is_main() && self.step % self.recipe.checkpoint.every_steps == 0 && self.step < self.total_steps {
                     self.last_good = Some(self.checkpoint()?);
                 }

@@ -33,6 +33,32 @@ pub fn cls_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tenso
     Ok(maps / sums)
 }
 
+/// Per head, the smallest set of patches holding `threshold` of its mass, nearest-upsampled to `size`: [H, size, size] in {0, 1}.
+pub fn head_masks(patch_attention: &Tensor, size: i64, threshold: f64) -> Tensor {
+    let (heads, grid) = (patch_attention.size()[0], patch_attention.size()[1]);
+    let flat = patch_attention.view([heads, grid * grid]).to_kind(Kind::Double);
+    let flat = &flat / flat.sum_dim_intlist([1i64].as_slice(), true, Kind::Double);
+    let (sorted, order) = flat.sort(1, true);
+    // A patch is kept while the mass ranked above it is below the threshold.
+    let keep_sorted = (sorted.cumsum(1, Kind::Double) - &sorted).lt(threshold).to_kind(Kind::Float);
+    let keep = Tensor::zeros([heads, grid * grid], (Kind::Float, tch::Device::Cpu)).scatter(1, &order, &keep_sorted);
+    keep.view([1, heads, grid, grid]).upsample_nearest2d([size, size], None, None).squeeze_dim(0)
+}
+
+/// Jaccard index of `predicted` (true: in the mask) against the pixels labelled `object`, `super::segscore::VOID` (255) pixels left out; None when both are empty.
+pub fn jaccard(predicted: &[bool], labels: &[u8], object: u8) -> Option<f64> {
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (&p, &l) in predicted.iter().zip(labels) {
+        if l == 255 {
+            continue;
+        }
+        let g = l == object;
+        inter += usize::from(p && g);
+        union += usize::from(p || g);
+    }
+    (union > 0).then(|| inter as f64 / union as f64)
+}
+
 /// Keeps, per head, the smallest set of pixels holding `mass` of the attention (1 there, 0 elsewhere).
 pub fn top_mass_mask(maps: &Tensor, mass: f64) -> Tensor {
     let (h, s) = (maps.size()[0], maps.size()[1]);
@@ -203,7 +229,13 @@ pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, task: 
         let ranked = rank_by_mass(&maps, &mask);
         let door_share = mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
         println!("heads by attention mass on {} ({:.1}% of the pixels):", task.fixture_body(), 100.0 * door_share);
-        ranked.iter().for_each(|(h, m)| println!("  head {h}: {:.1}%", 100.0 * m));
+        // Beside the mass: each head's segmentation of the fixture, the seed paper's measure (its 90% patch set's Jaccard).
+        let masks = head_masks(&cls_patch_attention(&encoder, &frame)?, size as i64, 0.9);
+        let fixture: Vec<u8> = mask.iter().map(|&m| u8::from(m)).collect();
+        ranked.iter().for_each(|&(h, m)| {
+            let head: Vec<bool> = Vec::<f32>::try_from(masks.get(h as i64).flatten(0, -1)).unwrap_or_default().into_iter().map(|v| v > 0.5).collect();
+            println!("  head {h}: {:.1}% of its mass; Jaccard of its 90% patch set with the fixture {:.1}", 100.0 * m, 100.0 * jaccard(&head, &fixture, 1).unwrap_or(0.0));
+        });
     }
     Ok(())
 }

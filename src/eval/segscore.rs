@@ -19,11 +19,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 use super::kitchen::{Kitchen, View};
 use super::shifts::Shift;
 use crate::encoder::Encoder;
+pub use super::attention::{head_masks, jaccard};
 
 /// The void label: excluded from intersection and union.
 pub const VOID: u8 = 255;
@@ -31,32 +32,6 @@ pub const VOID: u8 = 255;
 pub const BACKGROUND: u8 = 0;
 /// Bootstrap resamples of the interval over images.
 const RESAMPLES: usize = 2000;
-
-/// Per head, the smallest set of patches holding `threshold` of its mass, nearest-upsampled to `size`: [H, size, size] in {0, 1}.
-pub fn head_masks(patch_attention: &Tensor, size: i64, threshold: f64) -> Tensor {
-    let (heads, grid) = (patch_attention.size()[0], patch_attention.size()[1]);
-    let flat = patch_attention.view([heads, grid * grid]).to_kind(Kind::Double);
-    let flat = &flat / flat.sum_dim_intlist([1i64].as_slice(), true, Kind::Double);
-    let (sorted, order) = flat.sort(1, true);
-    // A patch is kept while the mass ranked above it is below the threshold.
-    let keep_sorted = (sorted.cumsum(1, Kind::Double) - &sorted).lt(threshold).to_kind(Kind::Float);
-    let keep = Tensor::zeros([heads, grid * grid], (Kind::Float, tch::Device::Cpu)).scatter(1, &order, &keep_sorted);
-    keep.view([1, heads, grid, grid]).upsample_nearest2d([size, size], None, None).squeeze_dim(0)
-}
-
-/// Jaccard index of `predicted` (true: in the mask) against the pixels labelled `object`, `VOID` pixels left out; None when both are empty.
-pub fn jaccard(predicted: &[bool], labels: &[u8], object: u8) -> Option<f64> {
-    let (mut inter, mut union) = (0usize, 0usize);
-    for (&p, &l) in predicted.iter().zip(labels) {
-        if l == VOID {
-            continue;
-        }
-        let g = l == object;
-        inter += usize::from(p && g);
-        union += usize::from(p || g);
-    }
-    (union > 0).then(|| inter as f64 / union as f64)
-}
 
 /// The objects of a label map: its ids other than background and void, ascending.
 pub fn objects(labels: &[u8]) -> Vec<u8> {

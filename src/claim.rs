@@ -156,7 +156,11 @@ impl Claims {
         match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
             Ok(mut file) => {
                 use std::io::Write;
-                file.write_all(serde_json::to_string(&holder)?.as_bytes()).and_then(|_| file.sync_all()).with_context(|| format!("cannot write {}", path.display()))?;
+                if let Err(e) = file.write_all(serde_json::to_string(&holder)?.as_bytes()).and_then(|_| file.sync_all()) {
+                    // An empty claim would hold the piece for a whole lease: it is ours, so it goes.
+                    let _ = std::fs::remove_file(&path);
+                    return Err(e).with_context(|| format!("cannot write {}", path.display()));
+                }
             }
             // Another worker took it (or took it over) first.
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {

@@ -610,7 +610,7 @@ fn the_segmentation_score_is_logged_while_pretraining_and_matches_the_final_chec
     let samples: Vec<_> = kitchen_samples(&[View::Left, View::Right], &[egossl::eval::shifts::Shift::None], 1, 128, 32).unwrap().into_iter().flat_map(|(_, s)| s).collect();
     let offline = score("seg", &encoder, &samples, 0.9).unwrap().score;
     assert!((offline - logged[1].1).abs() < 1e-9, "logged {} at the last step, the final checkpoint scores {offline}", logged[1].1);
-    let resnet = Recipe::parse(Path::new("t.toml"), &std::fs::read_to_string("recipes/demo_r3m.toml").unwrap(), &["log.segscore_every_steps=10".into()]);
+    let resnet = Recipe::load_without_data(Path::new("recipes/demo_r3m.toml"), &["log.segscore_every_steps=10".into()]);
     let err = format!("{}", resnet.err().expect("a ResNet recipe with the segmentation score"));
     assert!(err.contains("log.segscore_every_steps"), "{err}");
 }

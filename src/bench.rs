@@ -225,10 +225,40 @@ pub fn step_egossl(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<
     Ok(StepTiming { median_s, min_s, max_s, peak_rss_mib: crate::util::peak_rss_mib(), peak_cuda_mib: None })
 }
 
+/// How the PyTorch reference runs: eager at a precision, or through `torch.compile` at the recipe's.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Reference {
+    Eager(crate::config::Precision),
+    Compiled,
+}
+
+impl Reference {
+    /// The strongest baselines a user would pick on this device: eager at
+    /// fp32 and at bf16 autocast (fp16 on CUDA), and inductor at the recipe's precision.
+    pub fn all(device: tch::Device) -> [Reference; 3] {
+        use crate::config::Precision;
+        let half = if device == tch::Device::Cpu { Precision::Bf16 } else { Precision::Fp16 };
+        [Reference::Eager(Precision::Fp32), Reference::Eager(half), Reference::Compiled]
+    }
+
+    pub fn label(&self) -> String {
+        match self {
+            Reference::Eager(p) => format!("pytorch eager {}", format!("{p:?}").to_lowercase()),
+            Reference::Compiled => "pytorch torch.compile".to_owned(),
+        }
+    }
+}
+
 /// The PyTorch reference of the same step (benches/reference/step.py, in
 /// the bootstrap's venv), given the recipe as JSON.
-pub fn step_reference(recipe: &crate::config::Recipe, bench: &StepBench, device: tch::Device) -> Result<StepTiming> {
+pub fn step_reference(recipe: &crate::config::Recipe, bench: &StepBench, device: tch::Device, how: Reference) -> Result<StepTiming> {
+    let precision = match how {
+        Reference::Eager(p) => p,
+        Reference::Compiled => recipe.run.precision,
+    };
     let spec = serde_json::json!({
+        "precision": format!("{precision:?}").to_lowercase(),
+        "compile": how == Reference::Compiled,
         "recipe": recipe,
         "timm_name": recipe.model.arch.is_vit().then(|| recipe.model.arch.timm_name(recipe.model.patch_size)),
         "device": match device { tch::Device::Cuda(d) => format!("cuda:{d}"), _ => "cpu".to_owned() },
@@ -239,6 +269,68 @@ pub fn step_reference(recipe: &crate::config::Recipe, bench: &StepBench, device:
         "frames": recipe.objective.recipe().sample_spec(&recipe.model).frames.count(),
     });
     run_reference("benches/reference/step.py", &spec)
+}
+
+/// What this machine's cores could do at `precision`, as a FLOP/s figure
+/// and how it was reckoned: `threads` cores x clock x FLOPs per cycle per
+/// core from the CPU's vendor and flags (/proc/cpuinfo). Per cycle, fp32:
+/// AVX-512 on Intel 64 (two 512-bit FMA units), on AMD 32 (Zen 4 runs
+/// AVX-512 on two 256-bit units), AVX2 + FMA 32; bf16: AMX 1024, AVX-512
+/// BF16 twice the fp32 rate, else the fp32 rate. The clock is the one
+/// /proc/cpuinfo reports (a VM may not show the turbo clock): an estimate,
+/// printed with its basis. None off Linux or on a GPU.
+pub fn theoretical_peak(precision: crate::config::Precision, threads: usize, device: tch::Device) -> Option<(f64, String)> {
+    if device != tch::Device::Cpu {
+        return None;
+    }
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let field = |name: &str| info.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_owned());
+    let (mhz, vendor, flags) = (field("cpu MHz")?.parse::<f64>().ok()?, field("vendor_id").unwrap_or_default(), field("flags").unwrap_or_default());
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let amd = vendor.contains("AMD");
+    let (fp32, isa) = match (has("avx512f"), has("avx2") && has("fma")) {
+        (true, _) if amd => (32.0, "AVX-512 on 256-bit units (AMD)"),
+        (true, _) => (64.0, "AVX-512, two FMA units"),
+        (false, true) => (32.0, "AVX2 + FMA"),
+        _ => (8.0, "SSE"),
+    };
+    let (per_cycle, isa) = match precision {
+        crate::config::Precision::Bf16 if has("amx_bf16") => (1024.0, "AMX bf16".to_owned()),
+        crate::config::Precision::Bf16 if has("avx512_bf16") => (2.0 * fp32, format!("AVX-512 BF16 ({isa})")),
+        _ => (fp32, isa.to_owned()),
+    };
+    let peak = threads as f64 * mhz * 1e6 * per_cycle;
+    Some((peak, format!("{threads} cores x {:.2} GHz x {per_cycle:.0} FLOP/cycle, {isa}", mhz / 1e3)))
+}
+
+/// FLOP/s of a large square matrix product at `precision` here (`n` = 1024,
+/// timed over repeats after a warm-up): what the library reaches on the
+/// matrix units, the practical ceiling a training step is measured against.
+pub fn gemm_flops(precision: crate::config::Precision, device: tch::Device) -> f64 {
+    let kind = match precision {
+        crate::config::Precision::Bf16 => tch::Kind::BFloat16,
+        crate::config::Precision::Fp16 if device != tch::Device::Cpu => tch::Kind::Half,
+        _ => tch::Kind::Float,
+    };
+    let n = 1024i64;
+    let (a, b) = (tch::Tensor::randn([n, n], (kind, device)), tch::Tensor::randn([n, n], (kind, device)));
+    let sync = || {
+        if let tch::Device::Cuda(d) = device {
+            tch::Cuda::synchronize(d as i64);
+        }
+    };
+    let _ = a.matmul(&b);
+    sync();
+    let mut best = f64::INFINITY;
+    for _ in 0..5 {
+        let started = Instant::now();
+        for _ in 0..4 {
+            let _ = a.matmul(&b);
+        }
+        sync();
+        best = best.min(started.elapsed().as_secs_f64() / 4.0);
+    }
+    2.0 * (n * n * n) as f64 / best
 }
 
 /// `egossl bench step`: egossl's step and (with `reference`) PyTorch's, side by side.
@@ -266,7 +358,7 @@ pub fn step(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<()> {
     let line = |name: &str, t: &StepTiming| {
         let cuda = t.peak_cuda_mib.map(|m| format!(", peak CUDA {m:.0} MiB")).unwrap_or_default();
         println!(
-            "  {name:<8} {:.3} s/step (min {:.3}, max {:.3}), {:.2} samples/s, peak RSS {:.0} MiB{cuda}",
+            "  {name:<26} {:.3} s/step (min {:.3}, max {:.3}), {:.2} samples/s, peak RSS {:.0} MiB{cuda}",
             t.median_s,
             t.min_s,
             t.max_s,
@@ -275,11 +367,51 @@ pub fn step(recipe: &crate::config::Recipe, bench: &StepBench) -> Result<()> {
         );
     };
     let ours = step_egossl(recipe, bench)?;
-    line("egossl", &ours);
+    line(&format!("egossl {}", format!("{:?}", recipe.run.precision).to_lowercase()), &ours);
+    let mut theirs = Vec::new();
     if bench.reference {
-        let theirs = step_reference(recipe, bench, device)?;
-        line("pytorch", &theirs);
-        println!("  egossl / pytorch step time: {:.2}", ours.median_s / theirs.median_s);
+        for how in Reference::all(device) {
+            let t = step_reference(recipe, bench, device, how)?;
+            line(&how.label(), &t);
+            theirs.push((how, t));
+        }
+        if let Some((how, best)) = theirs.iter().min_by(|a, b| a.1.median_s.total_cmp(&b.1.median_s)) {
+            println!("  egossl / best pytorch ({}) step time: {:.2}", how.label(), ours.median_s / best.median_s);
+        }
     }
+    print_utilisation(recipe, device, &ours, &theirs);
     Ok(())
+}
+
+/// The step's FLOPs (counted from the shapes), the FLOP/s each side reached,
+/// and that as a share of the machine's ceiling at the precision it ran:
+/// the larger of the estimated peak and a large GEMM here (MFU), and of the GEMM alone.
+fn print_utilisation(recipe: &crate::config::Recipe, device: tch::Device, ours: &StepTiming, theirs: &[(Reference, StepTiming)]) {
+    use crate::config::Precision;
+    let batch = recipe.data.batch_size * recipe.optim.accum_steps as usize;
+    let Some(flops) = recipe.objective.recipe().step_flops(&recipe.model, batch) else { return };
+    println!("  FLOPs per step {:.1} G (counted from the shapes: 3 x the forward of what trains, 1 x the rest)", flops / 1e9);
+    let mut ceilings: Vec<(Precision, f64, f64)> = Vec::new();
+    let mut ceiling = |precision: Precision| -> (f64, f64) {
+        if let Some(&(_, c, g)) = ceilings.iter().find(|(p, _, _)| *p == precision) {
+            return (c, g);
+        }
+        let gemm = gemm_flops(precision, device);
+        let peak = theoretical_peak(precision, tch::get_num_threads() as usize, device);
+        let shown = peak.as_ref().map(|(p, basis)| format!("; estimated peak {:.1} GFLOP/s ({basis})", p / 1e9)).unwrap_or_default();
+        // A GEMM above the estimate means the cores run faster than the reported clock: the GEMM is the ceiling then.
+        let beaten = if peak.as_ref().is_some_and(|(p, _)| gemm > *p) { " (the GEMM beats the estimate: the cores run above the clock /proc/cpuinfo reports; MFU is against the GEMM)" } else { "" };
+        println!("  {precision:?}: 1024 x 1024 GEMM here {:.1} GFLOP/s{shown}{beaten}", gemm / 1e9);
+        let c = peak.map_or(gemm, |(p, _)| p.max(gemm));
+        ceilings.push((precision, c, gemm));
+        (c, gemm)
+    };
+    let rows = std::iter::once((format!("egossl {}", format!("{:?}", recipe.run.precision).to_lowercase()), recipe.run.precision, ours))
+        .chain(theirs.iter().map(|(how, t)| (how.label(), match how { Reference::Eager(p) => *p, Reference::Compiled => recipe.run.precision }, t)))
+        .collect::<Vec<_>>();
+    for (name, precision, t) in rows {
+        let (c, gemm) = ceiling(precision);
+        let achieved = flops / t.median_s;
+        println!("  {name:<26} {:.1} GFLOP/s, MFU {:.1}% ({precision:?}), {:.1}% of that GEMM", achieved / 1e9, 100.0 * achieved / c, 100.0 * achieved / gemm);
+    }
 }

@@ -525,8 +525,8 @@ impl Study {
                 }
             }
         };
-        let masked = if enc.head_masking && model.arch.is_vit() { 2 } else { 0 };
-        let what = format!("{runs} run(s){}", if masked > 0 { " + 2 head-masked variants each" } else { "" });
+        let masked = if enc.head_masking && model.arch.is_vit() { crate::eval::report::MASKED_SUFFIXES.len() } else { 0 };
+        let what = format!("{runs} run(s){}", if masked > 0 { format!(" + {masked} head-masked variants each") } else { String::new() });
         Ok(row(runs * (1 + masked), what, Some(PlanRep::Encoder(model))))
     }
 
@@ -538,7 +538,8 @@ impl Study {
 
     fn report(&self) -> Result<()> {
         let saved = report::load(&self.eval_dir().join("results.json"))?;
-        let md = report::write(&self.dir, &format!("Study `{}`", self.spec.study.name), &saved.protocol, &saved.runs, saved.provenance.as_ref())?;
+        let device = crate::config::probe_device(&self.spec.study.device).context("study.device")?;
+        let md = crate::eval::write_report(&self.dir, &format!("Study `{}`", self.spec.study.name), &saved.protocol, &saved.runs, saved.provenance.as_ref(), &self.rows()?, device)?;
         println!("{md}");
         println!("[study] wrote {}", self.dir.join("report.md").display());
         Ok(())

@@ -924,3 +924,81 @@ fn kitchen_label_maps_name_each_visible_object_and_shown_distractors() {
     let (_, labels) = kitchen_labels(&mut env, View::Left).unwrap();
     assert!(objects(&labels).iter().all(|&l| l < FIRST_DISTRACTOR_LABEL), "hidden distractors are not");
 }
+
+#[test]
+fn the_report_sets_the_segmentation_score_beside_out_of_domain_success() {
+    use egossl::eval::report::{segscore_section, SegPoint};
+    let dir = tempfile::tempdir().unwrap();
+    let mut results = Vec::new();
+    for (row, unshifted, shifted) in [("dino", 8, 2), ("mae", 7, 5), ("dino_random_init", 9, 6)] {
+        results.push(run(row, 0, Shift::None, None, &outcomes(unshifted, 10)));
+        results.push(run(row, 0, Shift::Wood, None, &outcomes(shifted, 10)));
+    }
+    let point = |row: &str, score: f64| SegPoint { row: row.into(), score, interval: (score - 0.01, score + 0.01), images: 8 };
+    // `absent` has a score but no episodes: no point.
+    let points = [point("dino", 0.10), point("mae", 0.20), point("dino_random_init", 0.30), point("absent", 0.9)];
+    let md = segscore_section(&results, &points, dir.path(), "##").unwrap();
+    assert!(md.contains("| dino | 10.0 [9.0, 11.0] (8 frames) | 8/10"), "{md}");
+    assert!(!md.contains("| absent |"), "{md}");
+    // x = 10, 20, 30 and OOD y = 20, 50, 60 (%): sxy = 400, sxx = 200, syy = 866.67, so R² = 400² / (200 x 866.67) = 0.923;
+    // the ranks agree exactly (Spearman 1); in-domain 80, 70, 90 vs OOD: sxy = 100, sxx = 200, syy = 866.67, R² = 0.058.
+    assert!(md.contains("| R² of out-of-domain success on the segmentation score | 0.92 ["), "{md}");
+    assert!(md.contains("| rank correlation of the two (Spearman) | 1.00 ["), "{md}");
+    assert!(md.contains("| R² of out-of-domain success on in-domain success | 0.06 ["), "{md}");
+    assert!(md.contains("Only 3 representations"), "{md}");
+    let png = image::open(dir.path().join("segscore.png")).unwrap();
+    assert!(png.width() > 500 && png.height() > 500);
+    // One point: the fit is undefined, said so, not printed as a number.
+    let one = segscore_section(&results, &points[..1], dir.path(), "##").unwrap();
+    assert!(one.contains("undefined (fewer than 2 points"), "{one}");
+    assert_eq!(segscore_section(&results, &[], dir.path(), "##").unwrap(), "");
+}
+
+#[test]
+fn segscore_points_pool_runs_and_score_a_masked_row_by_its_kept_head() {
+    use egossl::encoder::{Encoder, Pooling};
+    use egossl::eval::{attention, protocol::Protocol, segscore, Row};
+    use egossl::models::{Arch, ModelConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let model = ModelConfig { arch: Arch::VitTiny, img_size: 32, patch_size: 8, ..Default::default() };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 0).unwrap().save(&a, None).unwrap();
+    Encoder::random(&model, tch::Device::Cpu, Pooling::Cls, 1).unwrap().save(&b, None).unwrap();
+    let p = Protocol { image_size: 64, ..Protocol::quick() };
+    let network = egossl::objectives::Network::Teacher;
+    let rows = [
+        Row::Encoder { row: "vit".into(), pretrain_seed: Some(0), path: a.clone(), network, head_masking: true },
+        Row::Encoder { row: "vit".into(), pretrain_seed: Some(1), path: b.clone(), network, head_masking: false },
+        Row::Control(egossl::eval::bc::Control::State),
+    ];
+    let points = egossl::eval::segscore_points(&rows, &p, tch::Device::Cpu).unwrap();
+    let names: Vec<&str> = points.iter().map(|s| s.row.as_str()).collect();
+    assert_eq!(names, ["vit", "vit_fixture_head", "vit_segmenting_head", "vit_random_head"], "runs pooled, the control has no point");
+    // Recomputed here from the same frames: the row pools both runs' frames; the masked rows are run 0's kept heads alone.
+    let samples = segscore::held_out_samples(egossl::eval::SEGSCORE_FRAMES, p.image_size, 32).unwrap();
+    let load = |f: &std::path::Path| Encoder::load(f, tch::Device::Cpu, network, None).unwrap();
+    let (sa, sb) = (segscore::score("a", &load(&a), &samples, 0.9).unwrap(), segscore::score("b", &load(&b), &samples, 0.9).unwrap());
+    assert_eq!(points[0].images, sa.images + sb.images);
+    assert!((points[0].score - (sa.score + sb.score) / 2.0).abs() < 1e-12, "{} vs {} and {}", points[0].score, sa.score, sb.score);
+    let heads = attention::masking_heads(&load(&a), p.image_size, View::Left, egossl::eval::task::Task::SdoorOpen).unwrap().unwrap();
+    assert!((points[1].score - sa.heads[heads.fixture as usize].score).abs() < 1e-12);
+    assert!((points[2].score - sa.heads[heads.segmenting as usize].score).abs() < 1e-12);
+    assert!((points[3].score - sa.heads[heads.other as usize].score).abs() < 1e-12);
+    // The segmenting head is the best-Jaccard head on the fixture: counted here pixel by pixel, none segments it better.
+    let mut env = Kitchen::new(p.image_size).unwrap();
+    env.set_task(egossl::eval::task::Task::SdoorOpen).unwrap();
+    let placement = env.placement(0).unwrap();
+    env.reset(&placement);
+    let fixture = attention::mask_to_input(&attention::fixture_mask(&mut env, View::Left).unwrap(), p.image_size as u32, 32);
+    let masks = attention::head_masks(&attention::cls_patch_attention(&load(&a), &env.render(View::Left).unwrap()).unwrap(), 32, 0.9);
+    let jaccards: Vec<f64> = (0..masks.size()[0])
+        .map(|h| {
+            let head = Vec::<f32>::try_from(masks.get(h).flatten(0, -1)).unwrap();
+            let inter = head.iter().zip(&fixture).filter(|(m, f)| **m > 0.5 && **f).count() as f64;
+            let union = head.iter().zip(&fixture).filter(|(m, f)| **m > 0.5 || **f).count() as f64;
+            inter / union
+        })
+        .collect();
+    assert!(jaccards.iter().all(|&j| j <= jaccards[heads.segmenting as usize]), "{jaccards:?}, chosen {}", heads.segmenting);
+    assert!(points.iter().all(|s| s.interval.0 <= s.score && s.score <= s.interval.1));
+}

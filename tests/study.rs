@@ -141,16 +141,18 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     for name in ["dino", "mae", "random_vit", "blind"] {
         assert!(encoders.contains(&name), "{name} missing from {encoders:?}");
     }
-    assert!(encoders.iter().any(|e| e.starts_with("dino_fixture_head")) && encoders.iter().any(|e| e.starts_with("dino_random_head")), "{encoders:?}");
-    // 7 representations (mae twice: two pretraining runs in one row) x (2 shifts + 1 other view),
+    for variant in ["dino_fixture_head", "dino_segmenting_head", "dino_random_head"] {
+        assert!(encoders.iter().any(|e| e.starts_with(variant)), "{variant} missing from {encoders:?}");
+    }
+    // 8 representations (mae twice: two pretraining runs in one row) x (2 shifts + 1 other view),
     // each with evaluations at BC steps 10 and 20, one test episode each.
-    assert_eq!(results.len(), 7 * 3);
+    assert_eq!(results.len(), 8 * 3);
     let mut mae_runs: Vec<Option<u64>> = results.iter().filter(|r| r.encoder == "mae").map(|r| r.pretrain_seed).collect();
     mae_runs.dedup();
     assert_eq!(mae_runs, [Some(0), Some(1)]);
     assert!(results.iter().all(|r| r.evaluations.iter().map(|e| e.step).collect::<Vec<_>>() == [10, 20]));
     assert!(results.iter().all(|r| r.episodes.len() == 1 && [10, 20].contains(&r.chosen_step)));
-    assert_eq!(results.iter().filter(|r| r.eval_view == Some(egossl::eval::kitchen::View::Front)).count(), 7);
+    assert_eq!(results.iter().filter(|r| r.eval_view == Some(egossl::eval::kitchen::View::Front)).count(), 8);
     // The checkpoint is chosen on validation: the test start seeds are never among the validation ones.
     let test_stream = |s: u64| s >> 56 == egossl::eval::protocol::Purpose::Test as u64;
     assert!(results.iter().all(|r| r.episodes.iter().all(|e| test_stream(e.start))));
@@ -161,7 +163,12 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     assert!(md.contains(&report::markdown_table(&report::figure2(&results, &p.shifts))), "report.md lacks the Figure-2 table of results.json:\n{md}");
     assert!(md.contains(&report::markdown_table(&report::figure3(&results, &p.shifts))));
     assert!(md.contains(&report::markdown_table(&report::viewpoint(&results))));
-    for png in ["figure2.png", "figure3.png", "viewpoint.png"] {
+    // The segmentation scores of the ViT rows (dino, mae, random_vit, the masked variants) beside their success.
+    assert!(md.contains("## Segmentation score vs out-of-domain success") && md.contains("| random_vit | ") && md.contains("Which ranking keeps the better head"), "{md}");
+    let scored: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(study.join("segscore.json")).unwrap()).unwrap();
+    let rows: Vec<&str> = scored.iter().map(|s| s["row"].as_str().unwrap()).collect();
+    assert!(rows.contains(&"mae") && rows.contains(&"dino") && !rows.contains(&"blind"), "{rows:?}");
+    for png in ["figure2.png", "figure3.png", "viewpoint.png", "segscore.png"] {
         let img = image::open(study.join(png)).unwrap();
         assert!(img.width() > 200, "{png}");
     }

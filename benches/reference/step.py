@@ -12,7 +12,10 @@ parameters), the recipe's clipping and, for DINO, the EMA teacher and the
 centre, written as the DINO authors' loop does. Inputs are random tensors
 of the recipe's shapes, made once. It times `steps` steps after `warmup`
 and prints one JSON line: median / min / max seconds, peak RSS and peak
-CUDA memory.
+CUDA memory. `spec["precision"]` (fp32, bf16, fp16) overrides the recipe's
+(egossl runs it eager at fp32 and at bf16 autocast), and `spec["compile"]`
+runs the forward and loss through `torch.compile` (inductor; its
+compilation happens in the warm-up steps, which are not timed).
 """
 import functools
 import json
@@ -34,7 +37,7 @@ device = torch.device(spec["device"])
 torch.set_num_threads(spec["threads"])
 torch.manual_seed(0)
 batch = recipe["data"]["batch_size"]
-precision = recipe["run"]["precision"]
+precision = spec.get("precision") or recipe["run"]["precision"]
 autocast_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
 if precision == "fp16" and device.type != "cuda":
     autocast_dtype = None  # no fp16 autocast on CPU: fp32, as egossl
@@ -258,10 +261,13 @@ scaler = torch.amp.GradScaler(device.type) if precision == "fp16" and device.typ
 params = [p for _, p in named]
 
 
+loss_of = torch.compile(method.loss) if spec.get("compile") else method.loss
+
+
 def step():
     optimizer.zero_grad()
     with torch.autocast(device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
-        loss = method.loss()
+        loss = loss_of()
     if scaler:
         scaler.scale(loss).backward()
         scaler.unscale_(optimizer)

@@ -168,6 +168,22 @@ pub fn rank_heads_on_fixture(encoder: &Encoder, env: &mut Kitchen, view: View) -
     Ok(rank_by_mass(&cls_attention(encoder, &env.render(view)?)?, &mask))
 }
 
+/// Heads ordered by how well they segment `mask` (the seed paper's measure:
+/// the Jaccard index of each head's smallest patch set holding 90% of its
+/// CLS attention, `head_masks`), best first: (head, Jaccard in [0, 1]).
+pub fn rank_by_jaccard(encoder: &Encoder, frame: &image::RgbImage, mask: &[bool]) -> Result<Vec<(usize, f64)>> {
+    let size = encoder.config.model.img_size;
+    let masks = head_masks(&cls_patch_attention(encoder, frame)?, size, 0.9);
+    let fixture: Vec<u8> = mask.iter().map(|&m| u8::from(m)).collect();
+    let mut ranked = Vec::new();
+    for h in 0..masks.size()[0] {
+        let head: Vec<bool> = Vec::<f32>::try_from(masks.get(h).flatten(0, -1))?.into_iter().map(|v| v > 0.5).collect();
+        ranked.push((h as usize, jaccard(&head, &fixture, 1).unwrap_or(0.0)));
+    }
+    ranked.sort_by(|a, b| b.1.total_cmp(&a.1));
+    Ok(ranked)
+}
+
 /// Heads ordered by their attention mass on `mask`, best first: (head, mass).
 pub fn rank_by_mass(maps: &Tensor, mask: &[bool]) -> Vec<(usize, f64)> {
     let mut ranked: Vec<(usize, f64)> = mass_on(maps, mask).into_iter().enumerate().collect();
@@ -175,28 +191,68 @@ pub fn rank_by_mass(maps: &Tensor, mask: &[bool]) -> Vec<(usize, f64)> {
     ranked
 }
 
-/// Figure 3's masked variants of a ViT: only its fixture-attending last-block
-/// head kept (ranked on `view` of placement 0), and only one other head kept
-/// at random (seeded). Named with `report::FIXTURE_HEAD` / `RANDOM_HEAD` and the
-/// head; empty for a ResNet. `load` gives a fresh copy of the encoder.
-pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, image_size: usize, view: View, task: Task) -> Result<Vec<(String, Encoder)>> {
+/// The heads Figure 3 keeps: the last-block head with the most attention
+/// mass on the task's fixture, the head that segments the fixture best
+/// (`rank_by_jaccard`), both ranked on `view` of placement 0, and one head
+/// other than the first at random (seeded). None for a ResNet.
+pub fn masking_heads(encoder: &Encoder, image_size: usize, view: View, task: Task) -> Result<Option<MaskingHeads>> {
     use rand::{Rng, SeedableRng};
-    let encoder = load()?;
-    let Some(heads) = encoder.heads() else { return Ok(Vec::new()) };
+    let Some(heads) = encoder.heads() else { return Ok(None) };
     let mut env = Kitchen::new(image_size)?;
     env.set_task(task)?;
     let placement = env.placement(0)?;
     env.reset(&placement);
-    let ranked = rank_heads_on_fixture(&encoder, &mut env, view)?;
-    let best = ranked[0].0 as i64;
-    let others: Vec<i64> = (0..heads).filter(|h| *h != best).collect();
+    let size = encoder.config.model.img_size as u32;
+    let mask = mask_to_input(&fixture_mask(&mut env, view)?, env.image_size as u32, size);
+    let frame = env.render(view)?;
+    let by_mass = rank_by_mass(&cls_attention(encoder, &frame)?, &mask);
+    let by_jaccard = rank_by_jaccard(encoder, &frame, &mask)?;
+    let fixture = by_mass[0].0 as i64;
+    let others: Vec<i64> = (0..heads).filter(|h| *h != fixture).collect();
     let other = others[rand_chacha::ChaCha8Rng::seed_from_u64(0).gen_range(0..others.len())];
-    println!("[eval] {name} on {task}: fixture-attending head {best} ({:.1}% of its mass on {}), random other head {other}", 100.0 * ranked[0].1, task.fixture_body());
+    Ok(Some(MaskingHeads { fixture, fixture_mass: by_mass[0].1, segmenting: by_jaccard[0].0 as i64, segmenting_jaccard: by_jaccard[0].1, other }))
+}
+
+/// Figure 3's choice of heads (`masking_heads`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MaskingHeads {
+    pub fixture: i64,
+    pub fixture_mass: f64,
+    pub segmenting: i64,
+    pub segmenting_jaccard: f64,
+    pub other: i64,
+}
+
+impl MaskingHeads {
+    /// The variants' name suffixes (`report::FIXTURE_HEAD` / `SEGMENTING_HEAD` / `RANDOM_HEAD`) with the head each keeps.
+    pub fn labelled(&self) -> [(i64, &'static str); 3] {
+        [(self.fixture, super::report::FIXTURE_HEAD), (self.segmenting, super::report::SEGMENTING_HEAD), (self.other, super::report::RANDOM_HEAD)]
+    }
+}
+
+/// A head-masked variant's row name: the encoder's, the suffix, the kept head.
+pub fn variant_name(name: &str, label: &str, keep: i64) -> String {
+    format!("{name}{label}{keep}")
+}
+
+/// Figure 3's masked variants of a ViT (`masking_heads`): named `name`, the
+/// suffix and the head; empty for a ResNet. `load` gives a fresh copy of the encoder.
+pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, image_size: usize, view: View, task: Task) -> Result<Vec<(String, Encoder)>> {
+    let Some(chosen) = masking_heads(&load()?, image_size, view, task)? else { return Ok(Vec::new()) };
+    println!(
+        "[eval] {name} on {task}: fixture-attending head {} ({:.1}% of its mass on {}), best-segmenting head {} (Jaccard {:.1}), random other head {}",
+        chosen.fixture,
+        100.0 * chosen.fixture_mass,
+        task.fixture_body(),
+        chosen.segmenting,
+        100.0 * chosen.segmenting_jaccard,
+        chosen.other
+    );
     let mut variants = Vec::new();
-    for (keep, label) in [(best, super::report::FIXTURE_HEAD), (other, super::report::RANDOM_HEAD)] {
+    for (keep, label) in chosen.labelled() {
         let mut masked = load()?;
         masked.keep_last_block_heads(&[keep])?;
-        variants.push((format!("{name}{label}{keep}"), masked));
+        variants.push((variant_name(name, label, keep), masked));
     }
     Ok(variants)
 }
@@ -230,12 +286,8 @@ pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, task: 
         let door_share = mask.iter().filter(|&&m| m).count() as f64 / mask.len() as f64;
         println!("heads by attention mass on {} ({:.1}% of the pixels):", task.fixture_body(), 100.0 * door_share);
         // Beside the mass: each head's segmentation of the fixture, the seed paper's measure (its 90% patch set's Jaccard).
-        let masks = head_masks(&cls_patch_attention(&encoder, &frame)?, size as i64, 0.9);
-        let fixture: Vec<u8> = mask.iter().map(|&m| u8::from(m)).collect();
-        ranked.iter().for_each(|&(h, m)| {
-            let head: Vec<bool> = Vec::<f32>::try_from(masks.get(h as i64).flatten(0, -1)).unwrap_or_default().into_iter().map(|v| v > 0.5).collect();
-            println!("  head {h}: {:.1}% of its mass; Jaccard of its 90% patch set with the fixture {:.1}", 100.0 * m, 100.0 * jaccard(&head, &fixture, 1).unwrap_or(0.0));
-        });
+        let jaccards: std::collections::BTreeMap<usize, f64> = rank_by_jaccard(&encoder, &frame, &mask)?.into_iter().collect();
+        ranked.iter().for_each(|&(h, m)| println!("  head {h}: {:.1}% of its mass; Jaccard of its 90% patch set with the fixture {:.1}", 100.0 * m, 100.0 * jaccards[&h]));
     }
     Ok(())
 }

@@ -54,6 +54,7 @@ pub const NOT_FINGERPRINTED: &[&str] = &[
     "encoder/card.rs",
     "encoder/embed.rs",
     "encoder/import.rs",
+    "models/flops.rs",
     "models/heads.rs",
     "models/text.rs",
 ];

@@ -19,6 +19,7 @@ pub mod workers;
 pub mod plan;
 pub mod segscore;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use std::time::Duration;
@@ -97,10 +98,8 @@ pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device, lease:
                 // Each task's variants keep the head most on that task's fixture; one set per task.
                 for &task in &p.tasks {
                     let masked = attention::head_masking_variants(row, || Encoder::load(path, device, *network, None), p.image_size, kitchen::View::Left, task)?;
-                    // Pooled over pretraining runs (or tasks), a row is "the fixture head", whichever head that is in each run.
-                    let pooled = pretrain_seed.is_some() || p.tasks.len() > 1;
-                    let name = |n: String| if pooled { n.trim_end_matches(|c: char| c.is_ascii_digit()).to_owned() } else { n };
-                    variants.extend(masked.into_iter().map(|(n, e)| protocol::Entry { row: name(n), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(e), only_task: Some(task) }));
+                    let pooled = masked_rows_pooled(*pretrain_seed, p);
+                    variants.extend(masked.into_iter().map(|(n, e)| protocol::Entry { row: masked_row(n, pooled), pretrain_seed: *pretrain_seed, rep: Representation::Encoder(e), only_task: Some(task) }));
                 }
             }
             Row::RandomLike { row, pretrain_seed, like, seed } => {
@@ -121,6 +120,84 @@ pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device, lease:
     }
     entries.extend(variants);
     Ok(entries)
+}
+
+/// Pooled over pretraining runs (or tasks), a head-masked row is "the fixture head", whichever head that is in each run.
+fn masked_rows_pooled(pretrain_seed: Option<u64>, p: &protocol::Protocol) -> bool {
+    pretrain_seed.is_some() || p.tasks.len() > 1
+}
+
+/// A head-masked variant's row: its name without the head when pooled.
+fn masked_row(name: String, pooled: bool) -> String {
+    if pooled {
+        name.trim_end_matches(|c: char| c.is_ascii_digit()).to_owned()
+    } else {
+        name
+    }
+}
+
+/// Frames per view the report's segmentation scores use (test-stream placements, no shift).
+pub const SEGSCORE_FRAMES: u64 = 4;
+
+/// The segmentation score of every ViT representation `rows` evaluate (the
+/// report's "Segmentation score vs out-of-domain success"): each encoder run
+/// and random-init copy on the held-out kitchen frames (`segscore::held_out_samples`
+/// at the protocol's render size), pooled per row; a head-masked row
+/// (`entries`) scores its one kept head, per run and task. ResNets and
+/// controls have no heads and no point.
+pub fn segscore_points(rows: &[Row], p: &protocol::Protocol, device: tch::Device) -> Result<Vec<report::SegPoint>> {
+    use crate::encoder::Encoder;
+    let mut samples: BTreeMap<u32, Vec<segscore::Sample>> = BTreeMap::new();
+    let mut pooled: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut add = |row: String, values: &[f64]| match pooled.iter_mut().find(|(r, _)| *r == row) {
+        Some((_, all)) => all.extend_from_slice(values),
+        None => pooled.push((row, values.to_vec())),
+    };
+    for row in rows {
+        let (name, encoder, masking) = match row {
+            Row::Encoder { row, pretrain_seed, path, network, head_masking } => (row, Encoder::load(path, device, *network, None)?, head_masking.then_some(*pretrain_seed)),
+            Row::RandomLike { row, like, seed, .. } => (row, Encoder::random_like(&Encoder::load(like, device, crate::objectives::Network::Teacher, None)?, *seed)?, None),
+            Row::Control(_) | Row::Privileged { .. } => continue,
+        };
+        if encoder.heads().is_none() {
+            continue;
+        }
+        let size = encoder.config.model.img_size as u32;
+        if !samples.contains_key(&size) {
+            samples.insert(size, segscore::held_out_samples(SEGSCORE_FRAMES, p.image_size, size)?);
+        }
+        let score = segscore::score(name, &encoder, &samples[&size], 0.9)?;
+        add(name.clone(), &score.per_image.iter().map(|(_, s)| *s).collect::<Vec<_>>());
+        let Some(pretrain_seed) = masking else { continue };
+        for &task in &p.tasks {
+            let Some(chosen) = attention::masking_heads(&encoder, p.image_size, kitchen::View::Left, task)? else { continue };
+            for (keep, label) in chosen.labelled() {
+                let variant = masked_row(attention::variant_name(name, label, keep), masked_rows_pooled(pretrain_seed, p));
+                add(variant, &score.heads[keep as usize].per_image);
+            }
+        }
+    }
+    Ok(pooled
+        .into_iter()
+        .map(|(row, values)| {
+            let (score, interval) = segscore::mean_with_interval(&values);
+            report::SegPoint { row, score, interval, images: values.len() }
+        })
+        .collect())
+}
+
+/// The report of `results` in `dir` (`report::write`), with the
+/// segmentation scores of the ViT rows among `rows` (`segscore_points`, also
+/// written to `dir/segscore.json`): what `egossl eval` and a study's report stage write.
+pub fn write_report(dir: &Path, title: &str, p: &protocol::Protocol, results: &[protocol::RunResult], provenance: Option<&crate::util::Provenance>, rows: &[Row], device: tch::Device) -> Result<String> {
+    let started = std::time::Instant::now();
+    let points = segscore_points(rows, p, device)?;
+    if !points.is_empty() {
+        std::fs::create_dir_all(dir)?;
+        crate::util::write_atomic(&dir.join("segscore.json"), &serde_json::to_vec_pretty(&points)?)?;
+        println!("[eval] segmentation scores of {} representations on the held-out kitchen frames ({:.0} s)", points.len(), started.elapsed().as_secs_f64());
+    }
+    report::write(dir, title, p, results, provenance, &points)
 }
 
 /// The grid on `entries` with demos cached under `demos` (per frame size)
@@ -154,7 +231,7 @@ pub fn command(sources: &[PathBuf], controls: &[bc::ControlName], p: &protocol::
     let t = std::time::Instant::now();
     let lease = lease_from_env()?;
     let results = evaluate(&entries(&rows, &p, device, lease)?, &p, demos, out, lease)?;
-    let md = report::write(out, "Kitchen eval", &p, &results, Some(&crate::util::Provenance::of_this_process()))?;
+    let md = write_report(out, "Kitchen eval", &p, &results, Some(&crate::util::Provenance::of_this_process()), &rows, device)?;
     println!("{md}");
     rollouts::print_rate();
     println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());

@@ -26,10 +26,14 @@ use crate::util::Provenance;
 /// Rows (representation, columns (name, rate; None where the row has no such episodes)).
 pub type Table = Vec<(String, Vec<(String, Option<Rate>)>)>;
 
-/// Head-masking rows are named `{encoder}{FIXTURE_HEAD}{h}` and `{encoder}{RANDOM_HEAD}{h}`:
-/// the head most on the task's fixture, and one other at random.
+/// Head-masking rows are named `{encoder}{FIXTURE_HEAD}{h}`, `{encoder}{SEGMENTING_HEAD}{h}`
+/// and `{encoder}{RANDOM_HEAD}{h}`: the head with the most attention mass on the task's
+/// fixture, the head that segments it best (Jaccard), and one other at random.
 pub const FIXTURE_HEAD: &str = "_fixture_head";
+pub const SEGMENTING_HEAD: &str = "_segmenting_head";
 pub const RANDOM_HEAD: &str = "_random_head";
+/// The head-masking suffixes in Figure 3's order.
+pub const MASKED_SUFFIXES: [&str; 3] = [FIXTURE_HEAD, SEGMENTING_HEAD, RANDOM_HEAD];
 
 /// Rows with these names are the probe's controls (a control's row carries its name).
 pub const CONTROLS: [&str; 4] = ["state", "blind", "pixels", "privileged"];
@@ -61,7 +65,7 @@ fn names_in_order(results: &[RunResult]) -> Vec<String> {
 }
 
 fn is_masked(name: &str) -> bool {
-    name.contains(FIXTURE_HEAD) || name.contains(RANDOM_HEAD)
+    MASKED_SUFFIXES.iter().any(|s| name.contains(s))
 }
 
 /// The test episodes of `encoder`'s runs that `select` keeps, nested as the evaluation drew them (pretraining run, policy seed, start).
@@ -122,7 +126,8 @@ pub fn figure3(results: &[RunResult], shifts: &[Shift]) -> Table {
     let rows: Vec<String> = head_masked(results)
         .into_iter()
         .flat_map(|base| {
-            let masked: Vec<String> = all.iter().filter(|n| n.starts_with(&format!("{base}{FIXTURE_HEAD}")) || n.starts_with(&format!("{base}{RANDOM_HEAD}"))).cloned().collect();
+            let prefixes: Vec<String> = MASKED_SUFFIXES.iter().map(|suffix| format!("{base}{suffix}")).collect();
+            let masked: Vec<String> = prefixes.iter().flat_map(|prefix| all.iter().filter(|n| n.starts_with(prefix.as_str())).cloned().collect::<Vec<_>>()).collect();
             std::iter::once(base).chain(masked)
         })
         .collect();
@@ -271,6 +276,27 @@ pub fn comparisons(results: &[RunResult]) -> String {
         }
     }
     if any { md } else { String::new() }
+}
+
+/// Which ranking picks the better head to keep: for every head-masked
+/// encoder, its attention-mass head's row against its segmenting head's,
+/// paired on starts, unshifted and under all shifts. Empty without both rows.
+pub fn head_rankings(results: &[RunResult]) -> String {
+    let all = names_in_order(results);
+    let row_of = |base: &str, suffix: &str| all.iter().find(|n| n.starts_with(&format!("{base}{suffix}"))).cloned();
+    let mut md = String::new();
+    for base in head_masked(results) {
+        let (Some(mass), Some(segmenting)) = (row_of(&base, FIXTURE_HEAD), row_of(&base, SEGMENTING_HEAD)) else { continue };
+        let cell = |select: &dyn Fn(&RunResult) -> bool| match compare(results, &mass, &segmenting, select) {
+            Some(p) => format!("{}: {}", p.format(), if p.separates() { "outside the noise" } else { "within the noise" }),
+            None => "no shared episodes".into(),
+        };
+        md.push_str(&format!("| {mass} vs {segmenting} | {} | {} |\n", cell(&unshifted), cell(&shifted)));
+    }
+    if md.is_empty() {
+        return md;
+    }
+    format!("\nWhich ranking keeps the better head (where both pick the same head in a run, that run's difference is zero):\n\n| by attention mass vs by segmentation | no shift: a − b | all shifts: a − b |\n|---|---|---|\n{md}")
 }
 
 /// The summary: the instrument verdict first (each failed condition named with its numbers), then which representation leads under shift and whether that is outside the noise.
@@ -431,9 +457,11 @@ fn selection_table(results: &[RunResult]) -> String {
 }
 
 /// Writes `dir/report.md` with figure2.png, and figure3.png / viewpoint.png
-/// when the results have head-masking rows / viewpoint runs; returns the markdown.
+/// when the results have head-masking rows / viewpoint runs, and
+/// segscore.png beside the representations' segmentation scores
+/// (`segscores`, none to leave that section out); returns the markdown.
 /// `provenance` is the eval's (from results.json); the report adds the command that drew it.
-pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], provenance: Option<&Provenance>) -> Result<String> {
+pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], provenance: Option<&Provenance>, segscores: &[SegPoint]) -> Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let tasks: Vec<Task> = results.iter().map(|r| r.task).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     let now = Provenance::of_this_process();
@@ -445,7 +473,7 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
         "Protocol `{}` (R3M's `kitchen_{{task}}-v3` rules, horizon {}): {} BC steps; every {} steps the policy is evaluated on {} unshifted validation episodes, and the best is tested once on {} unshifted episodes and {} per shift and per other view (start seeds of their own, the same for every representation and task). Each cell is `k/n` test episodes `from` the independent draws behind them (distinct start seeds, policy seeds {:?}, pretraining runs), pooled over demo counts {:?} and views {:?}, with a 95% interval: Wilson for one run, one policy seed and one condition; otherwise a cluster bootstrap that resamples pretraining runs, then policy seeds, then starts with all their episodes (docs/EVAL.md, \"Statistics\").\n",
         p.name, p.horizon, p.bc_steps, p.eval_every, p.val_episodes, p.episodes, p.shift_episodes, p.seeds, p.demo_counts, view_names(&p.views),
     );
-    let md = match tasks.as_slice() {
+    let mut md = match tasks.as_slice() {
         [] | [_] => {
             let task = tasks.first().copied().unwrap_or(Task::SdoorOpen);
             format!("# {title}\n\n{}\n\n{measured}\n\nTask `{task}`. {protocol}{}", summary(results), task_body(dir, task, p, results, "", "##")?)
@@ -471,6 +499,7 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
             md
         }
     };
+    md.push_str(&segscore_section(results, segscores, dir, "##")?);
     crate::util::write_atomic(&dir.join("report.md"), md.as_bytes())?;
     Ok(md)
 }
@@ -480,25 +509,51 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
 /// over all shifts, each with its 95% interval as whiskers; the diagonal is
 /// "no loss under shift". Returns the rows plotted.
 pub fn domain_plot(results: &[RunResult], title: &str, path: &Path) -> Result<Vec<(String, Rate, Rate)>> {
-    use plotters::prelude::*;
     let points: Vec<(String, Rate, Rate)> = names_in_order(results)
         .into_iter()
         .filter(|n| !is_masked(n))
         .filter_map(|n| Some((n.clone(), rate(results, &n, &unshifted)?, rate(results, &n, &shifted)?)))
         .collect();
+    let percent = |r: &Rate| Whiskered { value: 100.0 * r.rate(), low: 100.0 * r.lo, high: 100.0 * r.hi };
+    let plotted: Vec<(String, Whiskered, Whiskered)> = points.iter().map(|(n, x, y)| (n.clone(), percent(x), percent(y))).collect();
+    let axes = Axes { title, x_desc: "in-domain success % (no shift)", y_desc: "out-of-domain success % (all shifts)", x_max: 100.0, diagonal: true };
+    scatter_plot(&plotted, &axes, path)?;
+    Ok(points)
+}
+
+/// A value with its interval, as a scatter plot draws it.
+#[derive(Clone, Copy, Debug)]
+pub struct Whiskered {
+    pub value: f64,
+    pub low: f64,
+    pub high: f64,
+}
+
+/// A scatter plot's frame: y always 0–100 (a success rate), x from 0 to `x_max`.
+pub struct Axes<'a> {
+    pub title: &'a str,
+    pub x_desc: &'a str,
+    pub y_desc: &'a str,
+    pub x_max: f64,
+    pub diagonal: bool,
+}
+
+/// One point per named row with both intervals as whiskers, the legend in
+/// its own strip on the right (controls marked); nothing drawn without points.
+pub fn scatter_plot(points: &[(String, Whiskered, Whiskered)], axes: &Axes, path: &Path) -> Result<()> {
+    use plotters::prelude::*;
     if points.is_empty() {
-        return Ok(points);
+        return Ok(());
     }
     let root = BitMapBackend::new(path, (560 + 190, 560)).into_drawing_area();
     root.fill(&WHITE)?;
-    // The legend gets its own strip on the right, so it never covers a point.
     let (plot, legend) = root.split_horizontally(560);
     let mut chart = ChartBuilder::on(&plot)
-        .caption(title, ("sans-serif", 18))
+        .caption(axes.title, ("sans-serif", 18))
         .margin(16)
         .x_label_area_size(40)
         .y_label_area_size(52)
-        .build_cartesian_2d(0f64..100f64, 0f64..100f64)?;
+        .build_cartesian_2d(0f64..axes.x_max, 0f64..100f64)?;
     chart
         .configure_mesh()
         .x_labels(6)
@@ -507,26 +562,89 @@ pub fn domain_plot(results: &[RunResult], title: &str, path: &Path) -> Result<Ve
         .bold_line_style(BLACK.mix(0.12))
         .x_label_formatter(&|x| format!("{x:.0}"))
         .y_label_formatter(&|y| format!("{y:.0}"))
-        .x_desc("in-domain success % (no shift)")
-        .y_desc("out-of-domain success % (all shifts)")
+        .x_desc(axes.x_desc)
+        .y_desc(axes.y_desc)
         .label_style(("sans-serif", 14))
         .axis_desc_style(("sans-serif", 14))
         .draw()?;
-    chart.draw_series(std::iter::once(PathElement::new(vec![(0.0, 0.0), (100.0, 100.0)], BLACK.mix(0.25).stroke_width(1))))?;
+    if axes.diagonal {
+        chart.draw_series(std::iter::once(PathElement::new(vec![(0.0, 0.0), (100.0, 100.0)], BLACK.mix(0.25).stroke_width(1))))?;
+    }
     for (i, (name, x, y)) in points.iter().enumerate() {
         let (r, g, b) = BAR_COLOURS[i % BAR_COLOURS.len()];
         let colour = RGBColor(r, g, b);
-        let (px, py) = (100.0 * x.rate(), 100.0 * y.rate());
         let whisker = colour.stroke_width(1);
-        chart.draw_series([((100.0 * x.lo, py), (100.0 * x.hi, py)), ((px, 100.0 * y.lo), (px, 100.0 * y.hi))].map(|(a, b)| PathElement::new(vec![a, b], whisker)))?;
-        chart.draw_series(std::iter::once(Circle::new((px, py), 5, colour.filled())))?;
+        chart.draw_series([((x.low, y.value), (x.high, y.value)), ((x.value, y.low), (x.value, y.high))].map(|(a, b)| PathElement::new(vec![a, b], whisker)))?;
+        chart.draw_series(std::iter::once(Circle::new((x.value, y.value), 5, colour.filled())))?;
         let label = if CONTROLS.contains(&name.as_str()) { format!("{name} (control)") } else { name.clone() };
-        let y = 50 + 24 * i as i32;
-        legend.draw(&Circle::new((15, y), 5, colour.filled()))?;
-        legend.draw(&Text::new(label, (28, y - 8), ("sans-serif", 14)))?;
+        let at = 50 + 24 * i as i32;
+        legend.draw(&Circle::new((15, at), 5, colour.filled()))?;
+        legend.draw(&Text::new(label, (28, at - 8), ("sans-serif", 14)))?;
     }
     root.present()?;
-    Ok(points)
+    Ok(())
+}
+
+/// A representation's segmentation score (docs/EVAL.md, "Segmentation
+/// score") on the kitchen's held-out frames, in [0, 1], with its 95%
+/// bootstrap interval over the frames of all its pretraining runs.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SegPoint {
+    pub row: String,
+    pub score: f64,
+    pub interval: (f64, f64),
+    /// Scored frames, over all runs (and tasks, for a head-masked row).
+    pub images: usize,
+}
+
+/// The full seed paper's fit over its ViTs: segmentation score vs
+/// out-of-domain success (R² and rank correlation), and in-domain vs
+/// out-of-domain success (R²).
+const PAPER_SEGSCORE_R2: f64 = 0.85;
+const PAPER_SEGSCORE_RANK: f64 = 0.90;
+const PAPER_IN_DOMAIN_R2: f64 = 0.64;
+
+/// The segmentation score set beside out-of-domain success: one point per
+/// scored representation that the results hold, a scatter plot, R² and the
+/// rank correlation with bootstrap intervals over the representations, and
+/// the paper's fit for reference. Empty without points.
+pub fn segscore_section(results: &[RunResult], points: &[SegPoint], dir: &Path, level: &str) -> Result<String> {
+    let rows: Vec<(&SegPoint, Rate, Rate)> = points.iter().filter_map(|p| Some((p, rate(results, &p.row, &unshifted)?, rate(results, &p.row, &shifted)?))).collect();
+    if rows.is_empty() {
+        return Ok(String::new());
+    }
+    let x: Vec<f64> = rows.iter().map(|(p, _, _)| 100.0 * p.score).collect();
+    let ood: Vec<f64> = rows.iter().map(|(_, _, y)| 100.0 * y.rate()).collect();
+    let in_domain: Vec<f64> = rows.iter().map(|(_, d, _)| 100.0 * d.rate()).collect();
+    let plotted: Vec<(String, Whiskered, Whiskered)> = rows
+        .iter()
+        .map(|(p, _, y)| (p.row.clone(), Whiskered { value: 100.0 * p.score, low: 100.0 * p.interval.0, high: 100.0 * p.interval.1 }, Whiskered { value: 100.0 * y.rate(), low: 100.0 * y.lo, high: 100.0 * y.hi }))
+        .collect();
+    let x_max = (plotted.iter().map(|(_, x, _)| x.high).fold(0.0, f64::max) * 1.2).clamp(10.0, 100.0).ceil();
+    let axes = Axes { title: "segmentation score vs out-of-domain success", x_desc: "segmentation score (Jaccard x 100, kitchen frames)", y_desc: "out-of-domain success % (all shifts)", x_max, diagonal: false };
+    scatter_plot(&plotted, &axes, &dir.join("segscore.png"))?;
+    let table: String = rows.iter().map(|(p, d, y)| format!("| {} | {:.1} [{:.1}, {:.1}] ({} frames) | {} | {} |
+", p.row, 100.0 * p.score, 100.0 * p.interval.0, 100.0 * p.interval.1, p.images, d.format(), y.format())).collect();
+    let fit = |name: &str, s: Option<stats::PointStatistic>, paper: f64| match s {
+        Some(s) => format!("| {name} | {:.2} [{:.2}, {:.2}] | {paper:.2} |
+", s.value, s.low, s.high),
+        None => format!("| {name} | undefined (fewer than 2 points, or one of the two constant) | {paper:.2} |
+"),
+    };
+    let fits = [
+        fit("R² of out-of-domain success on the segmentation score", stats::bootstrap_points(&x, &ood, stats::r_squared), PAPER_SEGSCORE_R2),
+        fit("rank correlation of the two (Spearman)", stats::bootstrap_points(&x, &ood, stats::spearman), PAPER_SEGSCORE_RANK),
+        fit("R² of out-of-domain success on in-domain success", stats::bootstrap_points(&in_domain, &ood, stats::r_squared), PAPER_IN_DOMAIN_R2),
+    ]
+    .concat();
+    let caution = if rows.len() < 8 {
+        format!("Only {} representations: the intervals over them are wide and a fit through so few points is no evidence either way; the paper fitted its ViTs (of its 15 pretrained encoders).", rows.len())
+    } else {
+        format!("{} representations.", rows.len())
+    };
+    Ok(format!(
+        "\n{level} Segmentation score vs out-of-domain success\n\nThe full seed paper's predictor of robustness: how well the last block's attention heads segment the objects of the kitchen's held-out frames (test-stream placements, both views, no shift; the best head per object, Jaccard x 100, 95% bootstrap interval over frames), beside each ViT representation's success (head-masked rows score their one kept head). Intervals of the fits resample the representations. {caution}\n\n| representation | segmentation score | in-domain | out-of-domain |\n|---|---|---|---|\n{table}\n| fit | here [95% interval] | the paper (across its ViTs, PASCAL VOC scores) |\n|---|---|---|\n{fits}\n![segmentation score vs out-of-domain success](segscore.png)\n"
+    ))
 }
 
 /// The in-domain vs out-of-domain section: the plot and its numbers.
@@ -563,9 +681,10 @@ fn task_body(dir: &Path, task: Task, p: &Protocol, results: &[RunResult], suffix
     let fig3 = figure3(results, &p.shifts);
     if !fig3.is_empty() {
         md.push_str(&format!(
-            "\n{level} Figure 3: head masking\n\nLast block: all heads, only the head whose attention mass is most on the task's fixture (`{}`), only one other head at random. Test success at the chosen checkpoint.\n\n{}\n![figure 3](figure3{suffix}.png)\n",
+            "\n{level} Figure 3: head masking\n\nLast block: all heads, only the head whose attention mass is most on the task's fixture (`{}`; `{FIXTURE_HEAD}`), only the head that segments the fixture best (the Jaccard of its 90% patch set, the seed paper's measure; `{SEGMENTING_HEAD}`), only one head other than the first at random. Test success at the chosen checkpoint.\n\n{}\n![figure 3](figure3{suffix}.png)\n{}",
             task.fixture_body(),
-            markdown_table(&fig3)
+            markdown_table(&fig3),
+            head_rankings(results)
         ));
         bar_plot(&fig3, "head masking: test success (%)", &dir.join(format!("figure3{suffix}.png")))?;
     }

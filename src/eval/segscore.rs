@@ -189,6 +189,9 @@ pub struct HeadScore {
     pub head: usize,
     pub score: f64,
     pub interval: (f64, f64),
+    /// Its Jaccard per scored image (in `Score::per_image`'s order).
+    #[serde(skip)]
+    pub per_image: Vec<f64>,
 }
 
 /// The masks of every head on one sample: [H][size * size].
@@ -213,9 +216,9 @@ pub fn score(name: &str, encoder: &Encoder, samples: &[Sample], threshold: f64) 
         bail!("no image has an object (label ids other than {BACKGROUND} and {VOID})");
     }
     let (score, interval) = mean_with_interval(&per_image.iter().map(|(_, s)| *s).collect::<Vec<_>>());
-    let heads = per_head.iter().enumerate().map(|(head, all)| {
-        let (score, interval) = mean_with_interval(all);
-        HeadScore { head, score, interval }
+    let heads = per_head.into_iter().enumerate().map(|(head, all)| {
+        let (score, interval) = mean_with_interval(&all);
+        HeadScore { head, score, interval, per_image: all }
     });
     Ok(Score { encoder: name.to_owned(), threshold, images: per_image.len(), score, interval, heads: heads.collect(), per_image })
 }
@@ -265,10 +268,17 @@ impl KitchenProbe {
         if recipe.log.segscore_every_steps == 0 {
             return Ok(None);
         }
-        let conditions = kitchen_samples(&[View::Left, View::Right], &[Shift::None], recipe.log.segscore_frames, PROBE_RENDER_SIZE, recipe.model.img_size as u32)?;
-        let samples = conditions.into_iter().flat_map(|(_, s)| s).collect();
+        let samples = held_out_samples(recipe.log.segscore_frames, PROBE_RENDER_SIZE, recipe.model.img_size as u32)?;
         Ok(Some(std::sync::Arc::new(Self { recipe: recipe.clone(), samples })))
     }
+}
+
+/// The held-out kitchen frames both the pretraining probe and the study
+/// report score: the test stream's first `frames` placements, left and right
+/// views, no shift, rendered at `render_size`, at input size `size`.
+pub fn held_out_samples(frames: u64, render_size: usize, size: u32) -> Result<Vec<Sample>> {
+    let conditions = kitchen_samples(&[View::Left, View::Right], &[Shift::None], frames, render_size, size)?;
+    Ok(conditions.into_iter().flat_map(|(_, s)| s).collect())
 }
 
 /// The frame side the pretraining probe renders at (the encoder resizes to its input).

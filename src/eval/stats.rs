@@ -263,6 +263,75 @@ pub fn paired_bootstrap(a: &Nested, b: &Nested, resamples: usize) -> Option<Pair
     Some(Paired { diff, lo, hi, starts, seeds: shared.len(), runs: (runs_a.len(), runs_b.len()) })
 }
 
+/// Pearson's r of two equally long series; None when either is constant or shorter than 2.
+pub fn pearson(xs: &[f64], ys: &[f64]) -> Option<f64> {
+    let n = xs.len().min(ys.len());
+    if n < 2 {
+        return None;
+    }
+    let mean = |v: &[f64]| v[..n].iter().sum::<f64>() / n as f64;
+    let (mx, my) = (mean(xs), mean(ys));
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (x, y) in xs.iter().zip(ys).take(n) {
+        sxy += (x - mx) * (y - my);
+        sxx += (x - mx).powi(2);
+        syy += (y - my).powi(2);
+    }
+    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
+}
+
+/// Ranks from 1, ties given their mean rank.
+fn ranks(v: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let mut ranks = vec![0.0; v.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let j = (i..order.len()).take_while(|&j| v[order[j]] == v[order[i]]).last().unwrap_or(i);
+        let mean_rank = (i + j) as f64 / 2.0 + 1.0;
+        order[i..=j].iter().for_each(|&k| ranks[k] = mean_rank);
+        i = j + 1;
+    }
+    ranks
+}
+
+/// Spearman's rank correlation (Pearson's r of the ranks, ties at their mean rank).
+pub fn spearman(xs: &[f64], ys: &[f64]) -> Option<f64> {
+    pearson(&ranks(xs), &ranks(ys))
+}
+
+/// A statistic of paired points and its 95% percentile bootstrap interval
+/// over the points (resampled with replacement; resamples where the
+/// statistic is undefined, e.g. all points equal, are left out).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct PointStatistic {
+    pub value: f64,
+    pub low: f64,
+    pub high: f64,
+    pub points: usize,
+}
+
+/// `statistic` of (xs, ys) with its bootstrap interval over points; None when it is undefined on the points themselves.
+pub fn bootstrap_points(xs: &[f64], ys: &[f64], statistic: fn(&[f64], &[f64]) -> Option<f64>) -> Option<PointStatistic> {
+    let value = statistic(xs, ys)?;
+    let n = xs.len().min(ys.len());
+    let mut rng = rng();
+    let samples: Vec<f64> = (0..RESAMPLES)
+        .filter_map(|_| {
+            let drawn: Vec<usize> = (0..n).map(|_| rng.gen_range(0..n)).collect();
+            let (x, y): (Vec<f64>, Vec<f64>) = drawn.iter().map(|&i| (xs[i], ys[i])).unzip();
+            statistic(&x, &y)
+        })
+        .collect();
+    let (low, high) = percentile_interval(samples);
+    Some(PointStatistic { value, low, high, points: n })
+}
+
+/// R² of the least-squares line of ys on xs (Pearson's r squared).
+pub fn r_squared(xs: &[f64], ys: &[f64]) -> Option<f64> {
+    pearson(xs, ys).map(|r| r * r)
+}
+
 #[cfg(test)]
 mod tests {
     use super::wilson;
@@ -275,5 +344,24 @@ mod tests {
         assert!(close(wilson(0, 10), (0.0, 0.277_53)), "{:?}", wilson(0, 10));
         assert!(close(wilson(5, 10), (0.236_59, 0.763_41)), "{:?}", wilson(5, 10));
         assert_eq!(wilson(0, 0), (0.0, 1.0));
+    }
+
+    #[test]
+    fn correlations_match_hand_computed_values() {
+        use super::{bootstrap_points, pearson, r_squared, spearman};
+        // x = 1..5, y = 2, 4, 5, 4, 5: sxy = 6, sxx = 10, syy = 6, so r = 6 / sqrt(60) = 0.774597.
+        let (x, y) = ([1.0, 2.0, 3.0, 4.0, 5.0], [2.0, 4.0, 5.0, 4.0, 5.0]);
+        assert!((pearson(&x, &y).unwrap() - 0.774_596_7).abs() < 1e-6);
+        assert!((r_squared(&x, &y).unwrap() - 0.6).abs() < 1e-12);
+        // Ranks of y with ties at their mean: 1, 2.5, 4.5, 2.5, 4.5; Pearson of those with 1..5 is 0.7378648 (scipy.stats.spearmanr).
+        assert!((spearman(&x, &y).unwrap() - 0.737_864_8).abs() < 1e-6, "{:?}", spearman(&x, &y));
+        // A monotone but non-linear relation: rank correlation 1, r below it.
+        let cubes = x.map(|v: f64| v.powi(3));
+        assert_eq!(spearman(&x, &cubes), Some(1.0));
+        assert!(pearson(&x, &cubes).unwrap() < 0.99);
+        assert_eq!(pearson(&[1.0, 1.0, 1.0], &[1.0, 2.0, 3.0]), None);
+        let b = bootstrap_points(&x, &y, r_squared).unwrap();
+        assert!(b.low <= b.value && b.value <= b.high && b.high <= 1.0 && b.low >= 0.0 && b.points == 5, "{b:?}");
+        assert!(bootstrap_points(&[1.0], &[2.0], r_squared).is_none());
     }
 }

@@ -8,6 +8,7 @@ use tch::Tensor;
 
 use serde::{Deserialize, Serialize};
 
+pub mod flops;
 pub mod heads;
 pub mod text;
 pub mod vit;

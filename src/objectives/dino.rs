@@ -111,6 +111,17 @@ pub fn sample_spec(cfg: &DinoConfig) -> SampleSpec {
 }
 
 impl ObjectiveRecipe for DinoConfig {
+    fn step_flops(&self, model: &ModelConfig, batch: usize) -> Option<f64> {
+        use crate::models::flops;
+        let width = model.arch.facts().width;
+        let (h, b, o) = (self.hidden_dim, self.bottleneck_dim, self.out_dim);
+        let head = 2.0 * (width * h + h * h + h * b + b * o) as f64;
+        let crop = |size: u32| flops::forward(model, size as i64) + head;
+        let globals = self.global_crops as f64 * crop(self.global_size);
+        let student = globals + self.local_crops as f64 * crop(self.local_size);
+        Some(batch as f64 * (3.0 * student + globals))
+    }
+
     fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), crate::util::FieldError> {
         let d = self;
         let unit_range = |r: [f32; 2]| 0.0 < r[0] && r[0] <= r[1] && r[1] <= 1.0;

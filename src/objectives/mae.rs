@@ -61,6 +61,17 @@ pub fn sample_spec(size: u32) -> SampleSpec {
 }
 
 impl ObjectiveRecipe for MaeConfig {
+    fn step_flops(&self, model: &ModelConfig, batch: usize) -> Option<f64> {
+        use crate::models::flops;
+        let facts = model.arch.facts();
+        let (p, patches) = (model.patch_size, (model.img_size / model.patch_size).pow(2));
+        let keep = (patches as f64 * (1.0 - self.mask_ratio)) as i64;
+        let dd = self.decoder_dim;
+        let encoder = flops::patch_embedding(facts.width, p, patches) + flops::transformer_blocks(facts.width, facts.depth, keep + 1, 4);
+        let decoder = 2.0 * ((keep + 1) * facts.width * dd) as f64 + flops::transformer_blocks(dd, self.decoder_depth, patches + 1, 4) + 2.0 * (patches * dd * 3 * p * p) as f64;
+        Some(batch as f64 * 3.0 * (encoder + decoder))
+    }
+
     fn validate(&self, model: &ModelConfig, _batch_size: usize) -> Result<(), crate::util::FieldError> {
         let m = self;
         require(model.arch.is_vit(), "model.arch", "MAE needs a ViT (vit_tiny, vit_small, vit_base)")?;

@@ -122,6 +122,13 @@ pub trait ObjectiveRecipe {
     fn encoder_prefix(&self, network: Network) -> String;
     /// The objective and its networks for `model`, on `device`.
     fn build(&self, model: &ModelConfig, device: Device) -> Result<Box<dyn Objective>>;
+    /// FLOPs of one optimiser step on `batch` samples, counted from the shapes
+    /// (`models::flops`): 3 x the forward of what trains (its backward is
+    /// about twice its forward, the usual convention), 1 x the forward of
+    /// what only runs forward (DINO's teacher). None where not counted.
+    fn step_flops(&self, _model: &ModelConfig, _batch: usize) -> Option<f64> {
+        None
+    }
 }
 
 /// A recipe's `[objective]`: `kind` names the objective and the other keys

@@ -93,6 +93,13 @@ pub fn sample_spec(cfg: &R3mConfig, size: u32) -> SampleSpec {
 }
 
 impl ObjectiveRecipe for R3mConfig {
+    /// The visual encoder on every drawn frame; the frozen sentence encoder and the
+    /// language head are left out (under 1% of a ResNet-50 step at 224).
+    fn step_flops(&self, model: &ModelConfig, batch: usize) -> Option<f64> {
+        let frames = self.sample_spec(model).frames.count() as f64;
+        Some(batch as f64 * frames * 3.0 * crate::models::flops::forward(model, model.img_size))
+    }
+
     fn validate(&self, _model: &ModelConfig, batch_size: usize) -> Result<(), crate::util::FieldError> {
         let r = self;
         for (w, field) in [(r.tcn_weight, "objective.tcn_weight"), (r.lang_weight, "objective.lang_weight"), (r.l1_weight, "objective.l1_weight"), (r.l2_weight, "objective.l2_weight")] {

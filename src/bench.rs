@@ -273,10 +273,10 @@ pub fn step_reference(recipe: &crate::config::Recipe, bench: &StepBench, device:
 
 /// What this machine's cores could do at `precision`, as a FLOP/s figure
 /// and how it was reckoned: `threads` cores x clock x FLOPs per cycle per
-/// core from the CPU's vendor and flags (/proc/cpuinfo). Per cycle, fp32:
-/// AVX-512 on Intel 64 (two 512-bit FMA units), on AMD 32 (Zen 4 runs
-/// AVX-512 on two 256-bit units), AVX2 + FMA 32; bf16: AMX 1024, AVX-512
-/// BF16 twice the fp32 rate, else the fp32 rate. The clock is the one
+/// core from the CPU's vendor, family and flags (/proc/cpuinfo). Per cycle,
+/// fp32: AVX-512 64 (two 512-bit FMA units: Intel, AMD Zen 5 = family 26),
+/// 32 on AMD Zen 4 (family 25: AVX-512 on two 256-bit units), AVX2 + FMA
+/// 32; bf16: AMX 1024, AVX-512 BF16 twice the fp32 rate, else the fp32 rate. The clock is the one
 /// /proc/cpuinfo reports (a VM may not show the turbo clock): an estimate,
 /// printed with its basis. None off Linux or on a GPU.
 pub fn theoretical_peak(precision: crate::config::Precision, threads: usize, device: tch::Device) -> Option<(f64, String)> {
@@ -287,9 +287,9 @@ pub fn theoretical_peak(precision: crate::config::Precision, threads: usize, dev
     let field = |name: &str| info.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_owned());
     let (mhz, vendor, flags) = (field("cpu MHz")?.parse::<f64>().ok()?, field("vendor_id").unwrap_or_default(), field("flags").unwrap_or_default());
     let has = |f: &str| flags.split_whitespace().any(|x| x == f);
-    let amd = vendor.contains("AMD");
+    let half_width = vendor.contains("AMD") && field("cpu family").and_then(|f| f.parse::<u32>().ok()).is_some_and(|f| f < 26);
     let (fp32, isa) = match (has("avx512f"), has("avx2") && has("fma")) {
-        (true, _) if amd => (32.0, "AVX-512 on 256-bit units (AMD)"),
+        (true, _) if half_width => (32.0, "AVX-512 on 256-bit units (AMD Zen 4)"),
         (true, _) => (64.0, "AVX-512, two FMA units"),
         (false, true) => (32.0, "AVX2 + FMA"),
         _ => (8.0, "SSE"),

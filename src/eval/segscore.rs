@@ -202,7 +202,7 @@ pub fn sample_masks(encoder: &Encoder, sample: &Sample, threshold: f64) -> Resul
 }
 
 /// The score of `encoder` (named `name`) on `samples`.
-pub fn score(name: &str, encoder: &Encoder, samples: &[Sample], threshold: f64) -> Result<Score> {
+pub fn score<'a>(name: &str, encoder: &Encoder, samples: impl IntoIterator<Item = &'a Sample>, threshold: f64) -> Result<Score> {
     let mut per_head: Vec<Vec<f64>> = Vec::new();
     let mut per_image = Vec::new();
     for sample in samples {
@@ -342,10 +342,16 @@ pub fn command(sources: &[PathBuf], images: &Images, threshold: f64, out: &Path)
     }
     let mut results = Vec::new();
     let mut figures = Vec::new();
+    // Read or rendered once per input size, whatever the number of encoders of that size.
+    let mut by_size: std::collections::BTreeMap<u32, Vec<(String, Vec<Sample>)>> = std::collections::BTreeMap::new();
     for (name, encoder) in names.iter().zip(&encoders) {
-        let conditions = images.samples(encoder.config.model.img_size as u32)?;
-        let all: Vec<Sample> = conditions.iter().flat_map(|(_, s)| s.iter().map(|x| Sample { name: x.name.clone(), image: x.image.clone(), labels: x.labels.clone() })).collect();
-        let s = score(name, encoder, &all, threshold)?;
+        let size = encoder.config.model.img_size as u32;
+        if !by_size.contains_key(&size) {
+            by_size.insert(size, images.samples(size)?);
+        }
+        let conditions = &by_size[&size];
+        let all = || conditions.iter().flat_map(|(_, s)| s);
+        let s = score(name, encoder, all(), threshold)?;
         println!("{name}: segmentation score {:.1} [{:.1}, {:.1}] (Jaccard x 100, best head per object, {} images, threshold {threshold})", 100.0 * s.score, 100.0 * s.interval.0, 100.0 * s.interval.1, s.images);
         for h in &s.heads {
             println!("  head {}: {:.1} [{:.1}, {:.1}]", h.head, 100.0 * h.score, 100.0 * h.interval.0, 100.0 * h.interval.1);
@@ -356,7 +362,7 @@ pub fn command(sources: &[PathBuf], images: &Images, threshold: f64, out: &Path)
             println!("  {condition}: {:.1} [{:.1}, {:.1}]", 100.0 * c.score, 100.0 * c.interval.0, 100.0 * c.interval.1);
             per_condition.push(serde_json::json!({"condition": condition, "score": c.score, "interval": c.interval, "images": c.images}));
         }
-        let rows = all.iter().take(4).map(|sample| figure_row(encoder, sample, threshold)).collect::<Result<Vec<_>>>()?;
+        let rows = all().take(4).map(|sample| figure_row(encoder, sample, threshold)).collect::<Result<Vec<_>>>()?;
         let mut headings = vec!["image, objects outlined".to_owned()];
         headings.extend(s.heads.iter().map(|h| format!("head {}: {:.1}", h.head, 100.0 * h.score)));
         figures.push((name.clone(), crate::figure::Grid { title: format!("{name}: head masks ({}% of the attention mass); score {:.1}", (100.0 * threshold).round(), 100.0 * s.score), headings, rows, min_cell: 96 }));

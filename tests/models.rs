@@ -554,9 +554,11 @@ fn a_resnet_fed_channels_last_gives_the_default_layouts_embeddings_and_gradients
     let diff = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
     assert!(diff(&z_last, &z_default) < 1e-5, "embeddings differ by {:.2e}", diff(&z_last, &z_default));
     // The gradient sums over every pixel in another order per layout: compared as a whole (relative
-    // L2 error), since a single element's relative error reached 1e-3 on some random inputs.
+    // L2 error), since a single element's relative error reached 1e-3 on some random inputs. The
+    // whole is 1.45e-4 on an AMD Zen 5 (oneDNN's kernels there sum in yet another order), under 1e-4
+    // on the Xeons; a layout mistake (a permuted filter, a transposed image) gives order 1.
     let rel_l2 = |a: &Tensor, b: &Tensor| (a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12);
-    assert!(rel_l2(&g_last, &g_default) < 1e-4, "conv1 gradient differs by {:.2e} (relative L2)", rel_l2(&g_last, &g_default));
+    assert!(rel_l2(&g_last, &g_default) < 1e-3, "conv1 gradient differs by {:.2e} (relative L2)", rel_l2(&g_last, &g_default));
     assert!(g_default.abs().max().double_value(&[]) > 0.0);
 }
 

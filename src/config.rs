@@ -78,7 +78,7 @@ pub struct RunConfig {
 
 /// `run.precision`: fp32, or autocast in bf16 (CPU or CUDA) or fp16 with
 /// loss scaling (CUDA; fp32 on CPU); train/amp.rs implements them.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     Fp32,

@@ -362,6 +362,22 @@ enum KitchenCommand {
         #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON)]
         horizon: usize,
     },
+    /// Train a task's privileged control encoder alone (what `eval --controls privileged` does first), printing its validation error.
+    Privileged {
+        #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
+        task: egossl::eval::task::Task,
+        /// The encoder folder to write (refused when it exists).
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        protocol: egossl::eval::protocol::ProtocolArgs,
+        /// The training step's precision (default: bf16 where the CPU multiplies bf16 in hardware, else fp32).
+        #[arg(long, value_enum)]
+        precision: Option<egossl::config::Precision>,
+        /// The most optimiser steps (default 6000; training stops earlier once validation stops improving).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+        max_steps: Option<u64>,
+    },
 }
 
 /// What `export` writes: model.safetensors with timm's names (a ResNet's are torchvision's too), timm's config.json, a model card.
@@ -571,6 +587,9 @@ fn main() -> Result<()> {
         Command::Attention { source, image, view, shift, task, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), task, view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift, task } } => egossl::bench::render(&out, seed, size, shift, task)?,
         Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon, noise } } => egossl::eval::expert::statistics(task, episodes, horizon, noise)?,
+        Command::Kitchen { command: KitchenCommand::Privileged { task, out, protocol, precision, max_steps } } => {
+            egossl::eval::privileged::command(&out, task, &protocol.protocol()?, precision, max_steps.map(|n| n as usize))?
+        }
         Command::Launch { nproc, master_port, args } => {
             egossl::train::dist::launch(nproc, &args, master_port, std::time::Duration::from_secs(30))?
         }

@@ -13,7 +13,7 @@ fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("raw");
     let out = out.to_str().unwrap();
-    let cases: [(&[&str], &str); 9] = [
+    let cases: [(&[&str], &str); 10] = [
         (&["synth", "--out", out, "--seconds", "nan"], "--seconds"),
         (&["synth", "--out", out, "--seconds", "1e9"], "--seconds"),
         (&["synth", "--out", out, "--fps", "100000"], "--fps"),
@@ -23,6 +23,7 @@ fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
         (&["embed", out, "--video", "v.mp4", "--fps", "1e300", "--out", "e.safetensors"], "--fps"),
         (&["attention", out, "--threshold", "2"], "--threshold"),
         (&["bench", "step", "r.toml", "--steps", "0"], "--steps"),
+        (&["kitchen", "privileged", "--out", out, "--max-steps", "0"], "--max-steps"),
     ];
     for (args, flag) in cases {
         let (code, stderr) = egossl(args);

@@ -22,6 +22,7 @@ use tch::{Device, Kind, Tensor};
 use super::expert::{run_expert_perturbed, Perturbation};
 use super::kitchen::{Kitchen, View};
 use super::task::Task;
+use crate::config::Precision;
 use crate::models::{Arch, ModelConfig};
 use crate::encoder::{Encoder, Pooling};
 
@@ -39,11 +40,24 @@ pub struct Settings {
     pub lr: f64,
     pub arch: Arch,
     pub img_size: i64,
+    /// The training step's autocast precision (CPU: bf16 where the CPU multiplies bf16 in hardware, else fp32).
+    pub precision: Precision,
 }
 
 impl Default for Settings {
     fn default() -> Self {
-        Self { episodes: 200, frame_every: 2, max_steps: 6000, check_every: 250, patience: 3, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64 }
+        Self { episodes: 200, frame_every: 2, max_steps: 6000, check_every: 250, patience: 3, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64, precision: Self::fastest_precision() }
+    }
+}
+
+impl Settings {
+    /// bf16 on a CPU with native bf16 (as good here: docs/PERFORMANCE.md, "The privileged control"), else fp32.
+    pub fn fastest_precision() -> Precision {
+        if crate::train::amp::cpu_has_native_bf16() {
+            Precision::Bf16
+        } else {
+            Precision::Fp32
+        }
     }
 }
 
@@ -98,6 +112,17 @@ pub fn train_if_missing_with(dir: &Path, p: &super::protocol::Protocol, task: Ta
     Ok(true)
 }
 
+/// `egossl kitchen privileged`: trains the encoder for `task` at protocol `p`'s views, image size and horizon into `out` (which must not exist yet).
+pub fn command(out: &Path, task: Task, p: &super::protocol::Protocol, precision: Option<Precision>, max_steps: Option<usize>) -> Result<()> {
+    anyhow::ensure!(!out.exists(), "--out {} exists; give a new folder", out.display());
+    let d = Settings::default();
+    let s = Settings { precision: precision.unwrap_or(d.precision), max_steps: max_steps.unwrap_or(d.max_steps), ..d };
+    let started = std::time::Instant::now();
+    train(out, task, &p.views, p.image_size, p.horizon, &s)?;
+    println!("[privileged] {:.0} s in all ({:?})", started.elapsed().as_secs_f64(), s.precision);
+    Ok(())
+}
+
 /// Trains the privileged encoder for `task` on renders at `image_size` from `views` and writes it to `out`; returns the final validation MSE (standardised units).
 pub fn train(out: &Path, task: Task, views: &[View], image_size: usize, horizon: usize, s: &Settings) -> Result<f64> {
     let mut env = Kitchen::new(image_size)?;
@@ -125,8 +150,8 @@ pub fn train(out: &Path, task: Task, views: &[View], image_size: usize, horizon:
     for step in 1..=s.max_steps {
         let idx: Vec<i64> = (0..s.batch.min(n_train)).map(|_| rng.gen_range(0..n_train)).collect();
         let idx = Tensor::from_slice(&idx);
-        let pred = head.forward(&encoder.forward_train(&images.index_select(0, &idx)));
-        let loss = (pred - y.index_select(0, &idx)).square().mean(Kind::Float);
+        let pred = crate::train::amp::autocast(s.precision, Device::Cpu, || head.forward(&encoder.forward_train(&images.index_select(0, &idx))));
+        let loss = (pred.to_kind(Kind::Float) - y.index_select(0, &idx)).square().mean(Kind::Float);
         opt.zero_grad();
         head_opt.zero_grad();
         loss.backward();

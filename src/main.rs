@@ -472,6 +472,14 @@ enum BenchCommand {
         /// Environments each worker steps in lock-step (one batched forward for all of them).
         #[arg(long, default_value_t = egossl::eval::rollouts::DEFAULT_LANES)]
         lanes: usize,
+        /// Without SOURCE: the random-init encoder's architecture and input size (default ViT-Tiny/16 at 64 px, the demo's).
+        #[arg(long, value_enum, default_value = "vit-tiny")]
+        arch: egossl::models::Arch,
+        #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(i64).range(16..=1024))]
+        encoder_size: i64,
+        /// The encoder forward's precision (autocast), as the protocol's `encoder_precision`.
+        #[arg(long, value_enum, default_value = "fp32")]
+        precision: egossl::config::Precision,
     },
 }
 
@@ -532,16 +540,21 @@ fn main() -> Result<()> {
             print!("{}", r.to_toml());
             eprintln!("{}: ok", recipe.display());
         }
-        Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers, lanes } } => {
+        Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers, lanes, arch, encoder_size, precision } } => {
             use egossl::eval::bc::Representation;
-            let (rep, name) = match (control, &source) {
+            let (mut rep, name) = match (control, &source) {
                 (Some(c), _) => (Representation::Control(c), c.name().to_owned()),
                 (None, Some(s)) => (Representation::Encoder(Encoder::load(s, tch::Device::Cpu, Network::Teacher, None)?), egossl::eval::encoder_name(s)),
                 (None, None) => {
-                    let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 64, ..Default::default() };
-                    (Representation::Encoder(Encoder::random(&model, tch::Device::Cpu, egossl::encoder::Pooling::Cls, 0)?), "random vit_tiny/16 at 64 px".to_owned())
+                    let model = egossl::models::ModelConfig { arch, img_size: encoder_size, ..Default::default() };
+                    model.validate().map_err(|e| anyhow::anyhow!("--arch {arch} --encoder-size {encoder_size}: {}", e.message))?;
+                    (Representation::Encoder(Encoder::random(&model, tch::Device::Cpu, egossl::encoder::Pooling::Cls, 0)?), format!("random {arch} at {encoder_size} px"))
                 }
             };
+            if let Representation::Encoder(e) = &mut rep {
+                e.precision = precision;
+            }
+            let name = format!("{name}, {precision:?}");
             let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
             egossl::bench::rollouts(rep, &name, image_size, egossl::eval::kitchen::HORIZON, episodes, workers, lanes)?;
         }

@@ -627,3 +627,20 @@ fn segscore_scores_a_folder_and_names_bad_inputs() {
     let err = run(&[vit.to_str().unwrap(), "--images", "x", "--labels", "y", "--threshold", "1.5"]);
     assert_eq!(err.status.code(), Some(2));
 }
+
+/// The eval's `encoder_precision`: bf16 autocast changes the forward (so it
+/// ran in bf16: bf16 keeps 8 significant bits) yet stays close to fp32, and
+/// the features BC reads are fp32 either way.
+#[test]
+fn bf16_encoder_features_are_fp32_and_close_to_the_fp32_forward() {
+    let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..ModelConfig::default() };
+    let mut encoder = egossl::encoder::Encoder::random(&model, Device::Cpu, egossl::encoder::Pooling::Cls, 3).unwrap();
+    let frames: Vec<image::RgbImage> = (0..3u8).map(|i| image::RgbImage::from_fn(40, 40, |x, y| image::Rgb([(x as u8).wrapping_mul(5 + i), (y as u8).wrapping_mul(7), 40 * i]))).collect();
+    let full = encoder.embed_images(&frames);
+    encoder.precision = egossl::config::Precision::Bf16;
+    let half = encoder.embed_images(&frames);
+    assert_eq!(half.kind(), Kind::Float);
+    let rel = f64::try_from((&half - &full).norm() / full.norm()).unwrap();
+    assert!(rel > 1e-5, "bf16 autocast left the forward bit-identical to fp32 (relative L2 {rel:.1e}): it did not run in bf16");
+    assert!(rel < 5e-2, "bf16 features {rel:.1e} (relative L2) from fp32's");
+}

@@ -122,7 +122,7 @@ pub fn import(layout: PublicLayout, file: &Path, out: &Path, overwrite: bool) ->
         ("layout".to_owned(), json!(format!("{layout:?}").to_lowercase())),
     ]);
     let config = EncoderConfig::new(&model, backbone.embed_dim(), Pooling::Cls, source)?;
-    let encoder = Encoder { backbone, config, vs };
+    let encoder = Encoder { backbone, config, precision: crate::config::Precision::Fp32, vs };
     encoder.save(out, None)?;
     Ok(encoder.config)
 }

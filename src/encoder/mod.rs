@@ -18,9 +18,9 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use tch::nn::VarStore;
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
-use crate::config::Recipe;
+use crate::config::{Precision, Recipe};
 use crate::models::ModelConfig;
 use crate::data::augment::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::models::Backbone;
@@ -206,6 +206,8 @@ fn shortest_decimal(v: f32) -> f64 {
 pub struct Encoder {
     pub backbone: Backbone,
     pub config: EncoderConfig,
+    /// `embed_images`'s autocast precision (fp32 unless set; a runtime choice, not saved with the weights).
+    pub precision: Precision,
     vs: VarStore,
 }
 
@@ -245,7 +247,7 @@ impl Encoder {
             ("network".to_owned(), json!(if recipe.objective.has_two_networks() { format!("{network:?}").to_lowercase() } else { "encoder".into() })),
         ]);
         let config = EncoderConfig::new(&recipe.model, backbone.embed_dim(), pooling, source)?;
-        Ok(Self { backbone, config, vs })
+        Ok(Self { backbone, config, precision: Precision::Fp32, vs })
     }
 
     /// The network `network` of an objective's named weights (a checkpoint's, or a live run's: `train::StepProbe`).
@@ -263,7 +265,7 @@ impl Encoder {
         let (vs, backbone) = Self::encoder_of(named.iter().map(|(k, v)| (k, v)), recipe, device, network)?;
         let source = BTreeMap::from([("run".to_owned(), json!(recipe.run.name)), ("step".to_owned(), json!(step))]);
         let config = EncoderConfig::new(&recipe.model, backbone.embed_dim(), Pooling::Cls, source)?;
-        Ok(Self { backbone, config, vs })
+        Ok(Self { backbone, config, precision: Precision::Fp32, vs })
     }
 
     pub fn from_folder(dir: &Path, device: Device, pooling: Option<Pooling>) -> Result<Self> {
@@ -281,7 +283,7 @@ impl Encoder {
         if let Some(p) = pooling.filter(|p| *p != config.pooling) {
             config = EncoderConfig::new(&config.model, config.embed_dim, p, config.source)?;
         }
-        Ok(Self { backbone, config, vs })
+        Ok(Self { backbone, config, precision: Precision::Fp32, vs })
     }
 
     /// The same architecture at random initialisation (seeded): the baseline eval compares against.
@@ -295,14 +297,14 @@ impl Encoder {
         let (vs, backbone) = Self::build(model, device)?;
         let source = BTreeMap::from([("random_init_seed".to_owned(), json!(seed))]);
         let config = EncoderConfig::new(model, backbone.embed_dim(), pooling, source)?;
-        Ok(Self { backbone, config, vs })
+        Ok(Self { backbone, config, precision: Precision::Fp32, vs })
     }
 
     /// An independent copy (same weights, config and device), e.g. for another thread.
     pub fn try_clone(&self) -> Result<Self> {
         let (mut vs, backbone) = Self::build(&self.config.model, self.device())?;
         vs.copy(&self.vs)?;
-        Ok(Self { backbone, config: self.config.clone(), vs })
+        Ok(Self { backbone, config: self.config.clone(), precision: self.precision, vs })
     }
 
     /// The seed paper's head masking: zero the q/k/v weights of every head of
@@ -338,11 +340,12 @@ impl Encoder {
         self.vs.device()
     }
 
-    /// Embeddings [N, D] on the CPU of frames, with eval preprocessing at
-    /// the encoder's size, `EMBED_CHUNK` frames per forward.
+    /// Embeddings [N, D] (fp32) on the CPU of frames, with eval preprocessing at
+    /// the encoder's size, `EMBED_CHUNK` frames per forward, under autocast to `precision`.
     pub fn embed_images(&self, images: &[image::RgbImage]) -> Tensor {
         let size = self.config.model.img_size as u32;
-        let rows: Vec<Tensor> = images.chunks(EMBED_CHUNK).map(|chunk| self.embed(&preprocess::batch(chunk, size).to_device(self.device())).to(Device::Cpu)).collect();
+        let embed = |chunk: &[image::RgbImage]| crate::train::amp::autocast(self.precision, self.device(), || self.embed(&preprocess::batch(chunk, size).to_device(self.device())));
+        let rows: Vec<Tensor> = images.chunks(EMBED_CHUNK).map(|chunk| embed(chunk).to_kind(Kind::Float).to(Device::Cpu)).collect();
         Tensor::cat(&rows, 0)
     }
 

@@ -112,7 +112,7 @@ impl Representation {
     /// What identifies the representation's output, for reusing eval cells: for an encoder, its weights themselves.
     pub fn key(&self) -> serde_json::Value {
         match self {
-            Representation::Encoder(e) => serde_json::json!({"source": e.config.source, "model": e.config.model, "weights_sha256": e.weights_sha256()}),
+            Representation::Encoder(e) => serde_json::json!({"source": e.config.source, "model": e.config.model, "weights_sha256": e.weights_sha256(), "precision": e.precision}),
             Representation::Control(c) => serde_json::json!({"control": c.name()}),
         }
     }

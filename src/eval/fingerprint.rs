@@ -7,7 +7,7 @@
 //! - `cells()`: everything a BC cell's outcome depends on besides its
 //!   representation's weights and the protocol: the environment, shifts,
 //!   rollouts, BC, the grid, the privileged control, head masking, and the
-//!   encoder and model code that compute features.
+//!   encoder and model code that compute features, and the autocast they run under.
 //!
 //! Reports, statistics and this module read results only and are not part
 //! of either; `tests/kitchen.rs` checks that every file of `src/eval/`,
@@ -38,6 +38,7 @@ pub const CELL_SOURCES: Sources = &[
     ("models/mod.rs", include_str!("../models/mod.rs")),
     ("models/vit.rs", include_str!("../models/vit.rs")),
     ("kernels.rs", include_str!("../kernels.rs")),
+    ("train/amp.rs", include_str!("../train/amp.rs")),
 ];
 
 /// Files that cannot change a cell's outcome: they read results, export or

@@ -119,6 +119,11 @@ pub fn entries(rows: &[Row], p: &protocol::Protocol, device: tch::Device, lease:
         }
     }
     entries.extend(variants);
+    for e in &mut entries {
+        if let Representation::Encoder(encoder) = &mut e.rep {
+            encoder.precision = p.encoder_precision;
+        }
+    }
     Ok(entries)
 }
 

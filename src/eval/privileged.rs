@@ -6,7 +6,7 @@
 //! trains on and rollouts visit, rendered from the protocol's views;
 //! the encoder (ResNet-18 at 64 px, random init) with a linear head
 //! regresses the standardised desk offset (3) and the task's handle position (3)
-//! with MSE (Adam) until the validation error (the last 10% of frames, whole
+//! with MSE (Adam; bf16 autocast where the CPU multiplies bf16 in hardware) until the validation error (the last 10% of frames, whole
 //! episodes) stops falling. The result is an ordinary encoder folder
 //! (`config.json` + `model.safetensors`), so `eval`, `probe`, `embed` and
 //! `attention` take it like any other.

@@ -70,6 +70,15 @@ pub struct Protocol {
     /// because a different batch shape may round differently.
     #[serde(default = "default_rollout_lanes")]
     pub rollout_lanes: usize,
+    /// The frozen encoders' forward precision (autocast; `bf16` runs their
+    /// matmuls and convolutions on the CPU's bf16 units; docs/EVAL.md,
+    /// "Precision"). Part of each cell's key.
+    #[serde(default = "default_encoder_precision")]
+    pub encoder_precision: crate::config::Precision,
+}
+
+fn default_encoder_precision() -> crate::config::Precision {
+    crate::config::Precision::Fp32
 }
 
 fn default_rollout_lanes() -> usize {
@@ -114,6 +123,7 @@ impl Protocol {
             finetune: false,
             finetune_lr: default_finetune_lr(),
             rollout_lanes: default_rollout_lanes(),
+            encoder_precision: default_encoder_precision(),
         }
     }
 

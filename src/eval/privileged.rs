@@ -51,7 +51,7 @@ impl Default for Settings {
 }
 
 impl Settings {
-    /// bf16 on a CPU with native bf16 (as good here: docs/PERFORMANCE.md, "The privileged control"), else fp32.
+    /// bf16 on a CPU with native bf16 (1.7x the fp32 step, as good: docs/PERFORMANCE.md, FrankaKitchen table), else fp32.
     pub fn fastest_precision() -> Precision {
         if crate::train::amp::cpu_has_native_bf16() {
             Precision::Bf16

@@ -283,10 +283,8 @@ pub fn theoretical_peak(precision: crate::config::Precision, threads: usize, dev
     if device != tch::Device::Cpu {
         return None;
     }
-    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
-    let field = |name: &str| info.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_owned());
-    let (mhz, vendor, flags) = (field("cpu MHz")?.parse::<f64>().ok()?, field("vendor_id").unwrap_or_default(), field("flags").unwrap_or_default());
-    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    use crate::util::{cpu_has_flag as has, cpuinfo_field as field};
+    let (mhz, vendor) = (field("cpu MHz")?.parse::<f64>().ok()?, field("vendor_id").unwrap_or_default());
     let half_width = vendor.contains("AMD") && field("cpu family").and_then(|f| f.parse::<u32>().ok()).is_some_and(|f| f < 26);
     let (fp32, isa) = match (has("avx512f"), has("avx2") && has("fma")) {
         (true, _) if half_width => (32.0, "AVX-512 on 256-bit units (AMD Zen 4)"),

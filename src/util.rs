@@ -92,6 +92,18 @@ impl FolderLock {
     }
 }
 
+/// The value of `name` (e.g. `flags`, `cpu MHz`, `vendor_id`) for the first
+/// processor in Linux's /proc/cpuinfo; None where it cannot be read.
+pub fn cpuinfo_field(name: &str) -> Option<String> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    info.lines().filter_map(|l| l.split_once(':')).find(|(key, _)| key.trim() == name).map(|(_, value)| value.trim().to_owned())
+}
+
+/// Whether /proc/cpuinfo lists `flag` among the CPU's flags (false where it cannot be read).
+pub fn cpu_has_flag(flag: &str) -> bool {
+    cpuinfo_field("flags").is_some_and(|flags| flags.split_whitespace().any(|f| f == flag))
+}
+
 /// Crash-test hook: `EGOSSL_FAULT=<point>` aborts the process at that point (as SIGKILL would).
 pub fn fault_point(point: &str) {
     if std::env::var("EGOSSL_FAULT").is_ok_and(|v| v == point) {
@@ -194,5 +206,16 @@ mod tests {
         let hand = [1.0, 0.853_553_390_593_273_8, 0.5, 0.146_446_609_406_726_2, 0.0, 0.0];
         values.iter().zip(hand).for_each(|(v, h)| assert!((v - h).abs() < 1e-12, "{values:?}"));
         assert_eq!(cosine(3.0, 7.0, 0, 1), 7.0);
+    }
+
+    #[test]
+    fn cpuinfo_fields_are_matched_by_their_whole_key() {
+        // Every Linux x86 cpuinfo starts "processor\t: 0"; `cpu` alone is no key, a prefix of many.
+        assert_eq!(super::cpuinfo_field("processor").as_deref(), Some("0"));
+        assert_eq!(super::cpuinfo_field("cpu"), None);
+        let flags = std::fs::read_to_string("/proc/cpuinfo").unwrap().lines().find(|l| l.starts_with("flags")).unwrap().to_owned();
+        let first = flags.split_once(':').unwrap().1.split_whitespace().next().unwrap().to_owned();
+        assert!(super::cpu_has_flag(&first), "{first}");
+        assert!(!super::cpu_has_flag("no_such_flag"));
     }
 }

@@ -562,9 +562,9 @@ fn the_state_control_gets_near_the_calibration_ceiling_on_a_small_grid() {
     let results = run(&reps, &p, &dir.path().join("demos"), &dir.path().join("eval"), 2, false, egossl::eval::DEFAULT_LEASE).unwrap();
     let k: usize = results.iter().map(|r| r.successes()).sum();
     let n: usize = results.iter().map(|r| r.episodes.len()).sum();
-    assert_eq!(n, 50);
-    // The instrument check's ceiling: at least 90% with no shift (50/50 with this seed; 247/250 over seeds 0-4).
-    assert!(k >= 45, "the state oracle reached only {k}/{n}: the probe's behaviour cloning falls short of the ceiling");
+    assert_eq!(n, 100);
+    // The instrument check's ceiling: at least 90% with no shift (98/100 with this seed).
+    assert!(k >= 90, "the state oracle reached only {k}/{n}: the probe's behaviour cloning falls short of the ceiling");
 }
 
 #[test]

@@ -527,13 +527,20 @@ fn a_run_killed_at_ten_random_moments_and_resumed_each_time_ends_as_an_uninterru
         resumed_from.push(checkpoint::resolve(&run).ok().and_then(|c| checkpoint::verify(&c).ok()).map_or(0, |m| m.step));
         let mut child = launch(fault);
         if fault.is_none() {
-            // Once the process is training (its first new log line), a random moment within the next 1.5 s.
+            // Once the process is training (its first new log line), a random moment within the next
+            // 1.5 s — but never later than step KILL_BY, so that no kill comes after the run has
+            // finished (on a fast host 24 steps take less than 1.5 s) and later faults still find saves.
+            const KILL_BY: usize = 20;
             let logged = |run: &Path| read_log(run).map(|l| l.len()).unwrap_or(0);
+            let running = |child: &mut std::process::Child| child.try_wait().unwrap().is_none();
             let start = std::time::Instant::now();
-            while logged(&run) <= *resumed_from.last().unwrap() as usize && start.elapsed().as_secs() < 120 && child.try_wait().unwrap().is_none() {
-                std::thread::sleep(std::time::Duration::from_millis(20));
+            while logged(&run) <= *resumed_from.last().unwrap() as usize && start.elapsed().as_secs() < 120 && running(&mut child) {
+                std::thread::sleep(std::time::Duration::from_millis(2));
             }
-            std::thread::sleep(std::time::Duration::from_millis(rng.gen_range(0..1500)));
+            let deadline = std::time::Instant::now() + std::time::Duration::from_millis(rng.gen_range(0..1500));
+            while std::time::Instant::now() < deadline && logged(&run) < KILL_BY && running(&mut child) {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
             let _ = child.kill(); // SIGKILL
         }
         let status = child.wait().unwrap();

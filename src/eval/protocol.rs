@@ -135,12 +135,16 @@ impl Protocol {
     }
 
     /// CPU-sized: 1 seed, 100 demos, the left view, 10000 BC steps
-    /// evaluated every 2500 on 10 validation episodes, 50 unshifted test
+    /// evaluated every 2500 on 10 validation episodes, 100 unshifted test
     /// episodes and 20 per shift, frames at 128. 100 demos and 10000 steps,
     /// not R3M's 25 and 20000: with 25 demos the `state` control stays near
-    /// 80% (docs/EVAL.md), below the calibration ceiling. Lighting and
-    /// texture shifts only (add distractors with `shifts`), so its cost stays
-    /// what it was before distractors existed.
+    /// 80% (docs/EVAL.md), below the calibration ceiling. 100 unshifted
+    /// starts, not R3M's 50: at 100 demos a random-init ViT reaches ~82%
+    /// unshifted against the privileged encoder's ~94%, and 50 paired starts
+    /// give that gap an interval of about +-12 points, so the instrument
+    /// check could not tell them apart (docs/EVAL.md, "Controls"). Lighting
+    /// and texture shifts only (add distractors with `shifts`), so its cost
+    /// stays what it was before distractors existed.
     pub fn quick() -> Self {
         Self {
             name: "quick".into(),
@@ -150,7 +154,7 @@ impl Protocol {
             bc_steps: 10000,
             eval_every: 2500,
             val_episodes: 10,
-            episodes: 50,
+            episodes: 100,
             shift_episodes: 20,
             shifts: Shift::LIGHTING_AND_TEXTURE.to_vec(),
             image_size: 128,
@@ -248,7 +252,7 @@ impl Protocol {
 /// common fields as flags of their own; all go through `Protocol::overlay`.
 #[derive(Clone, Debug, clap::Args)]
 pub struct ProtocolArgs {
-    /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 50 test episodes + 20 per shift), r3m (R3M's grid:
+    /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 100 test episodes + 20 per shift), r3m (R3M's grid:
     /// 3 seeds x 5/10/25 demos x left/right) or seed_paper (Burns et al. 2024: 3 seeds x 10 demos x left/right); docs/EVAL.md.
     #[arg(long, default_value = "quick")]
     pub protocol: String,

@@ -40,9 +40,7 @@ impl Precision {
 /// that bf16 autocast is faster than fp32 rather than emulated (Linux's
 /// /proc/cpuinfo flags; false where they cannot be read).
 pub fn cpu_has_native_bf16() -> bool {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let flags = info.lines().find(|l| l.starts_with("flags")).unwrap_or_default();
-    flags.split_whitespace().any(|f| f == "avx512_bf16" || f == "amx_bf16")
+    crate::util::cpu_has_flag("avx512_bf16") || crate::util::cpu_has_flag("amx_bf16")
 }
 
 /// Runs `f` under autocast to `precision` on `device` (no-op when it would not cast).

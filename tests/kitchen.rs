@@ -951,6 +951,10 @@ fn the_report_sets_the_segmentation_score_beside_out_of_domain_success() {
     // One point: the fit is undefined, said so, not printed as a number.
     let one = segscore_section(&results, &points[..1], dir.path(), "##").unwrap();
     assert!(one.contains("undefined (fewer than 2 points"), "{one}");
+    // Two points: every line through them fits exactly, so no fit is printed as a number either.
+    let two = segscore_section(&results, &points[..2], dir.path(), "##").unwrap();
+    assert!(two.contains("| R² of out-of-domain success on the segmentation score | undefined (2 points"), "{two}");
+    assert!(!two.contains("| 1.00 ["), "{two}");
     assert_eq!(segscore_section(&results, &[], dir.path(), "##").unwrap(), "");
 }
 

@@ -603,6 +603,8 @@ pub struct SegPoint {
 const PAPER_SEGSCORE_R2: f64 = 0.85;
 const PAPER_SEGSCORE_RANK: f64 = 0.90;
 const PAPER_IN_DOMAIN_R2: f64 = 0.64;
+/// The fewest representations a fit over them is printed for.
+const MIN_FIT_POINTS: usize = 3;
 
 /// The segmentation score set beside out-of-domain success: one point per
 /// scored representation that the results hold, a scatter plot, R² and the
@@ -625,9 +627,12 @@ pub fn segscore_section(results: &[RunResult], points: &[SegPoint], dir: &Path, 
     scatter_plot(&plotted, &axes, &dir.join("segscore.png"))?;
     let table: String = rows.iter().map(|(p, d, y)| format!("| {} | {:.1} [{:.1}, {:.1}] ({} frames) | {} | {} |
 ", p.row, 100.0 * p.score, 100.0 * p.interval.0, 100.0 * p.interval.1, p.images, d.format(), y.format())).collect();
+    // Through two points every line fits exactly (R² 1, rank correlation +-1), so a fit needs three.
     let fit = |name: &str, s: Option<stats::PointStatistic>, paper: f64| match s {
-        Some(s) => format!("| {name} | {:.2} [{:.2}, {:.2}] | {paper:.2} |
+        Some(s) if s.points >= MIN_FIT_POINTS => format!("| {name} | {:.2} [{:.2}, {:.2}] | {paper:.2} |
 ", s.value, s.low, s.high),
+        Some(_) => format!("| {name} | undefined (2 points: any line fits them exactly; a fit needs at least {MIN_FIT_POINTS}) | {paper:.2} |
+"),
         None => format!("| {name} | undefined (fewer than 2 points, or one of the two constant) | {paper:.2} |
 "),
     };

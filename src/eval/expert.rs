@@ -39,16 +39,6 @@ const COMMAND_GAIN: f64 = 2.0;
 /// The first waypoint's distance in front of the handle (-y).
 const APPROACH_FRONT: f64 = 0.08;
 const WAYPOINT_TOLERANCE: f64 = 0.015;
-/// A push goes on while the hand is this far behind the handle (m, along the push): the door's handle runs 3-6 cm ahead of the hand, the light switch's 5 cm.
-const PUSH_BEHIND_MIN: f64 = 0.01;
-const PUSH_BEHIND_MAX: f64 = 0.12;
-/// ... and no further in front of the handle's depth than this (m) ...
-const PUSH_DEPTH_TOLERANCE: f64 = 0.03;
-/// ... and within this of its height (m).
-const PUSH_HEIGHT_TOLERANCE: f64 = 0.04;
-/// The hand moves in to the handle's depth only from at least this far behind it (m) and this close to its height: it never sweeps into the handle.
-const ALIGN_BEHIND_MIN: f64 = 0.04;
-const ALIGN_HEIGHT_TOLERANCE: f64 = 0.03;
 /// The hand's height error is added to its height target again: position actuators sag under gravity (2-4 cm), enough to pass under the light switch.
 const SAG_GAIN: f64 = 1.0;
 
@@ -237,26 +227,21 @@ impl Expert {
         self.motion == Motion::Pull && matches!(self.phase, Phase::Approach | Phase::Insert)
     }
 
-    /// A push along `sign` x as a function of where the hand is relative to
-    /// the handle alone (u along the push, negative behind the handle; v in
-    /// depth, negative in front; dz height), so that BC, which sees the
-    /// state but not the expert's memory, can imitate it: behind the handle
-    /// at its depth and height, push; behind it in front at its height, move
-    /// in to 6 cm behind it; anywhere else, go to 8 cm behind and 8 cm in
-    /// front. A hand that slips off the handle mid-push goes back round.
+    /// Waypoints relative to the handle, for a push along `sign` x: 8 cm
+    /// behind it and 8 cm in front (-y), 6 cm behind it at its depth, then
+    /// along the push.
     fn push_target(&mut self, env: &Kitchen, sign: f64) -> [f64; 3] {
         let hand = env.site_pos(env.hand_site);
         let handle = env.site_pos(env.handle_site);
         let z = handle[2] + SAG_GAIN * (handle[2] - hand[2]);
-        let offset = |du: f64, dv: f64| [handle[0] + sign * du, handle[1] + dv, z];
-        let (u, v, dz) = (sign * (hand[0] - handle[0]), hand[1] - handle[1], hand[2] - handle[2]);
-        self.phase = if (-PUSH_BEHIND_MAX..=-PUSH_BEHIND_MIN).contains(&u) && v > -PUSH_DEPTH_TOLERANCE && dz.abs() < PUSH_HEIGHT_TOLERANCE {
-            Phase::Push
-        } else if u <= -ALIGN_BEHIND_MIN && dz.abs() < ALIGN_HEIGHT_TOLERANCE {
-            Phase::Align
-        } else {
-            Phase::Approach
-        };
+        let offset = |dx: f64, dy: f64| [handle[0] + sign * dx, handle[1] + dy, z];
+        let reached = |t: [f64; 3]| ((hand[0] - t[0]).powi(2) + (hand[1] - t[1]).powi(2)).sqrt() < WAYPOINT_TOLERANCE;
+        if self.phase == Phase::Approach && reached(offset(-0.08, -APPROACH_FRONT)) {
+            self.phase = Phase::Align;
+        }
+        if self.phase == Phase::Align && reached(offset(-0.06, 0.0)) {
+            self.phase = Phase::Push;
+        }
         match self.phase {
             Phase::Approach => offset(-0.08, -APPROACH_FRONT),
             Phase::Align => offset(-0.06, 0.0),

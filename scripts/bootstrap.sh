@@ -2,7 +2,7 @@
 # Installs everything egossl needs on a Debian 12 machine, skipping what is
 # already there: Debian packages, a Python venv (outside the repo) holding the
 # PyPI wheels that carry libtorch, and the `.deps/` symlinks that
-# `.cargo/config.toml` points cargo at. Safe to run any number of times.
+# `.cargo/config.toml` (written here) points cargo at. Safe to run any number of times.
 set -euo pipefail
 
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -43,7 +43,7 @@ if ! cmp -s "$requirements" "$stamp"; then
   cp "$requirements" "$stamp"
 fi
 
-# --- .deps symlinks read by .cargo/config.toml ------------------------------
+# --- .deps symlinks ---------------------------------------------------------
 site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
 mkdir -p "$repo/.deps"
 ln -sfn "$site/torch" "$repo/.deps/libtorch"
@@ -56,4 +56,19 @@ ln -sfn "$site/mujoco/libmujoco.so.3.17.0" "$cache/mujoco-lib/libmujoco.so"
 ln -sfn "$site/mujoco/libmujoco.so.3.17.0" "$cache/mujoco-lib/libmujoco.so.3.17.0"
 ln -sfn "$cache/mujoco-lib" "$repo/.deps/mujoco"
 ln -sfn "$site/gymnasium_robotics/envs/assets/kitchen_franka/kitchen_assets" "$repo/.deps/kitchen"
+
+# --- .cargo/config.toml: cargo's build inputs by their cache paths ---------
+# The same value in every clone, so the dependencies one clone compiled are
+# up to date in another (a build script that saw another LIBTORCH reruns,
+# and every crate above it is compiled again).
+config="$repo/.cargo/config.toml"
+wanted="# Written by scripts/bootstrap.sh (not tracked): the cached venv's libtorch and libmujoco.
+[env]
+LIBTORCH = \"$site/torch\"
+LIBTORCH_CXX11_ABI = \"1\"
+MUJOCO_DYNAMIC_LINK_DIR = \"$cache/mujoco-lib\""
+if [ "$(cat "$config" 2>/dev/null)" != "$wanted" ]; then
+  mkdir -p "$repo/.cargo"
+  printf '%s\n' "$wanted" > "$config.tmp" && mv "$config.tmp" "$config"
+fi
 log "ready (cache: $cache)"

@@ -99,9 +99,11 @@ pub fn cpuinfo_field(name: &str) -> Option<String> {
     info.lines().filter_map(|l| l.split_once(':')).find(|(key, _)| key.trim() == name).map(|(_, value)| value.trim().to_owned())
 }
 
-/// Whether /proc/cpuinfo lists `flag` among the CPU's flags (false where it cannot be read).
+/// Whether /proc/cpuinfo lists `flag` among the CPU's flags (false where it cannot be read); the file is read once per process.
 pub fn cpu_has_flag(flag: &str) -> bool {
-    cpuinfo_field("flags").is_some_and(|flags| flags.split_whitespace().any(|f| f == flag))
+    static FLAGS: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+    let flags = FLAGS.get_or_init(|| cpuinfo_field("flags").map(|f| f.split_whitespace().map(str::to_owned).collect()).unwrap_or_default());
+    flags.iter().any(|f| f == flag)
 }
 
 /// Crash-test hook: `EGOSSL_FAULT=<point>` aborts the process at that point (as SIGKILL would).

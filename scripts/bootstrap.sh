@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Installs everything egossl needs on a Debian 12 machine, skipping what is
 # already there: Debian packages, a Python venv (outside the repo) holding the
-# PyPI wheels that carry libtorch, and the `.deps/` symlinks that
-# `.cargo/config.toml` (written here) points cargo at. Safe to run any number of times.
+# PyPI wheels that carry libtorch, the `.deps/` symlinks, and
+# `.cargo/config.toml` pointing cargo at the cache. Safe to run any number of times.
 set -euo pipefail
 
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

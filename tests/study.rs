@@ -388,21 +388,35 @@ fn three_workers_one_killed_in_a_cell_give_one_workers_results() {
     assert!(needed >= 3, "2 demos + 1 held out: {single_log}");
     std::fs::rename(&study, dir.path().join("single")).unwrap();
 
-    let mut workers: Vec<std::process::Child> = (0..3).map(|_| Command::new(env!("CARGO_BIN_EXE_egossl")).args(args).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap()).collect();
-    let pids: Vec<u32> = workers.iter().map(|w| w.id()).collect();
-    let started = Instant::now();
-    let (cell, pid) = loop {
-        if let Some(found) = cell_in_progress(&study.join("eval"), &pids) {
-            break found;
+    // A tiny cell can finish between the poll that saw it claimed and the kill: then the kill
+    // proves nothing, so the three workers start again on a fresh folder (at most 5 tries).
+    let mut tries = 0;
+    let (workers, victim, cell, pid, killed) = loop {
+        tries += 1;
+        let mut workers: Vec<std::process::Child> = (0..3).map(|_| Command::new(env!("CARGO_BIN_EXE_egossl")).args(args).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap()).collect();
+        let pids: Vec<u32> = workers.iter().map(|w| w.id()).collect();
+        let started = Instant::now();
+        let (cell, pid) = loop {
+            if let Some(found) = cell_in_progress(&study.join("eval"), &pids) {
+                break found;
+            }
+            assert!(workers.iter_mut().all(|w| w.try_wait().unwrap().is_none()), "a worker ended before any was seen inside a cell");
+            assert!(started.elapsed() < Duration::from_secs(300), "no worker inside a cell after 5 minutes");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let victim = pids.iter().position(|&p| p == pid).unwrap();
+        workers[victim].kill().unwrap();
+        let killed = workers[victim].wait_with_output_after_kill();
+        if !study.join("eval/cells").join(format!("{cell}.json")).exists() {
+            break (workers, victim, cell, pid, killed);
         }
-        assert!(workers.iter_mut().all(|w| w.try_wait().unwrap().is_none()), "a worker ended before any was seen inside a cell");
-        assert!(started.elapsed() < Duration::from_secs(300), "no worker inside a cell after 5 minutes");
-        std::thread::sleep(Duration::from_millis(20));
+        assert!(tries < 5, "killed after its cell was written in {tries} tries: the test proves nothing");
+        for w in workers.iter_mut() {
+            let _ = w.kill();
+            let _ = w.wait();
+        }
+        std::fs::remove_dir_all(&study).unwrap();
     };
-    let victim = pids.iter().position(|&p| p == pid).unwrap();
-    workers[victim].kill().unwrap();
-    let killed = workers[victim].wait_with_output_after_kill();
-    assert!(!study.join("eval/cells").join(format!("{cell}.json")).exists(), "killed after its cell was written: the test proves nothing");
     let mut logs = vec![killed];
     for (i, w) in workers.into_iter().enumerate().filter(|(i, _)| *i != victim) {
         let out = w.wait_with_output().unwrap();

@@ -498,7 +498,7 @@ impl Study {
                 return Ok(match c.fixed() {
                     Some(fixed) => row(1, format!("control {}", c.name()), Some(PlanRep::Control(fixed))),
                     None => {
-                        let s = crate::eval::privileged::Settings::default();
+                        let s = crate::eval::privileged::Settings::for_protocol(&self.protocol);
                         let model = crate::models::ModelConfig { arch: s.arch, img_size: s.img_size, ..Default::default() };
                         row(1, format!("control privileged (one {} per task)", model.arch), Some(PlanRep::Encoder(model)))
                     }

@@ -44,13 +44,21 @@ pub struct Settings {
     pub precision: Precision,
 }
 
+/// The training's step budget where a protocol does not set one (`Protocol::privileged_steps`).
+pub const DEFAULT_MAX_STEPS: usize = 6000;
+
 impl Default for Settings {
     fn default() -> Self {
-        Self { episodes: 200, frame_every: 2, max_steps: 6000, check_every: 250, patience: 3, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64, precision: Self::fastest_precision() }
+        Self { episodes: 200, frame_every: 2, max_steps: DEFAULT_MAX_STEPS, check_every: 250, patience: 3, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64, precision: Self::fastest_precision() }
     }
 }
 
 impl Settings {
+    /// The default settings with protocol `p`'s step budget.
+    pub fn for_protocol(p: &super::protocol::Protocol) -> Self {
+        Self { max_steps: p.privileged_steps, ..Self::default() }
+    }
+
     /// bf16 on a CPU with native bf16 (1.7x the fp32 step, as good: docs/PERFORMANCE.md, FrankaKitchen table), else fp32.
     pub fn fastest_precision() -> Precision {
         if crate::train::amp::cpu_has_native_bf16() {
@@ -89,10 +97,10 @@ fn training_key(task: Task, views: &[View], image_size: usize, horizon: usize, s
 }
 
 /// The privileged encoder for protocol `p` in `dir`, trained there first
-/// (default settings) when it is missing or was trained for another
+/// (`Settings::for_protocol`) when it is missing or was trained for another
 /// configuration (views, image size, horizon, settings or evaluation code).
 pub fn train_if_missing(dir: &Path, p: &super::protocol::Protocol, task: Task, lease: std::time::Duration) -> Result<()> {
-    train_if_missing_with(dir, p, task, lease, &Settings::default()).map(|_| ())
+    train_if_missing_with(dir, p, task, lease, &Settings::for_protocol(p)).map(|_| ())
 }
 
 /// `train_if_missing` with `s`; true when it trained (false: the encoder was there, or another worker made it meanwhile).
@@ -115,7 +123,7 @@ pub fn train_if_missing_with(dir: &Path, p: &super::protocol::Protocol, task: Ta
 /// `egossl kitchen privileged`: trains the encoder for `task` at protocol `p`'s views, image size and horizon into `out` (which must not exist yet).
 pub fn command(out: &Path, task: Task, p: &super::protocol::Protocol, precision: Option<Precision>, max_steps: Option<usize>) -> Result<()> {
     anyhow::ensure!(!out.exists(), "--out {} exists; give a new folder", out.display());
-    let d = Settings::default();
+    let d = Settings::for_protocol(p);
     let s = Settings { precision: precision.unwrap_or(d.precision), max_steps: max_steps.unwrap_or(d.max_steps), ..d };
     let started = std::time::Instant::now();
     train(out, task, &p.views, p.image_size, p.horizon, &s)?;

@@ -75,6 +75,16 @@ pub struct Protocol {
     /// "Precision"). Part of each cell's key.
     #[serde(default = "default_encoder_precision")]
     pub encoder_precision: crate::config::Precision,
+    /// The most optimiser steps of the `privileged` control's training
+    /// (it stops earlier once its validation error stops falling;
+    /// `privileged::Settings`). Part of the protocol: the control is its
+    /// instrument check's reference.
+    #[serde(default = "default_privileged_steps")]
+    pub privileged_steps: usize,
+}
+
+fn default_privileged_steps() -> usize {
+    super::privileged::DEFAULT_MAX_STEPS
 }
 
 fn default_encoder_precision() -> crate::config::Precision {
@@ -124,6 +134,7 @@ impl Protocol {
             finetune_lr: default_finetune_lr(),
             rollout_lanes: default_rollout_lanes(),
             encoder_precision: default_encoder_precision(),
+            privileged_steps: default_privileged_steps(),
         }
     }
 
@@ -144,7 +155,11 @@ impl Protocol {
     /// give that gap an interval of about +-12 points, so the instrument
     /// check could not tell them apart (docs/EVAL.md, "Controls"). Lighting
     /// and texture shifts only (add distractors with `shifts`), so its cost
-    /// stays what it was before distractors existed.
+    /// stays what it was before distractors existed. The privileged control
+    /// trains for at most 500 steps, not 6000: on the demo's 100 test starts
+    /// it succeeded 92 times after 500 steps, 87 after 1000 and 86 after the
+    /// 3250 the stopping rule ran to (docs/EVAL.md, "Controls"), in a sixth
+    /// of the time.
     pub fn quick() -> Self {
         Self {
             name: "quick".into(),
@@ -159,6 +174,7 @@ impl Protocol {
             shifts: Shift::LIGHTING_AND_TEXTURE.to_vec(),
             image_size: 128,
             viewpoint_views: vec![],
+            privileged_steps: 500,
             ..Self::r3m()
         }
     }
@@ -216,6 +232,7 @@ impl Protocol {
         positive("horizon", self.horizon, MAX_HORIZON)?;
         positive("image_size", self.image_size, MAX_IMAGE_SIZE)?;
         positive("rollout_lanes", self.rollout_lanes, MAX_LANES)?;
+        positive("privileged_steps", self.privileged_steps, usize::MAX)?;
         if self.val_demos > MAX_EPISODES {
             return Err(FieldError::new("val_demos", format!("must be at most {MAX_EPISODES}")));
         }
@@ -818,6 +835,18 @@ mod tests {
         assert_eq!(bad_value.field, "episodes");
         let out_of_range = Protocol::overlay(&overrides(&["rollout_lanes=0".into()]).unwrap()).unwrap_err();
         assert_eq!(out_of_range.field, "rollout_lanes");
+        let no_privileged_steps = Protocol::overlay(&overrides(&["privileged_steps=0".into()]).unwrap()).unwrap_err();
+        assert_eq!(no_privileged_steps.field, "privileged_steps");
         assert!(overrides(&["no_equals_sign".into()]).is_err());
+    }
+
+    #[test]
+    fn the_privileged_budget_is_the_protocols_and_older_protocols_read_as_6000() {
+        assert_eq!((Protocol::quick().privileged_steps, Protocol::r3m().privileged_steps), (500, 6000));
+        assert_eq!(crate::eval::privileged::Settings::for_protocol(&Protocol::quick()).max_steps, 500);
+        // A protocol saved before the field existed (a results.json of an older study) means the old budget.
+        let mut saved = serde_json::to_value(Protocol::quick()).unwrap();
+        saved.as_object_mut().unwrap().remove("privileged_steps");
+        assert_eq!(serde_json::from_value::<Protocol>(saved).unwrap().privileged_steps, 6000);
     }
 }

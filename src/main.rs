@@ -374,7 +374,7 @@ enum KitchenCommand {
         /// The training step's precision (default: bf16 where the CPU multiplies bf16 in hardware, else fp32).
         #[arg(long, value_enum)]
         precision: Option<egossl::config::Precision>,
-        /// The most optimiser steps (default 6000; training stops earlier once validation stops improving).
+        /// The most optimiser steps (default: the protocol's `privileged_steps`, 500 at quick, 6000 at r3m; training stops earlier once validation stops improving).
         #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
         max_steps: Option<u64>,
     },

@@ -44,12 +44,9 @@ pub struct Settings {
     pub precision: Precision,
 }
 
-/// The training's step budget where a protocol does not set one (`Protocol::privileged_steps`).
-pub const DEFAULT_MAX_STEPS: usize = 6000;
-
 impl Default for Settings {
     fn default() -> Self {
-        Self { episodes: 200, frame_every: 2, max_steps: DEFAULT_MAX_STEPS, check_every: 250, patience: 3, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64, precision: Self::fastest_precision() }
+        Self { episodes: 200, frame_every: 2, max_steps: super::protocol::DEFAULT_PRIVILEGED_STEPS, check_every: 250, patience: 3, batch: 32, lr: 1e-3, arch: Arch::Resnet18, img_size: 64, precision: Self::fastest_precision() }
     }
 }
 
@@ -200,4 +197,17 @@ pub fn train(out: &Path, task: Task, views: &[View], image_size: usize, horizon:
     encoder.save(out, None)?;
     println!("[privileged] {} frames, {steps} steps, validation MSE {val_mse:.3} (standardised; 1.0 = predicting the mean) -> {}", n, out.display());
     Ok(val_mse)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Settings;
+    use crate::eval::protocol::Protocol;
+
+    #[test]
+    fn the_step_budget_is_the_protocols() {
+        assert_eq!(Settings::for_protocol(&Protocol::quick()).max_steps, 500);
+        assert_eq!(Settings::for_protocol(&Protocol::r3m()).max_steps, 6000);
+        assert_eq!(Settings::default().max_steps, 6000);
+    }
 }

@@ -77,14 +77,17 @@ pub struct Protocol {
     pub encoder_precision: crate::config::Precision,
     /// The most optimiser steps of the `privileged` control's training
     /// (it stops earlier once its validation error stops falling;
-    /// `privileged::Settings`). Part of the protocol: the control is its
+    /// the privileged module's `Settings`). Part of the protocol: the control is its
     /// instrument check's reference.
     #[serde(default = "default_privileged_steps")]
     pub privileged_steps: usize,
 }
 
+/// The privileged control's step budget where a protocol does not set one.
+pub const DEFAULT_PRIVILEGED_STEPS: usize = 6000;
+
 fn default_privileged_steps() -> usize {
-    super::privileged::DEFAULT_MAX_STEPS
+    DEFAULT_PRIVILEGED_STEPS
 }
 
 fn default_encoder_precision() -> crate::config::Precision {
@@ -843,7 +846,6 @@ mod tests {
     #[test]
     fn the_privileged_budget_is_the_protocols_and_older_protocols_read_as_6000() {
         assert_eq!((Protocol::quick().privileged_steps, Protocol::r3m().privileged_steps), (500, 6000));
-        assert_eq!(crate::eval::privileged::Settings::for_protocol(&Protocol::quick()).max_steps, 500);
         // A protocol saved before the field existed (a results.json of an older study) means the old budget.
         let mut saved = serde_json::to_value(Protocol::quick()).unwrap();
         saved.as_object_mut().unwrap().remove("privileged_steps");

@@ -553,12 +553,27 @@ fn a_resnet_fed_channels_last_gives_the_default_layouts_embeddings_and_gradients
     let (z_last, g_last) = run(true);
     let diff = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
     assert!(diff(&z_last, &z_default) < 1e-5, "embeddings differ by {:.2e}", diff(&z_last, &z_default));
-    // The gradient sums over every pixel in another order per layout: compared as a whole (relative
-    // L2 error), since a single element's relative error reached 1e-3 on some random inputs. The
-    // whole is 1.45e-4 on an AMD Zen 5 (oneDNN's kernels there sum in yet another order), under 1e-4
-    // on the Xeons; a layout mistake (a permuted filter, a transposed image) gives order 1.
-    let rel_l2 = |a: &Tensor, b: &Tensor| (a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12);
-    assert!(rel_l2(&g_last, &g_default) < 1e-3, "conv1 gradient differs by {:.2e} (relative L2)", rel_l2(&g_last, &g_default));
+    // The same network in f64, default layout: the gradient both fp32 layouts approximate. It
+    // cancels heavily (random signs from `read_out`), and each layout's kernels sum the pixels in
+    // their own, host-dependent order: here both are about 1e-6 from the f64 gradient, yet the two
+    // fp32 layouts once differed by 1.8e-3 from each other on a CI host (1e-4 on the Xeons, 1.45e-4
+    // on a Zen 5). So each is held to the f64 truth at 1e-2, a hundred times under what a layout
+    // mistake (a permuted filter, a transposed image) gives, which is order 1.
+    let mut vs64 = VarStore::new(Device::Cpu);
+    let backbone64 = Backbone::new(&vs64.root(), &cfg).unwrap();
+    vs64.copy(&vs).unwrap();
+    vs64.double();
+    let Backbone::ResNet { net: net64, .. } = &backbone64 else { panic!("a ResNet") };
+    let z64 = net64.forward_t(&images.to_kind(Kind::Double), false);
+    (&z64 * read_out.to_kind(Kind::Double)).sum(Kind::Double).backward();
+    let g64 = vs64.variables()["conv1.weight"].grad();
+    let rel_l2 = |a: &Tensor, b: &Tensor| {
+        (a.to_kind(Kind::Double) - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-300)
+    };
+    let (err_default, err_last) = (rel_l2(&g_default, &g64), rel_l2(&g_last, &g64));
+    println!("conv1 gradient vs f64: default layout {err_default:.2e}, channels-last {err_last:.2e} (relative L2)");
+    assert!(err_default < 1e-2, "the default layout's conv1 gradient is {err_default:.2e} from the f64 one");
+    assert!(err_last < 1e-2, "channels-last's conv1 gradient is {err_last:.2e} from the f64 one");
     assert!(g_default.abs().max().double_value(&[]) > 0.0);
 }
 

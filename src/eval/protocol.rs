@@ -560,7 +560,9 @@ impl DemoSet {
         let held_out = take(Purpose::HeldOutDemo, held_out, &mut failed)?;
         println!("[eval] {}: recorded {recorded} demos, read {} from the cache", env.task, train.len() + held_out.len() + failed.len() - recorded);
         if !failed.is_empty() {
-            println!("[eval] {}: left out {} failed expert demos (seeds {:?})", env.task, failed.len(), failed);
+            let more = failed.len().saturating_sub(5);
+            let more = if more > 0 { format!(" and {more} more") } else { String::new() };
+            println!("[eval] {}: left out {} failed expert demos (seeds {:?}{more})", env.task, failed.len(), &failed[..failed.len().min(5)]);
         }
         Ok(Self { task: env.task, train, held_out, failed })
     }

@@ -123,7 +123,7 @@ impl Task {
             Task::SdoorOpen => Motion::Push { sign: 1 },
             Task::LightOn => Motion::Push { sign: -1 },
             Task::LdoorOpen | Task::MicroOpen => Motion::Pull,
-            Task::Knob1On => Motion::Lever { beside: -0.03, up: 0.03 },
+            Task::Knob1On => Motion::Lever { beside: -0.035, up: 0.035 },
         }
     }
 

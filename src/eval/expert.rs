@@ -157,15 +157,16 @@ impl Expert {
         }
     }
 
-    /// Waypoints of a grasp: 10 cm in front of the handle, then `depth`
-    /// into it with the fingers open; close them; then, for a pull, lead
-    /// the handle along its arc by `PULL_LEAD` (until the goal angle), and
-    /// for a turn, hold the hand where it grasped while the wrist turns.
+    /// Waypoints of a grasp, at the task's grasp height above the handle
+    /// site: 10 cm in front of the handle, then `depth` into it with the
+    /// fingers open; close them; then lead the grasp point along its arc by
+    /// `PULL_LEAD` (until the goal angle).
     fn grasp_target(&mut self, env: &Kitchen) -> [f64; 3] {
         let hand = env.site_pos(env.hand_site);
         let handle = env.site_pos(env.handle_site);
         let n = into_fixture(env);
-        let z = handle[2] + SAG_GAIN * (handle[2] - hand[2]);
+        let grip_z = handle[2] + env.task.grasp_height();
+        let z = grip_z + SAG_GAIN * (grip_z - hand[2]);
         let along = |d: f64| [handle[0] + d * n[0], handle[1] + d * n[1], z];
         let reached = |t: [f64; 3]| ((hand[0] - t[0]).powi(2) + (hand[1] - t[1]).powi(2)).sqrt() < WAYPOINT_TOLERANCE;
         self.phase = match self.phase {

@@ -814,6 +814,37 @@ fn the_light_expert_switches_the_light_on_from_seeded_starts() {
     assert!(wins >= 9, "the light expert succeeded on {wins} of 10 starts");
 }
 
+/// The microwave's grasp-and-pull expert is a function of the state alone
+/// (BC sees no phase): at every step of its episodes a fresh expert, built
+/// at that state, chooses the same action as the one that has run since the
+/// reset; and it opens the door on a small seeded sample (8 of the first 10
+/// starts at the commit that made it so; docs/EVAL.md has the 100-start table).
+#[test]
+fn the_microwave_expert_acts_on_the_state_alone_and_opens_the_door() {
+    use egossl::eval::expert::Expert;
+    let mut env = Kitchen::new(64).unwrap();
+    env.set_task(egossl::eval::task::Task::MicroOpen).unwrap();
+    let mut wins = 0;
+    for seed in 0..10 {
+        let placement = env.placement(seed).unwrap();
+        env.reset(&placement);
+        let mut running = Expert::new(&env);
+        let start_orientation = running.orientation();
+        for step in 0..HORIZON {
+            let action = running.act(&env);
+            let mut fresh = Expert::new(&env);
+            fresh.set_orientation(start_orientation);
+            assert_eq!(fresh.act(&env), action, "seed {seed}, step {step}: the action depends on more than the state");
+            env.step(&action);
+            if env.success() {
+                wins += 1;
+                break;
+            }
+        }
+    }
+    assert!(wins >= 6, "the microwave expert succeeded on {wins} of 10 starts");
+}
+
 /// Distractors: hidden unless a distractor shift shows them, each level adds
 /// objects, none overlaps the arm at its reset poses or a task's fixture, and
 /// they are visual only (an expert's episode is the same with and without).

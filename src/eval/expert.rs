@@ -86,8 +86,8 @@ enum Phase {
     Push,
     /// Fingers open, into the handle.
     Insert,
-    /// Fingers closing on the handle, for this many more steps.
-    Grip(u8),
+    /// At the grasp point with the fingers still open: close them.
+    Grip,
     /// Pulling along the arc or turning the wrist.
     Work,
 }
@@ -100,8 +100,16 @@ const INSERT_STEP: f64 = 0.03;
 const GRASP_STEP: f64 = 0.12;
 /// How much of the sideways error is added to the insertion target.
 const LATERAL_GAIN: f64 = 1.0;
-/// Steps the fingers get to close on the handle before it is worked.
-const GRIP_STEPS: u8 = 2;
+/// The grasp's funnel: the hand is kept in front of the grasp point by
+/// `GRASP_APPROACH` times its sideways error over this width (at most
+/// `GRASP_APPROACH`), so it goes in as it lines up, with no waypoint to switch at.
+const FUNNEL_WIDTH: f64 = 0.05;
+/// Sideways and depth error within which the open fingers close.
+const GRIP_TOLERANCE: f64 = 0.025;
+/// The two fingers' summed opening under which they hold the bar (open: 0.08; on a 4 cm bar: 0.04).
+const FINGERS_HOLDING: f64 = 0.06;
+/// How far the hand may be from the grasp point while it still holds the bar and pulls.
+const HOLD_DISTANCE: f64 = 0.05;
 /// The angle the pull's target leads the fixture by, per step (rad).
 const PULL_LEAD: f64 = 0.18;
 /// The angle the lever push's target leads the knob by (rad).
@@ -149,6 +157,16 @@ impl Expert {
         Self { phase: Phase::Approach, orientation: env.data.site_xmat()[env.hand_site], motion: env.task.motion(), depth: env.task.grasp_depth() }
     }
 
+    /// The hand orientation the IK holds (the one at the start of the episode).
+    pub fn orientation(&self) -> [f64; 9] {
+        self.orientation
+    }
+
+    /// Holds `orientation` instead (an expert built mid-episode holding the start's).
+    pub fn set_orientation(&mut self, orientation: [f64; 9]) {
+        self.orientation = orientation;
+    }
+
     fn target(&mut self, env: &Kitchen) -> [f64; 3] {
         match self.motion {
             Motion::Push { sign } => self.push_target(env, sign as f64),
@@ -157,43 +175,52 @@ impl Expert {
         }
     }
 
-    /// Waypoints of a grasp, at the task's grasp height above the handle
-    /// site: 10 cm in front of the handle, then `depth` into it with the
-    /// fingers open; close them; then lead the grasp point along its arc by
-    /// `PULL_LEAD` (until the goal angle).
+    /// A grasp and pull as a function of the state alone, so that BC, which
+    /// sees no phase, can imitate it (its `state` control on the microwave:
+    /// 57/100 against 26/100 for the same grasp as waypoints; docs/EVAL.md).
+    /// The grasp point is the handle site raised by the task's grasp height,
+    /// `depth` into the fixture. Fingers closed (they are part of the
+    /// proprioception) and the hand within `HOLD_DISTANCE` of the grasp
+    /// point: pull, the target leading the grasp point along its arc by
+    /// `PULL_LEAD` (until the goal). Else, within `GRIP_TOLERANCE` of it:
+    /// close the fingers there. Else, fingers open, go to the funnel's point
+    /// in front of it.
     fn grasp_target(&mut self, env: &Kitchen) -> [f64; 3] {
         let hand = env.site_pos(env.hand_site);
         let handle = env.site_pos(env.handle_site);
         let n = into_fixture(env);
+        let l = [-n[1], n[0]];
         let grip_z = handle[2] + env.task.grasp_height();
         let z = grip_z + SAG_GAIN * (grip_z - hand[2]);
         let along = |d: f64| [handle[0] + d * n[0], handle[1] + d * n[1], z];
-        let reached = |t: [f64; 3]| ((hand[0] - t[0]).powi(2) + (hand[1] - t[1]).powi(2)).sqrt() < WAYPOINT_TOLERANCE;
-        self.phase = match self.phase {
-            Phase::Approach if reached(along(-GRASP_APPROACH)) => Phase::Insert,
-            Phase::Insert if reached(along(self.depth)) => Phase::Grip(GRIP_STEPS),
-            Phase::Grip(0) => Phase::Work,
-            Phase::Grip(k) => Phase::Grip(k - 1),
-            phase => phase,
+        let grip = along(self.depth);
+        let lateral = (grip[0] - hand[0]) * l[0] + (grip[1] - hand[1]) * l[1];
+        let depth = (hand[0] - grip[0]) * n[0] + (hand[1] - grip[1]) * n[1];
+        let distance = ((0..3).map(|i| (hand[i] - grip[i]).powi(2)).sum::<f64>()).sqrt();
+        let fingers = env.proprio()[7] + env.proprio()[8];
+        let front = (GRASP_APPROACH * lateral.abs() / FUNNEL_WIDTH).min(GRASP_APPROACH);
+        self.phase = if fingers < FINGERS_HOLDING && distance < HOLD_DISTANCE {
+            Phase::Work
+        } else if lateral.abs() < GRIP_TOLERANCE && depth > -GRIP_TOLERANCE {
+            Phase::Grip
+        } else if front < GRASP_APPROACH {
+            Phase::Insert
+        } else {
+            Phase::Approach
         };
-        match (self.phase, self.motion) {
-            (Phase::Approach, _) => along(-GRASP_APPROACH),
-            (Phase::Work, Motion::Pull) => {
+        match self.phase {
+            Phase::Work => {
                 let (anchor, axis) = env.task_joint_frame();
                 let lead = (env.task.goal() - env.task_joint()).clamp(-PULL_LEAD, PULL_LEAD);
-                let grip = along(self.depth);
                 let r = rotate([grip[0] - anchor[0], grip[1] - anchor[1], grip[2] - anchor[2]], axis, lead);
                 // Keep the hand centred on the bar sideways: its swing while pulling slides the bar out between the fingers.
-                let l = [-n[1], n[0]];
-                let off = (grip[0] - hand[0]) * l[0] + (grip[1] - hand[1]) * l[1];
-                [anchor[0] + r[0] + LATERAL_GAIN * off * l[0], anchor[1] + r[1] + LATERAL_GAIN * off * l[1], anchor[2] + r[2]]
+                [anchor[0] + r[0] + LATERAL_GAIN * lateral * l[0], anchor[1] + r[1] + LATERAL_GAIN * lateral * l[1], anchor[2] + r[2]]
             }
+            Phase::Grip => grip,
             _ => {
-                // The hand lags sideways on its way in: aim past the waypoint by the lateral error, as for sag.
-                let t = along(self.depth);
-                let l = [-n[1], n[0]];
-                let off = (t[0] - hand[0]) * l[0] + (t[1] - hand[1]) * l[1];
-                [t[0] + LATERAL_GAIN * off * l[0], t[1] + LATERAL_GAIN * off * l[1], t[2]]
+                // The hand lags sideways on its way in: aim past the point by the lateral error, as for sag.
+                let t = along(self.depth - front);
+                [t[0] + LATERAL_GAIN * lateral * l[0], t[1] + LATERAL_GAIN * lateral * l[1], t[2]]
             }
         }
     }
@@ -260,7 +287,7 @@ impl Expert {
         let target = self.target(env);
         // Into the handle slowly: the commanded step's overshoot would knock the open fingers against it.
         let cap = match (self.phase, self.motion) {
-            (Phase::Insert | Phase::Grip(_), _) => INSERT_STEP,
+            (Phase::Insert | Phase::Grip, _) => INSERT_STEP,
             (_, Motion::Push { .. }) => MAX_CARTESIAN_STEP,
             _ => GRASP_STEP,
         };

@@ -88,7 +88,7 @@ enum Phase {
     Insert,
     /// At the grasp point with the fingers still open: close them.
     Grip,
-    /// Pulling along the arc or turning the wrist.
+    /// Pulling along the arc or carrying the lever round.
     Work,
 }
 
@@ -197,7 +197,8 @@ impl Expert {
         let lateral = (grip[0] - hand[0]) * l[0] + (grip[1] - hand[1]) * l[1];
         let depth = (hand[0] - grip[0]) * n[0] + (hand[1] - grip[1]) * n[1];
         let distance = ((0..3).map(|i| (hand[i] - grip[i]).powi(2)).sum::<f64>()).sqrt();
-        let fingers = env.proprio()[7] + env.proprio()[8];
+        let q = env.proprio();
+        let fingers = q[7] + q[8];
         let front = (GRASP_APPROACH * lateral.abs() / FUNNEL_WIDTH).min(GRASP_APPROACH);
         self.phase = if fingers < FINGERS_HOLDING && distance < HOLD_DISTANCE {
             Phase::Work

@@ -136,12 +136,6 @@ impl Task {
         }
     }
 
-    /// The standard deviation of the noise on the executed arm commands while
-    /// its demos are recorded (`expert::Perturbation`). The sliding door's
-    /// 0.1 (`expert::DEMO_NOISE_SIGMA`) was chosen on its `state` control;
-    /// the others' experts fail too often under it (light 38/50, knob 11/50,
-    /// microwave 0/50 at commit `1331584`), so theirs are the largest of
-    /// 0.1, 0.05, 0.03 that keeps most demos.
     /// How far above the handle site a grasping expert closes its fingers
     /// (m): the microwave's handle is a tall bar, and a grasp 8 cm up it
     /// keeps the arm inside its reach through the pull (docs/EVAL.md).
@@ -152,6 +146,12 @@ impl Task {
         }
     }
 
+    /// The standard deviation of the noise on the executed arm commands while
+    /// its demos are recorded (`expert::Perturbation`). The sliding door's
+    /// 0.1 (`expert::DEMO_NOISE_SIGMA`) was chosen on its `state` control;
+    /// the others' experts fail too often under it (light 38/50, knob 11/50,
+    /// microwave 0/50 at commit `1331584`), so theirs are the largest of
+    /// 0.1, 0.05, 0.03 that keeps most demos.
     pub const fn demo_noise(self) -> f64 {
         match self {
             Task::SdoorOpen => 0.1,

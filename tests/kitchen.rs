@@ -814,6 +814,35 @@ fn the_light_expert_switches_the_light_on_from_seeded_starts() {
     assert!(wins >= 9, "the light expert succeeded on {wins} of 10 starts");
 }
 
+/// The `state` control's hand-to-handle vector: the kitchen moves with the
+/// desk and the arm does not, so moving the desk by d moves the vector by
+/// -d; moving the arm changes it and nothing else.
+#[test]
+fn the_state_control_reads_the_hand_relative_to_the_task_handle() {
+    use egossl::eval::task::Task;
+    let mut env = Kitchen::new(32).unwrap();
+    let d = [0.04, -0.03, 0.02];
+    for task in Task::ALL {
+        env.set_task(task).unwrap();
+        env.reset(&Placement::nominal());
+        let at_rest = env.task_state();
+        env.reset(&Placement { desk_offset: d, arm_noise: [0.0; 9] });
+        let moved = env.task_state();
+        assert_eq!(moved[..3], d, "{task}: the desk offset comes first");
+        assert_eq!(moved[3], at_rest[3], "{task}: then the task joint");
+        for i in 0..3 {
+            assert!((moved[4 + i] - (at_rest[4 + i] - d[i])).abs() < 1e-9, "{task}: hand minus handle moves by -d ({:?} then {:?})", &at_rest[4..], &moved[4..]);
+        }
+        let length = |s: &[f64]| s.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((0.2..1.5).contains(&length(&at_rest[4..])), "{task}: the start pose is tens of cm from the handle ({:?})", &at_rest[4..]);
+        env.step(&[0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let stepped = env.task_state();
+        assert_eq!(stepped[..3], moved[..3], "{task}: turning the shoulder does not move the desk");
+        assert!((stepped[3] - moved[3]).abs() < 1e-3, "{task}: nor the task joint, beyond settling ({} then {})", moved[3], stepped[3]);
+        assert!(length(&[stepped[4] - moved[4], stepped[5] - moved[5], stepped[6] - moved[6]]) > 0.01, "{task}: turning the shoulder moves the hand relative to the handle");
+    }
+}
+
 /// The microwave's grasp-and-pull expert is a function of the state alone
 /// (BC sees no phase): at every step of its episodes a fresh expert, built
 /// at that state, chooses the same action as the one that has run since the

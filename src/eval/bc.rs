@@ -19,7 +19,7 @@ use tch::{Device, Kind, Tensor};
 
 pub use super::expert::rows;
 use super::expert::Demo;
-use super::kitchen::View;
+use super::kitchen::{TaskState, View, TASK_STATE_LEN};
 use crate::encoder::Encoder;
 
 /// Side of the `pixels` control's downsampled frame.
@@ -118,12 +118,12 @@ impl Representation {
     }
 
     /// Features [N, D] of N steps: their frames (empty when `needs_frames` is false) and task states.
-    pub fn features(&self, frames: &[image::RgbImage], states: &[[f64; 4]]) -> Tensor {
+    pub fn features(&self, frames: &[image::RgbImage], states: &[TaskState]) -> Tensor {
         match self {
             Representation::Encoder(e) => e.embed_images(frames),
             Representation::Control(Control::State) => {
                 let flat: Vec<f32> = states.iter().flat_map(|s| s.iter().map(|&v| v as f32)).collect();
-                Tensor::from_slice(&flat).view([states.len() as i64, 4])
+                Tensor::from_slice(&flat).view([states.len() as i64, TASK_STATE_LEN as i64])
             }
             Representation::Control(Control::Blind) => Tensor::zeros([states.len() as i64, 0], (Kind::Float, Device::Cpu)),
             Representation::Control(Control::Pixels) => {
@@ -268,7 +268,7 @@ impl Policy {
 }
 
 /// Per demo row of one view: `frames(demo frames, task states)` [N, ...], proprioception [N, 9], actions [N, 9].
-pub fn demo_rows(demos: &[Demo], view: View, frames: impl Fn(&[image::RgbImage], &[[f64; 4]]) -> Tensor) -> (Tensor, Tensor, Tensor) {
+pub fn demo_rows(demos: &[Demo], view: View, frames: impl Fn(&[image::RgbImage], &[TaskState]) -> Tensor) -> (Tensor, Tensor, Tensor) {
     let per_demo: Vec<(Tensor, Tensor, Tensor)> = demos
         .iter()
         .map(|demo| {

@@ -5,7 +5,8 @@
 //! capped at 12 cm per step; the joint change goes out at twice its size as
 //! a velocity command 2 dq / (2 pi rad/s x 0.08 s), because the damped
 //! joints (damping 100, force limit 87 N m) reach about half of a step's
-//! target; fingers held closed. Waypoints relative to the door handle
+//! target; fingers commanded at full scale (-1 closed; +1 open while a
+//! grasping expert goes in). Waypoints relative to the door handle
 //! (`slide_site`): 8 cm left (-x) and 8 cm in front (-y); 6 cm left at the
 //! handle's depth; then push along +x. Waypoints are checked on x and y
 //! only (position actuators sag ~2 cm in z). Over 100 randomised starts it
@@ -18,7 +19,7 @@
 //! A demonstration holds, per step, the frame of each view, the 9 joint
 //! positions, the task state and the action; `save` writes one as
 //! `DIR/demo_{seed}/{front,left,right}/{step:03}.png` (lossless, one frame
-//! per step) + `steps.safetensors` (`proprio` [T, 9], `state` [T, 4],
+//! per step) + `steps.safetensors` (`proprio` [T, 9], `state` [T, 7],
 //! `actions` [T, 9]) + `meta.json`, and `load` reads it back.
 
 use std::path::{Path, PathBuf};
@@ -26,7 +27,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use tch::Tensor;
 
-use super::kitchen::{Kitchen, Placement, View, DT, MAX_JOINT_VELOCITY};
+use super::kitchen::{Kitchen, Placement, TaskState, View, DT, MAX_JOINT_VELOCITY, TASK_STATE_LEN};
 use super::task::{Motion, Task};
 
 const LAMBDA: f64 = 0.05;
@@ -114,8 +115,6 @@ const HOLD_DISTANCE: f64 = 0.05;
 const PULL_LEAD: f64 = 0.18;
 /// The angle the lever push's target leads the knob by (rad).
 const LEVER_LEAD: f64 = 0.5;
-/// Finger opening when open (each finger's joint range is 0 to 0.04 m).
-const FINGER_OPEN: f64 = 0.04;
 
 /// `v` rotated by `angle` about the unit `axis` (Rodrigues).
 fn rotate(v: [f64; 3], axis: [f64; 3], angle: f64) -> [f64; 3] {
@@ -293,13 +292,11 @@ impl Expert {
             _ => GRASP_STEP,
         };
         let dq = ik_step_capped(env, target, &self.orientation, cap);
-        let q = env.proprio();
-        let finger = if self.fingers_open() { FINGER_OPEN } else { 0.0 };
-        let action: [f64; 9] = std::array::from_fn(|k| {
-            let v = if k < 7 { COMMAND_GAIN * dq[k] / (MAX_JOINT_VELOCITY * DT) } else { (finger - q[k]) / (MAX_JOINT_VELOCITY * DT) };
-            v.clamp(-1.0, 1.0)
-        });
-        action
+        // Full scale: the fingers' target (q + a x 0.5 rad) is clipped to their 0-0.04 m range, so +-1 opens or
+        // closes them as fully as the exact command would, and the label is one BC's squared error cannot ignore
+        // (the exact command is at most 0.08; docs/EVAL.md, "Controls").
+        let finger = if self.fingers_open() { 1.0 } else { -1.0 };
+        std::array::from_fn(|k| if k < 7 { (COMMAND_GAIN * dq[k] / (MAX_JOINT_VELOCITY * DT)).clamp(-1.0, 1.0) } else { finger })
     }
 }
 
@@ -416,8 +413,8 @@ pub struct Demo {
     /// Per view, one frame per step.
     pub frames: Vec<(View, Vec<image::RgbImage>)>,
     pub proprio: Vec<[f64; 9]>,
-    /// Per step, `Kitchen::task_state` (desk offset, door opening).
-    pub states: Vec<[f64; 4]>,
+    /// Per step, `Kitchen::task_state` (desk offset, task joint, hand minus handle).
+    pub states: Vec<TaskState>,
     pub actions: Vec<[f64; 9]>,
     pub episode: Episode,
     /// The horizon it was recorded with.
@@ -505,7 +502,7 @@ impl Demo {
         let steps: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(dir.join("steps.safetensors"))?.into_iter().collect();
         let get = |name: &str| steps.get(name).with_context(|| format!("{}: steps.safetensors has no `{name}`", dir.display()));
         let proprio = unrows::<9>(get("proprio")?)?;
-        let states = unrows::<4>(get("state")?)?;
+        let states = unrows::<TASK_STATE_LEN>(get("state")?)?;
         let actions = unrows::<9>(get("actions")?)?;
         if states.len() != proprio.len() || actions.len() != proprio.len() {
             anyhow::bail!("{}: proprio, state and actions differ in length", dir.display());

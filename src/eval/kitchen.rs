@@ -93,6 +93,10 @@ pub const DESK_RANGE_M: f64 = 0.1;
 /// A desk placement is redrawn while the reset state has more contacts than this.
 pub const MAX_RESET_CONTACTS: i32 = 4;
 pub const HORIZON: usize = 50;
+/// Values in `Kitchen::task_state`.
+pub const TASK_STATE_LEN: usize = 7;
+/// `Kitchen::task_state`: desk offset (3), task joint, hand minus handle site (3).
+pub type TaskState = [f64; TASK_STATE_LEN];
 /// Tessellation of rendered cylinders, capsules and spheres (MuJoCo's
 /// defaults are 28 and 16): the kitchen's 53 such geoms then cost about as
 /// many triangles as the re-meshed arm, and frames at 128 px look the same.
@@ -432,10 +436,15 @@ impl Kitchen {
         std::array::from_fn(|i| self.data.qpos()[i])
     }
 
-    /// The ground truth a `state` policy reads beside proprioception: the desk offset (3) and the task joint's value.
-    pub fn task_state(&self) -> [f64; 4] {
+    /// The ground truth a `state` policy reads beside proprioception: the
+    /// desk offset (3), the task joint's value, and the hand's position
+    /// relative to the task's handle site (3) — what a frame shows directly
+    /// and a policy on joint angles would otherwise have to work out through
+    /// the arm's kinematics (docs/EVAL.md, "Controls").
+    pub fn task_state(&self) -> TaskState {
         let d = self.placement.desk_offset;
-        [d[0], d[1], d[2], self.task_joint()]
+        let (hand, handle) = (self.site_pos(self.hand_site), self.site_pos(self.handle_site));
+        [d[0], d[1], d[2], self.task_joint(), hand[0] - handle[0], hand[1] - handle[1], hand[2] - handle[2]]
     }
 
     /// The task joint's value (the sliding door's opening in m, a hinge's angle in rad).

@@ -28,7 +28,7 @@ use tch::Tensor;
 
 use super::bc::{rows, Policy, Representation};
 use super::expert::Episode;
-use super::kitchen::{Kitchen, View};
+use super::kitchen::{Kitchen, TaskState, View};
 use super::shifts::{self, Shift};
 use super::task::Task;
 
@@ -205,7 +205,7 @@ fn act(lanes: &mut [Lane], live: &[usize], batch: &Batch) -> Result<Vec<Vec<f64>
         }
         frames = padded.iter().map(|l| rendered[l].clone()).collect();
     }
-    let states: Vec<[f64; 4]> = padded.iter().map(|&l| lanes[l].env.task_state()).collect();
+    let states: Vec<TaskState> = padded.iter().map(|&l| lanes[l].env.task_state()).collect();
     let proprio: Vec<[f64; 9]> = padded.iter().map(|&l| lanes[l].env.proprio()).collect();
     let x = Tensor::cat(&[batch.rep.features(&frames, &states), rows(&proprio)], 1);
     // One row at a time: a gemm's rounding depends on a row's position in the batch, not only on the

@@ -29,7 +29,7 @@ pub const PIXELS_SIDE: u32 = 16;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Control {
-    /// The ground-truth desk offset and door opening (no rendering): the ceiling.
+    /// The ground truth (no rendering): desk offset, task joint and the hand minus the task's handle site (`Kitchen::task_state`). The ceiling.
     State,
     /// Nothing beside proprioception (no rendering): the floor.
     Blind,

@@ -95,8 +95,11 @@ enum Phase {
 
 /// The first grasping waypoint's distance in front of the handle.
 const GRASP_APPROACH: f64 = 0.10;
-/// Cartesian error handed to the IK per step while the open fingers go into the handle.
-const INSERT_STEP: f64 = 0.03;
+/// Cartesian error handed to the IK per step while the hand goes into the
+/// handle or onto the knob's bar: half the reach's, so the step's overshoot
+/// does not knock the fingers against it. 6 cm (was 3): the microwave's
+/// insertion took 13 of its 44 steps at 3 cm (docs/EVAL.md, "Experts").
+const INSERT_STEP: f64 = 0.06;
 /// Cartesian error handed to the IK per step on a grasping expert's way to the handle and while it pulls.
 const GRASP_STEP: f64 = 0.12;
 /// How much of the sideways error is added to the insertion target.
@@ -285,7 +288,7 @@ impl Expert {
     /// The action for the current state: 9 joint velocities in [-1, 1].
     pub fn act(&mut self, env: &Kitchen) -> [f64; 9] {
         let target = self.target(env);
-        // Into the handle slowly: the commanded step's overshoot would knock the open fingers against it.
+        // Into the handle at INSERT_STEP.
         let cap = match (self.phase, self.motion) {
             (Phase::Insert | Phase::Grip, _) => INSERT_STEP,
             (_, Motion::Push { .. }) => MAX_CARTESIAN_STEP,

@@ -98,7 +98,7 @@ const GRASP_APPROACH: f64 = 0.10;
 /// Cartesian error handed to the IK per step while the hand goes into the
 /// handle or onto the knob's bar: half the reach's, so the step's overshoot
 /// does not knock the fingers against it. 6 cm (was 3): the microwave's
-/// insertion took 13 of its 44 steps at 3 cm (docs/EVAL.md, "Experts").
+/// insertion took 13 of its 44 steps at 3 cm (docs/EVAL.md, "Tasks").
 const INSERT_STEP: f64 = 0.06;
 /// Cartesian error handed to the IK per step on a grasping expert's way to the handle and while it pulls.
 const GRASP_STEP: f64 = 0.12;
@@ -295,9 +295,9 @@ impl Expert {
             _ => GRASP_STEP,
         };
         let dq = ik_step_capped(env, target, &self.orientation, cap);
-        // Full scale: the fingers' target (q + a x 0.5 rad) is clipped to their 0-0.04 m range, so +-1 opens or
+        // Full scale: the fingers' target (q + a x 0.5 m) is clipped to their 0-0.04 m range, so +-1 opens or
         // closes them as fully as the exact command would, and the label is one BC's squared error cannot ignore
-        // (the exact command is at most 0.08; docs/EVAL.md, "Controls").
+        // (the exact command is at most 0.08; docs/EVAL.md, "What BC was missing").
         let finger = if self.fingers_open() { 1.0 } else { -1.0 };
         std::array::from_fn(|k| if k < 7 { (COMMAND_GAIN * dq[k] / (MAX_JOINT_VELOCITY * DT)).clamp(-1.0, 1.0) } else { finger })
     }

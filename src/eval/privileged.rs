@@ -5,7 +5,8 @@
 //! commands; every 2nd step), so arm poses and door openings are those BC
 //! trains on and rollouts visit, rendered from the protocol's views;
 //! the encoder (ResNet-18 at 64 px, random init) with a linear head
-//! regresses the standardised desk offset (3) and the task's handle position (3)
+//! regresses the standardised desk offset (3), the task's handle position (3)
+//! and the hand's position relative to it (3, as the `state` control reads it)
 //! with MSE (Adam; bf16 autocast where the CPU multiplies bf16 in hardware) until the validation error (the last 10% of frames, whole
 //! episodes) stops falling. The result is an ordinary encoder folder
 //! (`config.json` + `model.safetensors`), so `eval`, `probe`, `embed` and
@@ -66,10 +67,13 @@ impl Settings {
     }
 }
 
-/// Frames and labels [N, 6] (desk offset, handle position) from `s.episodes`
+/// What the encoder regresses per frame: desk offset (3), handle position (3), hand minus handle (3).
+const LABELS: usize = 9;
+
+/// Frames and labels [N, LABELS] (desk offset, handle position, hand minus handle) from `s.episodes`
 /// expert episodes recorded as the demos are (with the task's `demo_noise` on the
 /// executed commands), so the frames are those BC trains on and visits.
-fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> Result<(Vec<image::RgbImage>, Vec<[f64; 6]>)> {
+fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> Result<(Vec<image::RgbImage>, Vec<[f64; LABELS]>)> {
     let (mut frames, mut labels) = (Vec::new(), Vec::new());
     for e in 0..s.episodes as u64 {
         let seed = super::protocol::start_seed(super::protocol::Purpose::Privileged, 0, e);
@@ -79,8 +83,8 @@ fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> R
         run_expert_perturbed(env, &placement, horizon, Some(noise), |env, _| {
             if env.steps % s.frame_every == 0 {
                 frames.push(env.render(view)?);
-                let (d, h) = (env.placement.desk_offset, env.site_pos(env.handle_site));
-                labels.push([d[0], d[1], d[2], h[0], h[1], h[2]]);
+                let (d, h, hand) = (env.placement.desk_offset, env.site_pos(env.handle_site), env.site_pos(env.hand_site));
+                labels.push([d[0], d[1], d[2], h[0], h[1], h[2], hand[0] - h[0], hand[1] - h[1], hand[2] - h[2]]);
             }
             Ok(())
         })?;
@@ -144,7 +148,7 @@ pub fn train(out: &Path, task: Task, views: &[View], image_size: usize, horizon:
     let n = frames.len() as i64;
     let n_train = n * 9 / 10;
     let head_vs = nn::VarStore::new(Device::Cpu);
-    let head = nn::linear(head_vs.root() / "head", encoder.config.embed_dim, 6, Default::default());
+    let head = nn::linear(head_vs.root() / "head", encoder.config.embed_dim, LABELS as i64, Default::default());
     let mut opt = nn::Adam::default().build(encoder.var_store(), s.lr)?;
     let mut head_opt = nn::Adam::default().build(&head_vs, s.lr)?;
     let mut rng = ChaCha8Rng::seed_from_u64(0x7072_6976);
@@ -183,7 +187,7 @@ pub fn train(out: &Path, task: Task, views: &[View], image_size: usize, horizon:
     let source = [
         ("control".to_owned(), serde_json::json!("privileged")),
         ("task".to_owned(), serde_json::json!(task)),
-        ("labels".to_owned(), serde_json::json!(format!("desk offset (3) + {} position (3), standardised", task.site()))),
+        ("labels".to_owned(), serde_json::json!(format!("desk offset (3) + {} position (3) + hand minus it (3), standardised", task.site()))),
         ("settings".to_owned(), serde_json::to_value(s)?),
         ("views".to_owned(), serde_json::to_value(views)?),
         ("render_size".to_owned(), serde_json::json!(image_size)),
@@ -202,7 +206,28 @@ pub fn train(out: &Path, task: Task, views: &[View], image_size: usize, horizon:
 #[cfg(test)]
 mod tests {
     use super::Settings;
+    use crate::eval::kitchen::{Kitchen, View};
     use crate::eval::protocol::Protocol;
+
+    /// The labels hold what the module says: the desk offset, the handle where the
+    /// scene puts it, and the hand relative to it, which the expert closes to a few cm.
+    #[test]
+    fn the_labels_follow_the_desk_the_handle_and_the_hand_reaching_it() {
+        let mut env = Kitchen::new(16).unwrap();
+        let s = Settings { episodes: 1, frame_every: 1, ..Settings::default() };
+        let (frames, labels) = super::dataset(&mut env, &[View::Left], 50, &s).unwrap();
+        assert_eq!(frames.len(), labels.len());
+        let first = labels[0];
+        assert!(labels.iter().all(|l| l[..3] == first[..3]), "the desk does not move within an episode");
+        assert!(first[..3].iter().all(|d| d.abs() <= 0.1), "desk offset {:?}", &first[..3]);
+        let distance = |l: &[f64; super::LABELS]| (l[6] * l[6] + l[7] * l[7] + l[8] * l[8]).sqrt();
+        assert!(distance(&first) > 0.2, "the hand starts far from the handle: {:.3} m", distance(&first));
+        let closest = labels.iter().map(distance).fold(f64::INFINITY, f64::min);
+        assert!(closest < 0.1, "the expert's hand came no closer than {closest:.3} m to the handle");
+        // The sliding door's handle moves along +x as the expert opens it, at one height.
+        let last = labels[labels.len() - 1];
+        assert!(last[3] - first[3] > 0.3 && (last[5] - first[5]).abs() < 0.01, "handle from {:?} to {:?}", &first[3..6], &last[3..6]);
+    }
 
     #[test]
     fn the_step_budget_is_the_protocols() {

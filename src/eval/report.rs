@@ -670,7 +670,7 @@ fn task_body(dir: &Path, task: Task, p: &Protocol, results: &[RunResult], suffix
     let controls: Table = fig2.iter().filter(|(n, _)| CONTROLS.contains(&n.as_str())).cloned().collect();
     let mut md = String::new();
     if !controls.is_empty() {
-        md.push_str(&format!("\n{level} Instrument check: the controls\n\n`state`: proprioception + desk offset + the task joint + the hand's position relative to the task's handle (no rendering, the ceiling). `blind`: proprioception only (the floor). `pixels`: the frame at 16 x 16. `privileged`: an encoder trained by egossl to regress the desk offset and the `{}` handle position from frames.\n\n{}", task.site(), markdown_table(&controls)));
+        md.push_str(&format!("\n{level} Instrument check: the controls\n\n`state`: proprioception + desk offset + the task joint + the hand's position relative to the task's handle (no rendering, the ceiling). `blind`: proprioception only (the floor). `pixels`: the frame at 16 x 16. `privileged`: an encoder trained by egossl to regress the desk offset, the `{}` handle position and the hand's position relative to it from frames.\n\n{}", task.site(), markdown_table(&controls)));
     }
     md.push_str(&format!("\n{level} Figure 2: visual shifts\n\n{}\n![figure 2](figure2{suffix}.png)\n", markdown_table(&fig2)));
     let spread = run_spread(results);

@@ -288,7 +288,6 @@ impl Expert {
     /// The action for the current state: 9 joint velocities in [-1, 1].
     pub fn act(&mut self, env: &Kitchen) -> [f64; 9] {
         let target = self.target(env);
-        // Into the handle at INSERT_STEP.
         let cap = match (self.phase, self.motion) {
             (Phase::Insert | Phase::Grip, _) => INSERT_STEP,
             (_, Motion::Push { .. }) => MAX_CARTESIAN_STEP,

@@ -442,9 +442,14 @@ impl Kitchen {
     /// and a policy on joint angles would otherwise have to work out through
     /// the arm's kinematics (docs/EVAL.md, "Controls").
     pub fn task_state(&self) -> TaskState {
-        let d = self.placement.desk_offset;
+        let (d, r) = (self.placement.desk_offset, self.hand_from_handle());
+        [d[0], d[1], d[2], self.task_joint(), r[0], r[1], r[2]]
+    }
+
+    /// The hand's position minus the task's handle site's (m, world axes).
+    pub fn hand_from_handle(&self) -> [f64; 3] {
         let (hand, handle) = (self.site_pos(self.hand_site), self.site_pos(self.handle_site));
-        [d[0], d[1], d[2], self.task_joint(), hand[0] - handle[0], hand[1] - handle[1], hand[2] - handle[2]]
+        std::array::from_fn(|i| hand[i] - handle[i])
     }
 
     /// The task joint's value (the sliding door's opening in m, a hinge's angle in rad).

@@ -83,8 +83,8 @@ fn dataset(env: &mut Kitchen, views: &[View], horizon: usize, s: &Settings) -> R
         run_expert_perturbed(env, &placement, horizon, Some(noise), |env, _| {
             if env.steps % s.frame_every == 0 {
                 frames.push(env.render(view)?);
-                let (d, h, hand) = (env.placement.desk_offset, env.site_pos(env.handle_site), env.site_pos(env.hand_site));
-                labels.push([d[0], d[1], d[2], h[0], h[1], h[2], hand[0] - h[0], hand[1] - h[1], hand[2] - h[2]]);
+                let (d, h, r) = (env.placement.desk_offset, env.site_pos(env.handle_site), env.hand_from_handle());
+                labels.push([d[0], d[1], d[2], h[0], h[1], h[2], r[0], r[1], r[2]]);
             }
             Ok(())
         })?;

@@ -231,7 +231,7 @@ fn a_bad_study_file_names_the_field_and_line() {
 
 #[test]
 fn the_shipped_studies_parse_and_the_demo_study_is_sized_to_answer() {
-    for file in ["recipes/study_demo.toml", "recipes/study_ego4d.toml", "recipes/study_demo_tasks.toml"] {
+    for file in ["recipes/study_demo.toml", "recipes/study_ego4d.toml", "recipes/study_demo_tasks.toml", "recipes/study_demo_tasks_short.toml"] {
         let study = Study::load(Path::new(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
         let names: Vec<&str> = study.spec.encoders.iter().map(|e| e.name.as_str()).collect();
         for control in ["state", "blind", "pixels", "privileged"] {
@@ -243,6 +243,10 @@ fn the_shipped_studies_parse_and_the_demo_study_is_sized_to_answer() {
     assert!(p.episodes >= 50 && p.shift_episodes >= 20 && p.shifts.len() == 8, "{p:?}");
     let tasks = Study::load(Path::new("recipes/study_demo_tasks.toml")).unwrap();
     assert_eq!((tasks.protocol.tasks.len(), tasks.protocol.shifts.len()), (4, 11), "four tasks, none + the seed paper's ten shifts");
+    let short = Study::load(Path::new("recipes/study_demo_tasks_short.toml")).unwrap();
+    assert_eq!(short.protocol.shifts, tasks.protocol.shifts, "the short study keeps the ten shifts");
+    assert!(short.protocol.tasks.len() == 3 && short.protocol.tasks.iter().all(|t| tasks.protocol.tasks.contains(t)), "{:?}", short.protocol.tasks);
+    assert!(short.protocol.episodes >= 50 && short.protocol.shift_episodes * 10 >= 100, "{:?}", short.protocol);
     // Every pretrained objective, and the random-init row set against them, has at least 3 runs.
     for enc in demo.spec.encoders.iter().filter(|e| e.is_seeded_kind()) {
         assert!(enc.runs().len() >= 3, "{}: {} runs", enc.name, enc.runs().len());

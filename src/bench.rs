@@ -110,6 +110,17 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
     Ok(())
 }
 
+/// `egossl bench rollouts --stress N`: `eval::rollouts::stress` with a line per round.
+pub fn stress(episodes: usize, per_round: usize, workers: usize, lanes: usize, image_size: usize) -> Result<()> {
+    let t = Instant::now();
+    println!("stress: {episodes} pixels episodes in rounds of {per_round}, {workers} workers x {lanes} lanes, render {image_size} px");
+    let count = crate::eval::rollouts::stress(episodes, per_round, workers, lanes, image_size, |c| {
+        println!("stress: round {}: {} episodes, {} env steps, {} frames on the main thread, {:.0} MiB resident, {:.0} s", c.rounds, c.episodes, c.env_steps, c.main_thread_frames, crate::util::rss_mib(), t.elapsed().as_secs_f64());
+    })?;
+    println!("stress: no crash in {} rounds, {} episodes, {} env steps ({:.1} env steps/s)", count.rounds, count.episodes, count.env_steps, count.env_steps as f64 / t.elapsed().as_secs_f64());
+    Ok(())
+}
+
 /// `egossl kitchen render`: the three views as PNG files, and the render rate.
 pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::shifts::Shift, task: Option<crate::eval::task::Task>) -> Result<()> {
     use crate::eval::kitchen::{Kitchen, Placement, View};

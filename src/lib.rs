@@ -15,6 +15,7 @@ pub mod objectives;
 pub mod probe;
 pub mod progress;
 pub mod study;
+pub mod supervise;
 pub mod synth;
 pub mod toml_lines;
 pub mod train;

@@ -480,6 +480,10 @@ enum BenchCommand {
         /// The encoder forward's precision (autocast), as the protocol's `encoder_precision`.
         #[arg(long, value_enum, default_value = "fp32")]
         precision: egossl::config::Precision,
+        /// Stress the rendering path instead of timing it: N `pixels` episodes under every shift and view, in rounds of
+        /// --episodes, each round a fresh pool of renderers after an expert episode rendered on this thread (docs/EVAL.md, "Rendering").
+        #[arg(long, value_name = "N")]
+        stress: Option<usize>,
     },
 }
 
@@ -500,6 +504,11 @@ fn main() -> Result<()> {
     }
     egossl::util::keep_freed_memory();
     let cli = Cli::parse();
+    // The long runs that drive native renderers run as a child of this process, so a native crash costs one cell.
+    let supervised = matches!(&cli.command, Command::Demo { .. } | Command::Eval { .. } | Command::Study { status: false, plan: false, .. });
+    if supervised && !egossl::supervise::is_worker() {
+        std::process::exit(egossl::supervise::run()?);
+    }
     match cli.command {
         Command::Synth { out, scene, videos, seconds, fps, width, height, seed } => {
             let t = std::time::Instant::now();
@@ -540,7 +549,11 @@ fn main() -> Result<()> {
             print!("{}", r.to_toml());
             eprintln!("{}: ok", recipe.display());
         }
-        Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers, lanes, arch, encoder_size, precision } } => {
+        Command::Bench { command: BenchCommand::Rollouts { stress: Some(total), episodes, image_size, workers, lanes, .. } } => {
+            let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
+            egossl::bench::stress(total, episodes, workers, lanes, image_size)?;
+        }
+        Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers, lanes, arch, encoder_size, precision, stress: None } } => {
             use egossl::eval::bc::Representation;
             let (mut rep, name) = match (control, &source) {
                 (Some(c), _) => (Representation::Control(c), c.name().to_owned()),

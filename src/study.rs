@@ -539,7 +539,7 @@ impl Study {
     fn report(&self) -> Result<()> {
         let saved = report::load(&self.eval_dir().join("results.json"))?;
         let device = crate::config::probe_device(&self.spec.study.device).context("study.device")?;
-        let md = crate::eval::write_report(&self.dir, &format!("Study `{}`", self.spec.study.name), &saved.protocol, &saved.runs, saved.provenance.as_ref(), &self.rows()?, device)?;
+        let md = crate::eval::write_report(&self.dir, &format!("Study `{}`", self.spec.study.name), &saved.protocol, &saved.runs, &saved.failed, saved.provenance.as_ref(), &self.rows()?, device)?;
         println!("{md}");
         println!("[study] wrote {}", self.dir.join("report.md").display());
         Ok(())

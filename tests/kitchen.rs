@@ -559,7 +559,7 @@ fn the_state_control_gets_near_the_calibration_ceiling_on_a_small_grid() {
     let p = Protocol { shifts: vec![Shift::None], ..Protocol::quick() };
     let dir = tempfile::tempdir().unwrap();
     let reps = vec![egossl::eval::protocol::Entry::single("state", Representation::Control(Control::State))];
-    let results = run(&reps, &p, &dir.path().join("demos"), &dir.path().join("eval"), 2, false, egossl::eval::DEFAULT_LEASE).unwrap();
+    let results = run(&reps, &p, &dir.path().join("demos"), &dir.path().join("eval"), 2, false, egossl::eval::DEFAULT_LEASE).unwrap().runs;
     let k: usize = results.iter().map(|r| r.successes()).sum();
     let n: usize = results.iter().map(|r| r.episodes.len()).sum();
     assert_eq!(n, 100);
@@ -723,7 +723,7 @@ fn a_cell_is_reused_only_for_the_same_code_and_protocol() {
     let reps = [Entry::single("state", Representation::Control(Control::State))];
     let (demos, out) = (dir.path().join("demos"), dir.path().join("eval"));
     let cell = out.join("cells/state__seed0__demos2__left.json");
-    let run = |p: &Protocol, code: &str| run_keyed(&reps, p, &demos, &out, 1, false, egossl::eval::DEFAULT_LEASE, code).unwrap();
+    let run = |p: &Protocol, code: &str| run_keyed(&reps, p, &demos, &out, 1, false, egossl::eval::DEFAULT_LEASE, code).unwrap().runs;
     // Marks the saved cell, so a reuse shows as the mark in the results.
     let mark = || {
         let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cell).unwrap()).unwrap();
@@ -1065,4 +1065,69 @@ fn segscore_points_pool_runs_and_score_a_masked_row_by_its_kept_head() {
         .collect();
     assert!(jaccards.iter().all(|&j| j <= jaccards[heads.segmenting as usize]), "{jaccards:?}, chosen {}", heads.segmenting);
     assert!(points.iter().all(|s| s.interval.0 <= s.score && s.score <= s.interval.1));
+}
+
+/// The Kitchens of one thread share its one renderer (one EGL context for
+/// every lane) and each renders as if it were alone: no state of one shows
+/// in another's frame, and another thread's renderer draws the same pixels.
+#[test]
+fn kitchens_on_a_thread_share_one_renderer_and_each_renders_as_if_alone() {
+    use egossl::eval::renderer::count_on_this_thread;
+    let frames = std::thread::spawn(|| {
+        let mut a = Kitchen::new(32).unwrap();
+        let pa = a.placement(1).unwrap();
+        a.reset(&pa);
+        let first = a.render(View::Left).unwrap();
+        let mut b = Kitchen::new(32).unwrap();
+        let pb = b.placement(2).unwrap();
+        b.reset(&pb);
+        shifts::apply(&mut b, &Baseline::of(&a), Shift::Darker).unwrap();
+        let other = b.render(View::Right).unwrap();
+        let again = a.render(View::Left).unwrap();
+        let renderers = count_on_this_thread();
+        drop(b);
+        let after_drop = a.render(View::Left).unwrap();
+        (first, other, again, after_drop, renderers)
+    })
+    .join()
+    .unwrap();
+    let (first, other, again, after_drop, renderers) = frames;
+    assert_eq!(renderers, 1, "two Kitchens of one size on one thread made {renderers} renderers");
+    assert!(changed(&first, &other).iter().filter(|c| **c).count() > first.len() / 3 / 4, "the second Kitchen drew the first one's frame");
+    assert_eq!(first, again, "the second Kitchen's placement, shift or view leaked into the first one's frame");
+    assert_eq!(first, after_drop, "dropping a Kitchen changed its thread-mate's frame");
+    let elsewhere = std::thread::spawn(|| {
+        let mut c = Kitchen::new(32).unwrap();
+        let p = c.placement(1).unwrap();
+        c.reset(&p);
+        c.render(View::Left).unwrap()
+    })
+    .join()
+    .unwrap();
+    assert_eq!(first, elsewhere, "another thread's renderer drew other pixels");
+}
+
+/// The rendering path as a grid uses it, condensed (`egossl bench rollouts
+/// --stress N` runs it longer): expert renders on this thread, then pools
+/// of 2 workers x 3 lanes made and dropped, every shift and view; the
+/// episodes all come back whole and no renderer outlives its use: resident
+/// memory stays flat from round to round (with a context per Kitchen, each
+/// dropped one stayed allocated, about 50 MB a Kitchen at 64 px).
+#[test]
+fn the_rendering_path_survives_pools_made_and_dropped_round_after_round() {
+    let mut rounds_seen = Vec::new();
+    let mut resident = Vec::new();
+    let count = egossl::eval::rollouts::stress(30, 6, 2, 3, 64, |c| {
+        rounds_seen.push(c.episodes);
+        resident.push(egossl::util::rss_mib());
+    })
+    .unwrap();
+    assert_eq!((count.rounds, count.episodes), (5, 30));
+    assert_eq!(rounds_seen, vec![6, 12, 18, 24, 30]);
+    assert!(count.env_steps > 30 && count.env_steps <= 30 * HORIZON, "{count:?}");
+    assert!(count.main_thread_frames >= 5, "{count:?}");
+    // Rounds 2 to 5 made and dropped 4 x 6 lane Kitchens (and their threads).
+    let growth = resident[4] - resident[1];
+    assert!(growth < 150.0, "resident memory grew {growth:.0} MiB over 24 Kitchens made and dropped: {resident:?}");
+    assert_eq!(egossl::eval::renderer::count_on_this_thread(), 1, "the calling thread keeps one renderer for its Kitchens of one size");
 }

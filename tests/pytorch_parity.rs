@@ -362,7 +362,7 @@ fn an_export_carries_a_model_card_with_its_run_and_the_studys_numbers() {
     let results = vec![result("run", Shift::None, 3, 5), result("run", Shift::Wood, 1, 4), result("random_vit", Shift::None, 0, 5), result("random_vit", Shift::Wood, 0, 4), result("state", Shift::None, 5, 5)];
     let protocol = Protocol { shifts: vec![Shift::None, Shift::Wood], ..Protocol::quick() };
     let results_file = dir.path().join("results.json");
-    egossl::eval::report::save_results(&results_file, &protocol, &results).unwrap();
+    egossl::eval::report::save_results(&results_file, &protocol, &results, &[]).unwrap();
     let missing = egossl::eval::report::card_evaluation(&results_file, "nope").err().expect("an absent row was accepted");
     assert!(format!("{missing:#}").contains("random_vit"), "{missing:#}");
 

@@ -362,14 +362,22 @@ fn demos_recorded(log: &str) -> usize {
     log.lines().filter_map(|l| l.split("recorded ").nth(1)?.split(' ').next()?.parse::<usize>().ok()).sum()
 }
 
-/// The cell a worker is inside: its claim is held by `pid`, its log has begun, its result is not written.
-fn cell_in_progress(eval: &Path, pids: &[u32]) -> Option<(String, u32)> {
+/// The parent of process `pid` (its supervisor: `egossl study` runs its work in a child of itself).
+fn parent_of(pid: u32) -> Option<u32> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    stat.rsplit_once(')')?.1.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// The cell a worker is inside: its claim is held by one of `pids` or by its worker child, its
+/// log has begun, its result is not written; with the pid among `pids` and the claim's holder.
+fn cell_in_progress(eval: &Path, pids: &[u32]) -> Option<(String, u32, u32)> {
     for entry in std::fs::read_dir(eval.join("cells")).ok()?.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
         let Some((cell, _)) = name.split_once(".claim.") else { continue };
         let Ok(holder) = serde_json::from_str::<egossl::claim::Holder>(&std::fs::read_to_string(entry.path()).unwrap_or_default()) else { continue };
-        if pids.contains(&holder.pid) && eval.join("logs").join(cell).is_dir() && !eval.join("cells").join(format!("{cell}.json")).exists() {
-            return Some((cell.to_owned(), holder.pid));
+        let Some(ours) = [Some(holder.pid), parent_of(holder.pid)].into_iter().flatten().find(|p| pids.contains(p)) else { continue };
+        if eval.join("logs").join(cell).is_dir() && !eval.join("cells").join(format!("{cell}.json")).exists() {
+            return Some((cell.to_owned(), ours, holder.pid));
         }
     }
     None
@@ -400,7 +408,7 @@ fn three_workers_one_killed_in_a_cell_give_one_workers_results() {
         let mut workers: Vec<std::process::Child> = (0..3).map(|_| Command::new(env!("CARGO_BIN_EXE_egossl")).args(args).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap()).collect();
         let pids: Vec<u32> = workers.iter().map(|w| w.id()).collect();
         let started = Instant::now();
-        let (cell, pid) = loop {
+        let (cell, ours, pid) = loop {
             if let Some(found) = cell_in_progress(&study.join("eval"), &pids) {
                 break found;
             }
@@ -408,7 +416,8 @@ fn three_workers_one_killed_in_a_cell_give_one_workers_results() {
             assert!(started.elapsed() < Duration::from_secs(300), "no worker inside a cell after 5 minutes");
             std::thread::sleep(Duration::from_millis(20));
         };
-        let victim = pids.iter().position(|&p| p == pid).unwrap();
+        // Killing the supervisor takes its worker child with it (the claim's holder, `pid`).
+        let victim = pids.iter().position(|&p| p == ours).unwrap();
         workers[victim].kill().unwrap();
         let killed = workers[victim].wait_with_output_after_kill();
         if !study.join("eval/cells").join(format!("{cell}.json")).exists() {
@@ -497,4 +506,52 @@ fn a_second_study_process_fails_naming_the_owner_while_status_still_reads() {
     assert!(!study.join("study.toml").exists(), "the refused process wrote into the folder");
     let status = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--status"]).output().unwrap();
     assert!(String::from_utf8_lossy(&status.stderr).contains("no worker has started this eval yet"), "{}", String::from_utf8_lossy(&status.stderr));
+}
+
+/// A native crash inside a cell costs that cell's attempt, not the run: the
+/// supervisor restarts the worker, which retries the cell once (and says
+/// so); a cell that crashes on both attempts is saved as failed, named in
+/// results.json and the report, and every other cell still finishes, with
+/// results equal to an uncrashed run's.
+#[test]
+fn a_crash_in_a_cell_is_retried_once_and_a_second_crash_fails_that_cell_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = workers_study(dir.path());
+    // Without the `pixels` row nothing renders: the supervisor's path is the point here, and the suite stays quick.
+    let text = std::fs::read_to_string(&file).unwrap().replace("[[encoder]]\nname = \"pixels\"\ncontrol = \"pixels\"\n", "");
+    assert!(!text.contains("pixels"), "{text}");
+    std::fs::write(&file, text).unwrap();
+    let study = dir.path().join("study");
+    let clean = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--only", "eval"]).output().unwrap();
+    assert!(clean.status.success(), "{}", String::from_utf8_lossy(&clean.stderr));
+    let clean_cell = |name: &str| std::fs::read_to_string(study.join("eval/cells").join(format!("{name}.json"))).unwrap();
+    let expected_blind = clean_cell("blind__seed1__demos2__left");
+    std::fs::remove_dir_all(study.join("eval")).unwrap();
+
+    let (retried, failing) = ("blind__seed1__demos2__left", "state__seed2__demos2__left");
+    let out = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--only", "eval"]).env("EGOSSL_FAULT_SEGV", format!("{retried}@1,{failing}")).output().unwrap();
+    let log = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "the study did not finish after the crashes:\n{log}");
+    for line in [
+        format!("died of SIGSEGV in {}; restarting the worker, retrying it (attempt 2 of 2)", study.join("eval/cells").join(retried).display()),
+        format!("cell {retried}: attempt 2 of 2 after a native crash (SIGSEGV"),
+        format!("cell {failing}: crashed its worker 2 times (SIGSEGV"),
+    ] {
+        assert!(log.contains(&line), "no line `{line}` in:\n{log}");
+    }
+    assert_eq!(log.matches("[supervisor] the worker").count(), 3, "one crash of {retried} and two of {failing}:\n{log}");
+    // The retried cell's results are the uncrashed run's, but for its wall time.
+    let without_seconds = |text: &str| text.lines().filter(|l| !l.contains("\"seconds\"")).collect::<Vec<_>>().join("\n");
+    assert_eq!(without_seconds(&clean_cell(retried)), without_seconds(&expected_blind));
+    let saved: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(study.join("eval/results.json")).unwrap()).unwrap();
+    let failed = saved["failed_cells"].as_array().unwrap();
+    assert_eq!(failed.len(), 1, "{failed:?}");
+    assert_eq!(failed[0]["cell"], failing);
+    let runs = saved["runs"].as_array().unwrap();
+    assert!(runs.iter().all(|r| !(r["encoder"] == "state" && r["seed"] == 2)), "the failed cell has runs in results.json");
+    assert_eq!(runs.iter().filter(|r| r["encoder"] == "blind").count(), 3 * 2, "blind: 3 seeds x 2 conditions");
+    let drawn = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--only", "report"]).output().unwrap();
+    assert!(drawn.status.success(), "{}", String::from_utf8_lossy(&drawn.stderr));
+    let report = std::fs::read_to_string(study.join("report.md")).unwrap();
+    assert!(report.contains("1 cell(s) failed and are left out of every table below") && report.contains(&format!("`{failing}`")), "{report}");
 }

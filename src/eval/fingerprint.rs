@@ -2,7 +2,7 @@
 //! cache is invalidated by what changed, not by someone remembering to bump
 //! a constant. The sources are embedded at compile time (`include_str!`, so
 //! cargo rebuilds when one changes) and hashed with SHA-256:
-//! - `environment()`: the kitchen, its meshes, the task table and the expert — what a
+//! - `environment()`: the kitchen, its meshes and renderer, the task table and the expert — what a
 //!   recorded demo depends on (besides its seed, horizon, views and size);
 //! - `cells()`: everything a BC cell's outcome depends on besides its
 //!   representation's weights and the protocol: the environment, shifts,
@@ -21,6 +21,7 @@ pub type Sources = &'static [(&'static str, &'static str)];
 pub const ENVIRONMENT_SOURCES: Sources = &[
     ("eval/kitchen.rs", include_str!("kitchen.rs")),
     ("eval/meshes.rs", include_str!("meshes.rs")),
+    ("eval/renderer.rs", include_str!("renderer.rs")),
     ("eval/expert.rs", include_str!("expert.rs")),
     ("eval/task.rs", include_str!("task.rs")),
 ];

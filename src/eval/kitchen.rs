@@ -32,7 +32,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
 use mujoco_rs::prelude::*;
-use mujoco_rs::renderer::MjRenderer;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -183,10 +182,10 @@ struct ObjectJoint {
     range: f64,
 }
 
-/// The simulation plus an offscreen renderer.
+/// The simulation plus its thread's offscreen renderer (`renderer`: one per thread and frame size, shared by the thread's Kitchens).
 pub struct Kitchen {
     pub data: MjData<Box<MjModel>>,
-    renderer: MjRenderer,
+    renderer: super::renderer::Shared,
     /// The eval's square frame side (the width of a non-square renderer).
     pub image_size: usize,
     /// Rendered frames' (width, height).
@@ -275,11 +274,12 @@ impl Kitchen {
             .collect::<Result<Vec<_>>>()?;
         let kettle_qpos = model.jnt_qposadr()[id(&model, MjtObjBase::mjOBJ_JOINT, "kettle")?] as usize;
         let target_bodies = [id(&model, MjtObjBase::mjOBJ_BODY, "knob 1")?, id(&model, MjtObjBase::mjOBJ_BODY, "microwave")?];
-        let renderer = MjRenderer::builder()
-            .width(width)
-            .height(height)
-            .build(&model)
-            .map_err(|e| anyhow!("cannot create the offscreen renderer (EGL): {e:?}"))?;
+        // mujoco-rs caches a model's layout when first asked and rebuilds a renderer's GPU copy of the
+        // scene (every texture re-uploaded) for a model whose cached layout differs from its own. The
+        // texture shifts rewrite `geom_matid`, part of that layout, in place, so each Kitchen's layout
+        // is taken here, before any shift: every Kitchen of this scene then matches the thread's renderer.
+        model.layout();
+        let renderer = super::renderer::for_this_thread(xml, &model, width, height)?;
         let data = MjData::new(model);
         let mut kitchen = Self {
             data,
@@ -534,10 +534,12 @@ impl Kitchen {
     }
 
     fn render_camera(&mut self, camera: MjvCamera) -> Result<image::RgbImage> {
-        self.renderer.set_camera(camera);
-        self.renderer.sync_data(&mut self.data).map_err(|e| anyhow!("render: {e:?}"))?;
-        self.renderer.render().map_err(|e| anyhow!("render: {e:?}"))?;
-        let rgb = self.renderer.rgb_flat().context("RGB rendering is off")?;
+        let mut shared = self.renderer.borrow_mut();
+        let renderer = shared.get();
+        renderer.set_camera(camera);
+        renderer.sync_data(&mut self.data).map_err(|e| anyhow!("render: {e:?}"))?;
+        renderer.render().map_err(|e| anyhow!("render: {e:?}"))?;
+        let rgb = renderer.rgb_flat().context("RGB rendering is off")?;
         let (w, h) = self.frame;
         image::RgbImage::from_raw(w, h, rgb.to_vec()).context("frame size")
     }

@@ -14,6 +14,7 @@ pub mod shifts;
 pub mod stats;
 pub mod task;
 pub mod privileged;
+pub mod renderer;
 pub mod meshes;
 pub mod workers;
 pub mod plan;
@@ -194,7 +195,7 @@ pub fn segscore_points(rows: &[Row], p: &protocol::Protocol, device: tch::Device
 /// The report of `results` in `dir` (`report::write`), with the
 /// segmentation scores of the ViT rows among `rows` (`segscore_points`, also
 /// written to `dir/segscore.json`): what `egossl eval` and a study's report stage write.
-pub fn write_report(dir: &Path, title: &str, p: &protocol::Protocol, results: &[protocol::RunResult], provenance: Option<&crate::util::Provenance>, rows: &[Row], device: tch::Device) -> Result<String> {
+pub fn write_report(dir: &Path, title: &str, p: &protocol::Protocol, results: &[protocol::RunResult], failed: &[protocol::FailedCell], provenance: Option<&crate::util::Provenance>, rows: &[Row], device: tch::Device) -> Result<String> {
     let started = std::time::Instant::now();
     let points = segscore_points(rows, p, device)?;
     if !points.is_empty() {
@@ -202,16 +203,16 @@ pub fn write_report(dir: &Path, title: &str, p: &protocol::Protocol, results: &[
         crate::util::write_atomic(&dir.join("segscore.json"), &serde_json::to_vec_pretty(&points)?)?;
         println!("[eval] segmentation scores of {} representations on the held-out kitchen frames ({:.0} s)", points.len(), started.elapsed().as_secs_f64());
     }
-    report::write(dir, title, p, results, provenance, &points)
+    report::write(dir, title, p, results, failed, provenance, &points)
 }
 
 /// The grid on `entries` with demos cached under `demos` (per frame size)
 /// and cells under `out`, then `out/results.json`: what `egossl eval` and a
 /// study's eval stage both run.
-pub fn evaluate(entries: &[protocol::Entry], p: &protocol::Protocol, demos: &Path, out: &Path, lease: Duration) -> Result<Vec<protocol::RunResult>> {
-    let results = protocol::run(entries, p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers(), true, lease)?;
-    report::save_results(&out.join("results.json"), p, &results)?;
-    Ok(results)
+pub fn evaluate(entries: &[protocol::Entry], p: &protocol::Protocol, demos: &Path, out: &Path, lease: Duration) -> Result<protocol::Grid> {
+    let grid = protocol::run(entries, p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers(), true, lease)?;
+    report::save_results(&out.join("results.json"), p, &grid.runs, &grid.failed)?;
+    Ok(grid)
 }
 
 /// `egossl eval` (and the demo's eval): encoders from `sources`, their
@@ -235,8 +236,8 @@ pub fn command(sources: &[PathBuf], controls: &[bc::ControlName], p: &protocol::
     }));
     let t = std::time::Instant::now();
     let lease = lease_from_env()?;
-    let results = evaluate(&entries(&rows, &p, device, lease)?, &p, demos, out, lease)?;
-    let md = write_report(out, "Kitchen eval", &p, &results, Some(&crate::util::Provenance::of_this_process()), &rows, device)?;
+    let grid = evaluate(&entries(&rows, &p, device, lease)?, &p, demos, out, lease)?;
+    let md = write_report(out, "Kitchen eval", &p, &grid.runs, &grid.failed, Some(&crate::util::Provenance::of_this_process()), &rows, device)?;
     println!("{md}");
     rollouts::print_rate();
     println!("eval took {:.0} s; wrote {}/results.json, report.md, figure2.png", t.elapsed().as_secs_f64(), out.display());

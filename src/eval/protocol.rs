@@ -441,6 +441,25 @@ struct Cell {
     /// Wall time the cell took (`egossl study --status` reports the cost per cell); not part of results.json.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     seconds: Option<f64>,
+    /// Why the cell has no runs: it crashed its worker on every attempt (`crate::supervise`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    failed: Option<String>,
+}
+
+/// A cell left out of the results: it crashed its worker `supervise::MAX_ATTEMPTS` times.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FailedCell {
+    pub cell: String,
+    pub task: Task,
+    pub representation: String,
+    pub why: String,
+}
+
+/// What a grid produced: every saved cell's results, and the cells that failed.
+#[derive(Clone, Debug, Default)]
+pub struct Grid {
+    pub runs: Vec<RunResult>,
+    pub failed: Vec<FailedCell>,
 }
 
 /// What a start (placement) seed is drawn for. Each purpose has its own
@@ -670,7 +689,7 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
 /// cells already in `out/cells` are read, not rerun. Any number of processes
 /// may run it on the same `out` at once (`super::workers`): each claims the
 /// cells it runs, and every one of them ends with the same results.
-pub fn run(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, lease: Duration) -> Result<Vec<RunResult>> {
+pub fn run(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, lease: Duration) -> Result<Grid> {
     run_keyed(reps, p, demo_root, out, workers, progress, lease, &super::fingerprint::cells())
 }
 
@@ -678,7 +697,7 @@ pub fn run(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: 
 /// reused only when its representation, the protocol and `code` all match
 /// (tests pass another `code` to see a change of code re-run cells).
 #[allow(clippy::too_many_arguments)]
-pub fn run_keyed(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, lease: Duration, code: &str) -> Result<Vec<RunResult>> {
+pub fn run_keyed(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, lease: Duration, code: &str) -> Result<Grid> {
     let p = p.clone().validated()?;
     std::fs::create_dir_all(out.join("cells"))?;
     let cells = grid_cells(reps, &p, code);
@@ -691,12 +710,15 @@ pub fn run_keyed(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, wor
         let shared = Shared { pool: &pool, reps, p: &p, demo_root, out, claims: &claims, manifest: &manifest };
         shared.work(&mut env, &cells, progress)
     })?;
-    let mut results = Vec::new();
+    let mut grid = Grid::default();
     for cell in &cells {
         let Some(saved) = saved_cell(out, cell) else { bail!("cell {} was rewritten under another key as this worker finished (a worker of another grid on {}?)", cell.name, out.display()) };
-        results.extend(saved.runs);
+        if let Some(why) = saved.failed {
+            grid.failed.push(FailedCell { cell: cell.name.clone(), task: cell.task, representation: reps[cell.entry].run_name(), why });
+        }
+        grid.runs.extend(saved.runs);
     }
-    Ok(results)
+    Ok(grid)
 }
 
 /// One cell of the grid: which task, representation, seed, demo count and view, its file name and key.
@@ -801,9 +823,25 @@ impl Shared<'_> {
             *demos = Some(self.collect_demos(env, cell.task)?);
         }
         let demos = demos.as_ref().expect("collected above");
+        let piece = self.out.join("cells").join(&cell.name);
+        let key = super::workers::key_hash(&cell.key);
+        let crashes = crate::supervise::crashes(&piece, &key);
+        let signals = crashes.iter().map(|c| format!("{} (host {}, pid {})", c.signal, c.host, c.pid)).collect::<Vec<_>>().join(", ");
+        if crashes.len() >= crate::supervise::MAX_ATTEMPTS {
+            eprintln!("[eval] cell {}: crashed its worker {} times ({signals}); saved as failed, the grid goes on", cell.name, crashes.len());
+            let failed = Cell { key: cell.key.clone(), runs: Vec::new(), seconds: None, failed: Some(format!("crashed its worker {} times: {signals}", crashes.len())) };
+            crate::util::write_atomic(&cell_file(self.out, &cell.name), serde_json::to_string_pretty(&failed)?.as_bytes())?;
+            return Ok(true);
+        }
+        let attempt = crashes.len() + 1;
+        if attempt > 1 {
+            eprintln!("[eval] cell {}: attempt {attempt} of {} after a native crash ({signals})", cell.name, crate::supervise::MAX_ATTEMPTS);
+        }
+        let _in_cell = crate::supervise::Note::new(&piece, &key)?;
+        crate::supervise::fault(&cell.name, attempt);
         let started = std::time::Instant::now();
         let runs = run_cell(self.pool, &self.reps[cell.entry], demos, cell.demos, cell.seed, cell.view, self.p, &self.out.join("logs"), &|status| bar.note(status))?;
-        let saved = Cell { key: cell.key.clone(), runs, seconds: Some(started.elapsed().as_secs_f64()) };
+        let saved = Cell { key: cell.key.clone(), runs, seconds: Some(started.elapsed().as_secs_f64()), failed: None };
         crate::util::write_atomic(&cell_file(self.out, &cell.name), serde_json::to_string_pretty(&saved)?.as_bytes())?;
         drop(claim);
         Ok(true)

@@ -17,7 +17,7 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 
 use super::kitchen::View;
-use super::protocol::{Protocol, RunResult};
+use super::protocol::{FailedCell, Protocol, RunResult};
 use super::shifts::Shift;
 use super::task::Task;
 use super::stats::{self, Nested, Paired, Rate};
@@ -419,8 +419,8 @@ fn view_names(views: &[View]) -> Vec<&'static str> {
 }
 
 /// results.json: where it came from (commit, command), the protocol and every run (each with its test episodes and training evaluations).
-pub fn save_results(path: &Path, p: &Protocol, results: &[RunResult]) -> Result<()> {
-    let json = serde_json::json!({"provenance": Provenance::of_this_process(), "protocol": p, "runs": results});
+pub fn save_results(path: &Path, p: &Protocol, results: &[RunResult], failed: &[FailedCell]) -> Result<()> {
+    let json = serde_json::json!({"provenance": Provenance::of_this_process(), "protocol": p, "runs": results, "failed_cells": failed});
     crate::util::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())
 }
 
@@ -432,6 +432,9 @@ pub struct Saved {
     pub provenance: Option<Provenance>,
     pub protocol: Protocol,
     pub runs: Vec<RunResult>,
+    /// Cells that crashed their worker on every attempt (absent before cells could fail).
+    #[serde(default, rename = "failed_cells")]
+    pub failed: Vec<FailedCell>,
 }
 
 pub fn load(path: &Path) -> Result<Saved> {
@@ -461,7 +464,7 @@ fn selection_table(results: &[RunResult]) -> String {
 /// segscore.png beside the representations' segmentation scores
 /// (`segscores`, none to leave that section out); returns the markdown.
 /// `provenance` is the eval's (from results.json); the report adds the command that drew it.
-pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], provenance: Option<&Provenance>, segscores: &[SegPoint]) -> Result<String> {
+pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], failed: &[FailedCell], provenance: Option<&Provenance>, segscores: &[SegPoint]) -> Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let tasks: Vec<Task> = results.iter().map(|r| r.task).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
     let now = Provenance::of_this_process();
@@ -469,6 +472,7 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
         Some(e) => format!("Episodes measured at commit `{}` by `{}`; report drawn at commit `{}` by `{}`.", e.commit, e.command, now.commit, now.command),
         None => format!("Episodes from a results file that does not record its commit; report drawn at commit `{}` by `{}`.", now.commit, now.command),
     };
+    let measured = format!("{measured}{}", failed_paragraph(failed));
     let protocol = format!(
         "Protocol `{}` (R3M's `kitchen_{{task}}-v3` rules, horizon {}): {} BC steps; every {} steps the policy is evaluated on {} unshifted validation episodes, and the best is tested once on {} unshifted episodes and {} per shift and per other view (start seeds of their own, the same for every representation and task). Each cell is `k/n` test episodes `from` the independent draws behind them (distinct start seeds, policy seeds {:?}, pretraining runs), pooled over demo counts {:?} and views {:?}, with a 95% interval: Wilson for one run, one policy seed and one condition; otherwise a cluster bootstrap that resamples pretraining runs, then policy seeds, then starts with all their episodes (docs/EVAL.md, \"Statistics\").\n",
         p.name, p.horizon, p.bc_steps, p.eval_every, p.val_episodes, p.episodes, p.shift_episodes, p.seeds, p.demo_counts, view_names(&p.views),
@@ -502,6 +506,15 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], prove
     md.push_str(&segscore_section(results, segscores, dir, "##")?);
     crate::util::write_atomic(&dir.join("report.md"), md.as_bytes())?;
     Ok(md)
+}
+
+/// The cells left out because they crashed their worker on every attempt, named (empty when none).
+pub fn failed_paragraph(failed: &[FailedCell]) -> String {
+    if failed.is_empty() {
+        return String::new();
+    }
+    let cells: Vec<String> = failed.iter().map(|f| format!("`{}` ({} on `{}`: {})", f.cell, f.representation, f.task, f.why)).collect();
+    format!("\n\n**{} cell(s) failed and are left out of every table below:** {}.", failed.len(), cells.join("; "))
 }
 
 /// The seed paper's in-domain vs out-of-domain plot: one point per row

@@ -221,3 +221,55 @@ pub fn print_rate() {
         println!("closed-loop rollouts: {steps} env steps at {:.1} steps/s (render + encoder + policy + physics)", steps as f64 / (nanos as f64 * 1e-9));
     }
 }
+
+/// What `stress` ran.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct StressCount {
+    /// Rollout pools started and dropped (each with fresh renderers on fresh threads).
+    pub rounds: usize,
+    pub episodes: usize,
+    pub env_steps: usize,
+    /// Frames the calling thread rendered between pools (as the privileged control and the demos do).
+    pub main_thread_frames: usize,
+}
+
+/// The rendering path as an eval grid uses it, over and over: each round the
+/// calling thread renders an expert episode on a Kitchen it then drops (the
+/// privileged control's and the demos' renders), then a fresh pool of
+/// `workers` x `lanes` renderers, each made on its worker's thread, runs
+/// `episodes_per_round` closed-loop `pixels` episodes under every shift in
+/// turn and is dropped. Stops after `episodes` episodes; `round_done` hears
+/// the count after each round (progress lines). A renderer bug that needs
+/// contexts made and dropped between cells, several per thread, or several
+/// threads at once shows here as a crash.
+pub fn stress(episodes: usize, episodes_per_round: usize, workers: usize, lanes: usize, image_size: usize, mut round_done: impl FnMut(&StressCount)) -> Result<StressCount> {
+    use super::bc::Control;
+    let rep = Representation::Control(Control::Pixels);
+    let mut count = StressCount::default();
+    let mut policy_width = None;
+    while count.episodes < episodes {
+        let mut env = Kitchen::new(image_size)?;
+        let placement = env.placement(count.rounds as u64)?;
+        let demo = super::expert::run_expert(&mut env, &placement, super::kitchen::HORIZON, |env, _| env.render(View::Left).map(|_| ()))?;
+        count.main_thread_frames += demo.steps;
+        let width = *policy_width.get_or_insert_with(|| rep.features(&[env.render(View::Left).expect("rendered above")], &[env.task_state()]).size()[1] + 9);
+        drop(env);
+        let policy = Policy::new(width, count.rounds as u64);
+        let n = episodes_per_round.min(episodes - count.episodes).max(1);
+        let tasks: Vec<Rollout> = (0..n)
+            .map(|e| {
+                let k = count.episodes + e;
+                Rollout { task: Task::SdoorOpen, shift: Shift::ALL[k % Shift::ALL.len()], view: View::ALL[k % View::ALL.len()], seed: 70_000 + k as u64 }
+            })
+            .collect();
+        let done = std::thread::scope(|scope| -> Result<Vec<Episode>> {
+            let pool = RolloutPool::start(scope, workers, lanes, image_size)?;
+            pool.run(&rep, &policy, tasks, super::kitchen::HORIZON)
+        })?;
+        count.rounds += 1;
+        count.episodes += done.len();
+        count.env_steps += done.iter().map(|e| e.steps).sum::<usize>();
+        round_done(&count);
+    }
+    Ok(count)
+}

@@ -73,6 +73,20 @@ fn run_study(file: &Path) -> std::process::Output {
     out
 }
 
+/// Waits until no process holds the folder's lock. A SIGKILLed supervisor
+/// takes its worker with it, but the kernel ends that worker a moment after
+/// the supervisor: a study restarted within that moment is refused, rightly,
+/// as a second writer. A user restarting a killed study finds it ended.
+fn wait_until_unowned(dir: &Path) {
+    let lock = std::fs::File::open(dir.join(egossl::util::LOCK_FILE)).unwrap();
+    let started = Instant::now();
+    while lock.try_lock().is_err() {
+        assert!(started.elapsed() < Duration::from_secs(60), "the killed study's worker still owns {} after a minute", dir.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    lock.unlock().unwrap();
+}
+
 /// results.json without its provenance (the command differs between runs): the protocol and every episode, as text.
 fn episodes_of(path: &Path) -> String {
     let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
@@ -109,6 +123,7 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     }
     child.kill().unwrap();
     child.wait().unwrap();
+    wait_until_unowned(&study);
     let done_before = cells(&study);
     assert!(!study.join("eval/results.json").exists(), "killed after the eval finished: the test proves nothing");
     assert!(done_before.len() < 5, "all {} cells were done before the kill", done_before.len());

@@ -17,7 +17,12 @@ use egossl::data::prepare::{prepare, PrepareOptions, MANIFEST};
 use egossl::probe::{ProbeLabel, ProbeSource};
 
 #[derive(Parser)]
-#[command(name = "egossl", version, about = "Self-supervised pretraining on egocentric video, evaluated on FrankaKitchen")]
+#[command(
+    name = "egossl",
+    version,
+    about = "Self-supervised pretraining on egocentric video, evaluated on FrankaKitchen",
+    after_help = "From a checkout: `./egossl demo` runs the main job, `./egossl test` the test suite (docs/COMMANDS.md)."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -33,10 +38,13 @@ enum Command {
         /// tabletop (2-D objects and a hand) or kitchen (egocentric FrankaKitchen video; docs/DATA.md).
         #[arg(long, value_enum, default_value_t = egossl::synth::Scene::Tabletop)]
         scene: egossl::synth::Scene,
+        /// Videos to write.
         #[arg(long, default_value_t = 6)]
         videos: usize,
+        /// Seconds per video.
         #[arg(long, default_value_t = 24.0, value_parser = synth_seconds)]
         seconds: f32,
+        /// Frames per second of the written videos.
         #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..=120))]
         fps: u32,
         /// Frame width (default 384 tabletop, 256 kitchen).
@@ -45,6 +53,7 @@ enum Command {
         /// Frame height (default 288 tabletop, 192 kitchen).
         #[arg(long)]
         height: Option<u32>,
+        /// Seed of the scenes, their motion and their narrations.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -62,14 +71,19 @@ enum Command {
         /// Video folder relative to --raw.
         #[arg(long, default_value = "v2/full_scale")]
         video_subdir: PathBuf,
+        /// Clips' shorter side in pixels (scaled, aspect kept).
         #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=4096))]
         short_side: u32,
+        /// Clips' frames per second.
         #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=120))]
         fps: u32,
+        /// Shortest clip in seconds (a narration's window, half way to its neighbours, is widened to it).
         #[arg(long, default_value_t = 1.0)]
         min_clip_sec: f64,
+        /// Longest clip in seconds (a wider window is cut to it, around its narration).
         #[arg(long, default_value_t = 4.0)]
         max_clip_sec: f64,
+        /// Frames between keyframes in the written clips (seeking cost vs size).
         #[arg(long, default_value_t = 5)]
         keyframe_interval: u32,
         /// Keep narrations tagged #unsure (dropped by default).
@@ -78,6 +92,7 @@ enum Command {
         /// Drop #O (other person) narrations (kept by default).
         #[arg(long)]
         drop_other: bool,
+        /// Narrations of one video with the same text within this many seconds are kept once.
         #[arg(long, default_value_t = 1.0)]
         dedup_window_sec: f64,
         /// Worker threads (default: all cores).
@@ -85,7 +100,9 @@ enum Command {
         workers: Option<usize>,
     },
     /// Pretrain an encoder as a recipe says; writes checkpoints/<run.name>/.
+    #[command(after_help = "Examples:\n  egossl train recipes/demo_dino.toml\n  egossl train recipes/demo_mae.toml --set run.epochs=10 --set run.name=mae_short\n  egossl train recipes/demo_dino.toml --resume checkpoints/demo_dino")]
     Train {
+        /// The recipe TOML (docs/RECIPES.md).
         recipe: PathBuf,
         /// Override a field: section.key=value (repeatable).
         #[arg(long = "set")]
@@ -101,6 +118,7 @@ enum Command {
     MaeVisualize {
         /// An MAE run folder or checkpoint folder.
         run: PathBuf,
+        /// The PNG to write.
         #[arg(long)]
         out: PathBuf,
         /// Clips (rows) to show.
@@ -134,6 +152,7 @@ enum Command {
         network: Network,
     },
     /// Write a run's encoder as a timm / Hugging Face hub folder: model.safetensors, config.json, README.md model card.
+    #[command(after_help = "Examples:\n  egossl export checkpoints/demo_dino --out encoders/demo_dino\n  egossl export studies/study_demo/runs/dino-pre0 --out encoders/dino --results studies/study_demo/eval/results.json --row dino")]
     Export {
         /// A run folder or checkpoint folder.
         run: PathBuf,
@@ -160,6 +179,7 @@ enum Command {
         overwrite: bool,
     },
     /// Convert a public checkpoint (converted to safetensors, see docs/EXPORT.md) into an encoder folder.
+    #[command(after_help = "Example:\n  egossl import dino dino_deitsmall16_pretrain.safetensors --out encoders/dino_vits16")]
     Import {
         /// Key layout: dino, mae, mvp (MAE's layout, MVP's 12-head ViT-S) or r3m.
         #[arg(value_enum)]
@@ -183,15 +203,19 @@ enum Command {
         /// Frames of this video, sampled at --fps.
         #[arg(long)]
         video: Option<PathBuf>,
+        /// With --video: frames sampled per second.
         #[arg(long, default_value_t = 1.0, value_parser = frames_per_second)]
         fps: f64,
         /// Output .safetensors (embeddings [N, D], metadata names).
         #[arg(long)]
         out: PathBuf,
+        /// ViT embedding: cls or mean (default: an encoder folder's own, else cls).
         #[arg(long, value_enum)]
         pooling: Option<Pooling>,
+        /// DINO: which network to embed with.
         #[arg(long, value_enum, default_value_t = Network::Teacher)]
         network: Network,
+        /// Images per forward.
         #[arg(long, default_value_t = 64)]
         batch_size: usize,
         /// cpu, cuda, cuda:N or auto.
@@ -200,6 +224,7 @@ enum Command {
     },
     /// Run N ranks of an egossl command on this machine (torchrun's variables), e.g. `launch --nproc 2 -- train R.toml`.
     Launch {
+        /// Ranks (processes) to start.
         #[arg(long, default_value_t = 2)]
         nproc: usize,
         /// MASTER_PORT (default: a free port).
@@ -210,6 +235,7 @@ enum Command {
         args: Vec<String>,
     },
     /// FrankaKitchen BC probe + shift suite on encoders (runs, checkpoints, encoder folders); docs/EVAL.md.
+    #[command(after_help = "Examples:\n  egossl eval checkpoints/demo_dino --controls state blind privileged --out eval_demo\n  egossl eval encoders/dino encoders/mae --random-baseline --protocol seed_paper --out eval_paper\n  egossl eval checkpoints/demo_dino --bc-steps 400 --episodes 20 --shifts none darker wood --out eval_short")]
     Eval {
         /// Runs, checkpoints or encoder folders to compare.
         sources: Vec<PathBuf>,
@@ -240,8 +266,10 @@ enum Command {
         /// An image file; without it, a FrankaKitchen frame.
         #[arg(long)]
         image: Option<PathBuf>,
+        /// Without --image: the camera.
         #[arg(long, value_enum, default_value_t = egossl::eval::kitchen::View::Left)]
         view: egossl::eval::kitchen::View,
+        /// Without --image: the visual shift applied to the scene.
         #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
         shift: egossl::eval::shifts::Shift,
         /// The task whose fixture the heads are ranked on (and outlined).
@@ -253,10 +281,12 @@ enum Command {
         /// Show only the patches holding this fraction of each head's mass (DINO shows 0.6).
         #[arg(long, value_parser = attention_threshold)]
         threshold: Option<f64>,
+        /// The PNG to write (one panel per head).
         #[arg(long)]
         out: PathBuf,
     },
     /// The seed paper's segmentation score: how well each ViT's last-block heads segment the labelled objects (Jaccard, best head per object; docs/EVAL.md).
+    #[command(after_help = "Examples:\n  egossl segscore checkpoints/demo_dino --kitchen --shifts none wood\n  egossl segscore encoders/dino --images VOC2012/JPEGImages --labels VOC2012/SegmentationObject")]
     Segscore {
         /// Runs, checkpoints or encoder folders with a ViT.
         #[arg(required = true)]
@@ -285,6 +315,7 @@ enum Command {
         /// Each head's mask holds this fraction of its attention mass (the paper: 0.9).
         #[arg(long, default_value_t = 0.9, value_parser = attention_threshold)]
         threshold: f64,
+        /// Results folder (segscore.json, one segscore_<encoder>.png per encoder).
         #[arg(long, default_value = "segscore")]
         out: PathBuf,
     },
@@ -309,7 +340,9 @@ enum Command {
         command: BenchCommand,
     },
     /// A study: pretrain, import, evaluate and report as STUDY.toml says, reusing what exists (docs/STUDY.md).
+    #[command(after_help = "Examples:\n  egossl study recipes/study_demo.toml --plan     # the grid and its time on this machine\n  egossl study recipes/study_demo.toml            # everything, resuming what exists\n  egossl study recipes/study_demo.toml --only eval # one more eval worker on the same folder\n  egossl study recipes/study_demo.toml --status   # progress from another shell")]
     Study {
+        /// The study TOML (docs/STUDY.md), e.g. recipes/study_demo.toml.
         study: PathBuf,
         /// Run one stage only (each reads the previous one's outputs from the study folder).
         #[arg(long, value_enum)]
@@ -324,7 +357,17 @@ enum Command {
         #[arg(long, conflicts_with = "only")]
         plan: bool,
     },
-    /// The main job: synthesise a small Ego4D-layout dataset, prepare it, inspect it.
+    /// docs/RESULTS.md from studies' results files: one overview row per study, each row's rates, DINO's paired differences.
+    #[command(after_help = "Example:\n  egossl results docs/results/study_demo.json --out docs/RESULTS.md")]
+    Results {
+        /// Results files (a study's STUDY/eval/results.json, or a copy named after its study), one study each, in this order.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// The markdown file to write (replaced whole).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The main job: synthesise and prepare the demo dataset, pretrain DINO on it (resuming a killed run), run the learning check, then the kitchen eval with its controls.
     Demo {
         /// Work folder for the demo's data.
         #[arg(long, default_value = "datasets/demo")]
@@ -336,12 +379,14 @@ enum Command {
 enum KitchenCommand {
     /// Render each view of a placement to PNGs (OUT_{view}.png) and time rendering.
     Render {
+        /// File prefix: writes OUT_{view}.png per view.
         #[arg(long)]
         out: PathBuf,
         /// Placement seed (kitchen offset + arm noise); none: the nominal scene.
         #[arg(long)]
         seed: Option<u64>,
-        #[arg(long, default_value_t = 224)]
+        /// Rendered frame side in pixels.
+        #[arg(long = "render-size", alias = "size", default_value_t = 224)]
         size: usize,
         /// A visual shift to apply first.
         #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
@@ -352,18 +397,22 @@ enum KitchenCommand {
     },
     /// The scripted expert's success rate over randomised starts.
     Expert {
+        /// The task whose expert runs.
         #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
         task: egossl::eval::task::Task,
         /// Execute the commands with this much Gaussian noise, as demos are recorded (their sigma is 0.1).
         #[arg(long, value_parser = attention_threshold)]
         noise: Option<f64>,
+        /// Seeded starts to run.
         #[arg(long, default_value_t = 100)]
         episodes: u64,
+        /// Env steps per episode.
         #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON)]
         horizon: usize,
     },
     /// Train a task's privileged control encoder alone (what `eval --controls privileged` does first), printing its validation error.
     Privileged {
+        /// The task whose privileged encoder is trained.
         #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
         task: egossl::eval::task::Task,
         /// The encoder folder to write (refused when it exists).
@@ -393,13 +442,15 @@ enum DataCommand {
         /// manifest.jsonl (prepared clips) or manifest.csv (R3M frame folders).
         manifest: PathBuf,
         /// Whose augmentations the contact sheet shows: dino, mae or r3m (their default settings).
-        #[arg(long, default_value = "dino", value_parser = ObjectiveConfig::named)]
+        #[arg(long, default_value = "dino", value_parser = objective_parser())]
         objective: ObjectiveConfig,
         /// Contact sheet PNG to write.
         #[arg(long)]
         sheet: Option<PathBuf>,
+        /// Clips on the contact sheet.
         #[arg(long, default_value_t = 6)]
         items: usize,
+        /// Sampling and augmentation seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -409,6 +460,7 @@ enum DataCommand {
 enum RecipeCommand {
     /// Validate a recipe (with overrides) and print it with every default.
     Check {
+        /// The recipe TOML to check.
         recipe: PathBuf,
         /// Override a field: section.key=value (repeatable).
         #[arg(long = "set")]
@@ -420,18 +472,22 @@ enum RecipeCommand {
 enum BenchCommand {
     /// Loader throughput: augmented items/s for an objective's sample spec.
     Loader {
+        /// manifest.jsonl (prepared clips) or manifest.csv (R3M frame folders).
         manifest: PathBuf,
         /// dino, mae or r3m (their default settings).
-        #[arg(long, default_value = "dino", value_parser = ObjectiveConfig::named)]
+        #[arg(long, default_value = "dino", value_parser = objective_parser())]
         objective: ObjectiveConfig,
+        /// Items per batch.
         #[arg(long, default_value_t = 16)]
         batch_size: usize,
+        /// Loader worker threads.
         #[arg(long, default_value_t = 2)]
         workers: usize,
+        /// Timed batches.
         #[arg(long, default_value_t = 10)]
         batches: usize,
-        /// Crop size of global (DINO) or single (MAE/R3M) crops.
-        #[arg(long, default_value_t = 224)]
+        /// Side of the global (DINO) or single (MAE/R3M) crops in pixels.
+        #[arg(long = "crop-size", alias = "size", default_value_t = 224)]
         size: u32,
         /// Also run the PyTorch reference loader (benches/reference/loader.py: PyAV, torchvision v2, DataLoader) on the same spec.
         #[arg(long)]
@@ -439,6 +495,7 @@ enum BenchCommand {
     },
     /// One training step of a recipe on synthetic batches of its exact shapes (no loader): median time, samples/s, peak memory; `--reference` runs the PyTorch reference beside it.
     Step {
+        /// The recipe TOML whose step is timed.
         recipe: PathBuf,
         /// Override a field: section.key=value (repeatable).
         #[arg(long = "set")]
@@ -463,10 +520,13 @@ enum BenchCommand {
         /// A control instead of an encoder: state, blind, pixels.
         #[arg(long, value_enum)]
         control: Option<egossl::eval::bc::Control>,
+        /// Episodes to time (or, with --stress, per round).
         #[arg(long, default_value_t = 20)]
         episodes: usize,
-        #[arg(long, default_value_t = 128)]
+        /// Rendered frame side in pixels.
+        #[arg(long = "render-size", alias = "image-size", default_value_t = 128)]
         image_size: usize,
+        /// Rollout worker threads (default: one per core).
         #[arg(long)]
         workers: Option<usize>,
         /// Environments each worker steps in lock-step (one batched forward for all of them).
@@ -475,6 +535,7 @@ enum BenchCommand {
         /// Without SOURCE: the random-init encoder's architecture and input size (default ViT-Tiny/16 at 64 px, the demo's).
         #[arg(long, value_enum, default_value = "vit-tiny")]
         arch: egossl::models::Arch,
+        /// Without SOURCE: the random-init encoder's input side in pixels.
         #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(i64).range(16..=1024))]
         encoder_size: i64,
         /// The encoder forward's precision (autocast), as the protocol's `encoder_precision`.
@@ -485,6 +546,26 @@ enum BenchCommand {
         #[arg(long, value_name = "N")]
         stress: Option<usize>,
     },
+}
+
+/// Flags renamed so sizes are one family (`--render-size` a rendered frame,
+/// `--encoder-size` an encoder's input, `--crop-size` a loader's crop): the
+/// old spellings still parse (clap aliases) for one release, with this line.
+const RENAMED_FLAGS: [(&str, &str); 2] = [("--image-size", "--render-size"), ("--size", "--render-size (kitchen render) or --crop-size (bench loader)")];
+
+fn warn_renamed_flags(args: impl Iterator<Item = String>) {
+    for arg in args.take_while(|a| a != "--") {
+        let flag = arg.split('=').next().unwrap_or_default();
+        if let Some((old, new)) = RENAMED_FLAGS.iter().find(|(old, _)| *old == flag) {
+            eprintln!("egossl: `{old}` is deprecated and goes in the next release: use {new}");
+        }
+    }
+}
+
+/// `--objective`: one of the objectives, listed in `--help` and checked by clap, at its default settings.
+fn objective_parser() -> impl clap::builder::TypedValueParser<Value = ObjectiveConfig> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(["dino", "mae", "r3m"]).map(|kind| ObjectiveConfig::named(&kind).expect("every listed objective has defaults"))
 }
 
 /// A lease in seconds: a positive, finite number.
@@ -503,6 +584,7 @@ fn main() -> Result<()> {
         std::env::set_var("LP_NUM_THREADS", "0");
     }
     egossl::util::keep_freed_memory();
+    warn_renamed_flags(std::env::args().skip(1));
     let cli = Cli::parse();
     // The long runs that drive native renderers run as a child of this process, so a native crash costs one cell.
     let supervised = matches!(&cli.command, Command::Demo { .. } | Command::Eval { .. } | Command::Study { status: false, plan: false, .. });
@@ -579,6 +661,12 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size, reference)?;
         }
         Command::Demo { dir } => egossl::demo::run(&dir)?,
+        Command::Results { files, out } => {
+            use egossl::eval::report;
+            let studies = files.iter().map(|f| Ok((report::study_name(f), report::load(f)?))).collect::<Result<Vec<_>>>()?;
+            egossl::util::write_atomic(&out, report::results_page(&studies, &report::results_command(&files, &out)).as_bytes())?;
+            println!("wrote {} ({} studies)", out.display(), studies.len());
+        }
         Command::Study { study, only, lease, status, plan } => {
             let t = std::time::Instant::now();
             let lease = match lease {
@@ -693,5 +781,88 @@ fn with_workers<T: Send>(workers: Option<usize>, f: impl FnOnce() -> T + Send) -
     match workers {
         Some(n) => rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("thread pool").install(f),
         None => f(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every command below `cmd` (itself included), each with its path from the top.
+    fn commands(cmd: &clap::Command, path: String, out: &mut Vec<(String, clap::Command)>) {
+        for sub in cmd.get_subcommands() {
+            commands(sub, format!("{path} {}", sub.get_name()), out);
+        }
+        out.push((path, cmd.clone()));
+    }
+
+    fn all_commands() -> Vec<(String, clap::Command)> {
+        let mut out = Vec::new();
+        let mut cli = Cli::command();
+        cli.build();
+        commands(&cli, "egossl".into(), &mut out);
+        out
+    }
+
+    #[test]
+    fn every_verb_and_argument_has_help_text() {
+        let mut missing = Vec::new();
+        for (path, cmd) in all_commands() {
+            if cmd.get_about().is_none() {
+                missing.push(path.clone());
+            }
+            missing.extend(cmd.get_arguments().filter(|a| a.get_help().is_none() && a.get_long_help().is_none()).map(|a| format!("{path} <{}>", a.get_id())));
+        }
+        assert!(missing.is_empty(), "without help text: {missing:?}");
+    }
+
+    #[test]
+    fn the_help_examples_parse() {
+        let mut examples = 0;
+        for (path, cmd) in all_commands() {
+            let Some(text) = cmd.get_after_help().map(|h| h.to_string()) else { continue };
+            for line in text.lines().map(str::trim).filter(|l| l.starts_with("egossl ")) {
+                let words: Vec<&str> = line.split('#').next().unwrap().split_whitespace().collect();
+                if let Err(e) = Cli::try_parse_from(&words) {
+                    panic!("{path}: the example `{line}` does not parse: {e}");
+                }
+                examples += 1;
+            }
+        }
+        assert!(examples >= 12, "only {examples} examples found");
+    }
+
+    #[test]
+    fn the_protocol_flag_lists_and_checks_the_protocols() {
+        assert!(Cli::try_parse_from(["egossl", "eval", "--controls", "state", "--protocol", "seed_paper"]).is_ok());
+        let Err(e) = Cli::try_parse_from(["egossl", "eval", "--controls", "state", "--protocol", "seedpaper"]) else { panic!("a misspelt protocol parsed") };
+        let text = e.to_string();
+        assert!(text.contains("quick") && text.contains("r3m") && text.contains("seed_paper"), "{text}");
+    }
+
+    #[test]
+    fn the_old_size_flags_still_parse_as_the_new_ones() {
+        let render_size = |args: &[&str]| match Cli::try_parse_from(args).unwrap().command {
+            Command::Bench { command: BenchCommand::Rollouts { image_size, .. } } => image_size,
+            Command::Kitchen { command: KitchenCommand::Render { size, .. } } => size,
+            _ => unreachable!(),
+        };
+        assert_eq!(render_size(&["egossl", "bench", "rollouts", "--image-size", "96"]), 96);
+        assert_eq!(render_size(&["egossl", "bench", "rollouts", "--render-size", "96"]), 96);
+        assert_eq!(render_size(&["egossl", "kitchen", "render", "--out", "k", "--size", "80"]), 80);
+        assert_eq!(render_size(&["egossl", "kitchen", "render", "--out", "k", "--render-size", "80"]), 80);
+        let Command::Bench { command: BenchCommand::Loader { size, .. } } = Cli::try_parse_from(["egossl", "bench", "loader", "m.jsonl", "--size", "112"]).unwrap().command else { unreachable!() };
+        assert_eq!(size, 112);
+    }
+
+    /// `./egossl --help` answers without a build from the verbs the script names: the binary's.
+    #[test]
+    fn the_scripts_verb_list_is_the_binarys() {
+        let script = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/egossl")).unwrap();
+        let line = script.lines().find_map(|l| l.strip_prefix("Verbs: ")).expect("the script's help lists its verbs");
+        let listed: Vec<&str> = line.split_whitespace().collect();
+        let verbs: Vec<String> = Cli::command().get_subcommands().map(|c| c.get_name().to_owned()).collect();
+        assert_eq!(listed, verbs);
     }
 }

@@ -274,15 +274,16 @@ impl Protocol {
 pub struct ProtocolArgs {
     /// quick (CPU: 1 seed, 100 demos, left view, 10000 BC steps, 100 test episodes + 20 per shift), r3m (R3M's grid:
     /// 3 seeds x 5/10/25 demos x left/right) or seed_paper (Burns et al. 2024: 3 seeds x 10 demos x left/right); docs/EVAL.md.
-    #[arg(long, default_value = "quick")]
+    #[arg(long, default_value = "quick", value_parser = clap::builder::PossibleValuesParser::new(Protocol::NAMES))]
     pub protocol: String,
     /// Set any protocol field, as a study's `[eval]` table does: `--set rollout_lanes=4`,
     /// `--set 'views=["left", "right"]'` (TOML values; repeatable; docs/EVAL.md).
     #[arg(long = "set")]
     pub set: Vec<String>,
-    /// Override the protocol's BC steps / episodes (for short checks).
+    /// BC optimiser steps per cell (for short checks).
     #[arg(long)]
     pub bc_steps: Option<usize>,
+    /// Unshifted test episodes per cell.
     #[arg(long)]
     pub episodes: Option<usize>,
     /// Test episodes per shift and per other view.
@@ -291,23 +292,31 @@ pub struct ProtocolArgs {
     /// Validation episodes at each evaluation during BC training.
     #[arg(long)]
     pub val_episodes: Option<usize>,
+    /// Kitchen tasks to train and test (one cell per task; default: the protocol's, the sliding door).
+    #[arg(long, value_enum, num_args = 1..)]
+    pub tasks: Option<Vec<super::task::Task>>,
+    /// Kitchen-Shift shifts to test under (default: the protocol's).
     #[arg(long, value_enum, num_args = 1..)]
     pub shifts: Option<Vec<Shift>>,
-    /// Override the protocol's grid.
+    /// BC policy seeds (one cell per seed).
     #[arg(long, num_args = 1..)]
     pub seeds: Option<Vec<u64>>,
+    /// Demonstrations per BC run (one cell per count).
     #[arg(long, num_args = 1..)]
     pub demo_counts: Option<Vec<usize>>,
+    /// Cameras the policies are trained and tested on (one cell per view).
     #[arg(long, value_enum, num_args = 1..)]
     pub views: Option<Vec<View>>,
     /// Viewpoint shift: also evaluate each policy on these other views.
     #[arg(long, value_enum, num_args = 1..)]
     pub viewpoint_views: Option<Vec<View>>,
+    /// BC steps between validation checkpoints.
     #[arg(long)]
     pub eval_every: Option<usize>,
     /// Fine-tune the encoder end to end with the BC policy (Adam at --finetune-lr) instead of freezing it.
     #[arg(long)]
     pub finetune: bool,
+    /// With --finetune: the encoder's learning rate.
     #[arg(long)]
     pub finetune_lr: Option<f64>,
 }
@@ -329,6 +338,7 @@ impl ProtocolArgs {
             ("episodes", value(&self.episodes)),
             ("shift_episodes", value(&self.shift_episodes)),
             ("val_episodes", value(&self.val_episodes)),
+            ("tasks", value(&self.tasks)),
             ("shifts", value(&self.shifts)),
             ("finetune_lr", value(&self.finetune_lr)),
             ("finetune", value(&self.finetune.then_some(true))),

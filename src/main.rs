@@ -358,11 +358,12 @@ enum Command {
         plan: bool,
     },
     /// docs/RESULTS.md from studies' results files: one overview row per study, each row's rates, DINO's paired differences.
-    #[command(after_help = "Example:\n  egossl results docs/results/study_demo.json --out docs/RESULTS.md")]
+    #[command(after_help = "Examples:\n  egossl results docs/results --out docs/RESULTS.md\n  egossl results studies/study_demo/eval/results.json --out /tmp/results.md")]
     Results {
-        /// Results files (a study's STUDY/eval/results.json, or a copy named after its study), one study each, in this order.
+        /// Results files (a study's STUDY/eval/results.json, or a copy named after its study), one study each, in this
+        /// order; a folder stands for its *.json files in name order.
         #[arg(required = true)]
-        files: Vec<PathBuf>,
+        sources: Vec<PathBuf>,
         /// The markdown file to write (replaced whole).
         #[arg(long)]
         out: PathBuf,
@@ -661,10 +662,10 @@ fn main() -> Result<()> {
             egossl::bench::loader(&manifest, &objective, batch_size, workers, batches, size, reference)?;
         }
         Command::Demo { dir } => egossl::demo::run(&dir)?,
-        Command::Results { files, out } => {
+        Command::Results { sources, out } => {
             use egossl::eval::report;
-            let studies = files.iter().map(|f| Ok((report::study_name(f), report::load(f)?))).collect::<Result<Vec<_>>>()?;
-            egossl::util::write_atomic(&out, report::results_page(&studies, &report::results_command(&files, &out)).as_bytes())?;
+            let studies = report::results_files(&sources)?.iter().map(|f| Ok((report::study_name(f), report::load(f)?))).collect::<Result<Vec<_>>>()?;
+            egossl::util::write_atomic(&out, report::results_page(&studies, &report::results_command(&sources, &out)).as_bytes())?;
             println!("wrote {} ({} studies)", out.display(), studies.len());
         }
         Command::Study { study, only, lease, status, plan } => {

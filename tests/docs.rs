@@ -40,19 +40,17 @@ fn the_check_finds_a_planted_commit_and_a_planted_long_line() {
     assert!(first_screen_problems(&below).is_empty());
 }
 
-/// docs/RESULTS.md is what `egossl results docs/results/*.json --out docs/RESULTS.md` writes from the
-/// committed results files, and the README's results table is its overview: no number there can drift from its run.
+/// docs/RESULTS.md is what `egossl results docs/results --out docs/RESULTS.md` writes from the committed
+/// results files, and the README's results table is its overview: no number there can drift from its run.
 #[test]
 fn the_results_page_and_the_readmes_table_are_the_results_files() {
     use egossl::eval::report;
     let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(repo.join("docs/results")).unwrap().flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "json")).map(|p| p.strip_prefix(repo).unwrap().to_owned()).collect();
-    files.sort();
-    assert!(!files.is_empty(), "no results files in docs/results");
-    let studies: Vec<(String, report::Saved)> = files.iter().map(|f| (report::study_name(f), report::load(&repo.join(f)).unwrap())).collect();
-    let page = report::results_page(&studies, &report::results_command(&files, std::path::Path::new("docs/RESULTS.md")));
+    let files = report::results_files(&[repo.join("docs/results")]).unwrap();
+    let studies: Vec<(String, report::Saved)> = files.iter().map(|f| (report::study_name(f), report::load(f).unwrap())).collect();
+    let page = report::results_page(&studies, &report::results_command(&["docs/results".into()], std::path::Path::new("docs/RESULTS.md")));
     let written = std::fs::read_to_string(repo.join("docs/RESULTS.md")).unwrap();
-    assert!(written == page, "docs/RESULTS.md is not what the results files say: regenerate it with `./egossl results docs/results/*.json --out docs/RESULTS.md`");
+    assert!(written == page, "docs/RESULTS.md is not what the results files say: regenerate it with `./egossl results docs/results --out docs/RESULTS.md`:\n{page}");
     let readme = std::fs::read_to_string(repo.join("README.md")).unwrap();
     assert!(readme.contains(&report::results_overview(&studies)), "README.md's results table is not docs/RESULTS.md's overview:\n{}", report::results_overview(&studies));
 }

@@ -180,6 +180,24 @@ fn a_study_killed_during_eval_and_restarted_ends_like_an_uninterrupted_one() {
     assert!(md.contains(&report::markdown_table(&report::viewpoint(&results))));
     // The segmentation scores of the ViT rows (dino, mae, random_vit, the masked variants) beside their success.
     assert!(md.contains("## Segmentation score vs out-of-domain success") && md.contains("| random_vit | ") && md.contains("Which ranking keeps the better head"), "{md}");
+    // The results page `egossl results` draws: each row's counts are the episodes results.json holds.
+    let page_file = killed.path().join("results.md");
+    let out = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["results", study.join("eval/results.json").to_str().unwrap(), "--out", page_file.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let page = std::fs::read_to_string(&page_file).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(study.join("eval/results.json")).unwrap()).unwrap();
+    for row in ["dino", "mae", "random_vit", "blind"] {
+        let count = |shifted: bool| {
+            let runs = json["runs"].as_array().unwrap().iter().filter(|r| r["encoder"] == row && r.get("eval_view").is_none() && (r["shift"] != "none") == shifted);
+            let episodes: Vec<&serde_json::Value> = runs.flat_map(|r| r["episodes"].as_array().unwrap().iter()).collect();
+            (episodes.iter().filter(|e| e["success"] == true).count(), episodes.len())
+        };
+        let ((k, n), (k_shift, n_shift)) = (count(false), count(true));
+        let line = page.lines().find(|l| l.starts_with(&format!("| {row} | "))).unwrap_or_else(|| panic!("no row {row}:\n{page}"));
+        assert!(n > 0 && line.contains(&format!("; {k}/{n}) | ")) && line.ends_with(&format!("; {k_shift}/{n_shift}) |")), "{line}");
+    }
+    // The tiny study has no `state` control, so its instrument check fails, and mae's row pools two runs.
+    assert!(page.contains("| `study` | quick | `sdoor_open` | 2 | 1 / 1 | failed (`sdoor_open`: "), "{page}");
     let scored: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(study.join("segscore.json")).unwrap()).unwrap();
     let rows: Vec<&str> = scored.iter().map(|s| s["row"].as_str().unwrap()).collect();
     assert!(rows.contains(&"mae") && rows.contains(&"dino") && !rows.contains(&"blind"), "{rows:?}");

@@ -753,6 +753,9 @@ pub fn results_page(studies: &[(String, Saved)], command: &str) -> String {
 
 /// The overview table alone (the README shows it too): one row per study.
 pub fn results_overview(studies: &[(String, Saved)]) -> String {
+    if studies.is_empty() {
+        return "No shipped study has a results file yet: `./egossl study recipes/study_demo.toml` makes one (docs/STUDY.md).\n".into();
+    }
     let mut md = String::from("| study | protocol | tasks | pretraining runs per row | test starts: no shift / per shift | instrument check | DINO: no shift / all shifts | DINO vs the others under shift |\n|---|---|---|---|---|---|---|---|\n");
     for (name, saved) in studies {
         let results = &saved.runs;
@@ -860,6 +863,22 @@ pub fn study_name(file: &Path) -> String {
     let in_study = file.file_name().is_some_and(|f| f == "results.json") && file.parent().and_then(Path::file_name).is_some_and(|d| d == "eval");
     let study = file.parent().and_then(Path::parent).and_then(Path::file_name).filter(|_| in_study);
     study.or(file.file_stem()).map_or_else(|| file.display().to_string(), |n| n.to_string_lossy().into_owned())
+}
+
+/// The results files `sources` names: each a results file, or a folder whose `*.json` files are taken in name order.
+pub fn results_files(sources: &[std::path::PathBuf]) -> Result<Vec<std::path::PathBuf>> {
+    let mut files = Vec::new();
+    for source in sources {
+        if !source.is_dir() {
+            files.push(source.clone());
+            continue;
+        }
+        let listing = std::fs::read_dir(source).with_context(|| format!("cannot list {}", source.display()))?;
+        let mut found: Vec<std::path::PathBuf> = listing.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "json")).collect();
+        found.sort();
+        files.extend(found);
+    }
+    Ok(files)
 }
 
 /// The command that writes `out` from `files` (the page names it).

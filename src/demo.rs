@@ -22,7 +22,11 @@ pub fn run(dir: &Path) -> Result<()> {
     } else {
         // A demo killed mid-training continues where it stopped.
         let resume = crate::train::checkpoint::resolve(run.path()).ok().map(|_| run.path().to_owned());
-        crate::train::train_and_report(&recipe, crate::train::TrainOptions { resume, progress: true, probe: crate::eval::segscore::KitchenProbe::for_recipe(&recipe)?, ..Default::default() })?;
+        let summary = crate::train::train_and_report(&recipe, crate::train::TrainOptions { resume, progress: true, probe: crate::eval::segscore::KitchenProbe::for_recipe(&recipe)?, ..Default::default() })?;
+        // A stopped demo (Ctrl-C, SIGTERM) stops here: its later stages would measure a part-trained encoder.
+        if summary.interrupted {
+            anyhow::bail!("demo interrupted while pretraining (step {} of its run); run `./egossl demo` again to resume", summary.steps);
+        }
     }
     let run = run.path().to_owned();
     println!("[demo] the learning check (docs/TRAINING.md): frozen teacher vs random init on the object renders");

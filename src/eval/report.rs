@@ -459,6 +459,16 @@ fn selection_table(results: &[RunResult]) -> String {
     md
 }
 
+/// The tasks the results hold, in order.
+fn tasks_of(results: &[RunResult]) -> Vec<Task> {
+    results.iter().map(|r| r.task).collect::<std::collections::BTreeSet<_>>().into_iter().collect()
+}
+
+/// The results of one task.
+fn of_task(results: &[RunResult], task: Task) -> Vec<RunResult> {
+    results.iter().filter(|r| r.task == task).cloned().collect()
+}
+
 /// Writes `dir/report.md` with figure2.png, and figure3.png / viewpoint.png
 /// when the results have head-masking rows / viewpoint runs, and
 /// segscore.png beside the representations' segmentation scores
@@ -466,7 +476,7 @@ fn selection_table(results: &[RunResult]) -> String {
 /// `provenance` is the eval's (from results.json); the report adds the command that drew it.
 pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], failed: &[FailedCell], provenance: Option<&Provenance>, segscores: &[SegPoint]) -> Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let tasks: Vec<Task> = results.iter().map(|r| r.task).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+    let tasks = tasks_of(results);
     let now = Provenance::of_this_process();
     let measured = match provenance {
         Some(e) => format!("Episodes measured at commit `{}` by `{}`; report drawn at commit `{}` by `{}`.", e.commit, e.command, now.commit, now.command),
@@ -485,8 +495,8 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], faile
         _ => {
             let mut md = format!("# {title}\n\n{measured}\n\nTasks {}. {protocol}", tasks.iter().map(|t| format!("`{t}`")).collect::<Vec<_>>().join(", "));
             for &task in &tasks {
-                let of_task: Vec<RunResult> = results.iter().filter(|r| r.task == task).cloned().collect();
-                md.push_str(&format!("\n**{task}**: {}\n", summary(&of_task)));
+                let task_results = of_task(results, task);
+                md.push_str(&format!("\n**{task}**: {}\n", summary(&task_results)));
             }
             let mean = figure2(results, &p.shifts);
             md.push_str(&format!(
@@ -497,8 +507,8 @@ pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], faile
             bar_plot(&mean, "mean over tasks under visual shift: test success (%)", &dir.join("figure2.png"))?;
             md.push_str(&domain_section(results, "mean over tasks", dir, "domain.png", "##")?);
             for &task in &tasks {
-                let of_task: Vec<RunResult> = results.iter().filter(|r| r.task == task).cloned().collect();
-                md.push_str(&format!("\n## Task `{task}`\n{}", task_body(dir, task, p, &of_task, &format!("_{task}"), "###")?));
+                let task_results = of_task(results, task);
+                md.push_str(&format!("\n## Task `{task}`\n{}", task_body(dir, task, p, &task_results, &format!("_{task}"), "###")?));
             }
             md
         }
@@ -759,7 +769,7 @@ pub fn results_overview(studies: &[(String, Saved)]) -> String {
     let mut md = String::from("| study | protocol | tasks | pretraining runs per row | test starts: no shift / per shift | instrument check | DINO: no shift / all shifts | DINO vs the others under shift |\n|---|---|---|---|---|---|---|---|\n");
     for (name, saved) in studies {
         let results = &saved.runs;
-        let tasks: std::collections::BTreeSet<Task> = results.iter().map(|r| r.task).collect();
+        let tasks = tasks_of(results);
         let runs = names_in_order(results).iter().map(|n| results.iter().filter(|r| &r.encoder == n).filter_map(|r| r.pretrain_seed).collect::<std::collections::BTreeSet<_>>().len().max(1)).max().unwrap_or(0);
         let dino = dino_row(results).map_or_else(|| "—".to_owned(), |d| format!("{} / {}", share(&rate(results, &d, &unshifted)), share(&rate(results, &d, &shifted))));
         let p = &saved.protocol;
@@ -782,12 +792,12 @@ fn share(r: &Option<Rate>) -> String {
 
 /// `passed`, or `failed (task: the failed conditions' count)` for each task whose check fails.
 fn verdict_per_task(results: &[RunResult]) -> String {
-    let tasks: std::collections::BTreeSet<Task> = results.iter().map(|r| r.task).collect();
+    let tasks = tasks_of(results);
     let failed: Vec<String> = tasks
         .iter()
         .filter_map(|&t| {
-            let of_task: Vec<RunResult> = results.iter().filter(|r| r.task == t).cloned().collect();
-            let (passed, checks) = instrument_check(&of_task);
+            let task_results = of_task(results, t);
+            let (passed, checks) = instrument_check(&task_results);
             (!passed).then(|| format!("`{t}`: {} of {} conditions", checks.iter().filter(|c| !c.0).count(), checks.len()))
         })
         .collect();
@@ -846,11 +856,11 @@ fn study_results(saved: &Saved) -> String {
             md.push_str(&format!("| {dino} − {other} | {} | {} |\n", points(&compare(results, &dino, &other, &unshifted)), points(&compare(results, &dino, &other, &shifted))));
         }
     }
-    let tasks: std::collections::BTreeSet<Task> = results.iter().map(|r| r.task).collect();
+    let tasks = tasks_of(results);
     md.push_str("\nInstrument check (docs/EVAL.md, \"Controls\"):\n\n");
     for &task in &tasks {
-        let of_task: Vec<RunResult> = results.iter().filter(|r| r.task == task).cloned().collect();
-        for (passed, line) in instrument_check(&of_task).1 {
+        let task_results = of_task(results, task);
+        for (passed, line) in instrument_check(&task_results).1 {
             md.push_str(&format!("- `{task}` {}: {line}\n", if passed { "passes" } else { "**fails**" }));
         }
     }

@@ -89,7 +89,7 @@ fn run_reference<T: serde::de::DeserializeOwned>(script: &str, spec: &serde_json
 pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: usize, horizon: usize, episodes: usize, workers: usize, lanes: usize) -> Result<()> {
     use crate::eval::bc::Policy;
     use crate::eval::kitchen::View;
-    use crate::eval::rollouts::{Rollout, RolloutPool};
+    use crate::eval::rollouts::{Budget, Rollout, RolloutPool};
     use crate::eval::shifts::Shift;
     // The policy's input width: the representation's features of one rendered frame, plus proprioception.
     let mut env = crate::eval::kitchen::Kitchen::new(image_size)?;
@@ -102,12 +102,30 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
     let tasks: Vec<Rollout> = (0..episodes as u64).map(|e| Rollout { task, shift: Shift::None, view: View::Left, seed: 90_000 + e }).collect();
     let (steps, secs) = std::thread::scope(|scope| -> Result<(usize, f64)> {
         let pool = RolloutPool::start(scope, workers, lanes, image_size)?;
+        Budget::reset();
         let t = Instant::now();
         let done = pool.run(&rep, &policy, tasks, horizon)?;
         Ok((done.iter().map(|e| e.steps).sum(), t.elapsed().as_secs_f64()))
     })?;
     println!("rollouts {name}: {episodes} episodes, {steps} env steps, {workers} workers x {lanes} lanes, render {image_size} px: {:.1} env steps/s", steps as f64 / secs);
+    print!("{}", budget_lines(&Budget::read(), steps, workers));
     Ok(())
+}
+
+/// The closed loop's time per env step by part (one worker's thread time,
+/// the workers running side by side), and the env steps/s the machine
+/// would reach if that part were all there is, with every worker on it.
+fn budget_lines(budget: &crate::eval::rollouts::Budget, steps: usize, workers: usize) -> String {
+    let per_step_ms = |secs: f64| secs * 1e3 / steps.max(1) as f64;
+    let limit = |secs: f64| if secs > 0.0 { format!("{:.0}", workers as f64 * steps as f64 / secs) } else { "-".into() };
+    let mut out = String::from("  per env step (worker thread ms) | limit if it were all (env steps/s, all workers)\n");
+    use crate::eval::rollouts::Part;
+    let parts = Part::ALL.iter().map(|p| (p.name(), budget.parts[*p as usize])).chain([("bookkeeping", budget.bookkeeping())]);
+    for (name, secs) in parts {
+        out += &format!("  {name:<16} {:>7.2} ms | {:>6}\n", per_step_ms(secs), limit(secs));
+    }
+    out += &format!("  {:<16} {:>7.2} ms | {:>6}\n", "all", per_step_ms(budget.work), limit(budget.work));
+    out
 }
 
 /// `egossl bench rollouts --stress N`: `eval::rollouts::stress` with a line per round.

@@ -343,10 +343,18 @@ impl Encoder {
     /// Embeddings [N, D] (fp32) on the CPU of frames, with eval preprocessing at
     /// the encoder's size, `EMBED_CHUNK` frames per forward, under autocast to `precision`.
     pub fn embed_images(&self, images: &[image::RgbImage]) -> Tensor {
-        let size = self.config.model.img_size as u32;
-        let embed = |chunk: &[image::RgbImage]| crate::train::amp::autocast(self.precision, self.device(), || self.embed(&preprocess::batch(chunk, size).to_device(self.device())));
-        let rows: Vec<Tensor> = images.chunks(EMBED_CHUNK).map(|chunk| embed(chunk).to_kind(Kind::Float).to(Device::Cpu)).collect();
+        let rows: Vec<Tensor> = images.chunks(EMBED_CHUNK).map(|chunk| self.embed_preprocessed(&self.preprocess(chunk))).collect();
         Tensor::cat(&rows, 0)
+    }
+
+    /// Frames with eval preprocessing at the encoder's size: [N, 3, S, S] on the CPU.
+    pub fn preprocess(&self, images: &[image::RgbImage]) -> Tensor {
+        preprocess::batch(images, self.config.model.img_size as u32)
+    }
+
+    /// Embeddings [N, D] (fp32, CPU) of a `preprocess`ed batch, under autocast to `precision`.
+    pub fn embed_preprocessed(&self, batch: &Tensor) -> Tensor {
+        crate::train::amp::autocast(self.precision, self.device(), || self.embed(&batch.to_device(self.device()))).to_kind(Kind::Float).to(Device::Cpu)
     }
 
     /// [B, 3, S, S] normalised images -> [B, D] embeddings, in eval mode.

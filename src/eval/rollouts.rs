@@ -36,6 +36,71 @@ use super::task::Task;
 pub static ROLLOUT_STEPS: AtomicU64 = AtomicU64::new(0);
 pub static ROLLOUT_NANOS: AtomicU64 = AtomicU64::new(0);
 
+/// The parts of a closed-loop step, in the order `Budget` reports them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Part {
+    /// MuJoCo's substeps and the success bookkeeping of `Kitchen::step`.
+    Physics,
+    /// Rendering the episode's view and reading its pixels back.
+    Render,
+    /// Eval preprocessing of the frames (resize, crop, normalise) into the encoder's batch.
+    Preprocess,
+    /// The representation's features: the encoder's batched forward, or a control's.
+    Encoder,
+    /// The policy's forward, row by row.
+    Policy,
+}
+
+impl Part {
+    pub const ALL: [Part; 5] = [Part::Physics, Part::Render, Part::Preprocess, Part::Encoder, Part::Policy];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Part::Physics => "physics",
+            Part::Render => "render",
+            Part::Preprocess => "preprocess",
+            Part::Encoder => "encoder forward",
+            Part::Policy => "policy",
+        }
+    }
+}
+
+/// Worker-thread nanoseconds spent in each `Part`, and in the worker loops in all (the rest is bookkeeping: episode starts, shifts, copies), process-wide.
+static PART_NANOS: [AtomicU64; 5] = [const { AtomicU64::new(0) }; 5];
+static WORK_NANOS: AtomicU64 = AtomicU64::new(0);
+
+/// Times `f` as `part` of the closed loop.
+fn timed<T>(part: Part, f: impl FnOnce() -> T) -> T {
+    let t = std::time::Instant::now();
+    let out = f();
+    PART_NANOS[part as usize].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    out
+}
+
+/// Where the closed loop's worker time went since the last `Budget::reset`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Budget {
+    /// Worker-thread seconds per part, in `Part::ALL` order.
+    pub parts: [f64; 5],
+    /// Worker-thread seconds inside the worker loops.
+    pub work: f64,
+}
+
+impl Budget {
+    pub fn read() -> Self {
+        Budget { parts: std::array::from_fn(|i| PART_NANOS[i].load(Ordering::Relaxed) as f64 * 1e-9), work: WORK_NANOS.load(Ordering::Relaxed) as f64 * 1e-9 }
+    }
+
+    pub fn reset() {
+        PART_NANOS.iter().chain([&WORK_NANOS]).for_each(|n| n.store(0, Ordering::Relaxed));
+    }
+
+    /// The worker time outside the named parts.
+    pub fn bookkeeping(&self) -> f64 {
+        (self.work - self.parts.iter().sum::<f64>()).max(0.0)
+    }
+}
+
 /// Environments each worker steps in lock-step (the rows of every forward).
 pub const DEFAULT_LANES: usize = 4;
 
@@ -65,14 +130,17 @@ pub struct RolloutPool {
 
 /// Workers to use: `EGOSSL_ROLLOUT_WORKERS`, else the cores SLURM gave the
 /// task (`SLURM_CPUS_PER_TASK`), else the cores this process may run on.
-pub fn default_workers() -> usize {
+pub fn default_workers() -> Result<usize> {
     workers_from(|k| std::env::var(k).ok())
 }
 
-/// `default_workers` reading the environment through `var`.
-pub fn workers_from(var: impl Fn(&str) -> Option<String>) -> usize {
-    let count = |k: &str| var(k).and_then(|v| v.trim().parse::<usize>().ok()).filter(|n| *n > 0);
-    count("EGOSSL_ROLLOUT_WORKERS").or_else(|| count("SLURM_CPUS_PER_TASK")).unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+/// `default_workers` reading the environment through `var`; a value that is not a count is an error naming its variable.
+pub fn workers_from(var: impl Fn(&str) -> Option<String>) -> Result<usize> {
+    let count = |k: &str| crate::util::env_number_from(k, &var).map(|n| n.map(|n| n as usize));
+    Ok(match count("EGOSSL_ROLLOUT_WORKERS")? {
+        Some(n) => n,
+        None => count("SLURM_CPUS_PER_TASK")?.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+    })
 }
 
 /// One environment of a worker, with the episode it is running.
@@ -107,7 +175,10 @@ impl RolloutPool {
                 };
                 let _ = ready.send(Ok(()));
                 for batch in rx {
-                    if let Err(e) = work(&mut lanes, &batch) {
+                    let started = std::time::Instant::now();
+                    let worked = work(&mut lanes, &batch);
+                    WORK_NANOS.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                    if let Err(e) = worked {
                         lanes.iter_mut().for_each(|l| l.episode = None);
                         let _ = batch.results.send((usize::MAX, Err(e)));
                     }
@@ -178,7 +249,7 @@ fn work(lanes: &mut [Lane], batch: &Batch) -> Result<()> {
         let actions = act(lanes, &live, batch)?;
         for (&l, action) in live.iter().zip(actions) {
             let lane = &mut lanes[l];
-            lane.env.step(&action);
+            timed(Part::Physics, || lane.env.step(&action));
             let (i, max_progress) = lane.episode.as_mut().expect("a live lane");
             *max_progress = max_progress.max(lane.env.progress());
             if lane.env.success() || lane.env.steps >= batch.horizon {
@@ -201,16 +272,24 @@ fn act(lanes: &mut [Lane], live: &[usize], batch: &Batch) -> Result<Vec<Vec<f64>
         let mut rendered = std::collections::BTreeMap::new();
         for &l in live {
             let task = batch.tasks[lanes[l].episode.expect("a live lane").0];
-            rendered.insert(l, lanes[l].env.render(task.view)?);
+            let env = &mut lanes[l].env;
+            rendered.insert(l, timed(Part::Render, || env.render(task.view))?);
         }
         frames = padded.iter().map(|l| rendered[l].clone()).collect();
     }
     let states: Vec<TaskState> = padded.iter().map(|&l| lanes[l].env.task_state()).collect();
     let proprio: Vec<[f64; 9]> = padded.iter().map(|&l| lanes[l].env.proprio()).collect();
-    let x = Tensor::cat(&[batch.rep.features(&frames, &states), rows(&proprio)], 1);
+    let features = match &batch.rep {
+        Representation::Encoder(encoder) => {
+            let images = timed(Part::Preprocess, || encoder.preprocess(&frames));
+            timed(Part::Encoder, || encoder.embed_preprocessed(&images))
+        }
+        control => timed(Part::Encoder, || control.features(&frames, &states)),
+    };
+    let x = Tensor::cat(&[features, rows(&proprio)], 1);
     // One row at a time: a gemm's rounding depends on a row's position in the batch, not only on the
     // batch's shape, so a batched policy forward would make a task's actions depend on its lane.
-    let actions = tch::no_grad(|| Tensor::cat(&(0..live.len() as i64).map(|r| batch.policy.forward(&x.narrow(0, r, 1), false)).collect::<Vec<_>>(), 0)).to_kind(tch::Kind::Double);
+    let actions = timed(Part::Policy, || tch::no_grad(|| Tensor::cat(&(0..live.len() as i64).map(|r| batch.policy.forward(&x.narrow(0, r, 1), false)).collect::<Vec<_>>(), 0)).to_kind(tch::Kind::Double));
     Ok(Vec::<Vec<f64>>::try_from(actions)?)
 }
 

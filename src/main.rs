@@ -522,16 +522,16 @@ enum BenchCommand {
         #[arg(long, value_enum)]
         control: Option<egossl::eval::bc::Control>,
         /// Episodes to time (or, with --stress, per round).
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = 20, value_parser = count_in::<1, 100_000>)]
         episodes: usize,
         /// Rendered frame side in pixels.
-        #[arg(long = "render-size", alias = "image-size", default_value_t = 128)]
+        #[arg(long = "render-size", alias = "image-size", default_value_t = 128, value_parser = count_in::<8, 2048>)]
         image_size: usize,
         /// Rollout worker threads (default: one per core).
-        #[arg(long)]
+        #[arg(long, value_parser = count_in::<1, 4096>)]
         workers: Option<usize>,
         /// Environments each worker steps in lock-step (one batched forward for all of them).
-        #[arg(long, default_value_t = egossl::eval::rollouts::DEFAULT_LANES)]
+        #[arg(long, default_value_t = egossl::eval::rollouts::DEFAULT_LANES, value_parser = count_in::<1, 256>)]
         lanes: usize,
         /// Without SOURCE: the random-init encoder's architecture and input size (default ViT-Tiny/16 at 64 px, the demo's).
         #[arg(long, value_enum, default_value = "vit-tiny")]
@@ -587,6 +587,7 @@ fn main() -> Result<()> {
     egossl::util::keep_freed_memory();
     warn_renamed_flags(std::env::args().skip(1));
     let cli = Cli::parse();
+    egossl::util::check_environment()?;
     // The long runs that drive native renderers run as a child of this process, so a native crash costs one cell.
     let supervised = matches!(&cli.command, Command::Demo { .. } | Command::Eval { .. } | Command::Study { status: false, plan: false, .. });
     if supervised && !egossl::supervise::is_worker() {
@@ -633,7 +634,7 @@ fn main() -> Result<()> {
             eprintln!("{}: ok", recipe.display());
         }
         Command::Bench { command: BenchCommand::Rollouts { stress: Some(total), episodes, image_size, workers, lanes, .. } } => {
-            let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
+            let workers = workers.map_or_else(egossl::eval::rollouts::default_workers, Ok)?;
             egossl::bench::stress(total, episodes, workers, lanes, image_size)?;
         }
         Command::Bench { command: BenchCommand::Rollouts { source, control, episodes, image_size, workers, lanes, arch, encoder_size, precision, stress: None } } => {
@@ -651,7 +652,7 @@ fn main() -> Result<()> {
                 e.precision = precision;
             }
             let name = format!("{name}, {precision:?}");
-            let workers = workers.unwrap_or_else(egossl::eval::rollouts::default_workers);
+            let workers = workers.map_or_else(egossl::eval::rollouts::default_workers, Ok)?;
             egossl::bench::rollouts(rep, &name, image_size, egossl::eval::kitchen::HORIZON, episodes, workers, lanes)?;
         }
         Command::Bench { command: BenchCommand::Step { recipe, set, steps, warmup, threads, reference } } => {
@@ -775,6 +776,14 @@ fn attention_threshold(text: &str) -> Result<f64, String> {
 
 fn indent(text: &str) -> String {
     text.lines().map(|l| format!("  {l}")).collect::<Vec<_>>().join("\n")
+}
+
+/// A count flag from MIN to MAX (a zero or huge value is an error before any work).
+fn count_in<const MIN: usize, const MAX: usize>(text: &str) -> Result<usize, String> {
+    match text.trim().parse::<usize>() {
+        Ok(n) if (MIN..=MAX).contains(&n) => Ok(n),
+        _ => Err(format!("give a whole number from {MIN} to {MAX}")),
+    }
 }
 
 /// Runs `f` on a rayon pool of `workers` threads (default: the global pool).

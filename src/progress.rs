@@ -31,7 +31,8 @@ struct Plain {
 
 /// Seconds between plain progress lines.
 fn interval() -> Duration {
-    let secs = std::env::var("EGOSSL_PROGRESS_SECS").ok().and_then(|v| v.parse::<f64>().ok()).filter(|s| *s > 0.0).unwrap_or(30.0);
+    // A bad value was refused at start-up (`util::check_environment`).
+    let secs = crate::util::env_number("EGOSSL_PROGRESS_SECS").ok().flatten().unwrap_or(30.0);
     Duration::from_secs_f64(secs)
 }
 

@@ -195,8 +195,8 @@ fn seeds_problem(seeds: &[u64], seeded_kind: bool, set: &[String]) -> Result<(),
     if seeds.is_empty() {
         return Err("give at least one seed, or leave `seeds` out".into());
     }
-    if seeds.iter().enumerate().any(|(i, s)| seeds[..i].contains(s)) {
-        return Err(format!("{seeds:?}: each seed once"));
+    if let Some(s) = crate::eval::protocol::first_repeat(seeds) {
+        return Err(format!("{seeds:?}: each seed once ({s} is listed twice)"));
     }
     if set.iter().any(|s| set_key(s) == "run.seed") {
         return Err("`seeds` sets each run's `run.seed`: leave `run.seed` out of `set`".into());
@@ -484,7 +484,7 @@ impl Study {
     pub fn plan(&self) -> Result<String> {
         let device = crate::config::probe_device(&self.spec.study.device).context("study.device")?;
         let rows = self.spec.encoders.iter().map(|enc| self.plan_row(enc)).collect::<Result<Vec<_>>>()?;
-        let text = crate::eval::plan::render(&rows, &self.protocol, device, crate::eval::rollouts::default_workers())?;
+        let text = crate::eval::plan::render(&rows, &self.protocol, device, crate::eval::rollouts::default_workers()?)?;
         Ok(format!("plan of study `{}` (protocol `{}`, {})\n{text}", self.spec.study.name, self.protocol.name, self.file.display()))
     }
 

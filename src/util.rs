@@ -190,6 +190,52 @@ impl Provenance {
     }
 }
 
+/// A numeric environment variable egossl reads: its range and what it gives.
+pub struct EnvNumber {
+    pub name: &'static str,
+    pub min: f64,
+    pub max: f64,
+    pub whole: bool,
+    pub what: &'static str,
+}
+
+/// Every numeric environment variable egossl reads, in one table: each use
+/// reads it through `env_number`, and `check_environment` refuses a bad value
+/// at start-up, before any work, instead of falling back silently.
+pub const ENV_NUMBERS: [EnvNumber; 5] = [
+    EnvNumber { name: "EGOSSL_LEASE_SECS", min: 1e-3, max: 1e7, whole: false, what: "a claim's lease in seconds" },
+    EnvNumber { name: "EGOSSL_DIST_TIMEOUT_SEC", min: 1.0, max: 86_400.0, whole: true, what: "the collectives' timeout in whole seconds" },
+    EnvNumber { name: "EGOSSL_PROGRESS_SECS", min: 1e-3, max: 1e7, whole: false, what: "seconds between progress lines" },
+    EnvNumber { name: "EGOSSL_ROLLOUT_WORKERS", min: 1.0, max: 4096.0, whole: true, what: "rollout worker threads" },
+    EnvNumber { name: "SLURM_CPUS_PER_TASK", min: 1.0, max: 1e6, whole: true, what: "the CPUs SLURM gives a task" },
+];
+
+/// `value` of the variable `name` (an `ENV_NUMBERS` entry) read by `lookup`: None when unset, an error naming the variable when it is not a number in its range.
+pub fn env_number_from(name: &str, lookup: impl Fn(&str) -> Option<String>) -> Result<Option<f64>> {
+    let spec = ENV_NUMBERS.iter().find(|e| e.name == name).unwrap_or_else(|| panic!("{name} is not in util::ENV_NUMBERS"));
+    let Some(raw) = lookup(name) else { return Ok(None) };
+    match raw.trim().parse::<f64>() {
+        Ok(v) if v >= spec.min && v <= spec.max && (!spec.whole || v.fract() == 0.0) => Ok(Some(v)),
+        _ => {
+            let kind = if spec.whole { "a whole number" } else { "a number" };
+            anyhow::bail!("{name}=`{raw}`: give {} as {kind} from {} to {}", spec.what, spec.min, spec.max)
+        }
+    }
+}
+
+/// `env_number_from` on the process environment (a variable set to something other than UTF-8 is an error too).
+pub fn env_number(name: &str) -> Result<Option<f64>> {
+    if let Some(raw) = std::env::var_os(name) {
+        anyhow::ensure!(raw.to_str().is_some(), "{name}: its value is not UTF-8 text");
+    }
+    env_number_from(name, |k| std::env::var(k).ok())
+}
+
+/// Every `ENV_NUMBERS` variable that is set, checked (at start-up).
+pub fn check_environment() -> Result<()> {
+    ENV_NUMBERS.iter().try_for_each(|e| env_number(e.name).map(|_| ()))
+}
+
 /// A configuration field that does not fit (a recipe's, a model's, an
 /// objective's, a protocol's, a study encoder's): which field, and why.
 /// Callers branch on `field` to point at the line that set it.

@@ -13,7 +13,7 @@ fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("raw");
     let out = out.to_str().unwrap();
-    let cases: [(&[&str], &str); 10] = [
+    let cases: [(&[&str], &str); 12] = [
         (&["synth", "--out", out, "--seconds", "nan"], "--seconds"),
         (&["synth", "--out", out, "--seconds", "1e9"], "--seconds"),
         (&["synth", "--out", out, "--fps", "100000"], "--fps"),
@@ -24,6 +24,8 @@ fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
         (&["attention", out, "--threshold", "2"], "--threshold"),
         (&["bench", "step", "r.toml", "--steps", "0"], "--steps"),
         (&["kitchen", "privileged", "--out", out, "--max-steps", "0"], "--max-steps"),
+        (&["bench", "rollouts", "--lanes", "0"], "--lanes"),
+        (&["bench", "rollouts", "--workers", "0"], "--workers"),
     ];
     for (args, flag) in cases {
         let (code, stderr) = egossl(args);
@@ -56,4 +58,17 @@ fn a_cuda_request_without_a_gpu_is_an_error_and_a_bad_dist_timeout_is_not_300_s(
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("EGOSSL_DIST_TIMEOUT_SEC=`abc`"), "{stderr}");
+}
+
+#[test]
+fn a_numeric_environment_variable_that_does_not_parse_stops_the_command_naming_it() {
+    // Each would otherwise fall back to its default silently (a worker count, a lease, a progress period).
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("raw");
+    for (var, value) in [("EGOSSL_ROLLOUT_WORKERS", "abc"), ("EGOSSL_ROLLOUT_WORKERS", "0"), ("EGOSSL_LEASE_SECS", "nan"), ("EGOSSL_PROGRESS_SECS", "-1"), ("SLURM_CPUS_PER_TASK", "2.5")] {
+        let run = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["synth", "--out", out.to_str().unwrap(), "--seconds", "1"]).env(var, value).output().unwrap();
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(!run.status.success() && stderr.contains(&format!("{var}=`{value}`")), "{var}={value}: {stderr}");
+    }
+    assert!(!out.exists(), "a refused command wrote its output");
 }

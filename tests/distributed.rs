@@ -245,7 +245,7 @@ fn the_study_eval_array_runs_workers_then_the_report() {
     assert!(sbatch.get("array").is_some_and(|a| a.starts_with("0-")), "a job array");
     assert!(script.contains("#SBATCH --requeue"), "requeues");
     let cpus: usize = sbatch["cpus-per-task"].parse().unwrap();
-    assert_eq!(egossl::eval::rollouts::workers_from(|k| (k == "SLURM_CPUS_PER_TASK").then(|| cpus.to_string())), cpus, "one rollout thread per CPU SLURM gives the task");
+    assert_eq!(egossl::eval::rollouts::workers_from(|k| (k == "SLURM_CPUS_PER_TASK").then(|| cpus.to_string())).unwrap(), cpus, "one rollout thread per CPU SLURM gives the task");
     let study = script_default(&script, "STUDY").expect("a default study");
     egossl::study::Study::load(Path::new(&study)).unwrap();
 

@@ -252,6 +252,13 @@ fn a_bad_study_file_names_the_field_and_line() {
     assert!(e.contains("at least one seed"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\nset = [\"run.seed=3\"]\nseeds = [0]\n\n[eval]\n"));
     assert!(e.contains("encoder[0].seeds") && e.contains("run.seed"), "{e}");
+    // A list holding a value twice would run its cells twice and report one episode as two; the error names field, value and line.
+    for (field, value, repeated) in [("tasks", "[\"sdoor_open\", \"micro_open\", \"sdoor_open\"]", "sdoor_open"), ("shifts", "[\"none\", \"darker\", \"darker\"]", "darker"), ("demo_counts", "[5, 5]", "5"), ("seeds", "[0, 1, 0]", "0"), ("viewpoint_views", "[\"front\", \"front\"]", "front")] {
+        let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\n{field} = {value}\n"));
+        assert!(e.contains("s.toml:12") && e.contains(&format!("eval.{field}")) && e.contains(&format!("`{repeated}` is listed twice")), "{field} = {value}: {e}");
+    }
+    let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nviewpoint_views = [\"left\"]\n"));
+    assert!(e.contains("s.toml:12") && e.contains("eval.viewpoint_views") && e.contains("also a training view"), "{e}");
     let e = err(&format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\n\n[eval]\nseeds = [16777216]\n"));
     assert!(e.contains("eval.seeds") && e.contains("below"), "{e}");
     let seeded = Study::parse(Path::new("s.toml"), &format!("{head}[[encoder]]\nname = \"a\"\nrecipe = \"r.toml\"\nseeds = [2, 0]\n\n[eval]\n")).unwrap();

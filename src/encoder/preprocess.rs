@@ -12,8 +12,12 @@ use crate::data::augment::normalise_into;
 /// Resize so the short side is `resize_short_side(size)`, centre-crop size
 /// (the R3M eval protocol at any size), normalise: [3, size, size] floats.
 pub fn eval_preprocess(img: &image::RgbImage, size: u32) -> Vec<f32> {
-    let crop = eval_crop(img, size);
-    let pixels: Vec<f32> = crop.into_raw().into_iter().map(|v| v as f32 / 255.0).collect();
+    normalised(&eval_crop(img, size))
+}
+
+/// An image already at the encoder's input size (an `eval_crop`), normalised: [3, H, W] floats.
+pub fn normalised(crop: &image::RgbImage) -> Vec<f32> {
+    let pixels: Vec<f32> = crop.as_raw().iter().map(|&v| v as f32 / 255.0).collect();
     let mut out = vec![0.0; pixels.len()];
     normalise_into(&pixels, &mut out);
     out

@@ -15,9 +15,13 @@ use crate::encoder::Encoder;
 
 /// The last block's CLS-to-patch attention per head: [heads, grid, grid], as the softmax gives it.
 pub fn cls_patch_attention(encoder: &Encoder, frame: &image::RgbImage) -> Result<Tensor> {
+    input_attention(encoder, &encoder.preprocess(std::slice::from_ref(frame)))
+}
+
+/// `cls_patch_attention` of one preprocessed input [1, 3, S, S] (a frame that is already the network's view).
+pub fn input_attention(encoder: &Encoder, input: &Tensor) -> Result<Tensor> {
     let Some(vit) = encoder.backbone.vit() else { bail!("attention maps need a ViT encoder") };
-    let size = encoder.config.model.img_size;
-    let input = crate::encoder::preprocess::batch(std::slice::from_ref(frame), size as u32).to_device(encoder.device());
+    let input = input.to_device(encoder.device());
     let out = tch::no_grad(|| vit.forward_full(&input, false, true));
     let attn = out.last_attention.expect("asked for attention").to(Device::Cpu); // [1, H, 1+N, 1+N]
     let heads = attn.size()[1];

@@ -34,13 +34,7 @@ pub const DEFAULT_LEASE: Duration = Duration::from_secs(600);
 
 /// The lease: `EGOSSL_LEASE_SECS` when set (and a positive number), else `DEFAULT_LEASE`.
 pub fn lease_from_env() -> Result<Duration> {
-    match std::env::var("EGOSSL_LEASE_SECS") {
-        Err(_) => Ok(DEFAULT_LEASE),
-        Ok(v) => match v.trim().parse::<f64>() {
-            Ok(s) if s.is_finite() && s > 0.0 => Ok(Duration::from_secs_f64(s)),
-            _ => anyhow::bail!("EGOSSL_LEASE_SECS={v}: give the lease in seconds (a positive number)"),
-        },
-    }
+    Ok(crate::util::env_number("EGOSSL_LEASE_SECS")?.map_or(DEFAULT_LEASE, Duration::from_secs_f64))
 }
 
 /// A short, file-safe name for an encoder source: the run folder's name, not `ckpt` or `step-N`.
@@ -210,7 +204,7 @@ pub fn write_report(dir: &Path, title: &str, p: &protocol::Protocol, results: &[
 /// and cells under `out`, then `out/results.json`: what `egossl eval` and a
 /// study's eval stage both run.
 pub fn evaluate(entries: &[protocol::Entry], p: &protocol::Protocol, demos: &Path, out: &Path, lease: Duration) -> Result<protocol::Grid> {
-    let grid = protocol::run(entries, p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers(), true, lease)?;
+    let grid = protocol::run(entries, p, &demos.join(format!("size{}", p.image_size)), out, rollouts::default_workers()?, true, lease)?;
     report::save_results(&out.join("results.json"), p, &grid.runs, &grid.failed)?;
     Ok(grid)
 }

@@ -249,6 +249,20 @@ impl Protocol {
         if let Some((name, _)) = nonempty.iter().find(|c| c.1) {
             return Err(FieldError::new(name, "must not be empty"));
         }
+        let repeat = [
+            ("tasks", first_repeat(&self.tasks).map(|t| t.name().to_owned())),
+            ("seeds", first_repeat(&self.seeds).map(u64::to_string)),
+            ("demo_counts", first_repeat(&self.demo_counts).map(usize::to_string)),
+            ("views", first_repeat(&self.views).map(|v| v.name().to_owned())),
+            ("shifts", first_repeat(&self.shifts).map(|s| s.name().to_owned())),
+            ("viewpoint_views", first_repeat(&self.viewpoint_views).map(|v| v.name().to_owned())),
+        ];
+        if let Some((name, Some(value))) = repeat.into_iter().find(|(_, r)| r.is_some()) {
+            return Err(FieldError::new(name, format!("`{value}` is listed twice (each value names one part of the grid)")));
+        }
+        if let Some(v) = self.viewpoint_views.iter().find(|v| self.views.contains(v)) {
+            return Err(FieldError::new("viewpoint_views", format!("`{}` is also a training view (`views`): a policy tested on its own view is no viewpoint shift", v.name())));
+        }
         if self.demo_counts.iter().any(|&d| d == 0 || d > MAX_EPISODES) {
             return Err(FieldError::new("demo_counts", format!("every demo count must be between 1 and {MAX_EPISODES}")));
         }
@@ -266,6 +280,11 @@ impl Protocol {
         self.validate().map_err(|e| anyhow::anyhow!("protocol field `{}`: {}", e.field, e.message))?;
         Ok(self)
     }
+}
+
+/// The first value `list` holds more than once.
+pub fn first_repeat<T: PartialEq>(list: &[T]) -> Option<&T> {
+    list.iter().enumerate().find(|(i, v)| list[..*i].contains(v)).map(|(_, v)| v)
 }
 
 /// `egossl eval`'s protocol flags: a base, `--set` for any field, and the

@@ -197,8 +197,18 @@ pub struct HeadScore {
 /// The masks of every head on one sample: [H][size * size].
 pub fn sample_masks(encoder: &Encoder, sample: &Sample, threshold: f64) -> Result<Vec<Vec<bool>>> {
     let size = encoder.config.model.img_size;
-    let masks = head_masks(&super::attention::cls_patch_attention(encoder, &sample.image)?, size, threshold);
+    let masks = head_masks(&super::attention::input_attention(encoder, &sample_input(sample, size as u32)?)?, size, threshold);
     (0..masks.size()[0]).map(|h| Ok(Vec::<f32>::try_from(masks.get(h).flatten(0, -1))?.into_iter().map(|v| v > 0.5).collect())).collect()
+}
+
+/// The network's input for a sample, [1, 3, size, size]: its image is
+/// already the eval crop its labels went through, so it is only normalised
+/// (cropping it again would zoom the image away from its labels).
+pub fn sample_input(sample: &Sample, size: u32) -> Result<Tensor> {
+    if sample.image.dimensions() != (size, size) || sample.labels.len() != (size * size) as usize {
+        bail!("sample {} is {:?} with {} labels, not the encoder's {size} x {size}", sample.name, sample.image.dimensions(), sample.labels.len());
+    }
+    Ok(Tensor::from_slice(&crate::encoder::preprocess::normalised(&sample.image)).view([1, 3, size as i64, size as i64]))
 }
 
 /// The score of `encoder` (named `name`) on `samples`.
@@ -397,6 +407,30 @@ mod tests {
         #[rustfmt::skip]
         let expected = [1., 1., 0., 0.,  1., 1., 0., 0.,  0., 0., 0., 0.,  0., 0., 0., 0.];
         assert_eq!(mask(0.5), expected);
+    }
+
+    #[test]
+    fn a_samples_network_input_shows_its_objects_where_its_labels_put_them() {
+        // A 73 x 73 image (eval's resize side at 64, so its eval crop is a plain centre crop
+        // offset by 4 pixels) with two objects off-centre at the borders, and its label map.
+        const RED: [(u32, u32, u32, u32); 2] = [(5, 60, 10, 13), (62, 2, 11, 9)]; // x, y, w, h in the file
+        let inside = |x: u32, y: u32| RED.iter().position(|&(x0, y0, w, h)| x >= x0 && x < x0 + w && y >= y0 && y < y0 + h);
+        let dir = tempfile::tempdir().unwrap();
+        let (images, labels) = (dir.path().join("images"), dir.path().join("labels"));
+        std::fs::create_dir_all(&images).unwrap();
+        std::fs::create_dir_all(&labels).unwrap();
+        image::RgbImage::from_fn(73, 73, |x, y| image::Rgb(if inside(x, y).is_some() { [230, 20, 20] } else { [20, 20, 230] })).save(images.join("a.png")).unwrap();
+        image::GrayImage::from_fn(73, 73, |x, y| image::Luma([inside(x, y).map_or(0, |i| i as u8 + 1)])).save(labels.join("a.png")).unwrap();
+        let samples = read_folder(&images, &labels, 64).unwrap();
+        // Where each object must be at the network's input, worked out from the geometry alone.
+        let expected: Vec<u8> = (0..64 * 64).map(|p| inside(p % 64 + 4, p / 64 + 4).map_or(0, |i| i as u8 + 1)).collect();
+        assert_eq!(samples[0].labels, expected);
+        let input = Vec::<f32>::try_from(sample_input(&samples[0], 64).unwrap().flatten(0, -1)).unwrap();
+        // Normalised red minus blue: positive on an object, negative on the background.
+        let red: Vec<u8> = (0..64 * 64).map(|p| u8::from(input[p] > input[2 * 64 * 64 + p])).collect();
+        let object_pixels: Vec<u8> = expected.iter().map(|&l| u8::from(l > 0)).collect();
+        assert_eq!(red, object_pixels, "the network sees the objects elsewhere than their labels");
+        assert!(sample_input(&samples[0], 32).is_err(), "a sample at another size must be refused");
     }
 
     #[test]

@@ -149,13 +149,7 @@ fn claim_run_folder(dir: &RunDir, overwrite: bool) -> Result<()> {
 
 /// Collective timeout for multi-process runs (EGOSSL_DIST_TIMEOUT_SEC, default 300 s).
 fn dist_timeout() -> Result<std::time::Duration> {
-    match std::env::var("EGOSSL_DIST_TIMEOUT_SEC") {
-        Err(_) => Ok(std::time::Duration::from_secs(300)),
-        Ok(v) => match v.trim().parse::<u64>() {
-            Ok(secs) if (1..=86_400).contains(&secs) => Ok(std::time::Duration::from_secs(secs)),
-            _ => bail!("EGOSSL_DIST_TIMEOUT_SEC=`{v}`: give whole seconds between 1 and 86400"),
-        },
-    }
+    Ok(std::time::Duration::from_secs_f64(crate::util::env_number("EGOSSL_DIST_TIMEOUT_SEC")?.unwrap_or(300.0)))
 }
 
 /// Trains `recipe` (docs/TRAINING.md): `Trainer::new`, then `Trainer::run`.

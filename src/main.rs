@@ -78,10 +78,10 @@ enum Command {
         #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=120))]
         fps: u32,
         /// Shortest clip in seconds (a narration's window, half way to its neighbours, is widened to it).
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = clip_seconds)]
         min_clip_sec: f64,
         /// Longest clip in seconds (a wider window is cut to it, around its narration).
-        #[arg(long, default_value_t = 4.0)]
+        #[arg(long, default_value_t = 4.0, value_parser = clip_seconds)]
         max_clip_sec: f64,
         /// Frames between keyframes in the written clips (seeking cost vs size).
         #[arg(long, default_value_t = 5)]
@@ -93,7 +93,7 @@ enum Command {
         #[arg(long)]
         drop_other: bool,
         /// Narrations of one video with the same text within this many seconds are kept once.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = dedup_seconds)]
         dedup_window_sec: f64,
         /// Worker threads (default: all cores).
         #[arg(long)]
@@ -387,7 +387,7 @@ enum KitchenCommand {
         #[arg(long)]
         seed: Option<u64>,
         /// Rendered frame side in pixels.
-        #[arg(long = "render-size", alias = "size", default_value_t = 224)]
+        #[arg(long = "render-size", alias = "size", default_value_t = 224, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(8..=2048))]
         size: usize,
         /// A visual shift to apply first.
         #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
@@ -405,10 +405,10 @@ enum KitchenCommand {
         #[arg(long, value_parser = attention_threshold)]
         noise: Option<f64>,
         /// Seeded starts to run.
-        #[arg(long, default_value_t = 100)]
+        #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=100_000))]
         episodes: u64,
         /// Env steps per episode.
-        #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON)]
+        #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=10_000))]
         horizon: usize,
     },
     /// Train a task's privileged control encoder alone (what `eval --controls privileged` does first), printing its validation error.
@@ -479,16 +479,16 @@ enum BenchCommand {
         #[arg(long, default_value = "dino", value_parser = objective_parser())]
         objective: ObjectiveConfig,
         /// Items per batch.
-        #[arg(long, default_value_t = 16)]
+        #[arg(long, default_value_t = 16, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=4096))]
         batch_size: usize,
         /// Loader worker threads.
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, default_value_t = 2, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=256))]
         workers: usize,
         /// Timed batches.
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=100_000))]
         batches: usize,
         /// Side of the global (DINO) or single (MAE/R3M) crops in pixels.
-        #[arg(long = "crop-size", alias = "size", default_value_t = 224)]
+        #[arg(long = "crop-size", alias = "size", default_value_t = 224, value_parser = clap::value_parser!(u32).range(16..=2048))]
         size: u32,
         /// Also run the PyTorch reference loader (benches/reference/loader.py: PyAV, torchvision v2, DataLoader) on the same spec.
         #[arg(long)]
@@ -522,16 +522,16 @@ enum BenchCommand {
         #[arg(long, value_enum)]
         control: Option<egossl::eval::bc::Control>,
         /// Episodes to time (or, with --stress, per round).
-        #[arg(long, default_value_t = 20, value_parser = count_in::<1, 100_000>)]
+        #[arg(long, default_value_t = 20, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=100_000))]
         episodes: usize,
         /// Rendered frame side in pixels.
-        #[arg(long = "render-size", alias = "image-size", default_value_t = 128, value_parser = count_in::<8, 2048>)]
+        #[arg(long = "render-size", alias = "image-size", default_value_t = 128, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(8..=2048))]
         image_size: usize,
         /// Rollout worker threads (default: one per core).
-        #[arg(long, value_parser = count_in::<1, 4096>)]
+        #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=4096))]
         workers: Option<usize>,
         /// Environments each worker steps in lock-step (one batched forward for all of them).
-        #[arg(long, default_value_t = egossl::eval::rollouts::DEFAULT_LANES, value_parser = count_in::<1, 256>)]
+        #[arg(long, default_value_t = egossl::eval::rollouts::DEFAULT_LANES, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=256))]
         lanes: usize,
         /// Without SOURCE: the random-init encoder's architecture and input size (default ViT-Tiny/16 at 64 px, the demo's).
         #[arg(long, value_enum, default_value = "vit-tiny")]
@@ -770,20 +770,20 @@ fn frames_per_second(text: &str) -> Result<f64, String> {
     finite_in(text, 0.0, 240.0, true)
 }
 
+fn clip_seconds(text: &str) -> Result<f64, String> {
+    finite_in(text, 0.0, 3600.0, true)
+}
+
+fn dedup_seconds(text: &str) -> Result<f64, String> {
+    finite_in(text, 0.0, 3600.0, false)
+}
+
 fn attention_threshold(text: &str) -> Result<f64, String> {
     finite_in(text, 0.0, 1.0, true)
 }
 
 fn indent(text: &str) -> String {
     text.lines().map(|l| format!("  {l}")).collect::<Vec<_>>().join("\n")
-}
-
-/// A count flag from MIN to MAX (a zero or huge value is an error before any work).
-fn count_in<const MIN: usize, const MAX: usize>(text: &str) -> Result<usize, String> {
-    match text.trim().parse::<usize>() {
-        Ok(n) if (MIN..=MAX).contains(&n) => Ok(n),
-        _ => Err(format!("give a whole number from {MIN} to {MAX}")),
-    }
 }
 
 /// Runs `f` on a rayon pool of `workers` threads (default: the global pool).

@@ -13,7 +13,7 @@ fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("raw");
     let out = out.to_str().unwrap();
-    let cases: [(&[&str], &str); 12] = [
+    let cases: [(&[&str], &str); 18] = [
         (&["synth", "--out", out, "--seconds", "nan"], "--seconds"),
         (&["synth", "--out", out, "--seconds", "1e9"], "--seconds"),
         (&["synth", "--out", out, "--fps", "100000"], "--fps"),
@@ -26,6 +26,12 @@ fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
         (&["kitchen", "privileged", "--out", out, "--max-steps", "0"], "--max-steps"),
         (&["bench", "rollouts", "--lanes", "0"], "--lanes"),
         (&["bench", "rollouts", "--workers", "0"], "--workers"),
+        (&["kitchen", "expert", "--episodes", "0"], "--episodes"),
+        (&["kitchen", "expert", "--horizon", "0"], "--horizon"),
+        (&["kitchen", "render", "--out", out, "--render-size", "100000"], "--render-size"),
+        (&["prepare", "--raw", out, "--out", out, "--min-clip-sec", "nan"], "--min-clip-sec"),
+        (&["prepare", "--raw", out, "--out", out, "--dedup-window-sec", "nan"], "--dedup-window-sec"),
+        (&["bench", "loader", "m.jsonl", "--crop-size", "0"], "--crop-size"),
     ];
     for (args, flag) in cases {
         let (code, stderr) = egossl(args);

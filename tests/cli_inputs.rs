@@ -78,3 +78,20 @@ fn a_numeric_environment_variable_that_does_not_parse_stops_the_command_naming_i
     }
     assert!(!out.exists(), "a refused command wrote its output");
 }
+
+#[test]
+fn an_overwrite_with_a_bad_manifest_keeps_the_old_run() {
+    // The data is checked before `--overwrite` deletes anything: a manifest that fails leaves the old checkpoints.
+    let dir = tempfile::tempdir().unwrap();
+    let old = dir.path().join("demo_dino/ckpt/step-5");
+    std::fs::create_dir_all(&old).unwrap();
+    std::fs::write(old.join("model.safetensors"), b"the old run").unwrap();
+    let manifest = dir.path().join("manifest.jsonl");
+    let record = r#"{"clip": "clips/a.mp4", "video_uid": "v", "annotation_uid": "a", "start_sec": 0.0, "end_sec": 1.0, "narration_sec": 0.5, "fps": 10.0, "frames": 0, "width": 64, "height": 64, "caption": "c"}"#;
+    std::fs::write(&manifest, format!("{record}\n")).unwrap();
+    let (manifest_set, out_set) = (format!("data.manifest=\"{}\"", manifest.display()), format!("run.output_dir=\"{}\"", dir.path().display()));
+    let (code, stderr) = egossl(&["train", "recipes/demo_dino.toml", "--set", &manifest_set, "--set", &out_set, "--overwrite"]);
+    assert_ne!(code, 0, "{stderr}");
+    assert!(stderr.contains("frames"), "the error does not name the manifest's field: {stderr}");
+    assert_eq!(std::fs::read(old.join("model.safetensors")).unwrap(), b"the old run", "the old run was deleted before the manifest was checked");
+}

@@ -219,19 +219,7 @@ impl<'a> Trainer<'a> {
         let (rank, world) = group.as_ref().map(|g| (g.rank, g.world_size)).unwrap_or((0, 1));
         tch::manual_seed(recipe.run.seed as i64);
         let parts = StepParts::new(recipe, device)?;
-        let dir = RunDir::of(recipe);
-        // Rank 0 is the run's one writer: it owns the folder before it changes anything in it.
-        let lock = if rank == 0 {
-            std::fs::create_dir_all(dir.path()).with_context(|| format!("cannot create {}", dir.path().display()))?;
-            let lock = crate::util::FolderLock::acquire(dir.path(), "run")?;
-            if opts.resume.is_none() {
-                claim_run_folder(&dir, opts.overwrite)?;
-                crate::util::write_atomic(&dir.recipe(), recipe.to_toml().as_bytes())?;
-            }
-            Some(lock)
-        } else {
-            None
-        };
+        // The data is read and checked before the run folder is touched: a bad manifest must not cost an `--overwrite` run its checkpoints.
         let source = open_source(recipe.data.format, &recipe.data.manifest, recipe.data.decode_threads)?;
         let loader_cfg = LoaderConfig {
             batch_size: recipe.data.batch_size,
@@ -248,6 +236,19 @@ impl<'a> Trainer<'a> {
         if steps_per_epoch == 0 {
             bail!("{} clips give no full optimiser step at batch_size {} x accum_steps {}", loader.source().len(), recipe.data.batch_size, accum);
         }
+        let dir = RunDir::of(recipe);
+        // Rank 0 is the run's one writer: it owns the folder before it changes anything in it.
+        let lock = if rank == 0 {
+            std::fs::create_dir_all(dir.path()).with_context(|| format!("cannot create {}", dir.path().display()))?;
+            let lock = crate::util::FolderLock::acquire(dir.path(), "run")?;
+            if opts.resume.is_none() {
+                claim_run_folder(&dir, opts.overwrite)?;
+                crate::util::write_atomic(&dir.recipe(), recipe.to_toml().as_bytes())?;
+            }
+            Some(lock)
+        } else {
+            None
+        };
         let mut total_steps = steps_per_epoch * recipe.run.epochs as u64;
         if recipe.run.max_steps > 0 {
             total_steps = total_steps.min(recipe.run.max_steps);

@@ -722,6 +722,8 @@ fn main() -> Result<()> {
             println!("wrote {} ({}, {} dims) from {}", out.display(), cfg.model.arch, cfg.embed_dim, file.display());
         }
         Command::Embed { source, images, video, fps, out, pooling, network, batch_size, device } => {
+            let inputs: Vec<&std::path::Path> = [Some(source.as_path()), video.as_deref()].into_iter().flatten().collect();
+            egossl::util::refuse_output_among_inputs(&out, &inputs)?;
             let device = egossl::config::probe_device(&device).context("--device")?;
             let encoder = egossl::encoder::Encoder::load(&source, device, network, pooling)?;
             let input = match (images, video) {

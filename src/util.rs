@@ -190,6 +190,37 @@ impl Provenance {
     }
 }
 
+/// Refuses an output path that is, or lies inside, one of a command's inputs
+/// (a file or a folder), compared after resolving links: writing it would
+/// destroy what the command reads (`embed ENC --out ENC/model.safetensors`).
+pub fn refuse_output_among_inputs(out: &Path, inputs: &[&Path]) -> Result<()> {
+    let resolved = |p: &Path| -> std::path::PathBuf {
+        // An output that does not exist yet resolves through its nearest existing ancestor.
+        let mut missing = Vec::new();
+        let mut at = p.to_path_buf();
+        loop {
+            if let Ok(real) = at.canonicalize() {
+                return missing.iter().rev().fold(real, |acc, name: &std::ffi::OsString| acc.join(name));
+            }
+            match (at.file_name().map(|n| n.to_owned()), at.parent()) {
+                (Some(name), Some(parent)) => {
+                    missing.push(name);
+                    at = if parent.as_os_str().is_empty() { Path::new(".").to_path_buf() } else { parent.to_path_buf() };
+                }
+                _ => return p.to_path_buf(),
+            }
+        }
+    };
+    let target = resolved(out);
+    for input in inputs {
+        let input_path = resolved(input);
+        if target == input_path || target.starts_with(&input_path) {
+            anyhow::bail!("{}: the output would overwrite this command's input {} (write it elsewhere)", out.display(), input.display());
+        }
+    }
+    Ok(())
+}
+
 /// A numeric environment variable egossl reads: its range and what it gives.
 pub struct EnvNumber {
     pub name: &'static str,

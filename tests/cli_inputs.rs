@@ -95,3 +95,23 @@ fn an_overwrite_with_a_bad_manifest_keeps_the_old_run() {
     assert!(stderr.contains("frames"), "the error does not name the manifest's field: {stderr}");
     assert_eq!(std::fs::read(old.join("model.safetensors")).unwrap(), b"the old run", "the old run was deleted before the manifest was checked");
 }
+
+#[test]
+fn an_output_that_is_one_of_the_inputs_is_refused_before_it_is_written() {
+    // `embed ENC --out ENC/model.safetensors` used to write the embeddings over the encoder's weights.
+    let dir = tempfile::tempdir().unwrap();
+    let encoder = dir.path().join("enc");
+    std::fs::create_dir_all(&encoder).unwrap();
+    std::fs::write(encoder.join("model.safetensors"), b"weights").unwrap();
+    let images = dir.path().join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let into_encoder = encoder.join("model.safetensors");
+    let via_dots = dir.path().join("images/../enc/new.safetensors");
+    for out in [&into_encoder, &via_dots] {
+        let (code, stderr) = egossl(&["embed", encoder.to_str().unwrap(), "--images", images.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        assert_ne!(code, 0, "{stderr}");
+        assert!(stderr.contains("would overwrite this command's input"), "{out:?}: {stderr}");
+    }
+    assert_eq!(std::fs::read(encoder.join("model.safetensors")).unwrap(), b"weights");
+    assert!(!encoder.join("new.safetensors").exists());
+}

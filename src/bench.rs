@@ -100,15 +100,14 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
     let policy = Policy::new(width, 0);
     let task = crate::eval::task::Task::SdoorOpen;
     let tasks: Vec<Rollout> = (0..episodes as u64).map(|e| Rollout { task, shift: Shift::None, view: View::Left, seed: 90_000 + e }).collect();
-    let (steps, secs) = std::thread::scope(|scope| -> Result<(usize, f64)> {
+    let (steps, secs, budget) = std::thread::scope(|scope| -> Result<(usize, f64, Budget)> {
         let pool = RolloutPool::start(scope, workers, lanes, image_size)?;
-        Budget::reset();
         let t = Instant::now();
         let done = pool.run(&rep, &policy, tasks, horizon)?;
-        Ok((done.iter().map(|e| e.steps).sum(), t.elapsed().as_secs_f64()))
+        Ok((done.iter().map(|e| e.steps).sum(), t.elapsed().as_secs_f64(), pool.budget()))
     })?;
     println!("rollouts {name}: {episodes} episodes, {steps} env steps, {workers} workers x {lanes} lanes, render {image_size} px: {:.1} env steps/s", steps as f64 / secs);
-    print!("{}", budget_lines(&Budget::read(), steps, workers));
+    print!("{}", budget_lines(&budget, steps, workers));
     Ok(())
 }
 

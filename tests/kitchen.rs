@@ -650,10 +650,10 @@ fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
 #[test]
 fn the_closed_loop_budget_times_every_part_inside_the_workers_time() {
     use egossl::eval::bc::Representation;
-    use egossl::eval::rollouts::{Budget, Part, Rollout, RolloutPool};
+    use egossl::eval::rollouts::{Part, Rollout, RolloutPool};
     // An encoder row renders, preprocesses, runs the forward, the policy and physics: every part must be timed,
-    // and the parts can only add up to less than the worker loops' own time (the budget is
-    // process-wide and only grows, so other tests' rollouts cannot break either claim).
+    // and the parts can only add up to less than the worker loops' own time (a pool's budget is its own:
+    // other tests' pools running beside it do not count in it).
     let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
     let encoder = egossl::encoder::Encoder::random(&model, tch::Device::Cpu, egossl::encoder::Pooling::Cls, 0).unwrap();
     let rep = Representation::Encoder(encoder);
@@ -661,9 +661,11 @@ fn the_closed_loop_budget_times_every_part_inside_the_workers_time() {
     let frame = env.render(View::Left).unwrap();
     let policy = Policy::new(rep.features(std::slice::from_ref(&frame), &[env.task_state()]).size()[1] + 9, 0);
     let tasks: Vec<Rollout> = (0..3).map(|e| Rollout { task: egossl::eval::task::Task::SdoorOpen, shift: Shift::None, view: View::Left, seed: 32_000 + e }).collect();
-    let done = std::thread::scope(|scope| RolloutPool::start(scope, 1, 2, 32).unwrap().run(&rep, &policy, tasks, 5).unwrap());
+    let (done, budget) = std::thread::scope(|scope| {
+        let pool = RolloutPool::start(scope, 1, 2, 32).unwrap();
+        (pool.run(&rep, &policy, tasks, 5).unwrap(), pool.budget())
+    });
     assert_eq!(done.iter().map(|e| e.steps).sum::<usize>(), 15);
-    let budget = Budget::read();
     for part in Part::ALL {
         assert!(budget.parts[part as usize] > 0.0, "{} was never timed: {budget:?}", part.name());
     }

@@ -65,19 +65,27 @@ impl Part {
     }
 }
 
-/// Worker-thread nanoseconds spent in each `Part`, and in the worker loops in all (the rest is bookkeeping: episode starts, shifts, copies), process-wide.
-static PART_NANOS: [AtomicU64; 5] = [const { AtomicU64::new(0) }; 5];
-static WORK_NANOS: AtomicU64 = AtomicU64::new(0);
+/// A pool's worker-thread nanoseconds in each `Part`, and in its worker loops in all (the rest is bookkeeping: episode starts, shifts, copies).
+#[derive(Default)]
+struct Timers {
+    parts: [AtomicU64; 5],
+    work: AtomicU64,
+}
 
-/// Times `f` as `part` of the closed loop.
+thread_local! {
+    /// The timers of the pool this worker thread belongs to.
+    static TIMERS: std::cell::RefCell<Option<Arc<Timers>>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Times `f` as `part` of the closed loop, on this worker's pool's timers.
 fn timed<T>(part: Part, f: impl FnOnce() -> T) -> T {
     let t = std::time::Instant::now();
     let out = f();
-    PART_NANOS[part as usize].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    TIMERS.with(|timers| timers.borrow().as_ref().map(|timers| timers.parts[part as usize].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed)));
     out
 }
 
-/// Where the closed loop's worker time went since the last `Budget::reset`.
+/// Where a pool's worker time went, over all its runs so far.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Budget {
     /// Worker-thread seconds per part, in `Part::ALL` order.
@@ -87,12 +95,8 @@ pub struct Budget {
 }
 
 impl Budget {
-    pub fn read() -> Self {
-        Budget { parts: std::array::from_fn(|i| PART_NANOS[i].load(Ordering::Relaxed) as f64 * 1e-9), work: WORK_NANOS.load(Ordering::Relaxed) as f64 * 1e-9 }
-    }
-
-    pub fn reset() {
-        PART_NANOS.iter().chain([&WORK_NANOS]).for_each(|n| n.store(0, Ordering::Relaxed));
+    fn of(timers: &Timers) -> Self {
+        Budget { parts: std::array::from_fn(|i| timers.parts[i].load(Ordering::Relaxed) as f64 * 1e-9), work: timers.work.load(Ordering::Relaxed) as f64 * 1e-9 }
     }
 
     /// The worker time outside the named parts.
@@ -126,6 +130,7 @@ struct Batch {
 /// Worker threads, each owning its lanes' Kitchens; lives inside a `std::thread::scope`.
 pub struct RolloutPool {
     workers: Vec<mpsc::Sender<Batch>>,
+    timers: Arc<Timers>,
 }
 
 /// Workers to use: `EGOSSL_ROLLOUT_WORKERS`, else the cores SLURM gave the
@@ -156,13 +161,16 @@ impl RolloutPool {
     /// Each worker runs torch on its own thread only: the workers already fill the cores.
     pub fn start<'scope>(scope: &'scope std::thread::Scope<'scope, '_>, workers: usize, lanes: usize, image_size: usize) -> Result<Self> {
         let mut senders = Vec::new();
+        let timers = Arc::new(Timers::default());
         let main_threads = tch::get_num_threads();
         let (ready_tx, ready_rx) = mpsc::channel::<Result<()>>();
         for _ in 0..workers.max(1) {
             let (tx, rx) = mpsc::channel::<Batch>();
             let ready = ready_tx.clone();
+            let pool_timers = timers.clone();
             scope.spawn(move || {
                 tch::set_num_threads(1);
+                TIMERS.with(|t| *t.borrow_mut() = Some(pool_timers.clone()));
                 let lanes = (0..lanes.max(1))
                     .map(|_| {
                         let env = Kitchen::new(image_size)?;
@@ -177,7 +185,7 @@ impl RolloutPool {
                 for batch in rx {
                     let started = std::time::Instant::now();
                     let worked = work(&mut lanes, &batch);
-                    WORK_NANOS.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                    pool_timers.work.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
                     if let Err(e) = worked {
                         lanes.iter_mut().for_each(|l| l.episode = None);
                         let _ = batch.results.send((usize::MAX, Err(e)));
@@ -192,7 +200,12 @@ impl RolloutPool {
         }
         // torch's thread count is also a process-wide setting: give the calling thread (BC training) its own back.
         tch::set_num_threads(main_threads);
-        Ok(Self { workers: senders })
+        Ok(Self { workers: senders, timers })
+    }
+
+    /// Where this pool's worker time went so far (every part is timed inside its worker's loop, so the parts add up to at most `work` once a run has returned).
+    pub fn budget(&self) -> Budget {
+        Budget::of(&self.timers)
     }
 
     /// The worker threads.

@@ -149,7 +149,7 @@ impl Claims {
             Some(s) => return Ok(Attempt::Busy(s.clone())),
         };
         if let Some(dir) = base.parent() {
-            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            crate::util::create_dir_all(dir)?;
         }
         let path = claim_file(base, generation);
         let holder = self.holder();

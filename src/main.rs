@@ -32,14 +32,14 @@ struct Cli {
 enum Command {
     /// Write a small synthetic dataset in the raw Ego4D layout.
     Synth {
-        /// Output folder (gets ego4d.json, narration.json, v2/full_scale/*.mp4).
+        /// Output folder, new or empty (gets ego4d.json, narration.json, v2/full_scale/*.mp4).
         #[arg(long)]
         out: PathBuf,
         /// tabletop (2-D objects and a hand) or kitchen (egocentric FrankaKitchen video; docs/DATA.md).
         #[arg(long, value_enum, default_value_t = egossl::synth::Scene::Tabletop)]
         scene: egossl::synth::Scene,
         /// Videos to write.
-        #[arg(long, default_value_t = 6)]
+        #[arg(long, default_value_t = 6, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=10_000))]
         videos: usize,
         /// Seconds per video.
         #[arg(long, default_value_t = 24.0, value_parser = synth_seconds)]
@@ -47,11 +47,11 @@ enum Command {
         /// Frames per second of the written videos.
         #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..=120))]
         fps: u32,
-        /// Frame width (default 384 tabletop, 256 kitchen).
-        #[arg(long)]
+        /// Frame width, even (default 384 tabletop, 256 kitchen).
+        #[arg(long, value_parser = synth_side)]
         width: Option<u32>,
-        /// Frame height (default 288 tabletop, 192 kitchen).
-        #[arg(long)]
+        /// Frame height, even (default 288 tabletop, 192 kitchen).
+        #[arg(long, value_parser = synth_side)]
         height: Option<u32>,
         /// Seed of the scenes, their motion and their narrations.
         #[arg(long, default_value_t = 0)]
@@ -286,20 +286,23 @@ enum Command {
         out: PathBuf,
     },
     /// The seed paper's segmentation score: how well each ViT's last-block heads segment the labelled objects (Jaccard, best head per object; docs/EVAL.md).
-    #[command(after_help = "Examples:\n  egossl segscore checkpoints/demo_dino --kitchen --shifts none wood\n  egossl segscore encoders/dino --images VOC2012/JPEGImages --labels VOC2012/SegmentationObject")]
+    #[command(after_help = "Examples:\n  egossl segscore checkpoints/demo_dino --kitchen --shifts none wood\n  egossl segscore encoders/dino --voc VOCdevkit/VOC2012\n  egossl segscore encoders/dino --images my_images --labels my_label_maps")]
     Segscore {
         /// Runs, checkpoints or encoder folders with a ViT.
         #[arg(required = true)]
         encoders: Vec<PathBuf>,
-        /// Folder of images (.jpg / .png), e.g. VOC2012's JPEGImages.
-        #[arg(long, requires = "labels", required_unless_present = "kitchen")]
+        /// Folder of images (.jpg / .png), through the encoder's eval crop; those without a label map are left out.
+        #[arg(long, requires = "labels", required_unless_present_any = ["kitchen", "voc"])]
         images: Option<PathBuf>,
-        /// Folder of 8-bit indexed or grayscale label PNGs with the images' stems (ids; 0 background, 255 void), e.g. VOC2012's SegmentationObject.
+        /// Folder of 8-bit indexed or grayscale label PNGs with the images' stems (ids; 0 background, 255 void).
         #[arg(long, requires = "images")]
         labels: Option<PathBuf>,
         /// Score on FrankaKitchen frames instead, each object (arm, kettle, the five fixtures, shown distractors) labelled by painting it in the renderer.
-        #[arg(long, conflicts_with = "images")]
+        #[arg(long, conflicts_with_all = ["images", "voc"])]
         kitchen: bool,
+        /// Score on PASCAL VOC 2012 as the seed paper did: VOC2012's folder (ImageSets/Segmentation/val.txt's 1449 images, SegmentationClass maps), resized to 512 x 512, no crop.
+        #[arg(long, conflicts_with = "images")]
+        voc: Option<PathBuf>,
         /// Kitchen: the views.
         #[arg(long, value_enum, num_args = 1.., default_values_t = [egossl::eval::kitchen::View::Left, egossl::eval::kitchen::View::Right])]
         views: Vec<egossl::eval::kitchen::View>,
@@ -588,6 +591,7 @@ fn main() -> Result<()> {
     warn_renamed_flags(std::env::args().skip(1));
     let cli = Cli::parse();
     egossl::util::check_environment()?;
+    egossl::util::end_on_thread_panic();
     // The long runs that drive native renderers run as a child of this process, so a native crash costs one cell.
     let supervised = matches!(&cli.command, Command::Demo { .. } | Command::Eval { .. } | Command::Study { status: false, plan: false, .. });
     if supervised && !egossl::supervise::is_worker() {
@@ -691,12 +695,13 @@ fn main() -> Result<()> {
         Command::Eval { sources, controls, protocol, out, demos, random_baseline, head_masking } => {
             egossl::eval::command(&sources, &controls, &protocol.protocol()?, &out, &demos, random_baseline, head_masking)?;
         }
-        Command::Segscore { encoders, images, labels, kitchen, views, shifts, frames, render_size, threshold, out } => {
+        Command::Segscore { encoders, images, labels, kitchen, voc, views, shifts, frames, render_size, threshold, out } => {
             use egossl::eval::segscore::Images;
-            let source = match (kitchen, images, labels) {
+            let source = match (kitchen, voc, images, labels) {
                 (true, ..) => Images::Kitchen { views, shifts, frames, render_size: render_size as usize },
-                (false, Some(images), Some(labels)) => Images::Folder { images, labels },
-                _ => anyhow::bail!("give --images and --labels, or --kitchen"),
+                (false, Some(root), ..) => Images::Voc { root },
+                (false, None, Some(images), Some(labels)) => Images::Folder { images, labels },
+                _ => anyhow::bail!("give --voc, --images and --labels, or --kitchen"),
             };
             egossl::eval::segscore::command(&encoders, &source, threshold, &out)?
         }
@@ -762,6 +767,15 @@ fn finite_in(text: &str, lo: f64, hi: f64, open_lo: bool) -> Result<f64, String>
 
 fn synth_seconds(text: &str) -> Result<f32, String> {
     finite_in(text, 0.0, 3600.0, true).map(|v| v as f32)
+}
+
+/// A synthetic video's width or height: even (the encoder's yuv420p halves it), 16 to 4096 pixels.
+fn synth_side(text: &str) -> Result<u32, String> {
+    let side: u32 = text.parse().map_err(|_| format!("`{text}` is not a whole number of pixels"))?;
+    if !(16..=4096).contains(&side) || side % 2 == 1 {
+        return Err(format!("{side} must be an even number of pixels from 16 to 4096"));
+    }
+    Ok(side)
 }
 
 fn zoom(text: &str) -> Result<f32, String> {

@@ -301,7 +301,7 @@ impl Study {
     /// Runs the stages (all when `only` is None); `lease` governs the claims
     /// of workers sharing the study folder (docs/STUDY.md, "Workers").
     pub fn run(&self, only: Option<Stage>, lease: Duration) -> Result<()> {
-        std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create {}", self.dir.display()))?;
+        crate::util::create_dir_all(&self.dir)?;
         // The folder keeps the study file it was made from; an eval worker records it only once it has
         // joined the folder's grid (a worker of another study file stops without touching anything).
         let text = std::fs::read(&self.file)?;

@@ -11,7 +11,7 @@ use anyhow::{Context, Result};
 /// the folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
+    create_dir_all(dir)?;
     let name = path.file_name().context("path has no file name")?.to_string_lossy();
     let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
     let result = (|| -> Result<()> {
@@ -106,12 +106,32 @@ pub fn cpu_has_flag(flag: &str) -> bool {
     flags.iter().any(|f| f == flag)
 }
 
-/// Crash-test hook: `EGOSSL_FAULT=<point>` aborts the process at that point (as SIGKILL would).
+/// Crash-test hook: `EGOSSL_FAULT=<point>` aborts the process at that point
+/// (as SIGKILL would); a point named `*-panic` panics there instead.
 pub fn fault_point(point: &str) {
     if std::env::var("EGOSSL_FAULT").is_ok_and(|v| v == point) {
+        if point.ends_with("-panic") {
+            panic!("EGOSSL_FAULT={point}: panicking");
+        }
         eprintln!("EGOSSL_FAULT={point}: aborting");
         std::process::abort();
     }
+}
+
+/// Makes a panic on any thread end the command: after the panic's own
+/// message, a thread other than the main one exits the process (code 101,
+/// as a main-thread panic does), so that no thread waits forever for work
+/// a dead one was doing. Locks are the kernel's and go with the process;
+/// temporary folders are cleaned by the next writer, as after a kill.
+pub fn end_on_thread_panic() {
+    let report = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        report(info);
+        if std::thread::current().name() != Some("main") {
+            eprintln!("egossl: a worker thread panicked (above); ending the command");
+            std::process::exit(101);
+        }
+    }));
 }
 
 /// A name that may become one path component: `[A-Za-z0-9_.-]+`, not `.` or `..`.
@@ -188,6 +208,29 @@ impl Provenance {
         let command = std::env::args().map(quote).collect::<Vec<_>>().join(" ");
         Self { commit, command }
     }
+}
+
+/// That `dir` can be the folder a command writes: it is a folder, or it does
+/// not exist and its nearest existing ancestor is one. Checked before any
+/// work, so that a file in the way is named at once, not after the work.
+pub fn check_output_dir(dir: &Path) -> Result<()> {
+    for at in dir.ancestors().filter(|a| !a.as_os_str().is_empty()) {
+        match std::fs::metadata(at) {
+            Ok(m) if m.is_dir() => return Ok(()),
+            Ok(_) if at == dir => anyhow::bail!("{}: is a file, not a folder (give a folder for the output)", dir.display()),
+            Ok(_) => anyhow::bail!("{}: cannot be a folder: {} is a file", dir.display(), at.display()),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::NotFound | std::io::ErrorKind::NotADirectory) => continue,
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", at.display())),
+        }
+    }
+    Ok(())
+}
+
+/// `std::fs::create_dir_all` whose error names the folder, and the file in its way.
+pub fn create_dir_all(dir: impl AsRef<Path>) -> Result<()> {
+    let dir = dir.as_ref();
+    check_output_dir(dir)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create the folder {}", dir.display()))
 }
 
 /// Refuses an output path that is, or lies inside, one of a command's inputs

@@ -1,6 +1,8 @@
 //! Bad numeric flags and impossible devices: each is refused before the
 //! command reads or writes anything, with a message naming the flag.
 
+mod common;
+
 use std::process::Command;
 
 fn egossl(args: &[&str]) -> (i32, String) {
@@ -13,8 +15,11 @@ fn out_of_range_and_non_finite_flags_are_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("raw");
     let out = out.to_str().unwrap();
-    let cases: [(&[&str], &str); 18] = [
+    let cases: [(&[&str], &str); 21] = [
         (&["synth", "--out", out, "--seconds", "nan"], "--seconds"),
+        (&["synth", "--out", out, "--width", "0"], "--width"),
+        (&["synth", "--out", out, "--height", "33"], "--height"),
+        (&["synth", "--out", out, "--videos", "0"], "--videos"),
         (&["synth", "--out", out, "--seconds", "1e9"], "--seconds"),
         (&["synth", "--out", out, "--fps", "100000"], "--fps"),
         (&["prepare", "--raw", out, "--out", out, "--short-side", "100000"], "--short-side"),
@@ -114,4 +119,110 @@ fn an_output_that_is_one_of_the_inputs_is_refused_before_it_is_written() {
     }
     assert_eq!(std::fs::read(encoder.join("model.safetensors")).unwrap(), b"weights");
     assert!(!encoder.join("new.safetensors").exists());
+}
+
+#[test]
+fn counts_and_seeds_past_every_range_are_named_errors_not_panics() {
+    // 2^64 - 1 has no TOML form (the protocol's overlay is TOML) and used to panic; 10^9 BC steps would run for weeks.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let out = out.to_str().unwrap();
+    let cases = [("--bc-steps", "18446744073709551615", "--bc-steps"), ("--seeds", "18446744073709551615", "--seeds"), ("--bc-steps", "1000000000", "bc_steps"), ("--eval-every", "1000000000", "eval_every")];
+    for (flag, value, named) in cases {
+        let (code, stderr) = egossl(&["eval", "--controls", "state", flag, value, "--out", out]);
+        assert_eq!(code, 1, "{flag} {value}: {stderr}");
+        assert!(stderr.contains(named) && !stderr.contains("panicked"), "{flag} {value}: {stderr}");
+    }
+    assert!(!dir.path().join("eval").exists(), "a refused eval wrote its output");
+}
+
+#[test]
+fn a_file_in_the_way_of_an_output_folder_is_named_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("notes.txt");
+    std::fs::write(&file, b"keep").unwrap();
+    let under = file.join("sub");
+    for out in [&file, &under] {
+        let out = out.to_str().unwrap();
+        for args in [vec!["eval", "--controls", "state", "--bc-steps", "10", "--out", out], vec!["segscore", "nothing", "--kitchen", "--out", out], vec!["synth", "--out", out, "--videos", "1"]] {
+            let (code, stderr) = egossl(&args);
+            assert_eq!(code, 1, "{args:?}: {stderr}");
+            assert!(stderr.contains(file.to_str().unwrap()) && stderr.contains("is a file"), "{args:?}: the error does not name the file in the way: {stderr}");
+        }
+    }
+    assert_eq!(std::fs::read(&file).unwrap(), b"keep");
+}
+
+#[test]
+fn synth_writes_only_into_a_new_folder_or_its_own_unfinished_one() {
+    // Over an existing dataset it used to replace one video and its narration file and orphan the rest.
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw");
+    let raw_arg = raw.to_str().unwrap();
+    let small = ["--videos", "1", "--seconds", "1", "--width", "64", "--height", "48"];
+    let synth = |extra: &[&str]| egossl(&[&["synth", "--out", raw_arg], &small[..], extra].concat());
+    assert_eq!(synth(&[]).0, 0);
+    let narrations = std::fs::read(raw.join("narration.json")).unwrap();
+    let (code, stderr) = synth(&[]);
+    assert_eq!(code, 0, "the same request again (a resume) is refused: {stderr}");
+    let (code, stderr) = synth(&["--seed", "3"]);
+    assert_eq!(code, 1, "{stderr}");
+    assert!(stderr.contains("not empty") && stderr.contains(raw_arg), "{stderr}");
+    assert_eq!(std::fs::read(raw.join("narration.json")).unwrap(), narrations, "a refused synth changed the dataset");
+    let mine = dir.path().join("mine");
+    std::fs::create_dir_all(&mine).unwrap();
+    std::fs::write(mine.join("thesis.tex"), b"keep").unwrap();
+    let (code, stderr) = egossl(&[&["synth", "--out", mine.to_str().unwrap()], &small[..]].concat());
+    assert_eq!(code, 1, "{stderr}");
+    assert_eq!(std::fs::read_dir(&mine).unwrap().count(), 1, "synth wrote into a folder of someone else's files");
+}
+
+#[test]
+fn two_imports_racing_for_one_new_folder_leave_one_winner() {
+    // Both used to report success while the folder held one of them.
+    let dir = tempfile::tempdir().unwrap();
+    let source = dir.path().join("enc");
+    let model = egossl::models::ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, ..Default::default() };
+    egossl::encoder::Encoder::random(&model, tch::Device::Cpu, egossl::encoder::Pooling::Cls, 0).unwrap().save(&source, None).unwrap();
+    let weights = source.join("model.safetensors");
+    let out = dir.path().join("imported");
+    for round in 0..3 {
+        let start = || Command::new(env!("CARGO_BIN_EXE_egossl")).args(["import", "dino", weights.to_str().unwrap(), "--out", out.to_str().unwrap()]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+        let (a, b) = (start(), start());
+        let ends = [a.wait_with_output().unwrap(), b.wait_with_output().unwrap()];
+        let winners = ends.iter().filter(|e| e.status.success()).count();
+        let loser = ends.iter().find(|e| !e.status.success()).map(|e| String::from_utf8_lossy(&e.stderr).into_owned()).unwrap_or_default();
+        assert_eq!(winners, 1, "round {round}: {winners} imports reported success; {loser}");
+        assert!(loser.contains("already exists") || loser.contains("written by someone else"), "round {round}: {loser}");
+        assert!(out.join("config.json").is_file());
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+}
+
+#[test]
+fn a_panic_on_a_loader_thread_ends_the_command_with_its_message() {
+    // The loader's producer thread used to die alone, leaving the main thread waiting for its batches.
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, summary) = common::prepared(dir.path());
+    let run = |batch: &str, fault: &str| {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["bench", "loader", manifest.to_str().unwrap(), "--batches", "2", "--batch-size", batch, "--crop-size", "32"]).env("EGOSSL_FAULT", fault).env("RUST_BACKTRACE", "0").stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+        let started = std::time::Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if started.elapsed().as_secs() > 120 {
+                child.kill().unwrap();
+                panic!("bench loader (batch {batch}, fault `{fault}`) still runs after 120 s");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let out = child.wait_with_output().unwrap();
+        (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (code, stderr) = run("2", "loader-panic");
+    assert_eq!(code, 101, "{stderr}");
+    assert!(stderr.contains("EGOSSL_FAULT=loader-panic") && stderr.contains("worker thread panicked"), "{stderr}");
+    // More items per batch than clips: an epoch holds no batch, and a loop over epochs would never end.
+    let too_many = (summary.clips + 1).to_string();
+    let (code, stderr) = run(&too_many, "");
+    assert_eq!(code, 1, "{stderr}");
+    assert!(stderr.contains("fewer than one batch"), "{stderr}");
 }

@@ -354,7 +354,7 @@ fn killed_prepare_resumes_to_the_same_manifest() {
     // Kill it once the first clip is done, mid-run.
     let start = std::time::Instant::now();
     loop {
-        let done = walk(&opts.out_dir.join("clips")).iter().filter(|p| !p.to_string_lossy().contains("partial")).count();
+        let done = walk(&opts.out_dir.join("clips")).iter().filter(|p| p.extension().is_some_and(|e| e == "mp4") && !p.to_string_lossy().contains("partial")).count();
         if done >= 1 || start.elapsed().as_secs() > 60 {
             break;
         }
@@ -364,7 +364,7 @@ fn killed_prepare_resumes_to_the_same_manifest() {
     child.wait().unwrap();
     let killed_early = !opts.out_dir.join(MANIFEST).exists();
     // Also leave a half-written clip where a later clip would go.
-    let any_clip = walk(&opts.out_dir.join("clips")).into_iter().next().unwrap();
+    let any_clip = walk(&opts.out_dir.join("clips")).into_iter().find(|p| p.extension().is_some_and(|e| e == "mp4")).unwrap();
     std::fs::write(any_clip.with_file_name("zzzz.partial.mp4"), b"half").unwrap();
 
     let summary = prepare(&opts).unwrap();
@@ -376,6 +376,49 @@ fn killed_prepare_resumes_to_the_same_manifest() {
     // A second rerun reuses everything.
     let again = prepare(&opts).unwrap();
     assert_eq!((again.written, again.reused), (0, again.clips));
+}
+
+/// Reuse is keyed by everything that decides a clip: a prepare at another
+/// short side into the same folder writes every clip anew (beside the old
+/// ones, swapped in when all are done), so the manifest states the sizes the
+/// clips have; the same settings again reuse them all.
+#[test]
+fn a_prepare_with_other_settings_rewrites_the_clips_instead_of_reusing_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, first) = common::prepared(dir.path());
+    let mut opts = common::prepare_opts(dir.path());
+    opts.short_side = 32;
+    let second = prepare(&opts).unwrap();
+    assert_eq!((second.written, second.reused), (second.clips, 0), "clips made at short side 64 were reused at 32");
+    assert_eq!(second.clips, first.clips);
+    for record in read_manifest(&manifest).unwrap() {
+        let info = VideoReader::open(&opts.out_dir.join(&record.clip), 1).unwrap().info().clone();
+        assert_eq!((info.width, info.height), (record.width, record.height), "{}: the manifest states another size than the clip's", record.clip);
+        assert_eq!(record.width.min(record.height), 32);
+    }
+    for aside in ["clips.next", "clips.old"] {
+        assert!(!opts.out_dir.join(aside).exists(), "{aside} left behind");
+    }
+    let third = prepare(&opts).unwrap();
+    assert_eq!((third.written, third.reused), (0, third.clips));
+}
+
+/// A manifest's clip that is a link inside the dataset pointing out of it is
+/// refused where it resolves, as a `..` path is; a link that stays inside is read.
+#[test]
+fn a_manifest_clip_linking_outside_the_dataset_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let records = read_manifest(&manifest).unwrap();
+    let (first, second) = (dir.path().join("clips").join(&records[0].clip), dir.path().join("clips").join(&records[1].clip));
+    let outside = dir.path().join("outside.mp4");
+    std::fs::rename(&first, &outside).unwrap();
+    std::os::unix::fs::symlink(&outside, &first).unwrap();
+    let err = format!("{:#}", read_manifest(&manifest).unwrap_err());
+    assert!(err.contains("outside the dataset folder") && err.contains(&records[0].clip), "{err}");
+    std::fs::remove_file(&first).unwrap();
+    std::os::unix::fs::symlink(&second, &first).unwrap();
+    assert_eq!(read_manifest(&manifest).unwrap().len(), records.len(), "a link inside the dataset is fine");
 }
 
 fn walk(dir: &Path) -> Vec<std::path::PathBuf> {

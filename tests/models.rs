@@ -631,16 +631,66 @@ fn segscore_scores_a_folder_and_names_bad_inputs() {
     }).fold(0.0, f64::max);
     assert!((per_image[3] - best_share).abs() < 1e-9, "image 3: {} vs {best_share} by hand", per_image[3]);
     assert!(out.join("segscore_vit.png").is_file());
-    // Bad inputs.
+    // An image without a label map is left out, and said so (VOC's JPEGImages holds many unlabelled images).
     std::fs::remove_file(labels.join("im2.png")).unwrap();
-    let err = run(&[vit.to_str().unwrap(), "--images", images.to_str().unwrap(), "--labels", labels.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert!(!err.status.success() && String::from_utf8_lossy(&err.stderr).contains("no label map"), "{}", String::from_utf8_lossy(&err.stderr));
+    let fewer = run(&[vit.to_str().unwrap(), "--images", images.to_str().unwrap(), "--labels", labels.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(fewer.status.success() && String::from_utf8_lossy(&fewer.stdout).contains("1 of 4 images"), "{}", String::from_utf8_lossy(&fewer.stderr));
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("segscore.json")).unwrap()).unwrap();
+    assert_eq!(json["encoders"][0]["images"], 3);
+    // Bad inputs.
+    let empty = dir.path().join("no_labels");
+    std::fs::create_dir_all(&empty).unwrap();
+    let err = run(&[vit.to_str().unwrap(), "--images", images.to_str().unwrap(), "--labels", empty.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!err.status.success() && String::from_utf8_lossy(&err.stderr).contains("no image has a label map"), "{}", String::from_utf8_lossy(&err.stderr));
     let resnet = dir.path().join("resnet");
     Encoder::random(&ModelConfig { arch: egossl::models::Arch::Resnet18, img_size: 32, ..Default::default() }, Device::Cpu, Pooling::Cls, 0).unwrap().save(&resnet, None).unwrap();
     let err = run(&[resnet.to_str().unwrap(), "--images", images.to_str().unwrap(), "--labels", labels.to_str().unwrap()]);
     assert!(!err.status.success() && String::from_utf8_lossy(&err.stderr).contains("give a ViT"), "{}", String::from_utf8_lossy(&err.stderr));
     let err = run(&[vit.to_str().unwrap(), "--images", "x", "--labels", "y", "--threshold", "1.5"]);
     assert_eq!(err.status.code(), Some(2));
+}
+
+/// `egossl segscore --voc` scores what the seed paper scored: the ids of
+/// `ImageSets/Segmentation/val.txt` only (not every JPEGImages file), with
+/// their `SegmentationClass` maps, resized to 512 x 512 without a crop (an
+/// object at the very edge of a wide image still counts: a centre crop would
+/// cut it away and leave that image without objects), at a 512-px input the
+/// ViT was not trained at. Beside the score, the reference code's void rule.
+#[test]
+fn segscore_voc_scores_the_val_split_resized_without_a_crop() {
+    use egossl::encoder::{Encoder, Pooling};
+    let dir = tempfile::tempdir().unwrap();
+    let voc = dir.path().join("VOC2012");
+    for sub in ["JPEGImages", "SegmentationClass", "ImageSets/Segmentation"] {
+        std::fs::create_dir_all(voc.join(sub)).unwrap();
+    }
+    // 96 x 32 images: object 15 (a person) only in the leftmost 12 columns, a void band beside it.
+    for id in ["2008_000001", "2008_000002", "2008_000003"] {
+        let seed = id.as_bytes()[10];
+        image::RgbImage::from_fn(96, 32, |x, y| image::Rgb(if x < 12 { [220, 40, seed.wrapping_mul(9)] } else { [(x * 2) as u8, (y * 5) as u8, 90] })).save(voc.join("JPEGImages").join(format!("{id}.jpg"))).unwrap();
+        image::GrayImage::from_fn(96, 32, |x, _| image::Luma([if x < 12 { 15 } else if x < 14 { 255 } else { 0 }])).save(voc.join("SegmentationClass").join(format!("{id}.png"))).unwrap();
+    }
+    // Not in the val split: never read (its label map is missing, which would be an error).
+    image::RgbImage::new(96, 32).save(voc.join("JPEGImages/2008_000004.jpg")).unwrap();
+    std::fs::write(voc.join("ImageSets/Segmentation/val.txt"), "2008_000001\n2008_000003\n").unwrap();
+    let vit = dir.path().join("vit");
+    let model = ModelConfig { arch: egossl::models::Arch::VitTiny, img_size: 32, patch_size: 16, ..Default::default() };
+    Encoder::random(&model, Device::Cpu, Pooling::Cls, 0).unwrap().save(&vit, None).unwrap();
+    let out = dir.path().join("out");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_egossl")).args(["segscore", vit.to_str().unwrap(), "--voc", voc.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("segscore.json")).unwrap()).unwrap();
+    let s = &json["encoders"][0];
+    assert_eq!(s["images"], 2, "both val images have their edge object (no crop), the third image is not in val.txt");
+    let names: Vec<&str> = s["per_image"].as_array().unwrap().iter().map(|p| p[0].as_str().unwrap()).collect();
+    assert_eq!(names, ["2008_000001", "2008_000003"]);
+    assert_eq!(json["source"]["side"], 512);
+    let (score, void_in_union) = (s["score"].as_f64().unwrap(), s["void_in_union"].as_f64().unwrap());
+    // Counting void pixels in the union only grows it: never a higher score.
+    assert!(void_in_union <= score + 1e-12 && score > 0.0, "{score} vs {void_in_union}");
+    std::fs::remove_file(voc.join("SegmentationClass/2008_000003.png")).unwrap();
+    let missing = std::process::Command::new(env!("CARGO_BIN_EXE_egossl")).args(["segscore", vit.to_str().unwrap(), "--voc", voc.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
+    assert!(!missing.status.success() && String::from_utf8_lossy(&missing.stderr).contains("2008_000003.png"), "a val image without its map must be named");
 }
 
 /// The eval's `encoder_precision`: bf16 autocast changes the forward (so it

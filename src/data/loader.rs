@@ -301,6 +301,10 @@ impl Loader {
         if cfg.world_size == 0 || cfg.rank >= cfg.world_size || cfg.batch_size == 0 {
             bail!("loader: need batch_size >= 1 and rank < world_size");
         }
+        // Batches are whole: with fewer clips per rank than a batch, an epoch would hold none and a loop over epochs never end.
+        if cfg.drop_last && source.len() / cfg.world_size < cfg.batch_size {
+            bail!("the data holds {} clips, {} per rank, fewer than one batch of {}: lower the batch size (data.batch_size, --batch-size) or add clips", source.len(), source.len() / cfg.world_size, cfg.batch_size);
+        }
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(cfg.workers.max(1))
             .thread_name(|i| format!("egossl-loader-{i}"))
@@ -360,6 +364,7 @@ impl Loader {
                 if lo >= hi {
                     break;
                 }
+                crate::util::fault_point("loader-panic");
                 let t = Instant::now();
                 let batch = pool.install(|| load_batch(&*source, &spec, &cfg, &order, epoch, lo..hi, &stats));
                 stats.decode_ns.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);

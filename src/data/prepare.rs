@@ -7,7 +7,9 @@
 //! loader can seek cheaply. Work is parallel over videos (rayon, one codec
 //! thread each). A clip is written to a temporary name and renamed when
 //! complete, and the manifest is written last (atomically), so a killed run
-//! never references a half-written clip; a rerun reuses finished clips.
+//! never references a half-written clip; a rerun with the same settings
+//! reuses finished clips, one with other settings writes a new clips folder
+//! beside the old one and swaps it in when complete (`clips_folder`).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -92,6 +94,8 @@ pub const MAX_CLIP_FRAMES: usize = 216_000;
 
 pub fn read_manifest(path: &Path) -> Result<Vec<ClipRecord>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read manifest {}", path.display()))?;
+    let dataset = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let root = dataset.canonicalize().with_context(|| format!("cannot resolve {}", dataset.display()))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
@@ -106,6 +110,12 @@ pub fn read_manifest(path: &Path) -> Result<Vec<ClipRecord>> {
             if clip.is_absolute() || clip.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
                 bail!("{}: field `clip`: `{}` leaves the dataset folder (absolute or with `..`)", at(), record.clip);
             }
+            // ... and so does a link inside it that points out: checked where it resolves to.
+            if let Ok(real) = dataset.join(clip).canonicalize() {
+                if !real.starts_with(&root) {
+                    bail!("{}: field `clip`: `{}` is a link to {}, outside the dataset folder {}", at(), record.clip, real.display(), root.display());
+                }
+            }
             if !(record.fps > 0.0 && record.fps.is_finite()) {
                 bail!("{}: field `fps`: must be positive (got {})", at(), record.fps);
             }
@@ -119,10 +129,7 @@ pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
         bail!("prepare: need fps > 0, short_side >= 16 and 0 < min_clip_sec <= max_clip_sec");
     }
     let ann = load_annotations_at(&opts.raw_root, opts.narrations.as_deref(), &opts.rules)?;
-    std::fs::create_dir_all(opts.out_dir.join("clips"))?;
-    if let Some(link) = symlink_in(&opts.out_dir, "clips") {
-        bail!("{}: a symbolic link; prepare writes only inside --out {} (remove the link, or give the real folder as --out)", link.display(), opts.out_dir.display());
-    }
+    let clips = clips_folder(opts)?;
 
     let mut by_video: Vec<(String, Vec<Narration>)> = Vec::new();
     for n in ann.narrations {
@@ -136,7 +143,7 @@ pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
     let reused = AtomicUsize::new(0);
     let per_video: Vec<(Vec<ClipRecord>, SkipReport)> = by_video
         .par_iter()
-        .map(|(uid, narrations)| prepare_video(opts, ann.videos.get(uid), uid, narrations, &bar, &reused))
+        .map(|(uid, narrations)| prepare_video(opts, &clips, ann.videos.get(uid), uid, narrations, &bar, &reused))
         .collect();
     bar.finish();
 
@@ -151,21 +158,70 @@ pub fn prepare(opts: &PrepareOptions) -> Result<PrepareSummary> {
         manifest.push_str(&serde_json::to_string(r)?);
         manifest.push('\n');
     }
+    let current = opts.out_dir.join("clips");
+    if clips != current {
+        crate::util::replace_dir(&clips, &current, &opts.out_dir.join("clips.old"))?;
+    }
     write_atomic(&opts.out_dir.join(MANIFEST), manifest.as_bytes())?;
     let reused = reused.into_inner();
     let summary = PrepareSummary { clips: records.len(), written: records.len() - reused, reused, skipped, dropped: ann.dropped };
-    // JSON holds text: a path that is not UTF-8 is recorded lossily (the clips themselves were written under its bytes).
-    let options = serde_json::to_value(opts).or_else(|_| {
-        let lossy = |p: &Path| PathBuf::from(p.to_string_lossy().into_owned());
-        serde_json::to_value(PrepareOptions { raw_root: lossy(&opts.raw_root), out_dir: lossy(&opts.out_dir), video_subdir: lossy(&opts.video_subdir), narrations: opts.narrations.as_deref().map(lossy), ..opts.clone() })
-    })?;
-    let record = serde_json::json!({ "options": options, "summary": &summary });
+    let record = serde_json::json!({ "options": options_json(opts)?, "summary": &summary });
     write_atomic(&opts.out_dir.join("prepare.json"), serde_json::to_string_pretty(&record)?.as_bytes())?;
     Ok(summary)
 }
 
+/// The options as JSON. JSON holds text: a path that is not UTF-8 is
+/// recorded lossily (the clips themselves are written under its bytes).
+fn options_json(opts: &PrepareOptions) -> Result<serde_json::Value> {
+    Ok(serde_json::to_value(opts).or_else(|_| {
+        let lossy = |p: &Path| PathBuf::from(p.to_string_lossy().into_owned());
+        serde_json::to_value(PrepareOptions { raw_root: lossy(&opts.raw_root), out_dir: lossy(&opts.out_dir), video_subdir: lossy(&opts.video_subdir), narrations: opts.narrations.as_deref().map(lossy), ..opts.clone() })
+    })?)
+}
+
+/// The file in a clips folder naming the settings its clips were made with.
+const CLIP_SETTINGS: &str = ".settings.json";
+
+/// Everything that decides a clip's frames: every option but the output
+/// folder, the input paths resolved (so `raw` and `/abs/raw` agree).
+fn clip_settings(opts: &PrepareOptions) -> Result<String> {
+    let resolved = |p: &Path| p.canonicalize().unwrap_or_else(|_| p.to_owned());
+    let settings = PrepareOptions { raw_root: resolved(&opts.raw_root), out_dir: PathBuf::new(), narrations: opts.narrations.as_deref().map(resolved), ..opts.clone() };
+    Ok(serde_json::to_string_pretty(&options_json(&settings)?)?)
+}
+
+/// The folder this run writes its clips into. `OUT/clips` when its clips
+/// were made with these same settings (or, from before the settings were
+/// recorded, say nothing): those are reused. Otherwise `OUT/clips.next`,
+/// swapped in for `clips` only when every clip is written, so the old
+/// dataset stays whole until the new one can take its place; a killed
+/// rewrite resumes there.
+fn clips_folder(opts: &PrepareOptions) -> Result<PathBuf> {
+    let settings = clip_settings(opts)?;
+    let recorded = |dir: &Path| std::fs::read_to_string(dir.join(CLIP_SETTINGS)).ok();
+    let current = opts.out_dir.join("clips");
+    let name = match recorded(&current) {
+        Some(earlier) if earlier != settings => "clips.next",
+        _ => "clips",
+    };
+    if let Some(link) = symlink_in(&opts.out_dir, name) {
+        bail!("{}: a symbolic link; prepare writes only inside --out {} (remove the link, or give the real folder as --out)", link.display(), opts.out_dir.display());
+    }
+    let dir = opts.out_dir.join(name);
+    if dir != current {
+        println!("[prepare] the clips in {} were made with other settings: writing new ones into {}, swapped in when all are written", current.display(), dir.display());
+        if dir.exists() && recorded(&dir).as_deref() != Some(settings.as_str()) {
+            std::fs::remove_dir_all(&dir).with_context(|| format!("cannot remove the unfinished rewrite {}", dir.display()))?;
+        }
+    }
+    crate::util::create_dir_all(&dir)?;
+    write_atomic(&dir.join(CLIP_SETTINGS), settings.as_bytes())?;
+    Ok(dir)
+}
+
 fn prepare_video(
     opts: &PrepareOptions,
+    clips: &Path,
     meta: Option<&Ego4dVideo>,
     uid: &str,
     narrations: &[Narration],
@@ -186,7 +242,7 @@ fn prepare_video(
     }
     let Some(meta) = meta else { return skip_all(&mut skips, "video not in ego4d.json") };
     // A link planted where the video's clip folder goes would make its clips land outside --out.
-    if symlink_in(&opts.out_dir.join("clips"), uid).is_some() {
+    if symlink_in(clips, uid).is_some() {
         return skip_all(&mut skips, "clip folder is a symbolic link (refused: it leaves --out)");
     }
     let path = opts.raw_root.join(&opts.video_subdir).join(format!("{uid}.mp4"));
@@ -217,7 +273,7 @@ fn prepare_video(
             bar.inc(1);
             continue;
         }
-        match prepare_clip(opts, &mut reader, n, start, end) {
+        match prepare_clip(opts, clips, &mut reader, n, start, end) {
             Ok((record, was_reused)) => {
                 if was_reused {
                     reused.fetch_add(1, Ordering::Relaxed);
@@ -233,13 +289,14 @@ fn prepare_video(
 
 fn prepare_clip(
     opts: &PrepareOptions,
+    clips: &Path,
     reader: &mut VideoReader,
     n: &Narration,
     start: f64,
     end: f64,
 ) -> Result<(ClipRecord, bool)> {
     let rel = format!("clips/{}/{}.mp4", n.video_uid, n.annotation_uid);
-    let path = opts.out_dir.join(&rel);
+    let path = clips.join(&n.video_uid).join(format!("{}.mp4", n.annotation_uid));
     let frames = (((end - start) * opts.fps as f64).floor() as usize).max(1);
     let (width, height) = FrameSize::ShortSide(opts.short_side).resolve(reader.info().width, reader.info().height);
     let record = ClipRecord {
@@ -255,12 +312,12 @@ fn prepare_clip(
         height,
         caption: n.caption.clone(),
     };
-    if is_complete_clip(&path, frames) {
+    if is_complete_clip(&path, frames, (width, height)) {
         return Ok((record, true));
     }
     let times: Vec<f64> = (0..frames).map(|k| start + k as f64 / opts.fps as f64).collect();
     let images = reader.frames_at(&times, FrameSize::Exact(width, height))?;
-    std::fs::create_dir_all(path.parent().expect("clip has a parent"))?;
+    crate::util::create_dir_all(path.parent().expect("clip has a parent"))?;
     let tmp = path.with_extension("partial.mp4");
     // A leftover partial file, or a link planted in its place, is removed, never written through.
     if std::fs::symlink_metadata(&tmp).is_ok() {
@@ -282,8 +339,9 @@ fn symlink_in(dir: &Path, name: &str) -> Option<std::path::PathBuf> {
     std::fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()).then_some(path)
 }
 
-/// A clip from an earlier run counts as done when it opens and holds the
-/// expected number of frames.
-fn is_complete_clip(path: &Path, frames: usize) -> bool {
-    std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) && VideoReader::open(path, 1).map(|r| r.info().frames as usize == frames).unwrap_or(false)
+/// A clip from an earlier run (made with these settings, `clips_folder`)
+/// counts as done when it opens and holds the expected frames at the expected size.
+fn is_complete_clip(path: &Path, frames: usize, (width, height): (u32, u32)) -> bool {
+    let fits = |r: VideoReader| r.info().frames as usize == frames && (r.info().width, r.info().height) == (width, height);
+    std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) && VideoReader::open(path, 1).is_ok_and(fits)
 }

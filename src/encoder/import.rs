@@ -123,7 +123,7 @@ pub fn import(layout: PublicLayout, file: &Path, out: &Path, overwrite: bool) ->
     ]);
     let config = EncoderConfig::new(&model, backbone.embed_dim(), Pooling::Cls, source)?;
     let encoder = Encoder { backbone, config, precision: crate::config::Precision::Fp32, vs };
-    encoder.save(out, None)?;
+    encoder.save_or_new(out, None, overwrite)?;
     Ok(encoder.config)
 }
 

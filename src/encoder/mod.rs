@@ -396,6 +396,17 @@ impl Encoder {
     /// temporary sibling folder that then replaces `dir`. An existing `dir`
     /// must be an encoder folder (only these files).
     pub fn save(&self, dir: &Path, evaluation: Option<&card::Evaluation>) -> Result<()> {
+        self.write(dir, evaluation, true)
+    }
+
+    /// `save` with `overwrite`; without it into a folder that must not
+    /// exist: when another writer's folder lands there first, this one fails
+    /// and replaces nothing. What `export` and `import` write with.
+    pub fn save_or_new(&self, dir: &Path, evaluation: Option<&card::Evaluation>, overwrite: bool) -> Result<()> {
+        self.write(dir, evaluation, overwrite)
+    }
+
+    fn write(&self, dir: &Path, evaluation: Option<&card::Evaluation>, replace: bool) -> Result<()> {
         refuse_file(dir)?;
         if let Ok(entries) = std::fs::read_dir(dir) {
             let foreign: Vec<String> = entries.flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| ![WEIGHTS, CONFIG, MODEL_CARD].contains(&n.as_str())).collect();
@@ -405,18 +416,23 @@ impl Encoder {
         }
         let name = dir.file_name().context("the encoder folder has no name")?.to_string_lossy().to_string();
         let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        std::fs::create_dir_all(parent).with_context(|| format!("cannot create {}", parent.display()))?;
+        crate::util::create_dir_all(parent)?;
         let tmp = parent.join(format!(".{name}.{}.tmp", std::process::id()));
         let result = (|| -> Result<()> {
             if tmp.exists() {
                 std::fs::remove_dir_all(&tmp)?;
             }
-            std::fs::create_dir_all(&tmp)?;
+            crate::util::create_dir_all(&tmp)?;
             write_safetensors(&tmp.join(WEIGHTS), &self.state_dict(), HashMap::from([("format".to_owned(), "pt".to_owned())]))?;
             crate::util::write_atomic(&tmp.join(CONFIG), serde_json::to_string_pretty(&self.config.to_json())?.as_bytes())?;
             crate::util::write_atomic(&tmp.join(MODEL_CARD), card::render(&self.config, &name, evaluation).as_bytes())?;
             crate::util::fsync_dir(&tmp)?;
-            crate::util::replace_dir(&tmp, dir, &parent.join(format!(".{name}.old")))
+            if replace {
+                return crate::util::replace_dir(&tmp, dir, &parent.join(format!(".{name}.old")));
+            }
+            // A rename onto a folder with files fails (ENOTEMPTY), so of two writers racing for one new folder only the first lands.
+            std::fs::rename(&tmp, dir).map_err(|e| anyhow::anyhow!("{} was written by someone else meanwhile ({e}); nothing replaced", dir.display()))?;
+            crate::util::fsync_dir(parent)
         })();
         if result.is_err() {
             let _ = std::fs::remove_dir_all(&tmp);
@@ -480,7 +496,7 @@ pub fn check_target(out: &Path, overwrite: bool) -> Result<()> {
 pub fn export(source: &Path, out: &Path, network: Network, pooling: Pooling, evaluation: Option<&card::Evaluation>, overwrite: bool) -> Result<EncoderConfig> {
     check_target(out, overwrite)?;
     let encoder = Encoder::load(source, Device::Cpu, network, Some(pooling))?;
-    encoder.save(out, evaluation)?;
+    encoder.save_or_new(out, evaluation, overwrite)?;
     Ok(encoder.config)
 }
 

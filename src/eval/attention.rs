@@ -51,9 +51,16 @@ pub fn head_masks(patch_attention: &Tensor, size: i64, threshold: f64) -> Tensor
 
 /// Jaccard index of `predicted` (true: in the mask) against the pixels labelled `object`, `super::segscore::VOID` (255) pixels left out; None when both are empty.
 pub fn jaccard(predicted: &[bool], labels: &[u8], object: u8) -> Option<f64> {
+    jaccard_with(predicted, labels, object, super::segscore::VoidRule::LeftOut)
+}
+
+/// `jaccard` under a void rule: void pixels left out, or (as the reference
+/// code computes it) counted in the union where the mask covers them.
+pub fn jaccard_with(predicted: &[bool], labels: &[u8], object: u8, void: super::segscore::VoidRule) -> Option<f64> {
     let (mut inter, mut union) = (0usize, 0usize);
     for (&p, &l) in predicted.iter().zip(labels) {
-        if l == 255 {
+        if l == super::segscore::VOID {
+            union += usize::from(p && void == super::segscore::VoidRule::InUnion);
             continue;
         }
         let g = l == object;

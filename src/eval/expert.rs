@@ -479,10 +479,10 @@ impl Demo {
         let dest = demo_dir(root, self.seed);
         let tmp = root.join(format!(".demo_{:05}.tmp", self.seed));
         let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp)?;
+        crate::util::create_dir_all(&tmp)?;
         let size = self.frames.first().and_then(|(_, f)| f.first()).map(|f| f.width()).unwrap_or(0);
         for (view, list) in &self.frames {
-            std::fs::create_dir_all(tmp.join(view.name()))?;
+            crate::util::create_dir_all(tmp.join(view.name()))?;
             for (step, f) in list.iter().enumerate() {
                 f.save(frame_file(&tmp, *view, step))?;
             }
@@ -540,7 +540,7 @@ impl Demo {
             }
         }
         let demo = record(env, seed, views, horizon)?;
-        std::fs::create_dir_all(root)?;
+        crate::util::create_dir_all(root)?;
         demo.save(root)?;
         Ok((demo, true))
     }

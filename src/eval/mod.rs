@@ -193,7 +193,7 @@ pub fn write_report(dir: &Path, title: &str, p: &protocol::Protocol, results: &[
     let started = std::time::Instant::now();
     let points = segscore_points(rows, p, device)?;
     if !points.is_empty() {
-        std::fs::create_dir_all(dir)?;
+        crate::util::create_dir_all(dir)?;
         crate::util::write_atomic(&dir.join("segscore.json"), &serde_json::to_vec_pretty(&points)?)?;
         println!("[eval] segmentation scores of {} representations on the held-out kitchen frames ({:.0} s)", points.len(), started.elapsed().as_secs_f64());
     }
@@ -217,6 +217,8 @@ pub fn command(sources: &[PathBuf], controls: &[bc::ControlName], p: &protocol::
     if sources.is_empty() && controls.is_empty() {
         anyhow::bail!("give encoders to evaluate, or --controls");
     }
+    crate::util::check_output_dir(out)?;
+    crate::util::check_output_dir(demos)?;
     let device = crate::config::parse_device("auto").unwrap_or(tch::Device::Cpu);
     let names = row_names(sources)?;
     let network = crate::objectives::Network::Teacher;

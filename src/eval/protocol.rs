@@ -106,6 +106,8 @@ fn default_finetune_lr() -> f64 {
 const MAX_IMAGE_SIZE: usize = 1024;
 const MAX_HORIZON: usize = 10_000;
 const MAX_EPISODES: usize = 100_000;
+/// The most optimiser steps a BC or privileged run may take (1000× the quick protocol's).
+const MAX_STEPS: usize = 10_000_000;
 const MAX_LANES: usize = 256;
 
 impl Protocol {
@@ -227,15 +229,15 @@ impl Protocol {
     /// Every range the grid relies on; the error names the field.
     pub fn validate(&self) -> Result<(), FieldError> {
         let positive = |name: &str, v: usize, max: usize| if v == 0 || v > max { Err(FieldError::new(name, format!("must be between 1 and {max} (got {v})"))) } else { Ok(()) };
-        positive("bc_steps", self.bc_steps, usize::MAX)?;
-        positive("eval_every", self.eval_every, usize::MAX)?;
+        positive("bc_steps", self.bc_steps, MAX_STEPS)?;
+        positive("eval_every", self.eval_every, MAX_STEPS)?;
         positive("val_episodes", self.val_episodes, MAX_EPISODES)?;
         positive("episodes", self.episodes, MAX_EPISODES)?;
         positive("shift_episodes", self.shift_episodes, MAX_EPISODES)?;
         positive("horizon", self.horizon, MAX_HORIZON)?;
         positive("image_size", self.image_size, MAX_IMAGE_SIZE)?;
         positive("rollout_lanes", self.rollout_lanes, MAX_LANES)?;
-        positive("privileged_steps", self.privileged_steps, usize::MAX)?;
+        positive("privileged_steps", self.privileged_steps, MAX_STEPS)?;
         if self.val_demos > MAX_EPISODES {
             return Err(FieldError::new("val_demos", format!("must be at most {MAX_EPISODES}")));
         }
@@ -343,9 +345,6 @@ pub struct ProtocolArgs {
 impl ProtocolArgs {
     /// The base protocol with `--set`, then the flags given, laid over it.
     pub fn protocol(&self) -> Result<Protocol> {
-        fn value<T: serde::Serialize>(flag: &Option<T>) -> Option<toml::Value> {
-            flag.as_ref().map(|v| toml::Value::try_from(v).expect("a flag value serialises"))
-        }
         let mut table = overrides(&self.set)?;
         let flags = [
             ("bc_steps", value(&self.bc_steps)),
@@ -363,10 +362,21 @@ impl ProtocolArgs {
             ("finetune", value(&self.finetune.then_some(true))),
         ];
         // A flag left out leaves the base's (or --set's) value.
-        table.extend(flags.into_iter().filter_map(|(key, v)| v.map(|v| (key.to_owned(), v))));
+        for (key, v) in flags {
+            let flag = || format!("--{}", key.replace('_', "-"));
+            // TOML integers stop at 2^63 - 1: a larger flag value is out of every field's range.
+            if let Some(v) = v.transpose().map_err(|_| anyhow::anyhow!("{}: a value is too large (every count and seed is below 2^63)", flag()))? {
+                table.insert(key.to_owned(), v);
+            }
+        }
         table.insert("protocol".into(), toml::Value::String(self.protocol.clone()));
         Protocol::overlay(&table).map_err(|e| anyhow::anyhow!("--protocol / --set: protocol field `{}`: {}", e.field, e.message))
     }
+}
+
+/// A flag's value as TOML, or the error when it has no TOML form (an integer of 2^63 or more).
+fn value<T: serde::Serialize>(flag: &Option<T>) -> Option<Result<toml::Value, toml::ser::Error>> {
+    flag.as_ref().map(toml::Value::try_from)
 }
 
 /// `KEY=VALUE` overrides (TOML values) as a table for `Protocol::overlay`.
@@ -728,7 +738,7 @@ pub fn run(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: 
 #[allow(clippy::too_many_arguments)]
 pub fn run_keyed(reps: &[Entry], p: &Protocol, demo_root: &Path, out: &Path, workers: usize, progress: bool, lease: Duration, code: &str) -> Result<Grid> {
     let p = p.clone().validated()?;
-    std::fs::create_dir_all(out.join("cells"))?;
+    crate::util::create_dir_all(out.join("cells"))?;
     let cells = grid_cells(reps, &p, code);
     let manifest = Manifest::of(code, &p, cells.iter().map(|c| (c.name.clone(), &c.key)));
     let claims = Claims::new(lease, manifest.id());

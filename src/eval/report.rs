@@ -475,7 +475,7 @@ fn of_task(results: &[RunResult], task: Task) -> Vec<RunResult> {
 /// (`segscores`, none to leave that section out); returns the markdown.
 /// `provenance` is the eval's (from results.json); the report adds the command that drew it.
 pub fn write(dir: &Path, title: &str, p: &Protocol, results: &[RunResult], failed: &[FailedCell], provenance: Option<&Provenance>, segscores: &[SegPoint]) -> Result<String> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    crate::util::create_dir_all(dir)?;
     let tasks = tasks_of(results);
     let now = Provenance::of_this_process();
     let measured = match provenance {

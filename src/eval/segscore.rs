@@ -28,6 +28,20 @@ pub use super::attention::{head_masks, jaccard};
 
 /// The void label: excluded from intersection and union.
 pub const VOID: u8 = 255;
+
+/// What a void pixel counts for. The paper's text, and egossl's score, leave
+/// void out of intersection and union (`LeftOut`). The reference code
+/// (`evaluate_segmentation.py`) means to, but tests `!= 255` on a boolean
+/// mask, always true, so a void pixel under a head's mask counts in the union
+/// (`InUnion`); `Score::void_in_union` is the score under that rule, beside.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VoidRule {
+    LeftOut,
+    InUnion,
+}
+
+/// The side of PASCAL VOC images as the seed paper scored them (resized, no crop).
+pub const VOC_SIDE: u32 = 512;
 /// The background label: not an object.
 pub const BACKGROUND: u8 = 0;
 /// Bootstrap resamples of the interval over images.
@@ -41,12 +55,12 @@ pub fn objects(labels: &[u8]) -> Vec<u8> {
 }
 
 /// One image's scores: per head, the mean Jaccard over objects; and the mean over objects of the best head's. None without objects.
-pub fn image_scores(masks: &[Vec<bool>], labels: &[u8]) -> Option<(Vec<f64>, f64)> {
+pub fn image_scores(masks: &[Vec<bool>], labels: &[u8], void: VoidRule) -> Option<(Vec<f64>, f64)> {
     let objects = objects(labels);
     if objects.is_empty() {
         return None;
     }
-    let per: Vec<Vec<f64>> = objects.iter().map(|&o| masks.iter().map(|m| jaccard(m, labels, o).unwrap_or(0.0)).collect()).collect();
+    let per: Vec<Vec<f64>> = objects.iter().map(|&o| masks.iter().map(|m| super::attention::jaccard_with(m, labels, o, void).unwrap_or(0.0)).collect()).collect();
     let heads = (0..masks.len()).map(|h| per.iter().map(|j| j[h]).sum::<f64>() / per.len() as f64).collect();
     let best = per.iter().map(|j| j.iter().copied().fold(0.0, f64::max)).sum::<f64>() / per.len() as f64;
     Some((heads, best))
@@ -86,30 +100,67 @@ pub fn read_labels(path: &Path) -> Result<image::GrayImage> {
     image::GrayImage::from_raw(info.width, info.height, buf).context("label map size")
 }
 
-/// The image / label pairs of two folders (same stems), at input size `size`; images without a label map are an error.
+/// The image / label pairs of two folders (same stems), at input size `size`
+/// through the eval crop; images without a label map are left out and
+/// counted (VOC's JPEGImages holds many more images than its label folders).
 pub fn read_folder(images: &Path, labels: &Path, size: u32) -> Result<Vec<Sample>> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(images).with_context(|| format!("cannot read {}", images.display()))?.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| ["jpg", "jpeg", "png"].contains(&e.to_string_lossy().to_lowercase().as_str()))).collect();
     files.sort();
     if files.is_empty() {
         bail!("{}: no .jpg or .png images", images.display());
     }
-    let mut samples = Vec::new();
-    for file in files {
-        let stem = file.file_stem().unwrap_or_default().to_string_lossy().into_owned();
-        let label_path = labels.join(format!("{stem}.png"));
-        if !label_path.is_file() {
-            bail!("{}: no label map {} for it", file.display(), label_path.display());
-        }
-        let image = image::open(&file).with_context(|| format!("cannot read {}", file.display()))?.to_rgb8();
-        let map = read_labels(&label_path)?;
-        if map.dimensions() != image.dimensions() {
-            bail!("{}: label map {:?} is not the size of its image {:?}", label_path.display(), map.dimensions(), image.dimensions());
-        }
-        let image = crate::encoder::preprocess::eval_crop(&image, size);
-        let labels = crate::encoder::preprocess::eval_crop_with(&map, size, image::imageops::FilterType::Nearest).into_raw();
-        samples.push(Sample { name: stem, image, labels });
+    let (labelled, unlabelled): (Vec<PathBuf>, Vec<PathBuf>) = files.into_iter().partition(|f| labels.join(format!("{}.png", f.file_stem().unwrap_or_default().to_string_lossy())).is_file());
+    if labelled.is_empty() {
+        bail!("{}: no image has a label map of its name in {}", images.display(), labels.display());
     }
-    Ok(samples)
+    if !unlabelled.is_empty() {
+        println!("[segscore] {} of {} images in {} have no label map in {}: left out", unlabelled.len(), unlabelled.len() + labelled.len(), images.display(), labels.display());
+    }
+    let crop = |image: &image::RgbImage, map: &image::GrayImage| {
+        (crate::encoder::preprocess::eval_crop(image, size), crate::encoder::preprocess::eval_crop_with(map, size, image::imageops::FilterType::Nearest).into_raw())
+    };
+    labelled.iter().map(|file| read_pair(file, &labels.join(format!("{}.png", file.file_stem().unwrap_or_default().to_string_lossy())), crop)).collect()
+}
+
+/// One image and its label map (the same size), through `fit` (a crop or a resize of both).
+fn read_pair(image: &Path, labels: &Path, fit: impl Fn(&image::RgbImage, &image::GrayImage) -> (image::RgbImage, Vec<u8>)) -> Result<Sample> {
+    let name = image.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+    let picture = image::open(image).with_context(|| format!("cannot read {}", image.display()))?.to_rgb8();
+    let map = read_labels(labels)?;
+    if map.dimensions() != picture.dimensions() {
+        bail!("{}: label map {:?} is not the size of its image {:?}", labels.display(), map.dimensions(), picture.dimensions());
+    }
+    let (image, labels) = fit(&picture, &map);
+    Ok(Sample { name, image, labels })
+}
+
+/// PASCAL VOC 2012 as the seed paper scored it: the segmentation val split
+/// (`ImageSets/Segmentation/val.txt`, 1449 images), each `JPEGImages` image
+/// with its `SegmentationClass` map (class ids; 255 void), both resized to
+/// `VOC_SIDE` x `VOC_SIDE` without a crop (bilinear; the map by nearest).
+pub fn read_voc(root: &Path) -> Result<Vec<Sample>> {
+    let list = root.join("ImageSets").join("Segmentation").join("val.txt");
+    let ids = std::fs::read_to_string(&list).with_context(|| format!("{}: not a VOC2012 folder (no {})", root.display(), list.display()))?;
+    let ids: Vec<&str> = ids.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+    if ids.is_empty() {
+        bail!("{}: lists no images", list.display());
+    }
+    if let Some(bad) = ids.iter().find(|id| !crate::util::is_safe_name(id)) {
+        bail!("{}: `{bad}` is not an image id", list.display());
+    }
+    let resize = |image: &image::RgbImage, map: &image::GrayImage| {
+        use image::imageops::{resize, FilterType};
+        (resize(image, VOC_SIDE, VOC_SIDE, FilterType::Triangle), resize(map, VOC_SIDE, VOC_SIDE, FilterType::Nearest).into_raw())
+    };
+    let bar = crate::progress::Progress::new(ids.len() as u64, "segscore voc", "images");
+    let samples = ids.iter().map(|id| {
+        let sample = read_pair(&root.join("JPEGImages").join(format!("{id}.jpg")), &root.join("SegmentationClass").join(format!("{id}.png")), resize);
+        bar.inc(1);
+        sample
+    });
+    let samples = samples.collect::<Result<Vec<_>>>();
+    bar.finish();
+    samples
 }
 
 /// The kitchen's objects as segmentation labels: (label id, name, the body whose subtree it is).
@@ -182,6 +233,8 @@ pub struct Score {
     pub heads: Vec<HeadScore>,
     /// Per image (in sample order, images without objects left out): its name and best-head score.
     pub per_image: Vec<(String, f64)>,
+    /// `score` with void pixels under a mask counted in the union, as the reference code does (`VoidRule`).
+    pub void_in_union: f64,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -194,33 +247,49 @@ pub struct HeadScore {
     pub per_image: Vec<f64>,
 }
 
-/// The masks of every head on one sample: [H][size * size].
+/// The masks of every head on one sample: [H][side * side], at the sample's own side.
 pub fn sample_masks(encoder: &Encoder, sample: &Sample, threshold: f64) -> Result<Vec<Vec<bool>>> {
-    let size = encoder.config.model.img_size;
-    let masks = head_masks(&super::attention::input_attention(encoder, &sample_input(sample, size as u32)?)?, size, threshold);
+    let side = sample.side(encoder)?;
+    let masks = head_masks(&super::attention::input_attention(encoder, &sample_input(sample, side)?)?, side as i64, threshold);
     (0..masks.size()[0]).map(|h| Ok(Vec::<f32>::try_from(masks.get(h).flatten(0, -1))?.into_iter().map(|v| v > 0.5).collect())).collect()
 }
 
-/// The network's input for a sample, [1, 3, size, size]: its image is
-/// already the eval crop its labels went through, so it is only normalised
-/// (cropping it again would zoom the image away from its labels).
-pub fn sample_input(sample: &Sample, size: u32) -> Result<Tensor> {
-    if sample.image.dimensions() != (size, size) || sample.labels.len() != (size * size) as usize {
-        bail!("sample {} is {:?} with {} labels, not the encoder's {size} x {size}", sample.name, sample.image.dimensions(), sample.labels.len());
+impl Sample {
+    /// The sample's side: square, labelled pixel for pixel, whole patches of
+    /// `encoder` (the encoder's input size, or VOC's 512 px with the position
+    /// embedding resized).
+    pub fn side(&self, encoder: &Encoder) -> Result<u32> {
+        let (w, h) = self.image.dimensions();
+        let patch = encoder.config.model.patch_size as u32;
+        if w != h || self.labels.len() != (w * h) as usize || w % patch != 0 {
+            bail!("sample {} is {w} x {h} with {} labels: a sample is square, labelled per pixel and whole {patch}-pixel patches", self.name, self.labels.len());
+        }
+        Ok(w)
     }
-    Ok(Tensor::from_slice(&crate::encoder::preprocess::normalised(&sample.image)).view([1, 3, size as i64, size as i64]))
+}
+
+/// The network's input for a sample, [1, 3, side, side]: its image is
+/// already the crop (or resize) its labels went through, so it is only
+/// normalised (cropping it again would zoom the image away from its labels).
+pub fn sample_input(sample: &Sample, side: u32) -> Result<Tensor> {
+    if sample.image.dimensions() != (side, side) || sample.labels.len() != (side * side) as usize {
+        bail!("sample {} is {:?} with {} labels, not {side} x {side}", sample.name, sample.image.dimensions(), sample.labels.len());
+    }
+    Ok(Tensor::from_slice(&crate::encoder::preprocess::normalised(&sample.image)).view([1, 3, side as i64, side as i64]))
 }
 
 /// The score of `encoder` (named `name`) on `samples`.
 pub fn score<'a>(name: &str, encoder: &Encoder, samples: impl IntoIterator<Item = &'a Sample>, threshold: f64) -> Result<Score> {
     let mut per_head: Vec<Vec<f64>> = Vec::new();
     let mut per_image = Vec::new();
+    let mut void_in_union = Vec::new();
     for sample in samples {
         let masks = sample_masks(encoder, sample, threshold)?;
-        let Some((heads, best)) = image_scores(&masks, &sample.labels) else { continue };
+        let Some((heads, best)) = image_scores(&masks, &sample.labels, VoidRule::LeftOut) else { continue };
         per_head.resize(heads.len(), Vec::new());
         heads.iter().zip(per_head.iter_mut()).for_each(|(&s, all)| all.push(s));
         per_image.push((sample.name.clone(), best));
+        void_in_union.extend(image_scores(&masks, &sample.labels, VoidRule::InUnion).map(|(_, best)| best));
     }
     if per_image.is_empty() {
         bail!("no image has an object (label ids other than {BACKGROUND} and {VOID})");
@@ -230,12 +299,13 @@ pub fn score<'a>(name: &str, encoder: &Encoder, samples: impl IntoIterator<Item 
         let (score, interval) = mean_with_interval(&all);
         HeadScore { head, score, interval, per_image: all }
     });
-    Ok(Score { encoder: name.to_owned(), threshold, images: per_image.len(), score, interval, heads: heads.collect(), per_image })
+    let void_in_union = void_in_union.iter().sum::<f64>() / void_in_union.len() as f64;
+    Ok(Score { encoder: name.to_owned(), threshold, images: per_image.len(), score, interval, heads: heads.collect(), per_image, void_in_union })
 }
 
 /// A sample with each head's mask over it (tinted) and the objects outlined: one figure row.
 fn figure_row(encoder: &Encoder, sample: &Sample, threshold: f64) -> Result<crate::figure::Row> {
-    let size = encoder.config.model.img_size as u32;
+    let size = sample.side(encoder)?;
     let masks = sample_masks(encoder, sample, threshold)?;
     let at = |x: u32, y: u32| sample.labels[(y * size + x) as usize];
     let edge = |x: u32, y: u32| {
@@ -316,6 +386,8 @@ pub enum Images {
     Folder { images: PathBuf, labels: PathBuf },
     /// FrankaKitchen frames labelled by painting each object (`KITCHEN_OBJECTS`, shown distractors).
     Kitchen { views: Vec<View>, shifts: Vec<Shift>, frames: u64, render_size: usize },
+    /// PASCAL VOC 2012's segmentation val split, as the seed paper scored it (`read_voc`).
+    Voc { root: PathBuf },
 }
 
 impl Images {
@@ -323,6 +395,7 @@ impl Images {
     fn samples(&self, size: u32) -> Result<Vec<(String, Vec<Sample>)>> {
         Ok(match self {
             Images::Folder { images, labels } => vec![(String::new(), read_folder(images, labels, size)?)],
+            Images::Voc { root } => vec![(String::new(), read_voc(root)?)],
             Images::Kitchen { views, shifts, frames, render_size } => kitchen_samples(views, shifts, *frames, *render_size, size)?.into_iter().map(|((v, s), samples)| (format!("{}/{}", v.name(), s.name()), samples)).collect(),
         })
     }
@@ -330,6 +403,7 @@ impl Images {
     fn describe(&self) -> serde_json::Value {
         match self {
             Images::Folder { images, labels } => serde_json::json!({"images": images, "labels": labels}),
+            Images::Voc { root } => serde_json::json!({"voc": root, "split": "ImageSets/Segmentation/val.txt", "labels": "SegmentationClass", "side": VOC_SIDE, "crop": false}),
             Images::Kitchen { views, shifts, frames, render_size } => serde_json::json!({"kitchen": {"views": views, "shifts": shifts, "frames_per_condition": frames, "render_size": render_size, "objects": KITCHEN_OBJECTS.iter().map(|(l, n, _)| (l, n)).collect::<Vec<_>>()}}),
         }
     }
@@ -341,6 +415,7 @@ pub fn command(sources: &[PathBuf], images: &Images, threshold: f64, out: &Path)
     if sources.is_empty() {
         bail!("give the encoders to score");
     }
+    crate::util::check_output_dir(out)?;
     let names = super::row_names(sources)?;
     let mut encoders = Vec::new();
     for source in sources {
@@ -355,14 +430,15 @@ pub fn command(sources: &[PathBuf], images: &Images, threshold: f64, out: &Path)
     // Read or rendered once per input size, whatever the number of encoders of that size.
     let mut by_size: std::collections::BTreeMap<u32, Vec<(String, Vec<Sample>)>> = std::collections::BTreeMap::new();
     for (name, encoder) in names.iter().zip(&encoders) {
-        let size = encoder.config.model.img_size as u32;
+        // VOC's samples are one size for every encoder.
+        let size = if matches!(images, Images::Voc { .. }) { VOC_SIDE } else { encoder.config.model.img_size as u32 };
         if !by_size.contains_key(&size) {
             by_size.insert(size, images.samples(size)?);
         }
         let conditions = &by_size[&size];
         let all = || conditions.iter().flat_map(|(_, s)| s);
         let s = score(name, encoder, all(), threshold)?;
-        println!("{name}: segmentation score {:.1} [{:.1}, {:.1}] (Jaccard x 100, best head per object, {} images, threshold {threshold})", 100.0 * s.score, 100.0 * s.interval.0, 100.0 * s.interval.1, s.images);
+        println!("{name}: segmentation score {:.1} [{:.1}, {:.1}] (Jaccard x 100, best head per object, {} images, threshold {threshold}); with void counted in the union as the reference code does: {:.1}", 100.0 * s.score, 100.0 * s.interval.0, 100.0 * s.interval.1, s.images, 100.0 * s.void_in_union);
         for h in &s.heads {
             println!("  head {}: {:.1} [{:.1}, {:.1}]", h.head, 100.0 * h.score, 100.0 * h.interval.0, 100.0 * h.interval.1);
         }
@@ -380,7 +456,7 @@ pub fn command(sources: &[PathBuf], images: &Images, threshold: f64, out: &Path)
         value["conditions"] = serde_json::Value::Array(per_condition);
         results.push(value);
     }
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::util::create_dir_all(out)?;
     let json = serde_json::json!({"source": images.describe(), "threshold": threshold, "encoders": results});
     crate::util::write_atomic(&out.join("segscore.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
     for (name, grid) in figures {
@@ -440,14 +516,17 @@ mod tests {
         // Non-void pixels 0, 2, 3: predicted {0}, object {0, 2}: I = 1, U = 2.
         assert_eq!(jaccard(&[true, true, false, false], &labels, 1), Some(0.5));
         assert_eq!(jaccard(&[false; 4], &[0, 0, 0, VOID], 1), None);
+        // The reference code's rule: the covered void pixel 1 joins the union, I = 1, U = 3.
+        assert_eq!(super::super::attention::jaccard_with(&[true, true, false, false], &labels, 1, VoidRule::InUnion), Some(1.0 / 3.0));
+        assert_eq!(super::super::attention::jaccard_with(&[true, false, false, false], &labels, 1, VoidRule::InUnion), Some(0.5), "void not covered: not in the union");
         // Two objects (1 on pixels 0-1, 2 on pixels 2-3), two heads.
         let labels = [1, 1, 2, 2, 0, 0];
         let head_a = vec![true, true, false, false, false, false]; // object 1: 1; object 2: 0
         let head_b = vec![true, false, true, true, true, false]; // object 1: 1/5; object 2: 2/4
-        let (heads, best) = image_scores(&[head_a, head_b], &labels).unwrap();
+        let (heads, best) = image_scores(&[head_a, head_b], &labels, VoidRule::LeftOut).unwrap();
         assert!((heads[0] - 0.5).abs() < 1e-12 && (heads[1] - (0.2 + 0.5) / 2.0).abs() < 1e-12, "{heads:?}");
         assert!((best - (1.0 + 0.5) / 2.0).abs() < 1e-12);
-        assert!(image_scores(&[vec![true; 3]], &[0, 0, VOID]).is_none(), "no objects: the image does not count");
+        assert!(image_scores(&[vec![true; 3]], &[0, 0, VOID], VoidRule::LeftOut).is_none(), "no objects: the image does not count");
         assert_eq!(objects(&[0, 3, 255, 1, 3]), [1, 3]);
     }
 

@@ -500,7 +500,7 @@ fn render_video(root: &Path, video_uid: &str, seed: u64, cfg: &SynthConfig, bar:
 /// Writes the kitchen dataset under `root`, rendering only videos not yet done.
 pub fn synthesize_kitchen(root: &Path, cfg: &SynthConfig) -> Result<SynthOutput> {
     for dir in [root.join("v2").join("full_scale"), root.join(".synth")] {
-        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        crate::util::create_dir_all(&dir)?;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x6b69_7463);
     let plans: Vec<(String, u64)> = (0..cfg.videos).map(|_| (uid(&mut rng), rng.gen())).collect();
@@ -538,7 +538,7 @@ pub fn write_kitchen_probes(root: &Path, items: usize, size: u32, seed: u64) -> 
     let mut written = 0;
     for (dir, label) in [(PROBE_KITCHEN_FIXTURE, "fixture"), (PROBE_KITCHEN_DOOR, "door")] {
         let dir = root.join(dir);
-        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        crate::util::create_dir_all(&dir)?;
         let chunks: Vec<Vec<usize>> = (0..items).collect::<Vec<_>>().chunks(items.div_ceil(2).max(1)).map(<[usize]>::to_vec).collect();
         let rows: Vec<Result<Vec<String>>> = chunks
             .par_iter()

@@ -8,6 +8,8 @@
 pub mod kitchen;
 pub mod tabletop;
 
+use anyhow::Context;
+
 /// What `synth` renders and the demo data is made of.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -28,6 +30,7 @@ pub fn write_raw(out: &std::path::Path, scene: Scene, videos: usize, seconds: f3
         Scene::Tabletop => (384, 288),
     };
     let cfg = SynthConfig { videos, seconds, fps, width: width.unwrap_or(default_width), height: height.unwrap_or(default_height), seed };
+    claim_output(out, &Request { scene, videos, seconds, fps, width: cfg.width, height: cfg.height, seed })?;
     match scene {
         Scene::Kitchen => {
             let written = kitchen::synthesize_kitchen(out, &cfg)?;
@@ -40,6 +43,36 @@ pub fn write_raw(out: &std::path::Path, scene: Scene, videos: usize, seconds: f3
             Ok(written)
         }
     }
+}
+
+/// What `synth` was asked for, kept in `OUT/.synth/request.json`: a rerun
+/// of the same request resumes (the kitchen renders only what is missing);
+/// any other `synth` into a folder that is not empty is refused, since it
+/// would replace some videos and orphan the rest.
+#[derive(serde::Serialize)]
+struct Request {
+    scene: Scene,
+    videos: usize,
+    seconds: f32,
+    fps: u32,
+    width: u32,
+    height: u32,
+    seed: u64,
+}
+
+fn claim_output(out: &std::path::Path, request: &Request) -> anyhow::Result<()> {
+    crate::util::check_output_dir(out)?;
+    let file = out.join(".synth").join("request.json");
+    let wanted = serde_json::to_string_pretty(request)?;
+    let empty = match std::fs::read_dir(out) {
+        Ok(mut entries) => entries.next().is_none(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => true,
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", out.display())),
+    };
+    if !empty && std::fs::read_to_string(&file).ok().as_deref() != Some(wanted.as_str()) {
+        anyhow::bail!("{}: not empty, and not an unfinished synth of these same settings; synth writes a whole dataset into a new or empty folder (give another --out, or delete this one)", out.display());
+    }
+    crate::util::write_atomic(&file, wanted.as_bytes())
 }
 
 /// The demo dataset in `dir`: a synthetic raw Ego4D layout (`raw/`, 15

@@ -358,7 +358,7 @@ pub const PROBE_PER_SHAPE: usize = 200;
 /// texture and lighting are drawn independently of each other, so each
 /// label can only be predicted from its own visual property.
 pub fn write_object_probe(dir: &Path, per_shape: usize, size: u32, seed: u64) -> Result<usize> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    crate::util::create_dir_all(dir)?;
     let items: Vec<(usize, usize)> = (0..SHAPES.len()).flat_map(|s| (0..per_shape).map(move |i| (s, i))).collect();
     let rows: Vec<Result<String>> = items
         .par_iter()
@@ -439,7 +439,7 @@ pub fn uid(rng: &mut ChaCha8Rng) -> String {
 /// Writes the dataset under `root` (created if missing).
 pub fn synthesize(root: &Path, cfg: &SynthConfig) -> Result<SynthOutput> {
     let video_dir = root.join("v2").join("full_scale");
-    std::fs::create_dir_all(&video_dir).with_context(|| format!("cannot create {}", video_dir.display()))?;
+    crate::util::create_dir_all(&video_dir)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let plans: Vec<(String, u64)> = (0..cfg.videos).map(|_| (uid(&mut rng), rng.gen())).collect();
 

@@ -80,7 +80,7 @@ const FILES: [&str; 2] = ["weights.safetensors", "state.safetensors"];
 /// not written again. On any error the previous checkpoints are untouched
 /// and the temporary folder is removed.
 pub fn save(ckpt_root: &Path, meta: &CheckpointMeta, weights: Vec<(String, Tensor)>, state: Vec<(String, Tensor)>) -> Result<PathBuf> {
-    std::fs::create_dir_all(ckpt_root)?;
+    crate::util::create_dir_all(ckpt_root)?;
     recover(ckpt_root)?;
     let name = step_name(meta.step);
     let dest = ckpt_root.join(&name);
@@ -94,7 +94,7 @@ pub fn save(ckpt_root: &Path, meta: &CheckpointMeta, weights: Vec<(String, Tenso
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp)?;
         }
-        std::fs::create_dir_all(&tmp)?;
+        crate::util::create_dir_all(&tmp)?;
         let mut meta = meta.clone();
         for (file, tensors) in FILES.iter().zip([weights, state]) {
             let path = tmp.join(file);

@@ -239,7 +239,7 @@ impl<'a> Trainer<'a> {
         let dir = RunDir::of(recipe);
         // Rank 0 is the run's one writer: it owns the folder before it changes anything in it.
         let lock = if rank == 0 {
-            std::fs::create_dir_all(dir.path()).with_context(|| format!("cannot create {}", dir.path().display()))?;
+            crate::util::create_dir_all(dir.path())?;
             let lock = crate::util::FolderLock::acquire(dir.path(), "run")?;
             if opts.resume.is_none() {
                 claim_run_folder(&dir, opts.overwrite)?;

@@ -93,3 +93,25 @@ row "prepare with OUT/clips a symlink" '[ -z "$(ls elsewhere)" ]' -- prepare --r
 row "import an MAE checkpoint as R3M" '[ ! -e imp ]' -- import r3m enc/model.safetensors --out imp
 enc_sum="$(sum enc)"
 row "import onto an existing folder" '[ "$(sum enc)" = "$enc_sum" ]' -- import dino enc/model.safetensors --out enc
+
+# Round three (issue 50): one case per class.
+raw_sum="$(sum raw)"
+row "synth --width 0" '[ ! -e s3 ]' -- synth --out s3 --width 0
+row "synth --out onto an existing dataset" '[ "$(sum raw)" = "$raw_sum" ]' -- synth --out raw --videos 1 --seconds 2
+echo notes > notes.txt
+row "eval --out onto a regular file" '[ "$(cat notes.txt)" = notes ]' -- eval --controls state --bc-steps 10 --out notes.txt
+row "eval --seeds 2^64-1" '[ ! -e e2 ]' -- eval --controls state --seeds 18446744073709551615 --out e2
+row "eval --bc-steps 10^9" '[ ! -e e2 ]' -- eval --controls state --bc-steps 1000000000 --out e2
+sed -e 's/name = "s"/name = "s2"/' -e 's/device = "cuda"/device = "cpu"/' -e 's/protocol = "quick"/protocol = "quick"\nseeds = [0, 0]/' cuda.toml > repeat.toml
+row "study [eval] seeds = [0, 0]" '[ ! -e studies/s2/eval ]' -- study repeat.toml --only eval
+"$bin" prepare --raw raw --out p6 --short-side 64 > /dev/null 2>&1
+row "prepare --short-side 32 onto clips prepared at 64" 'grep -q " 0 reused" out.txt' -- prepare --raw raw --out p6 --short-side 32
+cp -r data d2 && first_clip="$(python3 -c 'import json,sys; print(json.loads(open(sys.argv[1]).readline())["clip"])' d2/manifest.jsonl)"
+mv "d2/$first_clip" outside.mp4 && ln -s "$scratch/outside.mp4" "d2/$first_clip"
+row "a manifest clip that links outside the dataset" '' -- data inspect d2/manifest.jsonl
+rm -rf imp2; "$bin" import dino enc/model.safetensors --out imp2 > race1.txt 2>&1 & race=$!
+row "two imports racing for one new folder (the second)" '[ -f imp2/config.json ]' -- import dino enc/model.safetensors --out imp2
+wait $race; echo "| (the first import) | $? | (last line) $(tail -1 race1.txt | cut -c1-150 | sed 's/|/\\|/g') | — |"
+EGOSSL_FAULT=loader-panic row "a panic on a loader thread" '' -- bench loader data/manifest.jsonl --batch-size 2 --batches 2 --crop-size 32
+row "bench loader --batch-size above the clip count" '' -- bench loader data/manifest.jsonl --batch-size 4096 --batches 2
+row "segscore --voc on a folder that is not VOC2012" '' -- segscore enc --voc raw

@@ -588,7 +588,8 @@ fn main() -> Result<()> {
         std::env::set_var("LP_NUM_THREADS", "0");
     }
     egossl::util::keep_freed_memory();
-    warn_renamed_flags(std::env::args().skip(1));
+    // Arguments are read lossily here: a path with non-UTF-8 bytes is clap's to take as an OsString.
+    warn_renamed_flags(std::env::args_os().skip(1).map(|a| a.to_string_lossy().into_owned()));
     let cli = Cli::parse();
     egossl::util::check_environment()?;
     egossl::util::end_on_thread_panic();

@@ -205,7 +205,7 @@ impl Provenance {
             _ => "unknown".into(),
         };
         let quote = |a: String| if a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:@,".contains(c)) { a } else { format!("'{}'", a.replace('\'', "'\\''")) };
-        let command = std::env::args().map(quote).collect::<Vec<_>>().join(" ");
+        let command = std::env::args_os().map(|a| quote(a.to_string_lossy().into_owned())).collect::<Vec<_>>().join(" ");
         Self { commit, command }
     }
 }

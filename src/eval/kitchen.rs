@@ -149,9 +149,15 @@ fn camera_looking_at(model: &MjModel, eye: [f64; 3], target: [f64; 3]) -> MjvCam
     camera
 }
 
-/// Where the kitchen scene XML is: `$EGOSSL_KITCHEN` or `.deps/kitchen` (the bootstrap's link into the venv).
+/// Where the kitchen scene XML is: `$EGOSSL_KITCHEN`, else `.deps/kitchen`
+/// (the bootstrap's link into the venv) of the working folder, else of the
+/// checkout this binary was built from (so a command run elsewhere finds it).
 pub fn scene_xml() -> Result<PathBuf> {
-    let dir = std::env::var("EGOSSL_KITCHEN").map(PathBuf::from).unwrap_or_else(|_| PathBuf::from(".deps/kitchen"));
+    let built_from = Path::new(env!("CARGO_MANIFEST_DIR")).join(".deps/kitchen");
+    let dir = match std::env::var("EGOSSL_KITCHEN") {
+        Ok(dir) => PathBuf::from(dir),
+        Err(_) => [PathBuf::from(".deps/kitchen"), built_from].into_iter().find(|d| d.join("kitchen_env_model.xml").is_file()).unwrap_or_else(|| PathBuf::from(".deps/kitchen")),
+    };
     let xml = dir.join("kitchen_env_model.xml");
     if !xml.is_file() {
         bail!("no FrankaKitchen scene at {} (run scripts/bootstrap.sh, or set EGOSSL_KITCHEN)", xml.display());

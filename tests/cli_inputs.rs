@@ -226,3 +226,15 @@ fn a_panic_on_a_loader_thread_ends_the_command_with_its_message() {
     assert_eq!(code, 1, "{stderr}");
     assert!(stderr.contains("fewer than one batch"), "{stderr}");
 }
+
+#[test]
+fn a_non_utf8_argument_is_an_error_or_works_never_a_panic() {
+    // Linux paths may hold any bytes: egossl read its arguments as UTF-8 to look for renamed flags, and panicked.
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join(std::ffi::OsStr::from_bytes(b"raw\xff\xfe"));
+    let run = Command::new(env!("CARGO_BIN_EXE_egossl")).arg("prepare").arg("--raw").arg(&raw).arg("--out").arg(dir.path().join("p")).env("RUST_BACKTRACE", "0").output().unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{stderr}");
+    assert!(!stderr.contains("panicked") && stderr.contains("raw"), "{stderr}");
+}

@@ -49,18 +49,32 @@ pub fn head_masks(patch_attention: &Tensor, size: i64, threshold: f64) -> Tensor
     keep.view([1, heads, grid, grid]).upsample_nearest2d([size, size], None, None).squeeze_dim(0)
 }
 
-/// Jaccard index of `predicted` (true: in the mask) against the pixels labelled `object`, `super::segscore::VOID` (255) pixels left out; None when both are empty.
+/// The void label: excluded from intersection and union.
+pub const VOID: u8 = 255;
+
+/// What a void pixel counts for. The paper's text, and egossl's score, leave
+/// void out of intersection and union (`LeftOut`). The reference code
+/// (`evaluate_segmentation.py`) means to, but tests `!= 255` on a boolean
+/// mask, always true, so a void pixel under a head's mask counts in the union
+/// (`InUnion`); `Score::void_in_union` is the score under that rule, beside.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VoidRule {
+    LeftOut,
+    InUnion,
+}
+
+/// Jaccard index of `predicted` (true: in the mask) against the pixels labelled `object`, `VOID` (255) pixels left out; None when both are empty.
 pub fn jaccard(predicted: &[bool], labels: &[u8], object: u8) -> Option<f64> {
-    jaccard_with(predicted, labels, object, super::segscore::VoidRule::LeftOut)
+    jaccard_with(predicted, labels, object, VoidRule::LeftOut)
 }
 
 /// `jaccard` under a void rule: void pixels left out, or (as the reference
 /// code computes it) counted in the union where the mask covers them.
-pub fn jaccard_with(predicted: &[bool], labels: &[u8], object: u8, void: super::segscore::VoidRule) -> Option<f64> {
+pub fn jaccard_with(predicted: &[bool], labels: &[u8], object: u8, void: VoidRule) -> Option<f64> {
     let (mut inter, mut union) = (0usize, 0usize);
     for (&p, &l) in predicted.iter().zip(labels) {
-        if l == super::segscore::VOID {
-            union += usize::from(p && void == super::segscore::VoidRule::InUnion);
+        if l == VOID {
+            union += usize::from(p && void == VoidRule::InUnion);
             continue;
         }
         let g = l == object;

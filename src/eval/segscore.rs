@@ -24,21 +24,7 @@ use tch::Tensor;
 use super::kitchen::{Kitchen, View};
 use super::shifts::Shift;
 use crate::encoder::Encoder;
-pub use super::attention::{head_masks, jaccard};
-
-/// The void label: excluded from intersection and union.
-pub const VOID: u8 = 255;
-
-/// What a void pixel counts for. The paper's text, and egossl's score, leave
-/// void out of intersection and union (`LeftOut`). The reference code
-/// (`evaluate_segmentation.py`) means to, but tests `!= 255` on a boolean
-/// mask, always true, so a void pixel under a head's mask counts in the union
-/// (`InUnion`); `Score::void_in_union` is the score under that rule, beside.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum VoidRule {
-    LeftOut,
-    InUnion,
-}
+pub use super::attention::{head_masks, jaccard, VoidRule, VOID};
 
 /// The side of PASCAL VOC images as the seed paper scored them (resized, no crop).
 pub const VOC_SIDE: u32 = 512;

@@ -3,6 +3,7 @@
 #
 #   sbatch scripts/slurm_dino.sbatch                       # recipes/dino_vits16_ego4d.toml
 #   RECIPE=recipes/mae_vits16_ego4d.toml sbatch scripts/slurm_dino.sbatch
+#   sbatch scripts/slurm_dino.sbatch --set run.max_steps=1000   # arguments go to `egossl train`
 #
 # egossl reads its rank, world size and local rank from SLURM_PROCID,
 # SLURM_NTASKS and SLURM_LOCALID, and uses the first host of SLURM_NODELIST
@@ -25,6 +26,7 @@
 set -euo pipefail
 
 RECIPE="${RECIPE:-recipes/dino_vits16_ego4d.toml}"
+EGOSSL="${EGOSSL:-target/release/egossl}"
 # Where the recipe's run lands: run.output_dir / run.name (override with RUN_DIR if the recipe moves it).
 RUN_DIR="${RUN_DIR:-checkpoints/$(basename "$RECIPE" .toml)}"
 export MASTER_PORT="${MASTER_PORT:-29500}"
@@ -38,7 +40,7 @@ if [ -f "$RUN_DIR/ckpt/latest.json" ]; then
   resume=(--resume "$RUN_DIR")
 fi
 
-srun --kill-on-bad-exit=1 target/release/egossl train "$RECIPE" "${resume[@]}"
+srun --kill-on-bad-exit=1 "$EGOSSL" train "$RECIPE" "${resume[@]}" "$@"
 
 if [ ! -f "$RUN_DIR/ckpt/final.json" ]; then
   echo "run not finished: requeueing job $SLURM_JOB_ID"

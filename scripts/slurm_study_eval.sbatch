@@ -7,7 +7,7 @@
 #   STUDY=recipes/study_ego4d.toml sbatch --array=0-15 scripts/slurm_study_eval.sbatch
 #   sbatch --dependency=afterok:<array job id> --wrap "target/release/egossl study recipes/study_ego4d.toml --only report"
 #
-# or both at once: `STUDY=... scripts/slurm_study_eval.sbatch --submit 16`.
+# or both at once: `STUDY=... scripts/slurm_study_eval.sbatch --submit 16 [SBATCH OPTIONS]`.
 # Workers divide the grid by claiming cells (an exclusive-create claim file
 # with a heartbeat); a worker killed, preempted or requeued loses only the
 # cell it was in, which the next worker takes over once its claim is older
@@ -39,9 +39,12 @@ export EGOSSL_LEASE_SECS="${EGOSSL_LEASE_SECS:-600}"
 export EGOSSL_PROGRESS_SECS="${EGOSSL_PROGRESS_SECS:-60}"
 
 if [ "${1:-}" = "--submit" ]; then
-  workers="${2:?--submit N: the number of workers}"
-  array=$(sbatch --parsable --array="0-$((workers - 1))" "$0")
-  report=$(sbatch --parsable --dependency="afterok:${array%%;*}" --job-name=egossl-study-report --output="logs/%x-%j.out" --wrap "$EGOSSL study $STUDY --only report")
+  workers="${2:?--submit N [SBATCH OPTIONS]: the number of workers}"
+  # Options after N go to both jobs, e.g. --partition=gpu --time=4:00:00 --gpus-per-task=0.
+  shift 2
+  mkdir -p logs
+  array=$(sbatch --parsable --array="0-$((workers - 1))" "$@" "$0")
+  report=$(sbatch --parsable --dependency="afterok:${array%%;*}" --job-name=egossl-study-report --output="logs/%x-%j.out" "$@" --wrap "$EGOSSL study $STUDY --only report")
   echo "eval array $array ($workers workers), report $report after it"
   exit 0
 fi

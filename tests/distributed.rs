@@ -70,6 +70,27 @@ fn run(args: &[&str], envs: &[(&str, String)]) -> std::process::Output {
     cmd.output().unwrap()
 }
 
+/// Two ranks of batch B (`two`) trained as one process of batch 2B (`one`),
+/// where one process of batch B (`half`) is a different run.
+fn assert_same_training(two: &BTreeMap<String, Tensor>, one: &BTreeMap<String, Tensor>, half: &BTreeMap<String, Tensor>) {
+    assert_eq!(two.len(), one.len());
+    // Adam moves every weight by about lr on its first steps whatever the
+    // gradient's size, so entries whose gradient is float noise (a key bias
+    // has zero gradient in exact arithmetic) may differ by ~lr. Compare the
+    // runs as wholes: the squared distance 2 x B -> 1 x 2B must be tiny
+    // next to 1 x B -> 1 x 2B, and nearly every entry must agree closely.
+    let distance = |a: &BTreeMap<String, Tensor>, b: &BTreeMap<String, Tensor>| {
+        a.iter().map(|(k, v)| (v - &b[k]).square().sum(tch::Kind::Double).double_value(&[])).sum::<f64>().sqrt()
+    };
+    let (d_same, d_other) = (distance(two, one), distance(half, one));
+    assert!(d_other > 1e-3, "batch 2 vs batch 4 should differ (got {d_other:.2e})");
+    assert!(d_same < 1e-2 * d_other, "2 x 2 vs 1 x 4: distance {d_same:.2e}, vs {d_other:.2e} for 1 x 2");
+    let (total, far): (i64, i64) = two.iter().fold((0, 0), |(n, f), (k, v)| {
+        (n + v.numel() as i64, f + (v - &one[k]).abs().gt(1e-6).sum(tch::Kind::Int64).int64_value(&[]))
+    });
+    assert!((far as f64) < 1e-3 * total as f64, "{far} of {total} weights differ by more than 1e-6");
+}
+
 #[test]
 fn two_ranks_of_batch_b_equal_one_process_of_batch_2b() {
     let dir = tempfile::tempdir().unwrap();
@@ -86,22 +107,7 @@ fn two_ranks_of_batch_b_equal_one_process_of_batch_2b() {
     assert!(out.status.success(), "half: {}", String::from_utf8_lossy(&out.stderr));
 
     let (two, one, half) = (weights(&dir.path().join("two")), weights(&dir.path().join("one")), weights(&dir.path().join("half")));
-    assert_eq!(two.len(), one.len());
-    // Adam moves every weight by about lr on its first steps whatever the
-    // gradient's size, so entries whose gradient is float noise (a key bias
-    // has zero gradient in exact arithmetic) may differ by ~lr. Compare the
-    // runs as wholes: the squared distance 2 x B -> 1 x 2B must be tiny
-    // next to 1 x B -> 1 x 2B, and nearly every entry must agree closely.
-    let distance = |a: &BTreeMap<String, Tensor>, b: &BTreeMap<String, Tensor>| {
-        a.iter().map(|(k, v)| (v - &b[k]).square().sum(tch::Kind::Double).double_value(&[])).sum::<f64>().sqrt()
-    };
-    let (d_same, d_other) = (distance(&two, &one), distance(&half, &one));
-    assert!(d_other > 1e-3, "batch 2 vs batch 4 should differ (got {d_other:.2e})");
-    assert!(d_same < 1e-2 * d_other, "2 x 2 vs 1 x 4: distance {d_same:.2e}, vs {d_other:.2e} for 1 x 2");
-    let (total, far): (i64, i64) = two.iter().fold((0, 0), |(n, f), (k, v)| {
-        (n + v.numel() as i64, f + (v - &one[k]).abs().gt(1e-6).sum(tch::Kind::Int64).int64_value(&[]))
-    });
-    assert!((far as f64) < 1e-3 * total as f64, "{far} of {total} weights differ by more than 1e-6");
+    assert_same_training(&two, &one, &half);
     // The logged loss (averaged over ranks) is the single process's, step by step.
     let losses = |name: &str| read_log(&dir.path().join(name)).unwrap().into_iter().map(|(s, v)| (s, v["loss"])).collect::<Vec<_>>();
     let (l2, l1) = (losses("two"), losses("one"));
@@ -207,7 +213,7 @@ fn the_sbatch_script_sets_what_egossl_reads_from_slurm() {
     let run_dir = script_default(&script, "RUN_DIR").expect("a default run folder").replace("$(basename \"$RECIPE\" .toml)", Path::new(&recipe).file_stem().unwrap().to_str().unwrap());
     let r = egossl::config::Recipe::load_without_data(Path::new(&recipe), &[]).unwrap();
     assert_eq!(Path::new(&run_dir), egossl::train::RunDir::of(&r).path());
-    assert!(script.contains("egossl train \"$RECIPE\" \"${resume[@]}\""), "srun runs the training with --resume when a checkpoint is there");
+    assert!(script.contains("train \"$RECIPE\" \"${resume[@]}\""), "srun runs the training with --resume when a checkpoint is there");
 }
 
 #[test]
@@ -280,4 +286,93 @@ fn the_study_eval_array_runs_workers_then_the_report() {
     let lines: Vec<&str> = calls_made.lines().collect();
     assert!(lines[0].starts_with("sbatch --parsable --array=0-15 ") && lines[0].ends_with("slurm_study_eval.sbatch"), "{calls_made}");
     assert!(lines[1].contains("--dependency=afterok:4242") && lines[1].contains(&format!("study {study} --only report")), "{calls_made}");
+}
+
+/// A free port on loopback for a rendezvous.
+fn free_port() -> String {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string()
+}
+
+/// scripts/slurm_dino.sbatch submitted to the local cluster as a user
+/// would, with the cluster's own sizes on the command line (one node, 2
+/// tasks, no GPUs); `args` go to `egossl train`. The job id.
+fn submit_dino(cluster: &common::slurm::Cluster, dir: &Path, recipe: &str, name: &str, args: &[&str]) -> String {
+    let out = cluster
+        .command("sbatch")
+        .args(["--parsable", "--nodes=1", "--ntasks-per-node=2", "--cpus-per-task=1", "--gpus-per-node=0", "--time=10"])
+        .arg(format!("--output={}/%x-%j.out", dir.display()))
+        .arg("scripts/slurm_dino.sbatch")
+        .args(["--set", &format!("run.name={name}")])
+        .args(args)
+        .envs([("RECIPE", recipe.to_owned()), ("RUN_DIR", dir.join(name).display().to_string()), ("MASTER_PORT", free_port()), ("EGOSSL", EGOSSL.to_owned()), ("EGOSSL_DIST_TIMEOUT_SEC", "60".to_owned())])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "sbatch: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).trim().to_owned()
+}
+
+/// A local SLURM cluster and a folder with the tiny dataset and the recipe above (its path).
+fn on_slurm() -> Option<(common::slurm::Cluster, tempfile::TempDir, String)> {
+    let cluster = common::slurm::Cluster::start()?;
+    let dir = tempfile::tempdir().unwrap();
+    let (manifest, _, _) = common::prepared(dir.path());
+    let recipe = write_recipe(dir.path(), &manifest).display().to_string();
+    Some((cluster, dir, recipe))
+}
+
+/// scripts/slurm_dino.sbatch on a real SLURM cluster (one node, 2 tasks):
+/// both ranks join c10d from SLURM's environment, and the run equals one
+/// process of the same global batch as `egossl launch` does.
+#[test]
+fn the_dino_sbatch_script_trains_two_ranks_on_slurm_like_one_process() {
+    let Some((cluster, dir, recipe)) = on_slurm() else { return };
+    let recipe = recipe.as_str();
+    let job = submit_dino(&cluster, dir.path(), recipe, "slurm", &["--set", "run.max_steps=3"]);
+    let record = cluster.wait_ended(&job, Duration::from_secs(300), dir.path()).remove(0);
+    println!("job {job}: {} exit {} restarts {}", record["JobState"], record["ExitCode"], record["Restarts"]);
+    assert_eq!((record["JobState"].as_str(), record["ExitCode"].as_str(), record["NumTasks"].as_str()), ("COMPLETED", "0:0", "2"), "{}", common::slurm::read_logs(dir.path()));
+    let final_ckpt = checkpoint::resolve(&dir.path().join("slurm")).unwrap();
+    assert_eq!(checkpoint::load(&final_ckpt).unwrap().meta.samples_seen, 3 * 4, "3 steps of 2 ranks x 2 samples");
+    for (name, batch) in [("one", "4"), ("half", "2")] {
+        let out = run(&["train", recipe, "--set", "run.max_steps=3", "--set", &format!("run.name={name}"), "--set", &format!("data.batch_size={batch}")], &[]);
+        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let [two, one, half] = ["slurm", "one", "half"].map(|n| weights(&dir.path().join(n)));
+    assert_same_training(&two, &one, &half);
+}
+
+/// The same job signalled as SLURM does before a time limit (SIGTERM to its
+/// tasks, `scancel --signal=TERM`) mid-run: egossl saves a checkpoint, the
+/// script requeues the job, SLURM starts it again, it resumes from that
+/// checkpoint and ends with the weights of the same job uninterrupted.
+#[test]
+fn a_slurm_job_signalled_mid_run_requeues_resumes_and_ends_like_an_uninterrupted_run() {
+    let Some((cluster, dir, recipe)) = on_slurm() else { return };
+    let recipe = recipe.as_str();
+    let schedule = ["--set", "run.epochs=10", "--set", "checkpoint.every_steps=2"];
+    // The uninterrupted run is a job of the same script on the same node (the same
+    // threads per rank, so the same float arithmetic); SLURM runs it first.
+    let straight = submit_dino(&cluster, dir.path(), recipe, "straight", &schedule);
+    let job = submit_dino(&cluster, dir.path(), recipe, "requeued", &schedule);
+    let ckpt = dir.path().join("requeued/ckpt");
+    let started = Instant::now();
+    while !ckpt.join("latest.json").is_file() {
+        assert!(started.elapsed() < Duration::from_secs(300), "no checkpoint after 5 minutes: {}", common::slurm::read_logs(dir.path()));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(!ckpt.join("final.json").exists(), "the run ended before the signal: the test proves nothing");
+    cluster.run("scancel", &["--signal=TERM", &job]);
+    let record = cluster.wait_ended(&job, Duration::from_secs(300), dir.path()).remove(0);
+    println!("job {job}: {} exit {} restarts {}\n{}", record["JobState"], record["ExitCode"], record["Restarts"], cluster.completions());
+    let log = common::slurm::read_logs(dir.path());
+    assert_eq!((record["JobState"].as_str(), record["ExitCode"].as_str(), record["Restarts"].as_str()), ("COMPLETED", "0:0", "1"), "{log}");
+    assert!(log.contains("training interrupted at step") && log.contains("run not finished: requeueing job") && log.contains("resumed from"), "{log}");
+
+    let record = cluster.wait_ended(&straight, Duration::from_secs(60), dir.path()).remove(0);
+    assert_eq!((record["JobState"].as_str(), record["Restarts"].as_str()), ("COMPLETED", "0"), "{log}");
+    let (requeued, straight) = (weights(&dir.path().join("requeued")), weights(&dir.path().join("straight")));
+    assert_eq!(requeued.len(), straight.len());
+    for (k, v) in &straight {
+        assert!(v.equal(&requeued[k]), "{k} differs between the requeued and the uninterrupted run");
+    }
 }

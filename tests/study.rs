@@ -595,3 +595,77 @@ fn a_crash_in_a_cell_is_retried_once_and_a_second_crash_fails_that_cell_alone() 
     let report = std::fs::read_to_string(study.join("report.md")).unwrap();
     assert!(report.contains("1 cell(s) failed and are left out of every table below") && report.contains(&format!("`{failing}`")), "{report}");
 }
+
+/// The SLURM job whose task process `pid` is (from its environment), if any.
+fn slurm_job_of(pid: u32) -> Option<String> {
+    let environ = std::fs::read(format!("/proc/{pid}/environ")).ok()?;
+    environ.split(|&b| b == 0).find_map(|v| v.strip_prefix(b"SLURM_JOB_ID=").map(|id| String::from_utf8_lossy(id).into_owned()))
+}
+
+/// The cell a SLURM task is inside (claimed by a live process of a SLURM job, log begun, no result): (cell, job id).
+fn cell_in_a_slurm_job(eval: &Path) -> Option<(String, String)> {
+    for entry in std::fs::read_dir(eval.join("cells")).ok()?.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some((cell, _)) = name.split_once(".claim.") else { continue };
+        let Ok(holder) = serde_json::from_str::<egossl::claim::Holder>(&std::fs::read_to_string(entry.path()).unwrap_or_default()) else { continue };
+        let Some(job) = slurm_job_of(holder.pid) else { continue };
+        if eval.join("logs").join(cell).is_dir() && !eval.join("cells").join(format!("{cell}.json")).exists() {
+            return Some((cell.to_owned(), job));
+        }
+    }
+    None
+}
+
+/// scripts/slurm_study_eval.sbatch on a real SLURM cluster: `--submit 3`
+/// makes an array of three workers and the report job after it; one array
+/// task is signalled inside a cell (SIGTERM, as SLURM does before a time
+/// limit), requeues itself and comes back; the report runs once the array has
+/// succeeded, and results.json is byte for byte one local worker's.
+#[test]
+fn a_slurm_array_of_three_workers_one_signalled_in_a_cell_gives_one_workers_results() {
+    let Some(cluster) = common::slurm::Cluster::start() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let file = workers_study(dir.path());
+    let study = dir.path().join("study");
+    let single = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--only", "eval"]).output().unwrap();
+    assert!(single.status.success(), "{}", String::from_utf8_lossy(&single.stderr));
+    let expected = std::fs::read(study.join("eval/results.json")).unwrap();
+    std::fs::rename(&study, dir.path().join("single")).unwrap();
+
+    let logs = dir.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let out = cluster
+        .command("bash")
+        .args(["scripts/slurm_study_eval.sbatch", "--submit", "3", "--cpus-per-task=1", "--gpus-per-task=0", "--time=15"])
+        .arg(format!("--output={}/%x-%A_%a.out", logs.display()))
+        .envs([("STUDY", file.display().to_string()), ("EGOSSL", env!("CARGO_BIN_EXE_egossl").to_owned()), ("EGOSSL_LEASE_SECS", "5".to_owned())])
+        .output()
+        .unwrap();
+    let submitted = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "--submit: {submitted}{}", String::from_utf8_lossy(&out.stderr));
+    // "eval array A (3 workers), report R after it"
+    let words: Vec<&str> = submitted.split_whitespace().collect();
+    let (array, report) = (words[2].to_owned(), words[6].to_owned());
+
+    let started = Instant::now();
+    let (cell, job) = loop {
+        if let Some(found) = cell_in_a_slurm_job(&study.join("eval")) {
+            break found;
+        }
+        assert!(started.elapsed() < Duration::from_secs(300), "no array task inside a cell after 5 minutes:\n{}", common::slurm::read_logs(&logs));
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    cluster.run("scancel", &["--signal=TERM", &job]);
+    let tasks = cluster.wait_ended(&array, Duration::from_secs(600), &logs);
+    let report_job = cluster.wait_ended(&report, Duration::from_secs(300), &logs).remove(0);
+    let states: Vec<String> = tasks.iter().map(|t| format!("{} {} exit {} restarts {}", t["JobId"], t["JobState"], t["ExitCode"], t["Restarts"])).collect();
+    println!("array {array}: {}\nreport {report}: {} exit {}\nsignalled job {job} in {cell}\n{}", states.join("; "), report_job["JobState"], report_job["ExitCode"], cluster.completions());
+    let text = common::slurm::read_logs(&logs);
+    assert!(tasks.iter().all(|t| t["JobState"] == "COMPLETED" && t["ExitCode"] == "0:0"), "{states:?}\n{text}");
+    let signalled = tasks.iter().find(|t| t["JobId"] == job).unwrap_or_else(|| panic!("job {job} is not an array task: {states:?}"));
+    assert_eq!(signalled["Restarts"], "1", "the signalled task requeued once: {states:?}\n{text}");
+    assert!(text.contains(&format!("requeueing job {job}")), "{text}");
+    assert_eq!((report_job["JobState"].as_str(), report_job["ExitCode"].as_str()), ("COMPLETED", "0:0"), "{text}");
+    assert!(report_job["Dependency"] == "(null)" && report_job["StartTime"] >= tasks.iter().map(|t| t["EndTime"].clone()).max().unwrap(), "the report started before the array ended: {report_job:?}");
+    assert_eq!(std::fs::read(study.join("eval/results.json")).unwrap(), expected, "the SLURM workers' results.json differs from one local worker's");
+}

@@ -2,6 +2,8 @@
 //! and FFmpeg, in temporary folders.
 #![allow(dead_code)]
 
+pub mod slurm;
+
 use std::path::{Path, PathBuf};
 
 use egossl::data::prepare::{prepare, PrepareOptions, PrepareSummary, MANIFEST};

@@ -408,19 +408,24 @@ fn parent_of(pid: u32) -> Option<u32> {
     stat.rsplit_once(')')?.1.split_whitespace().nth(1)?.parse().ok()
 }
 
-/// The cell a worker is inside: its claim is held by one of `pids` or by its worker child, its
-/// log has begun, its result is not written; with the pid among `pids` and the claim's holder.
-fn cell_in_progress(eval: &Path, pids: &[u32]) -> Option<(String, u32, u32)> {
+/// The cell a worker is inside: its claim's holder is one `owner` names (as whatever names
+/// the worker), its log has begun, its result is not written; with the owner and the holder's pid.
+fn cell_in_progress_of<T>(eval: &Path, owner: impl Fn(u32) -> Option<T>) -> Option<(String, T, u32)> {
     for entry in std::fs::read_dir(eval.join("cells")).ok()?.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
         let Some((cell, _)) = name.split_once(".claim.") else { continue };
         let Ok(holder) = serde_json::from_str::<egossl::claim::Holder>(&std::fs::read_to_string(entry.path()).unwrap_or_default()) else { continue };
-        let Some(ours) = [Some(holder.pid), parent_of(holder.pid)].into_iter().flatten().find(|p| pids.contains(p)) else { continue };
+        let Some(ours) = owner(holder.pid) else { continue };
         if eval.join("logs").join(cell).is_dir() && !eval.join("cells").join(format!("{cell}.json")).exists() {
             return Some((cell.to_owned(), ours, holder.pid));
         }
     }
     None
+}
+
+/// The cell a worker is inside whose claim is held by one of `pids` or by its worker child: with that pid and the claim's holder.
+fn cell_in_progress(eval: &Path, pids: &[u32]) -> Option<(String, u32, u32)> {
+    cell_in_progress_of(eval, |pid| [Some(pid), parent_of(pid)].into_iter().flatten().find(|p| pids.contains(p)))
 }
 
 /// Three workers on one study folder, one SIGKILLed inside a cell: the
@@ -602,18 +607,9 @@ fn slurm_job_of(pid: u32) -> Option<String> {
     environ.split(|&b| b == 0).find_map(|v| v.strip_prefix(b"SLURM_JOB_ID=").map(|id| String::from_utf8_lossy(id).into_owned()))
 }
 
-/// The cell a SLURM task is inside (claimed by a live process of a SLURM job, log begun, no result): (cell, job id).
+/// The cell a SLURM task is inside (claimed by a live process of a SLURM job): (cell, job id).
 fn cell_in_a_slurm_job(eval: &Path) -> Option<(String, String)> {
-    for entry in std::fs::read_dir(eval.join("cells")).ok()?.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let Some((cell, _)) = name.split_once(".claim.") else { continue };
-        let Ok(holder) = serde_json::from_str::<egossl::claim::Holder>(&std::fs::read_to_string(entry.path()).unwrap_or_default()) else { continue };
-        let Some(job) = slurm_job_of(holder.pid) else { continue };
-        if eval.join("logs").join(cell).is_dir() && !eval.join("cells").join(format!("{cell}.json")).exists() {
-            return Some((cell.to_owned(), job));
-        }
-    }
-    None
+    cell_in_progress_of(eval, slurm_job_of).map(|(cell, job, _)| (cell, job))
 }
 
 /// scripts/slurm_study_eval.sbatch on a real SLURM cluster: `--submit 3`

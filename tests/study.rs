@@ -487,6 +487,10 @@ fn three_workers_one_killed_in_a_cell_give_one_workers_results() {
     let status = Command::new(env!("CARGO_BIN_EXE_egossl")).args(["study", file.to_str().unwrap(), "--status"]).output().unwrap();
     let status = String::from_utf8_lossy(&status.stdout);
     assert!(status.contains("cells: 9 done, 0 claimed, 0 left of 9; 0 live worker(s)") && status.contains("cost per cell: mean"), "{status}");
+    // Every real cell saved where its time went, its closed-loop env steps among it.
+    assert!(status.contains("where a cell's time went (mean of 9 cells):") && status.contains("test rollouts"), "{status}");
+    let env_steps: u64 = status.split("rollouts: ").nth(1).and_then(|rest| rest.split(' ').next()).and_then(|n| n.parse().ok()).unwrap_or(0);
+    assert!(env_steps > 0, "no closed-loop env steps in the cost line: {status}");
     assert!(std::fs::read_dir(study.join("eval/cells")).unwrap().flatten().all(|e| !e.file_name().to_string_lossy().contains(".claim.")), "claims left behind");
 }
 

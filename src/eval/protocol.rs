@@ -16,7 +16,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 
@@ -26,7 +26,7 @@ use super::kitchen::{Kitchen, View, HORIZON};
 use super::rollouts::{Rollout, RolloutPool};
 use super::task::Task;
 use super::shifts::Shift;
-use super::workers::Manifest;
+use super::workers::{CellCost, Manifest};
 use crate::claim::{Attempt, Claims};
 use crate::util::FieldError;
 
@@ -480,6 +480,9 @@ struct Cell {
     /// Wall time the cell took (`egossl study --status` reports the cost per cell); not part of results.json.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     seconds: Option<f64>,
+    /// Where those seconds went (`egossl study --status` shows the mean over finished cells).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    cost: Option<CellCost>,
     /// Why the cell has no runs: it crashed its worker on every attempt (`crate::supervise`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     failed: Option<String>,
@@ -595,6 +598,7 @@ impl DemoSet {
     /// `train` successful demos of the env's task from the demo stream and `held_out` from the held-out stream, skipping (and counting) failed ones.
     pub fn collect(env: &mut Kitchen, root: &Path, views: &[View], horizon: usize, train: usize, held_out: usize) -> Result<Self> {
         let (mut failed, mut recorded) = (Vec::new(), 0);
+        let started = Instant::now();
         let mut take = |purpose: Purpose, n: usize, failed: &mut Vec<u64>| -> Result<Vec<Demo>> {
             let mut demos = Vec::new();
             let mut index = 0;
@@ -616,7 +620,7 @@ impl DemoSet {
         };
         let train = take(Purpose::Demo, train, &mut failed)?;
         let held_out = take(Purpose::HeldOutDemo, held_out, &mut failed)?;
-        println!("[eval] {}: recorded {recorded} demos, read {} from the cache", env.task, train.len() + held_out.len() + failed.len() - recorded);
+        println!("[eval] {}: recorded {recorded} demos, read {} from the cache, in {}", env.task, train.len() + held_out.len() + failed.len() - recorded, super::workers::duration(started.elapsed().as_secs_f64()));
         if !failed.is_empty() {
             let more = failed.len().saturating_sub(5);
             let more = if more > 0 { format!(" and {more} more") } else { String::new() };
@@ -629,8 +633,11 @@ impl DemoSet {
 /// Runs one cell: BC on `demos`, checkpoint chosen on validation, then the test under every condition.
 /// `status` hears where the cell is (BC step, validation, test episodes), for progress lines.
 #[allow(clippy::too_many_arguments)]
-pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path, status: &dyn Fn(String)) -> Result<Vec<RunResult>> {
+pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path, status: &dyn Fn(String)) -> Result<(Vec<RunResult>, CellCost)> {
     let (rep, task) = (&entry.rep, demos.task);
+    let (budget_before, steps_before) = (pool.budget(), super::rollouts::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed));
+    let mut cost = CellCost::default();
+    let embedding = Instant::now();
     let label = cell_name(task, &entry.run_name(), seed, n, view);
     let train = &demos.train[..n];
     // A fine-tuned copy per cell: every cell starts from the same pretrained encoder.
@@ -648,12 +655,14 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
         }
     };
     let held_out = (!demos.held_out.is_empty()).then(|| training_rows(rep, &demos.held_out, view));
+    cost.embed = embedding.elapsed().as_secs_f64();
     let policy = Policy::new(inputs.width(), seed);
     let val_tasks: Vec<Rollout> = (0..p.val_episodes as u64).map(|e| Rollout { task, shift: Shift::None, view, seed: start_seed(Purpose::Validation, seed, e) }).collect();
     let mut log = crate::train::log::RunLog::open(&log_dir.join(&label))?;
     let mut evaluations = Vec::new();
     let mut best: Option<(usize, f64, Policy, Option<Representation>)> = None;
     let mut loss_sum = (0.0, 0usize);
+    let fitting = Instant::now();
     policy.fit(&inputs, &y, p.bc_steps, p.batch_size, p.lr, seed, |step, loss, policy| {
         loss_sum = (loss_sum.0 + loss, loss_sum.1 + 1);
         if step % 250 == 0 {
@@ -668,7 +677,9 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
         }
         let val_action_error = held_out.as_ref().map(|(x, y)| policy.action_error(x, y)).unwrap_or(f64::NAN);
         status(format!("{label}: BC step {step}/{}, {} validation episodes", p.bc_steps, val_tasks.len()));
+        let validating = Instant::now();
         let episodes = pool.run(rep, policy, val_tasks.clone(), p.horizon)?;
+        cost.validation += validating.elapsed().as_secs_f64();
         let val_successes = episodes.iter().filter(|e| e.success).count();
         let evaluation = Evaluation { step, train_loss: loss_sum.0 / loss_sum.1.max(1) as f64, val_action_error, val_successes, val_episodes: p.val_episodes };
         loss_sum = (0.0, 0);
@@ -688,6 +699,7 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
         evaluations.push(evaluation);
         Ok(())
     })?;
+    cost.bc_steps = fitting.elapsed().as_secs_f64() - cost.validation;
     let Some((chosen_step, _, chosen, tuned_copy)) = best else { bail!("no evaluation ran (bc_steps 0?)") };
     let rep = tuned_copy.as_ref().unwrap_or(rep);
     let conditions = conditions(p, view);
@@ -699,13 +711,18 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
         })
         .collect();
     status(format!("{label}: testing BC step {chosen_step} on {} episodes", tasks.len()));
+    let testing = Instant::now();
     let episodes = pool.run(rep, &chosen, tasks.clone(), p.horizon)?;
+    cost.test = testing.elapsed().as_secs_f64();
+    let budget = pool.budget();
+    cost.rollout_parts = std::array::from_fn(|i| budget.parts[i] - budget_before.parts[i]);
+    cost.env_steps = super::rollouts::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed) - steps_before;
     let mut by_condition: BTreeMap<(Shift, Option<View>), Vec<EpisodeRecord>> = BTreeMap::new();
     for (task, episode) in tasks.iter().zip(&episodes) {
         let eval_view = (task.view != view).then_some(task.view);
         by_condition.entry((task.shift, eval_view)).or_default().push(EpisodeRecord::of(task.seed, episode));
     }
-    Ok(conditions
+    let runs = conditions
         .into_iter()
         .map(|(shift, eval_view)| RunResult {
             encoder: entry.row.clone(),
@@ -721,7 +738,8 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
             episodes: by_condition.remove(&(shift, eval_view)).unwrap_or_default(),
             evaluations: evaluations.clone(),
         })
-        .collect())
+        .collect();
+    Ok((runs, cost))
 }
 
 /// The whole grid for named representations, rollouts on `workers` threads;
@@ -868,7 +886,7 @@ impl Shared<'_> {
         let signals = crashes.iter().map(|c| format!("{} (host {}, pid {})", c.signal, c.host, c.pid)).collect::<Vec<_>>().join(", ");
         if crashes.len() >= crate::supervise::MAX_ATTEMPTS {
             eprintln!("[eval] cell {}: crashed its worker {} times ({signals}); saved as failed, the grid goes on", cell.name, crashes.len());
-            let failed = Cell { key: cell.key.clone(), runs: Vec::new(), seconds: None, failed: Some(format!("crashed its worker {} times: {signals}", crashes.len())) };
+            let failed = Cell { key: cell.key.clone(), runs: Vec::new(), seconds: None, cost: None, failed: Some(format!("crashed its worker {} times: {signals}", crashes.len())) };
             crate::util::write_atomic(&cell_file(self.out, &cell.name), serde_json::to_string_pretty(&failed)?.as_bytes())?;
             return Ok(true);
         }
@@ -879,8 +897,8 @@ impl Shared<'_> {
         let _in_cell = crate::supervise::Note::new(&piece, &key)?;
         crate::supervise::fault(&cell.name, attempt);
         let started = std::time::Instant::now();
-        let runs = run_cell(self.pool, &self.reps[cell.entry], demos, cell.demos, cell.seed, cell.view, self.p, &self.out.join("logs"), &|status| bar.note(status))?;
-        let saved = Cell { key: cell.key.clone(), runs, seconds: Some(started.elapsed().as_secs_f64()), failed: None };
+        let (runs, cost) = run_cell(self.pool, &self.reps[cell.entry], demos, cell.demos, cell.seed, cell.view, self.p, &self.out.join("logs"), &|status| bar.note(status))?;
+        let saved = Cell { key: cell.key.clone(), runs, seconds: Some(started.elapsed().as_secs_f64()), cost: Some(cost), failed: None };
         crate::util::write_atomic(&cell_file(self.out, &cell.name), serde_json::to_string_pretty(&saved)?.as_bytes())?;
         drop(claim);
         Ok(true)

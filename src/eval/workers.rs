@@ -156,17 +156,65 @@ pub struct Status {
     pub workers: usize,
     /// Wall seconds of the finished cells that recorded theirs.
     pub cell_seconds: Vec<f64>,
+    /// Where the time of the finished cells that recorded it went.
+    pub cell_costs: Vec<CellCost>,
+}
+
+/// Where a cell's wall time went, in seconds: saved in its cell file beside
+/// `seconds` (not part of results.json); `egossl study --status` prints the
+/// mean over the finished cells. The rest of a cell's wall time is its start
+/// (the policy, the logs) and its saving.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CellCost {
+    /// Features of the demos' frames, the rows BC trains on (a frozen encoder's forwards).
+    pub embed: f64,
+    /// BC's optimiser steps: the fit's wall time less its validation rollouts.
+    pub bc_steps: f64,
+    /// Validation rollouts at the BC checkpoints.
+    pub validation: f64,
+    /// Test rollouts of the chosen checkpoint under every condition.
+    pub test: f64,
+    /// The rollouts' worker-thread seconds in each `rollouts::Part` (its order), validation and test together.
+    pub rollout_parts: [f64; 5],
+    /// Closed-loop env steps, validation and test together.
+    pub env_steps: u64,
+}
+
+impl CellCost {
+    /// The mean of `costs` (all zero for none).
+    pub fn mean(costs: &[CellCost]) -> CellCost {
+        let n = costs.len().max(1) as f64;
+        let sum = |f: fn(&CellCost) -> f64| costs.iter().map(f).sum::<f64>() / n;
+        CellCost {
+            embed: sum(|c| c.embed),
+            bc_steps: sum(|c| c.bc_steps),
+            validation: sum(|c| c.validation),
+            test: sum(|c| c.test),
+            rollout_parts: std::array::from_fn(|i| costs.iter().map(|c| c.rollout_parts[i]).sum::<f64>() / n),
+            env_steps: (costs.iter().map(|c| c.env_steps).sum::<u64>() as f64 / n).round() as u64,
+        }
+    }
+
+    /// Two lines: the cell's stages, then its rollout worker time by part as shares.
+    pub fn render(&self) -> String {
+        let stages = [("embedding demos", self.embed), ("BC steps", self.bc_steps), ("validation rollouts", self.validation), ("test rollouts", self.test)];
+        let stages: Vec<String> = stages.iter().map(|(name, s)| format!("{name} {}", duration(*s))).collect();
+        let worker: f64 = self.rollout_parts.iter().sum();
+        let parts: Vec<String> = super::rollouts::Part::ALL.iter().zip(self.rollout_parts).map(|(part, s)| format!("{} {:.0}%", part.name(), 100.0 * s / worker.max(1e-9))).collect();
+        format!("  {}\n  rollouts: {} env steps, worker time {}: {}", stages.join(", "), self.env_steps, duration(worker), parts.join(", "))
+    }
 }
 
 impl Status {
     pub fn read(out: &Path, lease: Duration) -> Result<Self> {
         let grid = Manifest::read(out).context("no worker has started this eval yet (`egossl study FILE --plan` prints its grid)")?;
-        let mut s = Status { cells: grid.cells.len(), done: 0, claimed: Vec::new(), stale: Vec::new(), workers: live_workers(out, lease)?.len(), cell_seconds: Vec::new() };
+        let mut s = Status { cells: grid.cells.len(), done: 0, claimed: Vec::new(), stale: Vec::new(), workers: live_workers(out, lease)?.len(), cell_seconds: Vec::new(), cell_costs: Vec::new() };
         for cell in &grid.cells {
             let saved: Option<serde_json::Value> = std::fs::read_to_string(cells_dir(out).join(format!("{}.json", cell.name))).ok().and_then(|t| serde_json::from_str(&t).ok());
             if let Some(saved) = saved.filter(|v| v.get("key").is_some_and(|k| key_hash(k) == cell.key)) {
                 s.done += 1;
                 s.cell_seconds.extend(saved.get("seconds").and_then(|v| v.as_f64()));
+                s.cell_costs.extend(saved.get("cost").and_then(|v| serde_json::from_value::<CellCost>(v.clone()).ok()));
                 continue;
             }
             match claim::current(&cells_dir(out).join(&cell.name), lease)? {
@@ -195,6 +243,9 @@ impl Status {
         let mean = self.cell_seconds.iter().sum::<f64>() / measured as f64;
         let (lo, hi) = self.cell_seconds.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &s| (lo.min(s), hi.max(s)));
         lines.push(format!("cost per cell: mean {} over {measured} finished cells (range {}..{})", duration(mean), duration(lo), duration(hi)));
+        if !self.cell_costs.is_empty() {
+            lines.push(format!("where a cell's time went (mean of {} cells):\n{}", self.cell_costs.len(), CellCost::mean(&self.cell_costs).render()));
+        }
         let to_run = self.left() + self.claimed.len();
         let workers = self.workers;
         if to_run == 0 {
@@ -266,11 +317,23 @@ mod tests {
 
     #[test]
     fn status_counts_and_estimates() {
-        let s = Status { cells: 10, done: 4, claimed: vec![("a".into(), Seen { holder: Some(claim::Holder { host: "h".into(), pid: 1, started: 0, heartbeat: 0, tag: String::new() }), age: Duration::ZERO, stale: false, generation: 0 })], stale: vec![], workers: 1, cell_seconds: vec![100.0, 300.0] };
+        let s = Status { cells: 10, done: 4, claimed: vec![("a".into(), Seen { holder: Some(claim::Holder { host: "h".into(), pid: 1, started: 0, heartbeat: 0, tag: String::new() }), age: Duration::ZERO, stale: false, generation: 0 })], stale: vec![], workers: 1, cell_seconds: vec![100.0, 300.0], cell_costs: vec![] };
         let text = s.render();
         assert!(text.starts_with("cells: 4 done, 1 claimed, 5 left of 10; 1 live worker(s)"), "{text}");
         // 6 cells to run at 200 s with one worker.
         assert!(text.contains("mean 3 min 20 s over 2") && text.contains("at 1 worker(s): at most 20 min 00 s"), "{text}");
         assert_eq!(duration(3725.0), "1 h 02 min");
+        assert!(!text.contains("where a cell's time went"), "no cell recorded its cost: {text}");
+    }
+
+    #[test]
+    fn the_status_shows_the_mean_cost_of_the_cells_that_recorded_one() {
+        let a = CellCost { embed: 10.0, bc_steps: 50.0, validation: 100.0, test: 300.0, rollout_parts: [10.0, 50.0, 2.0, 36.0, 2.0], env_steps: 1000 };
+        let b = CellCost { embed: 30.0, bc_steps: 70.0, validation: 140.0, test: 500.0, rollout_parts: [30.0, 150.0, 6.0, 108.0, 6.0], env_steps: 3000 };
+        let s = Status { cells: 2, done: 2, claimed: vec![], stale: vec![], workers: 0, cell_seconds: vec![470.0, 750.0], cell_costs: vec![a, b] };
+        let text = s.render();
+        // Means worked by hand: embed 20 s, BC 60 s, validation 120 s, test 400 s; 2000 env steps; parts 20/100/4/72/4 of 200 s.
+        assert!(text.contains("(mean of 2 cells):\n  embedding demos 20 s, BC steps 1 min 00 s, validation rollouts 2 min 00 s, test rollouts 6 min 40 s"), "{text}");
+        assert!(text.contains("rollouts: 2000 env steps, worker time 3 min 20 s: physics 10%, render 50%, preprocess 2%, encoder forward 36%, policy 2%"), "{text}");
     }
 }

@@ -287,6 +287,8 @@ fn the_shipped_studies_parse_and_the_demo_study_is_sized_to_answer() {
     assert_eq!(short.protocol.shifts, tasks.protocol.shifts, "the short study keeps the ten shifts");
     assert!(short.protocol.tasks.len() == 3 && short.protocol.tasks.iter().all(|t| tasks.protocol.tasks.contains(t)), "{:?}", short.protocol.tasks);
     assert!(short.protocol.episodes >= 50 && short.protocol.shift_episodes * 10 >= 100, "{:?}", short.protocol);
+    let cost = Study::load(Path::new("benches/cell_cost.toml")).unwrap();
+    assert_eq!((cost.spec.encoders.len(), cost.protocol.tasks.len(), cost.protocol.seeds.len(), cost.protocol.demo_counts.len(), cost.protocol.views.len()), (1, 1, 1, 1, 1), "the cost bench is one cell");
     // Every pretrained objective, and the random-init row set against them, has at least 3 runs.
     for enc in demo.spec.encoders.iter().filter(|e| e.is_seeded_kind()) {
         assert!(enc.runs().len() >= 3, "{}: {} runs", enc.name, enc.runs().len());

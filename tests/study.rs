@@ -591,9 +591,14 @@ fn a_crash_in_a_cell_is_retried_once_and_a_second_crash_fails_that_cell_alone() 
         assert!(log.contains(&line), "no line `{line}` in:\n{log}");
     }
     assert_eq!(log.matches("[supervisor] the worker").count(), 3, "one crash of {retried} and two of {failing}:\n{log}");
-    // The retried cell's results are the uncrashed run's, but for its wall time.
-    let without_seconds = |text: &str| text.lines().filter(|l| !l.contains("\"seconds\"")).collect::<Vec<_>>().join("\n");
-    assert_eq!(without_seconds(&clean_cell(retried)), without_seconds(&expected_blind));
+    // The retried cell's results are the uncrashed run's, but for its wall time and where it went.
+    let without_timings = |text: &str| {
+        let mut cell: serde_json::Value = serde_json::from_str(text).unwrap();
+        let fields = cell.as_object_mut().unwrap();
+        assert!(fields.remove("seconds").is_some() && fields.remove("cost").is_some(), "a finished cell records its wall time and cost: {text}");
+        cell
+    };
+    assert_eq!(without_timings(&clean_cell(retried)), without_timings(&expected_blind));
     let saved: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(study.join("eval/results.json")).unwrap()).unwrap();
     let failed = saved["failed_cells"].as_array().unwrap();
     assert_eq!(failed.len(), 1, "{failed:?}");

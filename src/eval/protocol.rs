@@ -635,7 +635,7 @@ impl DemoSet {
 #[allow(clippy::too_many_arguments)]
 pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, seed: u64, view: View, p: &Protocol, log_dir: &Path, status: &dyn Fn(String)) -> Result<(Vec<RunResult>, CellCost)> {
     let (rep, task) = (&entry.rep, demos.task);
-    let (budget_before, steps_before) = (pool.budget(), super::rollouts::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed));
+    let budget_before = pool.budget();
     let mut cost = CellCost::default();
     let embedding = Instant::now();
     let label = cell_name(task, &entry.run_name(), seed, n, view);
@@ -714,9 +714,8 @@ pub fn run_cell(pool: &RolloutPool, entry: &Entry, demos: &DemoSet, n: usize, se
     let testing = Instant::now();
     let episodes = pool.run(rep, &chosen, tasks.clone(), p.horizon)?;
     cost.test = testing.elapsed().as_secs_f64();
-    let budget = pool.budget();
-    cost.rollout_parts = std::array::from_fn(|i| budget.parts[i] - budget_before.parts[i]);
-    cost.env_steps = super::rollouts::ROLLOUT_STEPS.load(std::sync::atomic::Ordering::Relaxed) - steps_before;
+    let rollouts = pool.budget().since(&budget_before);
+    (cost.rollout_parts, cost.env_steps) = (rollouts.parts, rollouts.env_steps);
     let mut by_condition: BTreeMap<(Shift, Option<View>), Vec<EpisodeRecord>> = BTreeMap::new();
     for (task, episode) in tasks.iter().zip(&episodes) {
         let eval_view = (task.view != view).then_some(task.view);

@@ -65,11 +65,12 @@ impl Part {
     }
 }
 
-/// A pool's worker-thread nanoseconds in each `Part`, and in its worker loops in all (the rest is bookkeeping: episode starts, shifts, copies).
+/// A pool's worker-thread nanoseconds in each `Part`, and in its worker loops in all (the rest is bookkeeping: episode starts, shifts, copies), and the env steps its episodes took.
 #[derive(Default)]
 struct Timers {
     parts: [AtomicU64; 5],
     work: AtomicU64,
+    env_steps: AtomicU64,
 }
 
 thread_local! {
@@ -92,11 +93,22 @@ pub struct Budget {
     pub parts: [f64; 5],
     /// Worker-thread seconds inside the worker loops.
     pub work: f64,
+    /// Closed-loop env steps of the finished episodes.
+    pub env_steps: u64,
 }
 
 impl Budget {
     fn of(timers: &Timers) -> Self {
-        Budget { parts: std::array::from_fn(|i| timers.parts[i].load(Ordering::Relaxed) as f64 * 1e-9), work: timers.work.load(Ordering::Relaxed) as f64 * 1e-9 }
+        Budget {
+            parts: std::array::from_fn(|i| timers.parts[i].load(Ordering::Relaxed) as f64 * 1e-9),
+            work: timers.work.load(Ordering::Relaxed) as f64 * 1e-9,
+            env_steps: timers.env_steps.load(Ordering::Relaxed),
+        }
+    }
+
+    /// What was spent since `earlier`, a budget of the same pool.
+    pub fn since(&self, earlier: &Budget) -> Budget {
+        Budget { parts: std::array::from_fn(|i| self.parts[i] - earlier.parts[i]), work: self.work - earlier.work, env_steps: self.env_steps - earlier.env_steps }
     }
 
     /// The worker time outside the named parts.
@@ -267,6 +279,7 @@ fn work(lanes: &mut [Lane], batch: &Batch) -> Result<()> {
             *max_progress = max_progress.max(lane.env.progress());
             if lane.env.success() || lane.env.steps >= batch.horizon {
                 ROLLOUT_STEPS.fetch_add(lane.env.steps as u64, Ordering::Relaxed);
+                TIMERS.with(|timers| timers.borrow().as_ref().map(|timers| timers.env_steps.fetch_add(lane.env.steps as u64, Ordering::Relaxed)));
                 let episode = Episode::of(&lane.env, *max_progress);
                 if batch.results.send((*i, Ok(episode))).is_err() {
                     return Ok(());

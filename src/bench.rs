@@ -98,7 +98,7 @@ pub fn rollouts(rep: crate::eval::bc::Representation, name: &str, image_size: us
     let frame = env.render(View::Left)?;
     let width = rep.features(std::slice::from_ref(&frame), &[env.task_state()]).size()[1] + 9;
     let policy = Policy::new(width, 0);
-    let task = crate::eval::task::Task::SdoorOpen;
+    let task = crate::eval::kitchen::task::Task::SdoorOpen;
     let tasks: Vec<Rollout> = (0..episodes as u64).map(|e| Rollout { task, shift: Shift::None, view: View::Left, seed: 90_000 + e }).collect();
     let (steps, secs, budget) = std::thread::scope(|scope| -> Result<(usize, f64, Budget)> {
         let pool = RolloutPool::start(scope, workers, lanes, image_size)?;
@@ -139,11 +139,11 @@ pub fn stress(episodes: usize, per_round: usize, workers: usize, lanes: usize, i
 }
 
 /// `egossl kitchen render`: the three views as PNG files, and the render rate.
-pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::shifts::Shift, task: Option<crate::eval::task::Task>) -> Result<()> {
+pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::shifts::Shift, task: Option<crate::eval::kitchen::task::Task>) -> Result<()> {
     use crate::eval::kitchen::{Kitchen, Placement, View};
     let mut env = Kitchen::new(size)?;
-    let baseline = crate::eval::shifts::Baseline::of(&env);
-    crate::eval::shifts::apply(&mut env, &baseline, shift)?;
+    let baseline = crate::eval::kitchen::shifts::Baseline::of(&env);
+    crate::eval::kitchen::shifts::apply(&mut env, &baseline, shift)?;
     if let Some(task) = task {
         env.set_task(task)?;
     }
@@ -153,7 +153,7 @@ pub fn render(out: &Path, seed: Option<u64>, size: usize, shift: crate::eval::sh
     };
     env.reset(&placement);
     if let Some(task) = task {
-        let episode = crate::eval::expert::run_expert(&mut env, &placement, crate::eval::kitchen::HORIZON, |_, _| Ok(()))?;
+        let episode = crate::eval::kitchen::expert::run_expert(&mut env, &placement, crate::eval::kitchen::HORIZON, |_, _| Ok(()))?;
         println!("{task}: the expert {} after {} steps ({} at {:.3})", if episode.success { "succeeded" } else { "failed" }, episode.steps, task.joint(), env.task_joint());
     }
     let t = std::time::Instant::now();

@@ -273,8 +273,8 @@ enum Command {
         #[arg(long, value_enum, default_value_t = egossl::eval::shifts::Shift::None)]
         shift: egossl::eval::shifts::Shift,
         /// The task whose fixture the heads are ranked on (and outlined).
-        #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
-        task: egossl::eval::task::Task,
+        #[arg(long, value_enum, default_value_t = egossl::eval::kitchen::task::Task::SdoorOpen)]
+        task: egossl::eval::kitchen::task::Task,
         /// Placement seed of the kitchen frame.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -397,13 +397,13 @@ enum KitchenCommand {
         shift: egossl::eval::shifts::Shift,
         /// Run this task's expert first and render where it ends (the fixture opened / switched on).
         #[arg(long, value_enum)]
-        task: Option<egossl::eval::task::Task>,
+        task: Option<egossl::eval::kitchen::task::Task>,
     },
     /// The scripted expert's success rate over randomised starts.
     Expert {
         /// The task whose expert runs.
-        #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
-        task: egossl::eval::task::Task,
+        #[arg(long, value_enum, default_value_t = egossl::eval::kitchen::task::Task::SdoorOpen)]
+        task: egossl::eval::kitchen::task::Task,
         /// Execute the commands with this much Gaussian noise, as demos are recorded (their sigma is 0.1).
         #[arg(long, value_parser = attention_threshold)]
         noise: Option<f64>,
@@ -414,11 +414,26 @@ enum KitchenCommand {
         #[arg(long, default_value_t = egossl::eval::kitchen::HORIZON, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=10_000))]
         horizon: usize,
     },
+    /// How close the arm can get to a task's handle by kinematics alone, per seeded desk placement and door angle (is the task within reach at all?).
+    Reach {
+        /// The task whose handle is the target.
+        #[arg(long, value_enum, default_value_t = egossl::eval::kitchen::task::Task::LdoorOpen)]
+        task: egossl::eval::kitchen::task::Task,
+        /// Seeded desk placements to try (episode start seeds 0..N).
+        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+        placements: u64,
+        /// Random arm configurations IK starts from, per placement and angle.
+        #[arg(long, default_value_t = 200, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=100_000))]
+        restarts: usize,
+        /// Door angles (the task joint's value) to check, comma-separated (default: closed and the success band's near edge).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        angles: Option<Vec<f64>>,
+    },
     /// Train a task's privileged control encoder alone (what `eval --controls privileged` does first), printing its validation error.
     Privileged {
         /// The task whose privileged encoder is trained.
-        #[arg(long, value_enum, default_value_t = egossl::eval::task::Task::SdoorOpen)]
-        task: egossl::eval::task::Task,
+        #[arg(long, value_enum, default_value_t = egossl::eval::kitchen::task::Task::SdoorOpen)]
+        task: egossl::eval::kitchen::task::Task,
         /// The encoder folder to write (refused when it exists).
         #[arg(long)]
         out: PathBuf,
@@ -708,7 +723,8 @@ fn main() -> Result<()> {
         }
         Command::Attention { source, image, view, shift, task, seed, threshold, out } => egossl::eval::attention::command(&source, image.as_deref(), task, view, shift, seed, threshold, &out)?,
         Command::Kitchen { command: KitchenCommand::Render { out, seed, size, shift, task } } => egossl::bench::render(&out, seed, size, shift, task)?,
-        Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon, noise } } => egossl::eval::expert::statistics(task, episodes, horizon, noise)?,
+        Command::Kitchen { command: KitchenCommand::Expert { task, episodes, horizon, noise } } => egossl::eval::kitchen::expert::statistics(task, episodes, horizon, noise)?,
+        Command::Kitchen { command: KitchenCommand::Reach { task, placements, restarts, angles } } => egossl::eval::kitchen::reach::command(task, placements, restarts, angles)?,
         Command::Kitchen { command: KitchenCommand::Privileged { task, out, protocol, precision, max_steps } } => {
             egossl::eval::privileged::command(&out, task, &protocol.protocol()?, precision, max_steps.map(|n| n as usize))?
         }

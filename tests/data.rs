@@ -878,7 +878,8 @@ fn the_kitchen_corpus_is_deterministic_resumable_and_its_narrations_survive_prep
 fn kitchen_looks_never_take_a_shifts_door_texture_or_lighting() {
     use egossl::synth::kitchen::{angle_deg, look_for, scene_light_dirs, SHIFT_MARGIN_DEG};
     use egossl::eval::kitchen::Kitchen;
-    use egossl::eval::shifts::{apply, Baseline, Shift};
+    use egossl::eval::kitchen::shifts::{apply, Baseline};
+    use egossl::eval::shifts::Shift;
     let mut env = Kitchen::new(16).unwrap();
     let base = Baseline::of(&env);
     let scene_dirs = scene_light_dirs(&env);

@@ -3,11 +3,12 @@
 //! the report tables.
 
 use egossl::eval::bc::{rows, Inputs, Policy};
-use egossl::eval::expert::{run_expert, run_expert_perturbed, Perturbation};
+use egossl::eval::kitchen::expert::{run_expert, run_expert_perturbed, Perturbation};
 use egossl::eval::kitchen::{episode_success, Kitchen, Placement, View, DT, HORIZON, MAX_JOINT_VELOCITY, SUCCESS_OPENING};
 use egossl::eval::protocol::{EpisodeRecord, Evaluation, RunResult};
 use egossl::eval::report::{figure2, markdown_table};
-use egossl::eval::shifts::{self, Baseline, Shift};
+use egossl::eval::kitchen::shifts::{self, Baseline};
+use egossl::eval::shifts::Shift;
 use tch::Tensor;
 
 #[test]
@@ -229,7 +230,7 @@ fn run(enc: &str, seed: u64, shift: Shift, eval_view: Option<View>, outcomes: &[
     let opening = |i: usize| i as f64 * 1e-3 + shift.name().len() as f64 * 1e-2 + eval_view.map_or(0.0, |v| v.name().len() as f64 * 0.1);
     let episodes = outcomes.iter().enumerate().map(|(i, &success)| EpisodeRecord { start: 20_000 + i as u64, success, steps: 50, success_step: None, max_progress: opening(i) }).collect();
     let evaluations = vec![Evaluation { step: 1000, train_loss: 0.1, val_action_error: 0.1, val_successes: 3, val_episodes: 4 }];
-    RunResult { encoder: enc.into(), pretrain_seed: None, random_init: enc.contains("random"), task: egossl::eval::task::Task::SdoorOpen, seed, demos: 5, view: View::Left, shift, eval_view, chosen_step: 1000, episodes, evaluations }
+    RunResult { encoder: enc.into(), pretrain_seed: None, random_init: enc.contains("random"), task: egossl::eval::kitchen::task::Task::SdoorOpen, seed, demos: 5, view: View::Left, shift, eval_view, chosen_step: 1000, episodes, evaluations }
 }
 
 fn outcomes(k: usize, n: usize) -> Vec<bool> {
@@ -516,10 +517,13 @@ fn attention_top_mass_and_door_mass_follow_their_definitions() {
 
 #[test]
 fn cached_demos_keep_exact_frames_and_a_corrupt_one_is_recorded_again() {
-    use egossl::eval::expert::{demo_dir, Demo};
+    use egossl::eval::demos::{demo_dir, Demo};
+    use egossl::eval::kitchen::expert::record;
     let dir = tempfile::tempdir().unwrap();
     let mut env = Kitchen::new(64).unwrap();
-    let first = Demo::cached(&mut env, dir.path(), 7, &[View::Front], HORIZON).unwrap();
+    let fetch = |env: &mut Kitchen| Demo::fetch(dir.path(), 7, env.task, &[View::Front], HORIZON, || record(env, 7, &[View::Front], HORIZON)).unwrap();
+    let (first, recorded) = fetch(&mut env);
+    assert!(recorded, "an empty cache records the demo");
     assert!(first.episode.success);
     assert_eq!(first.frames[0].1.len(), first.actions.len());
     assert_eq!(first.states.len(), first.actions.len());
@@ -530,9 +534,11 @@ fn cached_demos_keep_exact_frames_and_a_corrupt_one_is_recorded_again() {
     assert!(loaded.frames[0].1 == first.frames[0].1, "stored frames differ from the rendered ones");
     // The door opening in the task state follows the episode.
     assert!(loaded.states.last().unwrap()[3] > 0.3 && loaded.states[0][3].abs() < 1e-3);
+    assert!(!fetch(&mut env).1, "an intact cached demo is read back, not recorded again");
     std::fs::write(demo_dir(dir.path(), 7).join("front").join("003.png"), b"not a png").unwrap();
-    let again = Demo::cached(&mut env, dir.path(), 7, &[View::Front], HORIZON).unwrap();
-    assert_eq!(again.actions.len(), first.actions.len(), "the corrupt demo was not re-recorded");
+    let (again, recorded) = fetch(&mut env);
+    assert!(recorded, "the corrupt demo was not re-recorded");
+    assert_eq!(again.actions.len(), first.actions.len());
     assert!(Demo::load(&demo_dir(dir.path(), 7)).is_ok());
 }
 
@@ -569,7 +575,7 @@ fn the_state_control_gets_near_the_calibration_ceiling_on_a_small_grid() {
 
 #[test]
 fn clustered_visual_meshes_keep_their_shape_with_far_fewer_triangles() {
-    use egossl::eval::meshes::{cluster, read_stl, CELLS};
+    use egossl::eval::kitchen::meshes::{cluster, read_stl, CELLS};
     let scene = egossl::eval::kitchen::scene_xml().unwrap();
     let stl = scene.parent().unwrap().join("../franka_assets/meshes/visual/link0.stl");
     let triangles = read_stl(&stl).unwrap();
@@ -594,7 +600,7 @@ fn clustered_visual_meshes_keep_their_shape_with_far_fewer_triangles() {
 
 /// Every task's episode from one run of the pool (all tasks sharing lock-step
 /// forwards) and from runs of one task each (the task alone in its worker).
-fn lock_step_and_alone(rep: &egossl::eval::bc::Representation, policy: &Policy, tasks: &[egossl::eval::rollouts::Rollout], horizon: usize, image_size: usize) -> (Vec<egossl::eval::expert::Episode>, Vec<egossl::eval::expert::Episode>) {
+fn lock_step_and_alone(rep: &egossl::eval::bc::Representation, policy: &Policy, tasks: &[egossl::eval::rollouts::Rollout], horizon: usize, image_size: usize) -> (Vec<egossl::eval::demos::Episode>, Vec<egossl::eval::demos::Episode>) {
     use egossl::eval::rollouts::RolloutPool;
     std::thread::scope(|scope| {
         let shared = RolloutPool::start(scope, 2, 3, image_size).unwrap();
@@ -605,7 +611,7 @@ fn lock_step_and_alone(rep: &egossl::eval::bc::Representation, policy: &Policy, 
     })
 }
 
-fn assert_same_episodes(together: &[egossl::eval::expert::Episode], alone: &[egossl::eval::expert::Episode]) {
+fn assert_same_episodes(together: &[egossl::eval::demos::Episode], alone: &[egossl::eval::demos::Episode]) {
     for (i, (a, b)) in together.iter().zip(alone).enumerate() {
         assert_eq!((a.success, a.steps, a.success_step), (b.success, b.steps, b.success_step), "task {i}: lock-step {a:?} vs alone {b:?}");
         assert_eq!(a.max_progress.to_bits(), b.max_progress.to_bits(), "task {i}: the door moved differently in lock-step ({} vs {})", a.max_progress, b.max_progress);
@@ -617,7 +623,7 @@ fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
     use egossl::eval::bc::{training_rows, Control, Representation};
     use egossl::eval::protocol::DemoSet;
     use egossl::eval::rollouts::Rollout;
-    const SDOOR: egossl::eval::task::Task = egossl::eval::task::Task::SdoorOpen;
+    const SDOOR: egossl::eval::kitchen::task::Task = egossl::eval::kitchen::task::Task::SdoorOpen;
     let dir = tempfile::tempdir().unwrap();
     let mut env = Kitchen::new(64).unwrap();
     let demos = DemoSet::collect(&mut env, dir.path(), &[View::Left], HORIZON, 30, 0).unwrap();
@@ -627,7 +633,7 @@ fn lock_step_rollouts_give_each_task_the_episode_it_gets_alone() {
         policy.fit(&Inputs::Frozen(x), &y, 3000, 32, 1e-3, 0, |_, _, _| Ok(())).unwrap();
         policy
     };
-    let distinct = |episodes: &[egossl::eval::expert::Episode]| episodes.iter().map(|e| (e.steps, e.max_progress.to_bits())).collect::<std::collections::BTreeSet<_>>().len();
+    let distinct = |episodes: &[egossl::eval::demos::Episode]| episodes.iter().map(|e| (e.steps, e.max_progress.to_bits())).collect::<std::collections::BTreeSet<_>>().len();
     // Briefly trained policies succeed at different steps, so lanes finish and take new tasks
     // mid-run (2 workers x 3 lanes); with `pixels` the lanes render, and neighbouring lanes hold
     // other shifts and views, which a lane's next task must not inherit.
@@ -660,7 +666,7 @@ fn the_closed_loop_budget_times_every_part_inside_the_workers_time() {
     let mut env = Kitchen::new(32).unwrap();
     let frame = env.render(View::Left).unwrap();
     let policy = Policy::new(rep.features(std::slice::from_ref(&frame), &[env.task_state()]).size()[1] + 9, 0);
-    let tasks: Vec<Rollout> = (0..3).map(|e| Rollout { task: egossl::eval::task::Task::SdoorOpen, shift: Shift::None, view: View::Left, seed: 32_000 + e }).collect();
+    let tasks: Vec<Rollout> = (0..3).map(|e| Rollout { task: egossl::eval::kitchen::task::Task::SdoorOpen, shift: Shift::None, view: View::Left, seed: 32_000 + e }).collect();
     let (done, budget) = std::thread::scope(|scope| {
         let pool = RolloutPool::start(scope, 1, 2, 32).unwrap();
         (pool.run(&rep, &policy, tasks, 5).unwrap(), pool.budget())
@@ -727,11 +733,22 @@ fn the_protocols_are_the_papers_grids() {
 fn every_eval_model_and_encoder_file_is_fingerprinted_or_named_as_not_affecting_cells() {
     use egossl::eval::fingerprint::{CELL_SOURCES, ENVIRONMENT_SOURCES, NOT_FINGERPRINTED};
     let listed: Vec<&str> = ENVIRONMENT_SOURCES.iter().chain(CELL_SOURCES).map(|(p, _)| *p).chain(NOT_FINGERPRINTED.iter().copied()).collect();
-    for dir in ["eval", "models", "encoder"] {
-        for entry in std::fs::read_dir(std::path::Path::new("src").join(dir)).unwrap().flatten() {
-            let path = format!("{dir}/{}", entry.file_name().to_string_lossy());
+    let mut folders = vec![std::path::PathBuf::from("eval"), "models".into(), "encoder".into()];
+    let mut files = Vec::new();
+    while let Some(dir) = folders.pop() {
+        for entry in std::fs::read_dir(std::path::Path::new("src").join(&dir)).unwrap().flatten() {
+            let rel = dir.join(entry.file_name());
+            if entry.file_type().unwrap().is_dir() {
+                folders.push(rel);
+                continue;
+            }
+            let path = rel.to_string_lossy().into_owned();
             assert!(listed.contains(&path.as_str()), "src/{path} is neither fingerprinted nor listed in NOT_FINGERPRINTED");
+            files.push(path);
         }
+    }
+    for path in NOT_FINGERPRINTED {
+        assert!(files.contains(&path.to_string()), "NOT_FINGERPRINTED names src/{path}, which does not exist");
     }
     // The embedded text is the file's.
     for (path, text) in ENVIRONMENT_SOURCES.iter().chain(CELL_SOURCES) {
@@ -780,7 +797,7 @@ fn two_sources_of_one_run_get_distinct_rows_and_a_true_collision_is_an_error() {
 /// scene's joint ranges written out by hand (not read from egossl).
 #[test]
 fn every_task_succeeds_inside_its_band_for_six_steps_and_fails_for_four_or_past_it() {
-    use egossl::eval::task::Task;
+    use egossl::eval::kitchen::task::Task;
     // (task, goal, joint range, a value past the band inside the range where the goal is not at its end)
     let cases = [
         (Task::SdoorOpen, 0.44, 0.44, None),
@@ -830,7 +847,7 @@ fn every_task_succeeds_inside_its_band_for_six_steps_and_fails_for_four_or_past_
 #[test]
 fn the_light_expert_switches_the_light_on_from_seeded_starts() {
     let mut env = Kitchen::new(64).unwrap();
-    env.set_task(egossl::eval::task::Task::LightOn).unwrap();
+    env.set_task(egossl::eval::kitchen::task::Task::LightOn).unwrap();
     let mut wins = 0;
     for seed in 0..10 {
         let placement = env.placement(seed).unwrap();
@@ -844,7 +861,7 @@ fn the_light_expert_switches_the_light_on_from_seeded_starts() {
 /// -d; moving the arm changes it and nothing else.
 #[test]
 fn the_state_control_reads_the_hand_relative_to_the_task_handle() {
-    use egossl::eval::task::Task;
+    use egossl::eval::kitchen::task::Task;
     let mut env = Kitchen::new(32).unwrap();
     let d = [0.04, -0.03, 0.02];
     for task in Task::ALL {
@@ -875,9 +892,9 @@ fn the_state_control_reads_the_hand_relative_to_the_task_handle() {
 /// starts at the commit that made it so; docs/EVAL.md has the 100-start table).
 #[test]
 fn the_microwave_expert_acts_on_the_state_alone_and_opens_the_door() {
-    use egossl::eval::expert::Expert;
+    use egossl::eval::kitchen::expert::Expert;
     let mut env = Kitchen::new(64).unwrap();
-    env.set_task(egossl::eval::task::Task::MicroOpen).unwrap();
+    env.set_task(egossl::eval::kitchen::task::Task::MicroOpen).unwrap();
     let mut wins = 0;
     for seed in 0..10 {
         let placement = env.placement(seed).unwrap();
@@ -905,7 +922,7 @@ fn the_microwave_expert_acts_on_the_state_alone_and_opens_the_door() {
 #[test]
 fn distractors_show_by_level_stay_clear_of_the_arm_and_fixtures_and_change_no_physics() {
     use egossl::eval::kitchen::{DISTRACTORS, HIDDEN_GROUP, SHOWN_GROUP};
-    use egossl::eval::task::Task;
+    use egossl::eval::kitchen::task::Task;
     let mut env = Kitchen::new(64).unwrap();
     let base = Baseline::of(&env);
     let shown = |env: &Kitchen| env.distractor_geoms.iter().filter(|&&g| env.model().geom_group()[g] == SHOWN_GROUP).count();
@@ -975,12 +992,12 @@ fn the_privileged_encoder_is_trained_once_by_workers_sharing_its_folder() {
     let s = Settings { episodes: 2, max_steps: 20, check_every: 10, patience: 1, batch: 8, img_size: 32, ..Settings::default() };
     let lease = std::time::Duration::from_secs(60);
     let trained: Vec<bool> = std::thread::scope(|scope| {
-        let workers: Vec<_> = (0..2).map(|_| scope.spawn(|| train_if_missing_with(&target, &p, egossl::eval::task::Task::SdoorOpen, lease, &s).unwrap())).collect();
+        let workers: Vec<_> = (0..2).map(|_| scope.spawn(|| train_if_missing_with(&target, &p, egossl::eval::kitchen::task::Task::SdoorOpen, lease, &s).unwrap())).collect();
         workers.into_iter().map(|w| w.join().unwrap()).collect()
     });
     assert_eq!(trained.iter().filter(|t| **t).count(), 1, "trained {trained:?}");
     assert!(target.join(egossl::encoder::CONFIG).is_file());
-    assert!(!train_if_missing_with(&target, &p, egossl::eval::task::Task::SdoorOpen, lease, &s).unwrap(), "present: not trained again");
+    assert!(!train_if_missing_with(&target, &p, egossl::eval::kitchen::task::Task::SdoorOpen, lease, &s).unwrap(), "present: not trained again");
 }
 
 /// The kitchen's label maps for the segmentation score: the arm and the
@@ -1069,13 +1086,13 @@ fn segscore_points_pool_runs_and_score_a_masked_row_by_its_kept_head() {
     let (sa, sb) = (segscore::score("a", &load(&a), &samples, 0.9).unwrap(), segscore::score("b", &load(&b), &samples, 0.9).unwrap());
     assert_eq!(points[0].images, sa.images + sb.images);
     assert!((points[0].score - (sa.score + sb.score) / 2.0).abs() < 1e-12, "{} vs {} and {}", points[0].score, sa.score, sb.score);
-    let heads = attention::masking_heads(&load(&a), p.image_size, View::Left, egossl::eval::task::Task::SdoorOpen).unwrap().unwrap();
+    let heads = attention::masking_heads(&load(&a), p.image_size, View::Left, egossl::eval::kitchen::task::Task::SdoorOpen).unwrap().unwrap();
     assert!((points[1].score - sa.heads[heads.fixture as usize].score).abs() < 1e-12);
     assert!((points[2].score - sa.heads[heads.segmenting as usize].score).abs() < 1e-12);
     assert!((points[3].score - sa.heads[heads.other as usize].score).abs() < 1e-12);
     // The segmenting head is the best-Jaccard head on the fixture: counted here pixel by pixel, none segments it better.
     let mut env = Kitchen::new(p.image_size).unwrap();
-    env.set_task(egossl::eval::task::Task::SdoorOpen).unwrap();
+    env.set_task(egossl::eval::kitchen::task::Task::SdoorOpen).unwrap();
     let placement = env.placement(0).unwrap();
     env.reset(&placement);
     let fixture = attention::mask_to_input(&attention::fixture_mask(&mut env, View::Left).unwrap(), p.image_size as u32, 32);
@@ -1155,4 +1172,48 @@ fn the_rendering_path_survives_pools_made_and_dropped_round_after_round() {
     let growth = resident[4] - resident[1];
     assert!(growth < 150.0, "resident memory grew {growth:.0} MiB over 24 Kitchens made and dropped: {resident:?}");
     assert_eq!(egossl::eval::renderer::count_on_this_thread(), 1, "the calling thread keeps one renderer for its Kitchens of one size");
+}
+
+#[test]
+fn closest_points_of_two_segments_match_hand_worked_values() {
+    use egossl::eval::kitchen::reach::closest_params;
+    // The x axis s in [-1, 1] against a vertical segment above x = 0, y = 2 at z 0.5..1.5:
+    // the nearest pair is the origin and the segment's bottom end.
+    let (s, t) = closest_params([0.0; 3], [1.0, 0.0, 0.0], (-1.0, 1.0), [0.0, 2.0, 1.0], [0.0, 0.0, 1.0], (-0.5, 0.5));
+    assert!((s - 0.0).abs() < 1e-9 && (t + 0.5).abs() < 1e-9, "({s}, {t})");
+    // Two skew lines crossing over (0.3, 0): s = 0.3 on the first, t = 0.5 on the second (its point (0.3, 0, 0.2)).
+    let inv = std::f64::consts::FRAC_1_SQRT_2;
+    let (s, t) = closest_params([0.0; 3], [1.0, 0.0, 0.0], (-1.0, 1.0), [0.3 - 0.5 * inv, -0.5 * inv, 0.2], [inv, inv, 0.0], (-1.0, 1.0));
+    assert!((s - 0.3).abs() < 1e-6 && (t - 0.5).abs() < 1e-6, "({s}, {t})");
+    // The first segment stops at s = 0.1, short of the crossing: the second's nearest point is then its projection.
+    let (s, t) = closest_params([0.0; 3], [1.0, 0.0, 0.0], (-1.0, 0.1), [0.3 - 0.5 * inv, -0.5 * inv, 0.2], [inv, inv, 0.0], (-1.0, 1.0));
+    assert!((s - 0.1).abs() < 1e-6 && (t - (0.5 - 0.2 * inv)).abs() < 1e-6, "({s}, {t})");
+}
+
+#[test]
+fn the_reach_search_finds_the_sliding_door_handle_and_not_the_left_door_at_its_success_edge() {
+    use egossl::eval::kitchen::reach::{closest, default_angles, REACHED};
+    use egossl::eval::kitchen::task::Task;
+    use rand::SeedableRng;
+    let mut env = Kitchen::new(16).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut at = |env: &mut Kitchen, task: Task, seed: u64, angle: f64, restarts: usize| {
+        env.set_task(task).unwrap();
+        let placement = env.placement(seed).unwrap();
+        env.reset(&placement);
+        env.set_task_joint(angle);
+        closest(env, restarts, &mut rng)
+    };
+    env.set_task(Task::SdoorOpen).unwrap();
+    for angle in default_angles(&env) {
+        let c = at(&mut env, Task::SdoorOpen, 0, angle, 10);
+        assert!(c.distance < REACHED, "the sliding door's handle at {angle}: {:.3} m", c.distance);
+    }
+    env.set_task(Task::LdoorOpen).unwrap();
+    let [closed, edge] = default_angles(&env)[..] else { panic!("two default angles") };
+    assert!((closed - 0.0).abs() < 1e-12 && (edge - -1.01445).abs() < 1e-4, "left door's band edge {edge}: -1.25 + 0.15 x 1.57");
+    // Placement 0 puts the desk back and to the left: the pads stay centimetres short with the arm stretched.
+    let c = at(&mut env, Task::LdoorOpen, 0, edge, 20);
+    assert!(c.distance > 0.05, "left door at its success edge, placement 0: {:.3} m", c.distance);
+    assert!(at(&mut env, Task::LdoorOpen, 0, closed, 20).distance < c.distance, "the closed door's handle is nearer");
 }

@@ -357,7 +357,7 @@ fn an_export_carries_a_model_card_with_its_run_and_the_studys_numbers() {
     let result = |encoder: &str, shift: Shift, k: usize, n: usize| {
         let episodes = (0..n).map(|i| EpisodeRecord { start: i as u64, success: i < k, steps: 50, success_step: None, max_progress: 0.0 }).collect();
         let evaluations = vec![Evaluation { step: 10, train_loss: 0.1, val_action_error: 0.1, val_successes: 1, val_episodes: 2 }];
-        RunResult { encoder: encoder.into(), pretrain_seed: None, random_init: false, task: egossl::eval::task::Task::SdoorOpen, seed: 0, demos: 5, view: View::Left, shift, eval_view: None, chosen_step: 10, episodes, evaluations }
+        RunResult { encoder: encoder.into(), pretrain_seed: None, random_init: false, task: egossl::eval::kitchen::task::Task::SdoorOpen, seed: 0, demos: 5, view: View::Left, shift, eval_view: None, chosen_step: 10, episodes, evaluations }
     };
     let results = vec![result("run", Shift::None, 3, 5), result("run", Shift::Wood, 1, 4), result("random_vit", Shift::None, 0, 5), result("random_vit", Shift::Wood, 0, 4), result("state", Shift::None, 5, 5)];
     let protocol = Protocol { shifts: vec![Shift::None, Shift::Wood], ..Protocol::quick() };

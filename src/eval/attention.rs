@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 
 use super::kitchen::{Kitchen, View};
-use super::task::Task;
+use super::kitchen::task::Task;
 use crate::encoder::Encoder;
 
 /// The last block's CLS-to-patch attention per head: [heads, grid, grid], as the softmax gives it.
@@ -285,7 +285,7 @@ pub fn head_masking_variants(name: &str, load: impl Fn() -> Result<Encoder>, ima
 /// `egossl attention`: per-head CLS attention over a frame (a file, or a kitchen render), and the heads ranked by their mass on the task's fixture.
 #[allow(clippy::too_many_arguments)]
 pub fn command(source: &std::path::Path, image: Option<&std::path::Path>, task: Task, view: View, shift: super::shifts::Shift, seed: u64, threshold: Option<f64>, out: &std::path::Path) -> Result<()> {
-    use super::{kitchen, shifts};
+    use super::kitchen::{self, shifts};
     let encoder = crate::encoder::Encoder::load(source, tch::Device::Cpu, crate::objectives::Network::Teacher, None)?;
     let size = encoder.config.model.img_size as u32;
     let (frame, door, scene) = match image {

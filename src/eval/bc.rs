@@ -17,8 +17,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module, ModuleT, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-pub use super::expert::rows;
-use super::expert::Demo;
+pub use super::demos::rows;
+use super::demos::Demo;
 use super::kitchen::{TaskState, View, TASK_STATE_LEN};
 use crate::encoder::Encoder;
 

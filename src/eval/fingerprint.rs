@@ -2,7 +2,7 @@
 //! cache is invalidated by what changed, not by someone remembering to bump
 //! a constant. The sources are embedded at compile time (`include_str!`, so
 //! cargo rebuilds when one changes) and hashed with SHA-256:
-//! - `environment()`: the kitchen, its meshes and renderer, the task table and the expert — what a
+//! - `environment()`: the kitchen, its meshes and renderer, the task table, the expert and the demo format — what a
 //!   recorded demo depends on (besides its seed, horizon, views and size);
 //! - `cells()`: everything a BC cell's outcome depends on besides its
 //!   representation's weights and the protocol: the environment, shifts,
@@ -10,7 +10,7 @@
 //!   encoder and model code that compute features, and the autocast they run under.
 //!
 //! Reports, statistics and this module read results only and are not part
-//! of either; `tests/kitchen.rs` checks that every file of `src/eval/`,
+//! of either; `tests/kitchen.rs` checks that every file under `src/eval/`,
 //! `src/models/` and `src/encoder/` is in one list or the other here.
 
 use sha2::{Digest, Sha256};
@@ -19,15 +19,17 @@ use sha2::{Digest, Sha256};
 pub type Sources = &'static [(&'static str, &'static str)];
 
 pub const ENVIRONMENT_SOURCES: Sources = &[
-    ("eval/kitchen.rs", include_str!("kitchen.rs")),
-    ("eval/meshes.rs", include_str!("meshes.rs")),
+    ("eval/kitchen/mod.rs", include_str!("kitchen/mod.rs")),
+    ("eval/kitchen/meshes.rs", include_str!("kitchen/meshes.rs")),
     ("eval/renderer.rs", include_str!("renderer.rs")),
-    ("eval/expert.rs", include_str!("expert.rs")),
-    ("eval/task.rs", include_str!("task.rs")),
+    ("eval/kitchen/expert.rs", include_str!("kitchen/expert.rs")),
+    ("eval/kitchen/task.rs", include_str!("kitchen/task.rs")),
+    ("eval/demos.rs", include_str!("demos.rs")),
 ];
 
 pub const CELL_SOURCES: Sources = &[
     ("eval/shifts.rs", include_str!("shifts.rs")),
+    ("eval/kitchen/shifts.rs", include_str!("kitchen/shifts.rs")),
     ("eval/rollouts.rs", include_str!("rollouts.rs")),
     ("eval/bc.rs", include_str!("bc.rs")),
     ("eval/protocol.rs", include_str!("protocol.rs")),
@@ -53,6 +55,7 @@ pub const NOT_FINGERPRINTED: &[&str] = &[
     "eval/workers.rs",
     "eval/plan.rs",
     "eval/segscore.rs",
+    "eval/kitchen/reach.rs",
     "encoder/card.rs",
     "encoder/embed.rs",
     "encoder/import.rs",

@@ -1,10 +1,11 @@
-//! Evaluation on FrankaKitchen: the environment (`kitchen`), the scripted
-//! expert and its cached demonstrations (`expert`), the behaviour-cloning
-//! probe (`bc`) and the visual shifts (`shifts`). docs/EVAL.md has the protocol.
+//! Evaluation: the probe (demonstrations, the behaviour-cloning probe
+//! `bc`, rollouts, the grid `protocol`, workers, statistics, the report) and
+//! the simulator it runs in, one folder per simulator (`kitchen`, FrankaKitchen).
+//! docs/EVAL.md has the protocol.
 
 pub mod attention;
 pub mod bc;
-pub mod expert;
+pub mod demos;
 pub mod fingerprint;
 pub mod kitchen;
 pub mod protocol;
@@ -12,10 +13,8 @@ pub mod report;
 pub mod rollouts;
 pub mod shifts;
 pub mod stats;
-pub mod task;
 pub mod privileged;
 pub mod renderer;
-pub mod meshes;
 pub mod workers;
 pub mod plan;
 pub mod segscore;

@@ -89,7 +89,7 @@ const CALIBRATION_STEPS: usize = 8;
 /// BC steps timed per representation.
 const CALIBRATION_BC_STEPS: usize = 200;
 
-fn calibrate(rep: &PlanRep, pool: &RolloutPool, demo: &super::expert::Demo, p: &Protocol, device: tch::Device) -> Result<Rates> {
+fn calibrate(rep: &PlanRep, pool: &RolloutPool, demo: &super::demos::Demo, p: &Protocol, device: tch::Device) -> Result<Rates> {
     let rep = match rep {
         PlanRep::Encoder(model) => Representation::Encoder(crate::encoder::Encoder::random(model, device, crate::encoder::Pooling::Cls, 0)?),
         PlanRep::Control(c) => Representation::Control(*c),
@@ -136,7 +136,7 @@ pub fn render(rows: &[PlanRow], p: &Protocol, device: tch::Device, workers: usiz
     let mut env = Kitchen::new(p.image_size)?;
     env.set_task(p.tasks[0])?;
     let t = Instant::now();
-    let demo = super::expert::record(&mut env, start_seed(Purpose::Demo, 0, 0), &p.views, p.horizon)?;
+    let demo = super::kitchen::expert::record(&mut env, start_seed(Purpose::Demo, 0, 0), &p.views, p.horizon)?;
     let expert_steps_per_s = demo.actions.len() as f64 / t.elapsed().as_secs_f64().max(1e-6);
     let demo_steps = (p.demo_counts.iter().copied().max().unwrap_or(0) + p.val_demos) * p.horizon;
     let demo_seconds = demo_steps as f64 / expert_steps_per_s * p.tasks.len() as f64;

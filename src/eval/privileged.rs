@@ -20,9 +20,9 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-use super::expert::{run_expert_perturbed, Perturbation};
+use super::kitchen::expert::{run_expert_perturbed, Perturbation};
 use super::kitchen::{Kitchen, View};
-use super::task::Task;
+use super::kitchen::task::Task;
 use crate::config::Precision;
 use crate::models::{Arch, ModelConfig};
 use crate::encoder::{Encoder, Pooling};

@@ -21,10 +21,10 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 
 use super::bc::{demo_rows, training_rows, Inputs, Policy, Representation};
-use super::expert::{Demo, Episode};
+use super::demos::{Demo, Episode};
 use super::kitchen::{Kitchen, View, HORIZON};
 use super::rollouts::{Rollout, RolloutPool};
-use super::task::Task;
+use super::kitchen::task::Task;
 use super::shifts::Shift;
 use super::workers::{CellCost, Manifest};
 use crate::claim::{Attempt, Claims};
@@ -35,7 +35,7 @@ use crate::util::FieldError;
 pub struct Protocol {
     pub name: String,
     /// The tasks every representation is evaluated on (default: the sliding door alone).
-    #[serde(default = "super::task::default_tasks")]
+    #[serde(default = "super::kitchen::task::default_tasks")]
     pub tasks: Vec<Task>,
     pub seeds: Vec<u64>,
     pub demo_counts: Vec<usize>,
@@ -119,7 +119,7 @@ impl Protocol {
     pub fn r3m() -> Self {
         Self {
             name: "r3m".into(),
-            tasks: super::task::default_tasks(),
+            tasks: super::kitchen::task::default_tasks(),
             seeds: vec![0, 1, 2],
             demo_counts: vec![5, 10, 25],
             views: vec![View::Left, View::Right],
@@ -315,7 +315,7 @@ pub struct ProtocolArgs {
     pub val_episodes: Option<usize>,
     /// Kitchen tasks to train and test (one cell per task; default: the protocol's, the sliding door).
     #[arg(long, value_enum, num_args = 1..)]
-    pub tasks: Option<Vec<super::task::Task>>,
+    pub tasks: Option<Vec<super::kitchen::task::Task>>,
     /// Kitchen-Shift shifts to test under (default: the protocol's).
     #[arg(long, value_enum, num_args = 1..)]
     pub shifts: Option<Vec<Shift>>,
@@ -439,7 +439,7 @@ pub struct RunResult {
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub random_init: bool,
     /// The task (results written before tasks existed: the sliding door).
-    #[serde(default = "super::task::sliding_door")]
+    #[serde(default = "super::kitchen::task::sliding_door")]
     pub task: Task,
     pub seed: u64,
     pub demos: usize,
@@ -607,7 +607,8 @@ impl DemoSet {
                     bail!("the expert failed {} of {index} {purpose:?} demos: the environment or the expert is broken", failed.len());
                 }
                 let seed = start_seed(purpose, 0, index);
-                let (demo, new) = Demo::fetch(env, root, seed, views, horizon)?;
+                let task = env.task;
+                let (demo, new) = Demo::fetch(root, seed, task, views, horizon, || super::kitchen::expert::record(env, seed, views, horizon))?;
                 recorded += usize::from(new);
                 if demo.episode.success {
                     demos.push(demo);

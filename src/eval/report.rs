@@ -19,7 +19,7 @@ use anyhow::{bail, Context, Result};
 use super::kitchen::View;
 use super::protocol::{FailedCell, Protocol, RunResult};
 use super::shifts::Shift;
-use super::task::Task;
+use super::kitchen::task::Task;
 use super::stats::{self, Nested, Paired, Rate};
 use crate::util::Provenance;
 

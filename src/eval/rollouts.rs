@@ -27,10 +27,11 @@ use anyhow::{anyhow, Result};
 use tch::Tensor;
 
 use super::bc::{rows, Policy, Representation};
-use super::expert::Episode;
+use super::demos::Episode;
 use super::kitchen::{Kitchen, TaskState, View};
-use super::shifts::{self, Shift};
-use super::task::Task;
+use super::kitchen::shifts;
+use super::shifts::Shift;
+use super::kitchen::task::Task;
 
 /// Closed-loop env steps taken, and wall nanoseconds of the evaluations that took them (all workers), process-wide.
 pub static ROLLOUT_STEPS: AtomicU64 = AtomicU64::new(0);
@@ -280,7 +281,7 @@ fn work(lanes: &mut [Lane], batch: &Batch) -> Result<()> {
             if lane.env.success() || lane.env.steps >= batch.horizon {
                 ROLLOUT_STEPS.fetch_add(lane.env.steps as u64, Ordering::Relaxed);
                 TIMERS.with(|timers| timers.borrow().as_ref().map(|timers| timers.env_steps.fetch_add(lane.env.steps as u64, Ordering::Relaxed)));
-                let episode = Episode::of(&lane.env, *max_progress);
+                let episode = super::kitchen::expert::outcome(&lane.env, *max_progress);
                 if batch.results.send((*i, Ok(episode))).is_err() {
                     return Ok(());
                 }
@@ -355,7 +356,7 @@ pub fn stress(episodes: usize, episodes_per_round: usize, workers: usize, lanes:
     while count.episodes < episodes {
         let mut env = Kitchen::new(image_size)?;
         let placement = env.placement(count.rounds as u64)?;
-        let demo = super::expert::run_expert(&mut env, &placement, super::kitchen::HORIZON, |env, _| env.render(View::Left).map(|_| ()))?;
+        let demo = super::kitchen::expert::run_expert(&mut env, &placement, super::kitchen::HORIZON, |env, _| env.render(View::Left).map(|_| ()))?;
         count.main_thread_frames += demo.steps;
         let width = *policy_width.get_or_insert_with(|| rep.features(&[env.render(View::Left).expect("rendered above")], &[env.task_state()]).size()[1] + 9);
         drop(env);

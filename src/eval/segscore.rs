@@ -182,11 +182,11 @@ pub fn kitchen_labels(env: &mut Kitchen, view: View) -> Result<(image::RgbImage,
 /// one list per (view, shift) condition.
 pub fn kitchen_samples(views: &[View], shifts: &[Shift], frames: u64, render_size: usize, size: u32) -> Result<Vec<((View, Shift), Vec<Sample>)>> {
     let mut env = Kitchen::new(render_size)?;
-    let baseline = super::shifts::Baseline::of(&env);
+    let baseline = super::kitchen::shifts::Baseline::of(&env);
     let mut out = Vec::new();
     for &view in views {
         for &shift in shifts {
-            super::shifts::apply(&mut env, &baseline, shift)?;
+            super::kitchen::shifts::apply(&mut env, &baseline, shift)?;
             let mut samples = Vec::new();
             for e in 0..frames {
                 let seed = super::protocol::start_seed(super::protocol::Purpose::Test, 0, e);
@@ -201,7 +201,7 @@ pub fn kitchen_samples(views: &[View], shifts: &[Shift], frames: u64, render_siz
             out.push(((view, shift), samples));
         }
     }
-    super::shifts::apply(&mut env, &baseline, Shift::None)?;
+    super::kitchen::shifts::apply(&mut env, &baseline, Shift::None)?;
     Ok(out)
 }
 

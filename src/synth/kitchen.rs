@@ -44,9 +44,9 @@ use serde::{Deserialize, Serialize};
 
 use super::tabletop::{narration_passes, uid, video_meta, write_annotations, SynthConfig, SynthOutput};
 use crate::data::video::VideoWriter;
-use crate::eval::expert::ik_step;
+use crate::eval::kitchen::expert::ik_step;
 use crate::eval::kitchen::{scene_xml, Kitchen, DESK_RANGE_M, START_QPOS};
-use crate::eval::shifts::unit;
+use crate::eval::kitchen::shifts::unit;
 
 /// Frame size of kitchen videos (4:3; `prepare` at short side 128 keeps detail to spare).
 pub const KITCHEN_WIDTH: u32 = 256;

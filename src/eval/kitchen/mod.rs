@@ -28,6 +28,12 @@
 //!   reflections are switched off before the renderer exists (~25 fps at
 //!   224 x 224 on 2 cores instead of ~0.5).
 
+pub mod expert;
+pub mod meshes;
+pub mod reach;
+pub mod shifts;
+pub mod task;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -36,7 +42,7 @@ use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::task::Task;
+use task::Task;
 
 pub const SLIDE_GOAL: f64 = Task::SdoorOpen.goal();
 /// A step is solved when each object joint is within this fraction of its range of its goal.
@@ -191,7 +197,7 @@ struct ObjectJoint {
 /// The simulation plus its thread's offscreen renderer (`renderer`: one per thread and frame size, shared by the thread's Kitchens).
 pub struct Kitchen {
     pub data: MjData<Box<MjModel>>,
-    renderer: super::renderer::Shared,
+    renderer: crate::eval::renderer::Shared,
     /// The eval's square frame side (the width of a non-square renderer).
     pub image_size: usize,
     /// Rendered frames' (width, height).
@@ -285,7 +291,7 @@ impl Kitchen {
         // texture shifts rewrite `geom_matid`, part of that layout, in place, so each Kitchen's layout
         // is taken here, before any shift: every Kitchen of this scene then matches the thread's renderer.
         model.layout();
-        let renderer = super::renderer::for_this_thread(xml, &model, width, height)?;
+        let renderer = crate::eval::renderer::for_this_thread(xml, &model, width, height)?;
         let data = MjData::new(model);
         let mut kitchen = Self {
             data,
@@ -587,7 +593,7 @@ fn load_scene(xml: &Path) -> Result<MjModel> {
     use mujoco_rs::wrappers::mj_model::{MjtGeomBase, MjtTexture, MjtTextureRoleBase};
     let mut spec = MjSpec::from_xml(xml).map_err(|e| anyhow!("{}: {e}", xml.display()))?;
     let meshdir = xml.parent().unwrap_or(Path::new(".")).join("../franka_assets/meshes");
-    super::meshes::simplify_visual_meshes(&mut spec, &meshdir)?;
+    meshes::simplify_visual_meshes(&mut spec, &meshdir)?;
     let textures: [(&str, MjtBuiltin, [f64; 3], [f64; 3], f32); 4] = [
         (TILE_MATERIAL, MjtBuiltin::mjBUILTIN_CHECKER, [0.93, 0.92, 0.88], [0.45, 0.5, 0.55], 3.0),
         ("egossl_cracker", MjtBuiltin::mjBUILTIN_CHECKER, [0.85, 0.12, 0.1], [0.95, 0.8, 0.2], 2.0),

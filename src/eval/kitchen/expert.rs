@@ -38,7 +38,7 @@ const WAYPOINT_TOLERANCE: f64 = 0.015;
 const SAG_GAIN: f64 = 1.0;
 
 /// Solves A x = b for a small dense system (Gaussian elimination, partial pivoting).
-pub(super) fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
+fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
     let n = b.len();
     for col in 0..n {
         let pivot = (col..n).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs())).unwrap_or(col);
@@ -325,10 +325,17 @@ pub fn ik_step_capped(env: &Kitchen, target: [f64; 3], orientation: &[f64; 9], c
             std::array::from_fn(|c| w * row[c])
         })
         .collect();
+    damped_least_squares(&jac, &err, LAMBDA)
+}
+
+/// The joint change dq = J^T (J J^T + lambda^2 I)^-1 e for task rows `jac`
+/// (each over the 7 arm joints) and their errors `err`.
+pub(super) fn damped_least_squares(jac: &[[f64; 7]], err: &[f64], lambda: f64) -> [f64; 7] {
+    let rows = jac.len();
     let jjt: Vec<Vec<f64>> =
-        (0..6).map(|i| (0..6).map(|j| (0..7).map(|k| jac[i][k] * jac[j][k]).sum::<f64>() + if i == j { LAMBDA * LAMBDA } else { 0.0 }).collect()).collect();
+        (0..rows).map(|i| (0..rows).map(|j| (0..7).map(|k| jac[i][k] * jac[j][k]).sum::<f64>() + if i == j { lambda * lambda } else { 0.0 }).collect()).collect();
     let y = solve(jjt, err.to_vec());
-    std::array::from_fn(|k| (0..6).map(|i| jac[i][k] * y[i]).sum::<f64>())
+    std::array::from_fn(|k| (0..rows).map(|i| jac[i][k] * y[i]).sum::<f64>())
 }
 
 /// Runs the expert for up to `horizon` steps (stopping at success), calling

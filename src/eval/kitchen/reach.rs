@@ -104,11 +104,10 @@ pub fn closest(env: &mut Kitchen, restarts: usize, rng: &mut ChaCha8Rng) -> Clos
             }
             let scale = (STEP / distance).min(1.0);
             let (jacp, _) = env.data.jac(true, false, &hand, hand_body);
-            let jac = |r: usize, c: usize| jacp[r * nv + c];
-            let jjt: Vec<Vec<f64>> = (0..3).map(|i| (0..3).map(|j| (0..ARM_JOINTS).map(|k| jac(i, k) * jac(j, k)).sum::<f64>() + if i == j { LAMBDA * LAMBDA } else { 0.0 }).collect()).collect();
-            let y = super::expert::solve(jjt, e.iter().map(|x| x * scale).collect());
+            let jac: Vec<[f64; ARM_JOINTS]> = (0..3).map(|r| std::array::from_fn(|c| jacp[r * nv + c])).collect();
+            let dq = super::expert::damped_least_squares(&jac, &e.map(|x| x * scale), LAMBDA);
             for (k, qk) in q.iter_mut().enumerate() {
-                *qk = (*qk + (0..3).map(|i| jac(i, k) * y[i]).sum::<f64>()).clamp(ranges[k][0], ranges[k][1]);
+                *qk = (*qk + dq[k]).clamp(ranges[k][0], ranges[k][1]);
             }
         }
     }
